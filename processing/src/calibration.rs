@@ -1,0 +1,561 @@
+//! Light calibration: each light's RGB intensity and its spatial fall-off.
+//!
+//! From a white sheet (the paper's method): under light j the diffuse sheet
+//! reads `W_jc(x, y) = s_c e_jc f_j(x, y) l_jz`, so the mean over the sheet
+//! divided by `l_jz` gives `e_jc`. Beyond the paper, a smooth quadratic field
+//! `f_j(u, v)` (mean 1 over the image) is fitted to each light's sheet image:
+//! the LEDs sit 50 cm from a 10 cm field, so irradiance varies across the
+//! image by several percent, and the low lights most. The sheet's own colour
+//! `s_c` is common to all lights and so only scales the albedo.
+//!
+//! Or from a light-intensities file: N lines `r g b`, as DiLiGenT ships them.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::{angle_deg, Vec3};
+use crate::ps::falloff_eval;
+use crate::stack::ImageStack;
+
+/// File format tag written into every calibration file.
+pub const FORMAT: &str = "wedgelight-light-calibration";
+pub const VERSION: u32 = 1;
+
+/// Largest angle, in degrees, by which a light may differ from the one the
+/// calibration was made with before the calibration is refused.
+pub const DIRECTION_TOLERANCE_DEG: f32 = 1.0;
+
+/// Which dome a calibration belongs to.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DomeIdentity {
+    pub model: String,
+    pub firmware: String,
+    pub led_count: usize,
+}
+
+/// One light's calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibratedLight {
+    /// Unit direction, image frame, as calibrated.
+    pub direction: Vec3,
+    /// Relative RGB intensity; the mean over lights and channels is 1.
+    pub rgb: [f32; 3],
+    /// Fall-off `c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2` over normalised
+    /// image coordinates (u right, v up, in [-1, 1]); mean 1 over the image.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub falloff: Option<[f32; 6]>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CalibrationMethod {
+    WhiteSheet,
+    IntensitiesFile,
+}
+
+/// A reusable light calibration (saved as JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LightCalibration {
+    pub format: String,
+    pub version: u32,
+    pub dome: DomeIdentity,
+    /// RFC 3339 UTC.
+    pub created: String,
+    pub method: CalibrationMethod,
+    /// Where the data came from (a folder or file), for people.
+    pub source: String,
+    /// Size of the white-sheet images, `[width, height]`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<[usize; 2]>,
+    pub lights: Vec<CalibratedLight>,
+    #[serde(default)]
+    pub warnings: Vec<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationError {
+    #[error("the white sheet has {images} images for {lights} lights")]
+    CountMismatch { images: usize, lights: usize },
+    #[error("white-sheet image {0} is black, so light {0} cannot be calibrated; is that LED dead?")]
+    DarkLight(usize),
+    #[error("light-intensities file {path} has {found} lines for {lights} lights")]
+    IntensityCount {
+        path: PathBuf,
+        found: usize,
+        lights: usize,
+    },
+    #[error("light-intensities file {path}, line {line}: {message}")]
+    IntensityValue {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
+    #[error("calibration file {path} cannot be read: {message}")]
+    Read { path: PathBuf, message: String },
+    #[error("calibration file {path} is not valid: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("calibration {path} was made for {calibrated} lights, but there are {lights}")]
+    LightsMismatch {
+        path: PathBuf,
+        calibrated: usize,
+        lights: usize,
+    },
+    #[error("calibration {path} was made with other light directions: light {index} differs by {angle_deg:.1} degrees; is it from another dome?")]
+    DirectionMismatch {
+        path: PathBuf,
+        index: usize,
+        angle_deg: f32,
+    },
+}
+
+/// Options of the white-sheet calibration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WhiteSheetOptions {
+    /// Fit the per-light spatial fall-off field (else intensities only).
+    pub falloff: bool,
+    /// Blocks across the longer side of the image for the field fit.
+    pub grid: usize,
+}
+
+impl Default for WhiteSheetOptions {
+    fn default() -> Self {
+        Self {
+            falloff: true,
+            grid: 32,
+        }
+    }
+}
+
+/// Per-light outcome of the sheet analysis.
+struct SheetLight {
+    mean_rgb: [f64; 3],
+    falloff: Option<[f32; 6]>,
+    saturated_fraction: f64,
+    mean_fraction_of_full_scale: f64,
+    /// RMS of the field fit relative to the mean.
+    unevenness: f64,
+}
+
+impl LightCalibration {
+    /// Calibrates from a white-sheet stack taken under the same lights.
+    pub fn from_white_sheet(
+        sheet: &ImageStack,
+        directions: &[Vec3],
+        dome: DomeIdentity,
+        source: &str,
+        options: &WhiteSheetOptions,
+    ) -> Result<Self, CalibrationError> {
+        if sheet.len() != directions.len() {
+            return Err(CalibrationError::CountMismatch {
+                images: sheet.len(),
+                lights: directions.len(),
+            });
+        }
+        let sat = sheet.saturation_level();
+        let full = sheet.depth().full_scale();
+        let analysed: Vec<SheetLight> = (0..sheet.len())
+            .into_par_iter()
+            .map(|j| analyse_light(sheet, j, sat, full, options))
+            .collect();
+        let mut lights = Vec::with_capacity(directions.len());
+        for (j, (a, d)) in analysed.iter().zip(directions).enumerate() {
+            let grey = (a.mean_rgb[0] + a.mean_rgb[1] + a.mean_rgb[2]) / 3.0;
+            if !(grey > 0.0) {
+                return Err(CalibrationError::DarkLight(j));
+            }
+            let lz = f64::from(d.z.max(1e-3));
+            lights.push(CalibratedLight {
+                direction: *d,
+                rgb: a.mean_rgb.map(|m| (m / lz) as f32),
+                falloff: a.falloff,
+            });
+        }
+        normalise(&mut lights);
+        let warnings = sheet_warnings(&analysed);
+        Ok(Self {
+            format: FORMAT.to_owned(),
+            version: VERSION,
+            dome,
+            created: crate::time::now_rfc3339(),
+            method: CalibrationMethod::WhiteSheet,
+            source: source.to_owned(),
+            image_size: Some([sheet.width(), sheet.height()]),
+            lights,
+            warnings,
+        })
+    }
+
+    /// Calibrates from per-light RGB intensities (no fall-off).
+    #[must_use]
+    pub fn from_intensities(rgb: &[[f32; 3]], directions: &[Vec3], dome: DomeIdentity, source: &str) -> Self {
+        let mut lights: Vec<CalibratedLight> = rgb
+            .iter()
+            .zip(directions)
+            .map(|(c, d)| CalibratedLight {
+                direction: *d,
+                rgb: *c,
+                falloff: None,
+            })
+            .collect();
+        normalise(&mut lights);
+        Self {
+            format: FORMAT.to_owned(),
+            version: VERSION,
+            dome,
+            created: crate::time::now_rfc3339(),
+            method: CalibrationMethod::IntensitiesFile,
+            source: source.to_owned(),
+            image_size: None,
+            lights,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Checks that this calibration fits the given lights.
+    pub fn check_lights(&self, directions: &[Vec3], path: &Path) -> Result<(), CalibrationError> {
+        if self.lights.len() != directions.len() {
+            return Err(CalibrationError::LightsMismatch {
+                path: path.to_path_buf(),
+                calibrated: self.lights.len(),
+                lights: directions.len(),
+            });
+        }
+        for (index, (l, d)) in self.lights.iter().zip(directions).enumerate() {
+            let angle = angle_deg(l.direction, *d);
+            if angle > DIRECTION_TOLERANCE_DEG {
+                return Err(CalibrationError::DirectionMismatch {
+                    path: path.to_path_buf(),
+                    index,
+                    angle_deg: angle,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The JSON text of this calibration.
+    #[must_use]
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Parses and validates a calibration file's text; `path` names it in errors.
+    pub fn from_json(text: &str, path: &Path) -> Result<Self, CalibrationError> {
+        let invalid = |message: String| CalibrationError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        let cal: Self = serde_json::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        if cal.format != FORMAT {
+            return Err(invalid(format!("its format is {:?}, expected {FORMAT:?}", cal.format)));
+        }
+        if cal.version > VERSION {
+            return Err(invalid(format!(
+                "it is version {}, newer than this program reads ({VERSION})",
+                cal.version
+            )));
+        }
+        if cal.lights.is_empty() {
+            return Err(invalid("it lists no lights".to_owned()));
+        }
+        for (j, l) in cal.lights.iter().enumerate() {
+            if !l.rgb.iter().all(|c| c.is_finite() && *c > 0.0) {
+                return Err(invalid(format!("light {j} has an intensity that is not a positive number")));
+            }
+            if l.falloff.is_some_and(|f| !f.iter().all(|c| c.is_finite())) {
+                return Err(invalid(format!("light {j} has a fall-off that is not finite")));
+            }
+            if l.direction.normalized().is_none() {
+                return Err(invalid(format!("light {j} has no valid direction")));
+            }
+        }
+        Ok(cal)
+    }
+
+    pub fn load(path: &Path) -> Result<Self, CalibrationError> {
+        let text = std::fs::read_to_string(path).map_err(|e| CalibrationError::Read {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Self::from_json(&text, path)
+    }
+}
+
+/// Scales intensities so the mean over lights and channels is 1.
+fn normalise(lights: &mut [CalibratedLight]) {
+    let sum: f64 = lights
+        .iter()
+        .map(|l| f64::from(l.rgb[0] + l.rgb[1] + l.rgb[2]) / 3.0)
+        .sum();
+    let mean = sum / lights.len().max(1) as f64;
+    if mean > 0.0 {
+        for l in lights {
+            l.rgb = l.rgb.map(|c| (f64::from(c) / mean) as f32);
+        }
+    }
+}
+
+fn analyse_light(sheet: &ImageStack, j: usize, sat: f32, full: f32, opt: &WhiteSheetOptions) -> SheetLight {
+    let (w, h, ch) = (sheet.width(), sheet.height(), sheet.channels());
+    let img = sheet.image(j);
+    let step = (w.max(h) / opt.grid.max(1)).max(1);
+    let (gw, gh) = (w.div_ceil(step), h.div_ceil(step));
+    // Per block: sum per channel, usable pixel count.
+    let mut sums = vec![[0.0f64; 3]; gw * gh];
+    let mut counts = vec![0usize; gw * gh];
+    let mut saturated = 0usize;
+    for y in 0..h {
+        for x in 0..w {
+            let px = &img[(y * w + x) * ch..(y * w + x) * ch + ch];
+            if px.iter().any(|v| !v.is_finite() || *v >= sat) {
+                saturated += 1;
+                continue;
+            }
+            let b = (y / step) * gw + x / step;
+            for c in 0..3 {
+                sums[b][c] += f64::from(px[c.min(ch - 1)]);
+            }
+            counts[b] += 1;
+        }
+    }
+    // Block means, centres in normalised coordinates.
+    let mut blocks: Vec<(f32, f32, [f64; 3])> = Vec::new();
+    for by in 0..gh {
+        for bx in 0..gw {
+            let b = by * gw + bx;
+            // Skip blocks that are mostly saturated or cut by the border.
+            if counts[b] * 2 < step * step {
+                continue;
+            }
+            let n = counts[b] as f64;
+            let cx = ((bx * step) as f32 + (step.min(w - bx * step) as f32) / 2.0) / w as f32 * 2.0 - 1.0;
+            let cy = 1.0 - ((by * step) as f32 + (step.min(h - by * step) as f32) / 2.0) / h as f32 * 2.0;
+            blocks.push((cx, cy, sums[b].map(|s| s / n)));
+        }
+    }
+    let total = (w * h) as f64;
+    let grey = |m: &[f64; 3]| (m[0] + m[1] + m[2]) / 3.0;
+    let mut keep = vec![true; blocks.len()];
+    let mut falloff = None;
+    let mut unevenness = 0.0;
+    if opt.falloff && blocks.len() >= 12 {
+        // Fit, drop blocks far off the field (dust, a fold, a shadow), refit.
+        for _ in 0..3 {
+            let Some(c) = fit_quadratic(&blocks, &keep, |m| grey(m)) else {
+                break;
+            };
+            let resid: Vec<f64> = blocks
+                .iter()
+                .map(|(u, v, m)| grey(m) - f64::from(falloff_eval(&c, *u, *v)))
+                .collect();
+            let mut abs: Vec<f64> = resid.iter().zip(&keep).filter(|(_, k)| **k).map(|(r, _)| r.abs()).collect();
+            abs.sort_by(f64::total_cmp);
+            let mad = abs.get(abs.len() / 2).copied().unwrap_or(0.0);
+            let limit = (4.0 * 1.4826 * mad).max(1e-3 * grey(&blocks[0].2).abs());
+            for (k, r) in keep.iter_mut().zip(&resid) {
+                *k = r.abs() <= limit;
+            }
+            falloff = Some(c);
+        }
+        if let Some(c) = falloff {
+            // Normalise the field to mean 1 over the image.
+            let mean: f64 = blocks
+                .iter()
+                .map(|(u, v, _)| f64::from(falloff_eval(&c, *u, *v)))
+                .sum::<f64>()
+                / blocks.len() as f64;
+            if mean > 0.0 {
+                let c = c.map(|x| (f64::from(x) / mean) as f32);
+                // Unevenness: RMS of the fit over the kept blocks, relative.
+                let (mut s2, mut n) = (0.0, 0usize);
+                for ((u, v, m), k) in blocks.iter().zip(&keep) {
+                    if *k {
+                        let r = grey(m) / mean - f64::from(falloff_eval(&c, *u, *v));
+                        s2 += r * r;
+                        n += 1;
+                    }
+                }
+                unevenness = (s2 / n.max(1) as f64).sqrt();
+                falloff = Some(c);
+            } else {
+                falloff = None;
+            }
+        }
+    }
+    // Mean colour over the kept blocks, relative to the field's mean of 1.
+    let (mut acc, mut n) = ([0.0f64; 3], 0usize);
+    for ((u, v, m), k) in blocks.iter().zip(&keep) {
+        if *k {
+            let f = falloff.map_or(1.0, |c| f64::from(falloff_eval(&c, *u, *v)).max(1e-6));
+            for c in 0..3 {
+                acc[c] += m[c] / f;
+            }
+            n += 1;
+        }
+    }
+    let mean_rgb = if n > 0 { acc.map(|a| a / n as f64) } else { [0.0; 3] };
+    SheetLight {
+        mean_rgb,
+        falloff,
+        saturated_fraction: saturated as f64 / total,
+        mean_fraction_of_full_scale: if full.is_finite() { grey(&mean_rgb) / f64::from(full) } else { 1.0 },
+        unevenness,
+    }
+}
+
+/// Least-squares quadratic in (u, v) through the kept blocks.
+fn fit_quadratic(blocks: &[(f32, f32, [f64; 3])], keep: &[bool], value: impl Fn(&[f64; 3]) -> f64) -> Option<[f32; 6]> {
+    let rows: Vec<_> = blocks.iter().zip(keep).filter(|(_, k)| **k).map(|(b, _)| b).collect();
+    if rows.len() < 6 {
+        return None;
+    }
+    let a = DMatrix::from_fn(rows.len(), 6, |r, c| {
+        let (u, v) = (f64::from(rows[r].0), f64::from(rows[r].1));
+        [1.0, u, v, u * u, u * v, v * v][c]
+    });
+    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| value(&r.2)));
+    let x = a.svd(true, true).solve(&b, 1e-12).ok()?;
+    let out = [x[0], x[1], x[2], x[3], x[4], x[5]].map(|v| v as f32);
+    out.iter().all(|v| v.is_finite()).then_some(out)
+}
+
+fn sheet_warnings(lights: &[SheetLight]) -> Vec<String> {
+    let mut out = Vec::new();
+    let list = |f: &dyn Fn(&SheetLight) -> bool| -> Vec<usize> {
+        lights.iter().enumerate().filter(|(_, l)| f(l)).map(|(j, _)| j).collect()
+    };
+    let describe = |ids: &[usize]| -> String {
+        let shown: Vec<String> = ids.iter().take(8).map(ToString::to_string).collect();
+        let more = if ids.len() > 8 { format!(" and {} more", ids.len() - 8) } else { String::new() };
+        format!("{}{more}", shown.join(", "))
+    };
+    let over = list(&|l| l.saturated_fraction > 0.005);
+    if !over.is_empty() {
+        out.push(format!(
+            "the white sheet is over-exposed under lights {}: shorten the exposure",
+            describe(&over)
+        ));
+    }
+    let under = list(&|l| l.mean_fraction_of_full_scale < 0.02);
+    if !under.is_empty() {
+        out.push(format!(
+            "the white sheet is under-exposed under lights {} (under 2 % of full scale): lengthen the exposure",
+            describe(&under)
+        ));
+    }
+    let uneven = list(&|l| l.unevenness > 0.03);
+    if !uneven.is_empty() {
+        out.push(format!(
+            "the white sheet is uneven beyond what the fall-off model explains under lights {}: check for folds, dust or shadows",
+            describe(&uneven)
+        ));
+    }
+    out
+}
+
+/// Reads a light-intensities file: one line per light, `r g b` (or one grey value).
+pub fn read_intensities(path: &Path, lights: usize) -> Result<Vec<[f32; 3]>, CalibrationError> {
+    let text = std::fs::read_to_string(path).map_err(|e| CalibrationError::Read {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    parse_intensities(&text, path, lights)
+}
+
+/// Parses the text of a light-intensities file; `path` names it in errors.
+pub fn parse_intensities(text: &str, path: &Path, lights: usize) -> Result<Vec<[f32; 3]>, CalibrationError> {
+    let bad = |line: usize, message: String| CalibrationError::IntensityValue {
+        path: path.to_path_buf(),
+        line,
+        message,
+    };
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        if fields.is_empty() {
+            continue;
+        }
+        let mut vals = Vec::with_capacity(3);
+        for f in &fields {
+            match f.parse::<f32>() {
+                Ok(v) if v.is_finite() && v > 0.0 => vals.push(v),
+                Ok(_) => return Err(bad(i + 1, format!("{f:?} is not a positive intensity"))),
+                Err(_) if f.contains(',') && f.replace(',', ".").parse::<f32>().is_ok() => {
+                    return Err(bad(i + 1, format!("{f:?} uses a comma as the decimal separator; write a point")))
+                }
+                Err(_) => return Err(bad(i + 1, format!("{f:?} is not a number"))),
+            }
+        }
+        let rgb = match vals.as_slice() {
+            [g] => [*g; 3],
+            [r, g, b] => [*r, *g, *b],
+            _ => return Err(bad(i + 1, format!("expected `r g b`, found {} values", vals.len()))),
+        };
+        out.push(rgb);
+    }
+    if out.len() != lights {
+        return Err(CalibrationError::IntensityCount {
+            path: path.to_path_buf(),
+            found: out.len(),
+            lights,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn dome() -> DomeIdentity {
+        DomeIdentity {
+            model: "test".into(),
+            firmware: "0".into(),
+            led_count: 2,
+        }
+    }
+
+    #[test]
+    fn intensities_parse_and_count() {
+        let p = Path::new("li.txt");
+        let v = parse_intensities("1 2 3\n\n0.5\n", p, 2).unwrap();
+        assert_eq!(v, vec![[1.0, 2.0, 3.0], [0.5; 3]]);
+        let e = parse_intensities("1 2 3\n", p, 2).unwrap_err().to_string();
+        assert!(e.contains("li.txt") && e.contains("1 lines for 2 lights"), "{e}");
+        let e = parse_intensities("1,5 2 3\n", p, 1).unwrap_err().to_string();
+        assert!(e.contains("comma"), "{e}");
+        let e = parse_intensities("1 -2 3\n", p, 1).unwrap_err().to_string();
+        assert!(e.contains("positive"), "{e}");
+    }
+
+    #[test]
+    fn json_round_trip_and_validation() {
+        let dirs = [Vec3::new(0.0, 0.0, 1.0), Vec3::new(0.6, 0.0, 0.8)];
+        let cal = LightCalibration::from_intensities(&[[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]], &dirs, dome(), "x");
+        assert!((cal.lights[0].rgb[0] - 0.5).abs() < 1e-6);
+        let back = LightCalibration::from_json(&cal.to_json(), Path::new("c.json")).unwrap();
+        assert_eq!(back, cal);
+        back.check_lights(&dirs, Path::new("c.json")).unwrap();
+        let other = [Vec3::new(0.0, 0.0, 1.0), Vec3::new(0.0, 0.6, 0.8)];
+        let e = back.check_lights(&other, Path::new("c.json")).unwrap_err().to_string();
+        assert!(e.contains("light 1 differs"), "{e}");
+        let e = LightCalibration::from_json("{\"format\":1}", Path::new("c.json")).unwrap_err().to_string();
+        assert!(e.contains("c.json") && e.contains("not valid"), "{e}");
+    }
+
+    proptest! {
+        #[test]
+        fn json_parser_never_panics(text in "\\PC{0,300}") {
+            let _ = LightCalibration::from_json(&text, Path::new("c.json"));
+        }
+
+        #[test]
+        fn intensities_parser_never_panics(text in "[0-9., \\-\\n]{0,100}", n in 0usize..5) {
+            let _ = parse_intensities(&text, Path::new("li.txt"), n);
+        }
+    }
+}

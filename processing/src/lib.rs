@@ -1,0 +1,22 @@
+//! Pure imaging algorithms of Wedgelight.
+//!
+//! No hardware, no GUI: image stacks ([`stack`]), light files ([`lp`]),
+//! light calibration ([`calibration`]), photometric stereo ([`ps`]), the
+//! output maps ([`maps`]) and a simulated clay tablet with exact ground truth
+//! ([`sim`]). Every input-dependent failure is a `Result`, never a panic.
+//!
+//! Frames follow DESIGN.md section 3: +x right, +y up (toward the image's top
+//! row), +z toward the camera; row 0 of an image is its top row.
+
+pub mod calibration;
+pub mod geometry;
+pub mod lp;
+pub mod maps;
+pub mod progress;
+pub mod ps;
+pub mod sim;
+pub mod stack;
+pub mod time;
+
+pub use geometry::Vec3;
+pub use progress::Progress;

@@ -1,0 +1,218 @@
+//! Output maps in the conventions of DESIGN.md section 3.
+//!
+//! - Normals: OpenEXR float32 R, G, B = nx, ny, nz (NaN where undefined);
+//!   PNG RGB = (n + 1) / 2 at 16 bits (zero where undefined).
+//! - Albedo: linear float32 EXR; 8-bit sRGB PNG for viewing, scaled so that
+//!   the brightest 0.5 % of the tablet saturates.
+//! - Masks: 8-bit grey PNG, non-zero = inside.
+
+use std::path::{Path, PathBuf};
+
+use image::{GrayImage, ImageBuffer, Luma, Rgb, RgbImage};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    #[error("{path} cannot be written: {message}")]
+    Write { path: PathBuf, message: String },
+    #[error("mask {path} cannot be read: {message}")]
+    MaskRead { path: PathBuf, message: String },
+    #[error("mask {path} is {found}, but the images are {expected}")]
+    MaskSize {
+        path: PathBuf,
+        found: String,
+        expected: String,
+    },
+    #[error("{path} cannot be read: {message}")]
+    Read { path: PathBuf, message: String },
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> MapError {
+    MapError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes a float32 RGB OpenEXR file with channels R, G, B; row 0 is the top row.
+pub fn write_exr_rgb(path: &Path, width: usize, height: usize, px: &[[f32; 3]]) -> Result<(), MapError> {
+    exr::prelude::write_rgb_file(path, width, height, |x, y| {
+        let p = px[y * width + x];
+        (p[0], p[1], p[2])
+    })
+    .map_err(|e| write_err(path, e))
+}
+
+/// Writes a float32 single-channel OpenEXR file with channel `Y`.
+pub fn write_exr_grey(path: &Path, width: usize, height: usize, px: &[f32]) -> Result<(), MapError> {
+    use exr::prelude::*;
+    let channel = AnyChannel::new("Y", FlatSamples::F32(px.to_vec()));
+    let layer = Layer::new(
+        (width, height),
+        LayerAttributes::default(),
+        Encoding::FAST_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(vec![channel])),
+    );
+    Image::from_layer(layer).write().to_file(path).map_err(|e| write_err(path, e))
+}
+
+/// Reads a float32 RGB OpenEXR file (normals or albedo) written by [`write_exr_rgb`] or another tool.
+pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), MapError> {
+    let img = image::open(path).map_err(|e| MapError::Read {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let rgb = img.to_rgb32f();
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let px = rgb.pixels().map(|p| p.0).collect();
+    Ok((w, h, px))
+}
+
+/// The 16-bit normal-map PNG image: RGB = (n + 1) / 2, zero where undefined.
+#[must_use]
+pub fn normals_png16(width: usize, height: usize, normals: &[[f32; 3]]) -> ImageBuffer<Rgb<u16>, Vec<u16>> {
+    ImageBuffer::from_fn(width as u32, height as u32, |x, y| {
+        let n = normals[y as usize * width + x as usize];
+        if n[0].is_nan() {
+            Rgb([0, 0, 0])
+        } else {
+            Rgb(n.map(|c| (((c + 1.0) * 0.5).clamp(0.0, 1.0) * 65535.0).round() as u16))
+        }
+    })
+}
+
+/// Decodes a normal from 16-bit PNG values; `None` for the undefined (0, 0, 0).
+#[must_use]
+pub fn normal_from_png16(px: [u16; 3]) -> Option<[f32; 3]> {
+    (px != [0, 0, 0]).then(|| px.map(|c| f32::from(c) / 65535.0 * 2.0 - 1.0))
+}
+
+/// Linear to sRGB transfer, for values in [0, 1].
+#[must_use]
+pub fn linear_to_srgb(c: f32) -> f32 {
+    let c = c.clamp(0.0, 1.0);
+    if c <= 0.003_130_8 {
+        12.92 * c
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// The scale that maps the brightest 0.5 % of defined albedo to 1.
+#[must_use]
+pub fn albedo_display_scale(albedo: &[[f32; 3]]) -> f32 {
+    let mut v: Vec<f32> = albedo
+        .iter()
+        .step_by(3)
+        .filter(|a| a[0].is_finite())
+        .map(|a| a[0].max(a[1]).max(a[2]))
+        .collect();
+    if v.is_empty() {
+        return 1.0;
+    }
+    let k = ((v.len() as f64 * 0.995) as usize).min(v.len() - 1);
+    let top = *v.select_nth_unstable_by(k, f32::total_cmp).1;
+    if top > 0.0 && top.is_finite() {
+        1.0 / top
+    } else {
+        1.0
+    }
+}
+
+/// The 8-bit sRGB albedo PNG image, `scale` applied first; black where undefined.
+#[must_use]
+pub fn albedo_png8(width: usize, height: usize, albedo: &[[f32; 3]], scale: f32) -> RgbImage {
+    ImageBuffer::from_fn(width as u32, height as u32, |x, y| {
+        let a = albedo[y as usize * width + x as usize];
+        if a[0].is_nan() {
+            Rgb([0, 0, 0])
+        } else {
+            Rgb(a.map(|c| (linear_to_srgb(c * scale) * 255.0).round() as u8))
+        }
+    })
+}
+
+/// A mask PNG image: 255 inside, 0 outside.
+#[must_use]
+pub fn mask_png(width: usize, height: usize, mask: &[bool]) -> GrayImage {
+    ImageBuffer::from_fn(width as u32, height as u32, |x, y| {
+        Luma([if mask[y as usize * width + x as usize] { 255 } else { 0 }])
+    })
+}
+
+/// Reads a mask image (any format; non-zero = inside) of the expected size.
+pub fn read_mask(path: &Path, width: usize, height: usize) -> Result<Vec<bool>, MapError> {
+    let img = image::ImageReader::open(path)
+        .and_then(|r| r.with_guessed_format())
+        .map_err(|e| MapError::MaskRead {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?
+        .decode()
+        .map_err(|e| MapError::MaskRead {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    if img.width() as usize != width || img.height() as usize != height {
+        return Err(MapError::MaskSize {
+            path: path.to_path_buf(),
+            found: format!("{}x{}", img.width(), img.height()),
+            expected: format!("{width}x{height}"),
+        });
+    }
+    Ok(img.to_luma16().pixels().map(|p| p.0[0] != 0).collect())
+}
+
+/// Saves an `image` buffer, naming the file in errors.
+pub fn save_image<P, C>(path: &Path, img: &ImageBuffer<P, C>) -> Result<(), MapError>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+    C: std::ops::Deref<Target = [P::Subpixel]>,
+{
+    // Guess the format from the final name: callers write to a temporary
+    // name such as `normals.png.tmp`.
+    let format = final_format(path).ok_or_else(|| write_err(path, "unknown image format"))?;
+    img.save_with_format(path, format).map_err(|e| write_err(path, e))
+}
+
+fn final_format(path: &Path) -> Option<image::ImageFormat> {
+    let name = path.file_name()?.to_string_lossy().to_lowercase();
+    let name = name.strip_suffix(".tmp").unwrap_or(&name);
+    let ext = Path::new(name).extension()?.to_string_lossy().to_string();
+    image::ImageFormat::from_extension(ext)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normal_png_encoding_round_trips() {
+        let n = [[0.6f32, -0.0, 0.8], [f32::NAN; 3]];
+        let img = normals_png16(2, 1, &n);
+        let back = normal_from_png16(img.get_pixel(0, 0).0).unwrap();
+        for c in 0..3 {
+            assert!((back[c] - n[0][c]).abs() < 1e-4);
+        }
+        assert_eq!(img.get_pixel(1, 0).0, [0, 0, 0]);
+    }
+
+    #[test]
+    fn exr_round_trip_keeps_nan_and_row_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("n.exr");
+        let px = vec![[0.0, 0.0, 1.0], [f32::NAN; 3], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]];
+        write_exr_rgb(&p, 2, 2, &px).unwrap();
+        let (w, h, back) = read_exr_rgb(&p).unwrap();
+        assert_eq!((w, h), (2, 2));
+        assert!(back[1][0].is_nan());
+        assert_eq!(back[3], [0.0, 0.6, 0.8]);
+    }
+
+    #[test]
+    fn srgb_endpoints() {
+        assert_eq!(linear_to_srgb(0.0), 0.0);
+        assert!((linear_to_srgb(1.0) - 1.0).abs() < 1e-6);
+        assert!((linear_to_srgb(0.2140) - 0.5).abs() < 1e-3);
+    }
+}

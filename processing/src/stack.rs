@@ -1,0 +1,526 @@
+//! The image stack: one image per light, held compactly for per-pixel solving.
+//!
+//! Layout: pixels in raster order are grouped into tiles of [`TILE_PIXELS`];
+//! inside a tile, samples are ordered `[light][pixel][channel]`. A solver
+//! walks one tile at a time, so all of a pixel's measurements sit in a few
+//! kilobytes, and samples keep the images' own bit depth (no f64, no f32 for
+//! 8-bit input): 256 RGB 8-bit images of 1600x1200 take 1.0x their raw size.
+
+use std::path::{Path, PathBuf};
+
+use image::DynamicImage;
+use rayon::prelude::*;
+
+use crate::progress::Progress;
+
+/// Pixels per tile. 64 RGB pixels x 256 lights of 8 bits is 48 KiB.
+pub const TILE_PIXELS: usize = 64;
+
+/// How samples are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SampleDepth {
+    U8,
+    U16,
+    F32,
+}
+
+impl SampleDepth {
+    /// The largest value a sample can take: the sensor's full scale.
+    #[must_use]
+    pub fn full_scale(self) -> f32 {
+        match self {
+            Self::U8 => 255.0,
+            Self::U16 => 65535.0,
+            Self::F32 => f32::INFINITY,
+        }
+    }
+
+    #[must_use]
+    pub fn bits(self) -> u32 {
+        match self {
+            Self::U8 => 8,
+            Self::U16 => 16,
+            Self::F32 => 32,
+        }
+    }
+}
+
+/// Samples of the stack in tiled layout.
+#[derive(Debug, Clone)]
+pub enum StackData {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    F32(Vec<f32>),
+}
+
+/// A stack of equally sized images, one per light.
+#[derive(Debug, Clone)]
+pub struct ImageStack {
+    width: usize,
+    height: usize,
+    channels: usize,
+    count: usize,
+    depth: SampleDepth,
+    data: StackData,
+    /// Largest sample value seen, and how many samples had it: lets the
+    /// solver find the clipping level of cameras that clip below full scale.
+    max_sample: f32,
+    samples_at_max: u64,
+}
+
+/// Why a stack cannot be built. Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum StackError {
+    #[error("no images were given")]
+    Empty,
+    #[error("image {0} cannot be opened: {1}")]
+    Open(PathBuf, String),
+    #[error("image {0} cannot be decoded ({1}); is it truncated, corrupt or not an image?")]
+    Decode(PathBuf, String),
+    #[error("image {path} is {found}, but the first image is {expected}; every image of a stack must have the same size")]
+    SizeMismatch {
+        path: PathBuf,
+        found: String,
+        expected: String,
+    },
+    #[error("image {path} is {found}, but the first image is {expected}; every image of a stack must have the same channels and bit depth")]
+    FormatMismatch {
+        path: PathBuf,
+        found: String,
+        expected: String,
+    },
+    #[error("image {0} has a pixel format that is not supported ({1}); use grey or RGB at 8 or 16 bits, or float")]
+    Unsupported(PathBuf, String),
+    #[error("the stack would need {0} bytes, more than this machine can address")]
+    TooLarge(u128),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// One decoded image, reduced to what the stack stores.
+enum Planar {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+    F32(Vec<f32>),
+}
+
+struct Decoded {
+    width: usize,
+    height: usize,
+    channels: usize,
+    pixels: Planar,
+}
+
+impl Decoded {
+    fn depth(&self) -> SampleDepth {
+        match self.pixels {
+            Planar::U8(_) => SampleDepth::U8,
+            Planar::U16(_) => SampleDepth::U16,
+            Planar::F32(_) => SampleDepth::F32,
+        }
+    }
+
+    fn describe_format(&self) -> String {
+        let ch = if self.channels == 1 { "grey" } else { "RGB" };
+        format!("{ch} {}-bit", self.depth().bits())
+    }
+
+    fn max_and_count(&self) -> (f32, u64) {
+        fn scan<T: Copy + PartialOrd + Into<f64>>(v: &[T]) -> (f32, u64) {
+            let mut max = None::<T>;
+            let mut count = 0u64;
+            for &s in v {
+                match max {
+                    Some(m) if s < m => {}
+                    Some(m) if s == m => count += 1,
+                    _ => {
+                        max = Some(s);
+                        count = 1;
+                    }
+                }
+            }
+            (max.map_or(0.0, |m| m.into() as f32), count)
+        }
+        match &self.pixels {
+            Planar::U8(v) => scan(v),
+            Planar::U16(v) => scan(v),
+            // NaN never compares greater, so it is skipped.
+            Planar::F32(v) => scan(v),
+        }
+    }
+}
+
+fn from_dynamic(img: DynamicImage, path: &Path) -> Result<Decoded, StackError> {
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    let (channels, pixels) = match img {
+        DynamicImage::ImageLuma8(i) => (1, Planar::U8(i.into_raw())),
+        DynamicImage::ImageLumaA8(_) => (1, Planar::U8(img.to_luma8().into_raw())),
+        DynamicImage::ImageRgb8(i) => (3, Planar::U8(i.into_raw())),
+        DynamicImage::ImageRgba8(_) => (3, Planar::U8(img.to_rgb8().into_raw())),
+        DynamicImage::ImageLuma16(i) => (1, Planar::U16(i.into_raw())),
+        DynamicImage::ImageLumaA16(_) => (1, Planar::U16(img.to_luma16().into_raw())),
+        DynamicImage::ImageRgb16(i) => (3, Planar::U16(i.into_raw())),
+        DynamicImage::ImageRgba16(_) => (3, Planar::U16(img.to_rgb16().into_raw())),
+        DynamicImage::ImageRgb32F(i) => (3, Planar::F32(i.into_raw())),
+        DynamicImage::ImageRgba32F(_) => (3, Planar::F32(img.to_rgb32f().into_raw())),
+        other => {
+            return Err(StackError::Unsupported(
+                path.to_path_buf(),
+                format!("{:?}", other.color()),
+            ))
+        }
+    };
+    Ok(Decoded {
+        width,
+        height,
+        channels,
+        pixels,
+    })
+}
+
+fn decode_file(path: &Path) -> Result<Decoded, StackError> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?;
+    let img = reader
+        .decode()
+        .map_err(|e| StackError::Decode(path.to_path_buf(), e.to_string()))?;
+    from_dynamic(img, path)
+}
+
+impl ImageStack {
+    /// Decodes `paths` in parallel into a stack, in order (image i pairs with light i).
+    ///
+    /// Every image must match the first one's size, channels and bit depth.
+    pub fn load(paths: &[PathBuf], progress: &Progress<'_>) -> Result<Self, StackError> {
+        let first = paths.first().ok_or(StackError::Empty)?;
+        let head = decode_file(first)?;
+        let mut builder = Builder::new(&head, paths.len())?;
+        progress.start("decode", paths.len());
+        builder.insert_batch(0, vec![(first.clone(), head)])?;
+        progress.advance("decode", 1, paths.len());
+        // Decode a few images per thread at a time, then scatter them into
+        // tiles in parallel: bounded extra memory, no unsafe shared writes.
+        let batch = (rayon::current_num_threads() * 2).max(2);
+        let mut start = 1;
+        while start < paths.len() {
+            if progress.is_cancelled() {
+                return Err(StackError::Cancelled);
+            }
+            let end = (start + batch).min(paths.len());
+            let decoded: Vec<(PathBuf, Decoded)> = paths[start..end]
+                .par_iter()
+                .map(|p| decode_file(p).map(|d| (p.clone(), d)))
+                .collect::<Result<_, _>>()?;
+            builder.insert_batch(start, decoded)?;
+            progress.advance("decode", end - start, paths.len());
+            start = end;
+        }
+        Ok(builder.finish())
+    }
+
+    /// Builds a stack from images already in memory (simulations, the kiosk's
+    /// live capture). `names` label the images in error messages.
+    pub fn from_images(images: Vec<DynamicImage>, names: &[String]) -> Result<Self, StackError> {
+        let name = |i: usize| {
+            PathBuf::from(names.get(i).cloned().unwrap_or_else(|| format!("#{i}")))
+        };
+        let count = images.len();
+        let mut iter = images.into_iter().enumerate();
+        let (_, first) = iter.next().ok_or(StackError::Empty)?;
+        let head = from_dynamic(first, &name(0))?;
+        let mut builder = Builder::new(&head, count)?;
+        builder.insert_batch(0, vec![(name(0), head)])?;
+        for (i, img) in iter {
+            let d = from_dynamic(img, &name(i))?;
+            builder.insert_batch(i, vec![(name(i), d)])?;
+        }
+        Ok(builder.finish())
+    }
+
+    #[must_use]
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    #[must_use]
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    /// 1 (grey) or 3 (RGB).
+    #[must_use]
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+    /// Number of images, one per light.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.count
+    }
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+    #[must_use]
+    pub fn depth(&self) -> SampleDepth {
+        self.depth
+    }
+    #[must_use]
+    pub fn data(&self) -> &StackData {
+        &self.data
+    }
+    #[must_use]
+    pub fn pixel_count(&self) -> usize {
+        self.width * self.height
+    }
+    #[must_use]
+    pub fn tile_count(&self) -> usize {
+        self.pixel_count().div_ceil(TILE_PIXELS)
+    }
+    /// Samples per tile: `TILE_PIXELS * len() * channels()`.
+    #[must_use]
+    pub fn tile_len(&self) -> usize {
+        TILE_PIXELS * self.count * self.channels
+    }
+    /// Bytes held by the samples.
+    #[must_use]
+    pub fn size_bytes(&self) -> usize {
+        match &self.data {
+            StackData::U8(v) => v.len(),
+            StackData::U16(v) => v.len() * 2,
+            StackData::F32(v) => v.len() * 4,
+        }
+    }
+
+    /// The level at and above which a sample is treated as saturated.
+    ///
+    /// Integer data: just under the largest value present, if that value is
+    /// common enough to be a clipping plateau (cameras that clip at 12 or 14
+    /// bits inside 16-bit files included), else just under full scale.
+    #[must_use]
+    pub fn saturation_level(&self) -> f32 {
+        let total = (self.size_bytes() / self.depth_bytes()).max(1) as f64;
+        let plateau = self.samples_at_max as f64 / total > 1e-5;
+        let top = if plateau && self.max_sample > 0.0 {
+            self.max_sample
+        } else {
+            self.depth.full_scale()
+        };
+        if top.is_finite() {
+            top - (0.005 * top).max(1.0)
+        } else {
+            f32::INFINITY
+        }
+    }
+
+    fn depth_bytes(&self) -> usize {
+        match self.depth {
+            SampleDepth::U8 => 1,
+            SampleDepth::U16 => 2,
+            SampleDepth::F32 => 4,
+        }
+    }
+
+    /// Sample `(pixel, light, channel)` as f32; for tests and small tools,
+    /// the solvers walk tiles instead.
+    #[must_use]
+    pub fn sample(&self, pixel: usize, light: usize, channel: usize) -> f32 {
+        let i = (pixel / TILE_PIXELS) * self.tile_len()
+            + light * TILE_PIXELS * self.channels
+            + (pixel % TILE_PIXELS) * self.channels
+            + channel;
+        match &self.data {
+            StackData::U8(v) => f32::from(v[i]),
+            StackData::U16(v) => f32::from(v[i]),
+            StackData::F32(v) => v[i],
+        }
+    }
+
+    /// One image of the stack as linear f32 RGB or grey, row-major.
+    #[must_use]
+    pub fn image(&self, light: usize) -> Vec<f32> {
+        let n = self.pixel_count();
+        let mut out = Vec::with_capacity(n * self.channels);
+        for p in 0..n {
+            for c in 0..self.channels {
+                out.push(self.sample(p, light, c));
+            }
+        }
+        out
+    }
+}
+
+/// Fills a tiled stack image by image.
+struct Builder {
+    width: usize,
+    height: usize,
+    channels: usize,
+    count: usize,
+    depth: SampleDepth,
+    data: StackData,
+    max_sample: f32,
+    samples_at_max: u64,
+}
+
+impl Builder {
+    fn new(head: &Decoded, count: usize) -> Result<Self, StackError> {
+        let pixels = head.width * head.height;
+        let tiles = pixels.div_ceil(TILE_PIXELS);
+        let len_u128 = tiles as u128 * TILE_PIXELS as u128 * count as u128 * head.channels as u128;
+        let len = usize::try_from(len_u128).map_err(|_| StackError::TooLarge(len_u128))?;
+        let data = match head.depth() {
+            SampleDepth::U8 => StackData::U8(vec![0; len]),
+            SampleDepth::U16 => StackData::U16(vec![0; len]),
+            SampleDepth::F32 => StackData::F32(vec![0.0; len]),
+        };
+        Ok(Self {
+            width: head.width,
+            height: head.height,
+            channels: head.channels,
+            count,
+            depth: head.depth(),
+            data,
+            max_sample: f32::NEG_INFINITY,
+            samples_at_max: 0,
+        })
+    }
+
+    fn check(&self, path: &Path, d: &Decoded) -> Result<(), StackError> {
+        if d.width != self.width || d.height != self.height {
+            return Err(StackError::SizeMismatch {
+                path: path.to_path_buf(),
+                found: format!("{}x{}", d.width, d.height),
+                expected: format!("{}x{}", self.width, self.height),
+            });
+        }
+        if d.channels != self.channels || d.depth() != self.depth {
+            let ch = if self.channels == 1 { "grey" } else { "RGB" };
+            return Err(StackError::FormatMismatch {
+                path: path.to_path_buf(),
+                found: d.describe_format(),
+                expected: format!("{ch} {}-bit", self.depth.bits()),
+            });
+        }
+        Ok(())
+    }
+
+    /// Scatters images `first..first + batch.len()` into the tiles.
+    fn insert_batch(&mut self, first: usize, batch: Vec<(PathBuf, Decoded)>) -> Result<(), StackError> {
+        for (path, d) in &batch {
+            self.check(path, d)?;
+            let (m, c) = d.max_and_count();
+            if m > self.max_sample {
+                self.max_sample = m;
+                self.samples_at_max = c;
+            } else if m == self.max_sample {
+                self.samples_at_max += c;
+            }
+        }
+        let ch = self.channels;
+        let count = self.count;
+        let pixels = self.width * self.height;
+        let tile_len = TILE_PIXELS * count * ch;
+        let run = TILE_PIXELS * ch;
+        macro_rules! scatter {
+            ($dst:expr, $variant:ident) => {{
+                let srcs: Vec<&[_]> = batch
+                    .iter()
+                    .map(|(_, d)| match &d.pixels {
+                        Planar::$variant(v) => v.as_slice(),
+                        _ => &[],
+                    })
+                    .collect();
+                $dst.par_chunks_mut(tile_len).enumerate().for_each(|(t, tile)| {
+                    let p0 = t * TILE_PIXELS;
+                    let n = (pixels - p0).min(TILE_PIXELS) * ch;
+                    for (k, src) in srcs.iter().enumerate() {
+                        let off = (first + k) * run;
+                        tile[off..off + n].copy_from_slice(&src[p0 * ch..p0 * ch + n]);
+                    }
+                });
+            }};
+        }
+        match &mut self.data {
+            StackData::U8(v) => scatter!(v, U8),
+            StackData::U16(v) => scatter!(v, U16),
+            StackData::F32(v) => scatter!(v, F32),
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> ImageStack {
+        ImageStack {
+            width: self.width,
+            height: self.height,
+            channels: self.channels,
+            count: self.count,
+            depth: self.depth,
+            data: self.data,
+            max_sample: self.max_sample,
+            samples_at_max: self.samples_at_max,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{ImageBuffer, Rgb};
+
+    fn rgb8(w: u32, h: u32, seed: u8) -> DynamicImage {
+        DynamicImage::ImageRgb8(ImageBuffer::from_fn(w, h, |x, y| {
+            Rgb([seed, (x % 256) as u8, (y % 256) as u8])
+        }))
+    }
+
+    #[test]
+    fn samples_land_where_expected() {
+        // 70x3 crosses a tile boundary and leaves a partial last tile.
+        let imgs: Vec<_> = (0..5).map(|i| rgb8(70, 3, i * 10)).collect();
+        let s = ImageStack::from_images(imgs, &[]).unwrap();
+        assert_eq!((s.width(), s.height(), s.channels(), s.len()), (70, 3, 3, 5));
+        for p in [0usize, 63, 64, 69, 70, 209] {
+            let (x, y) = (p % 70, p / 70);
+            for j in 0..5 {
+                assert_eq!(s.sample(p, j, 0), (j * 10) as f32);
+                assert_eq!(s.sample(p, j, 1), x as f32);
+                assert_eq!(s.sample(p, j, 2), y as f32);
+            }
+        }
+    }
+
+    #[test]
+    fn memory_is_one_byte_per_sample_for_8_bit() {
+        let imgs: Vec<_> = (0..4).map(|i| rgb8(128, 64, i)).collect();
+        let s = ImageStack::from_images(imgs, &[]).unwrap();
+        assert_eq!(s.size_bytes(), 128 * 64 * 3 * 4);
+    }
+
+    #[test]
+    fn mismatched_size_names_the_image() {
+        let imgs = vec![rgb8(8, 8, 0), rgb8(8, 9, 0)];
+        let e = ImageStack::from_images(imgs, &["a.png".into(), "b.png".into()]).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("b.png") && msg.contains("8x9") && msg.contains("8x8"), "{msg}");
+    }
+
+    #[test]
+    fn mismatched_channels_name_the_image() {
+        let grey = DynamicImage::ImageLuma8(ImageBuffer::from_pixel(8, 8, image::Luma([3u8])));
+        let e = ImageStack::from_images(vec![rgb8(8, 8, 0), grey], &["a.png".into(), "b.png".into()])
+            .unwrap_err();
+        assert!(e.to_string().contains("b.png"), "{e}");
+    }
+
+    #[test]
+    fn clipping_plateau_sets_the_saturation_level() {
+        // A 12-bit camera in a 16-bit container: many samples at 4095.
+        let img = DynamicImage::ImageLuma16(ImageBuffer::from_fn(32, 32, |x, _| {
+            image::Luma([if x < 8 { 4095u16 } else { 100 }])
+        }));
+        let s = ImageStack::from_images(vec![img], &[]).unwrap();
+        let sat = s.saturation_level();
+        assert!(sat < 4095.0 && sat > 4000.0, "{sat}");
+    }
+}
