@@ -1,0 +1,43 @@
+//! The `wedgelight` command line (and, with its own issue, the kiosk).
+//!
+//! Every command is a library call so that tests, and later the kiosk, use
+//! exactly what the CLI uses. Errors a user can cause end in one plain
+//! sentence on stderr and a non-zero status; never a panic or a backtrace.
+
+pub mod cli;
+pub mod commands;
+pub mod error;
+pub mod outputs;
+pub mod term;
+
+use std::process::ExitCode;
+
+pub use error::CliError;
+
+/// Parses the process arguments, runs the command, prints any error.
+#[must_use]
+pub fn main_entry() -> ExitCode {
+    install_panic_hook();
+    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    match cli::run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("wedgelight: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}
+
+/// A bug must still end in one sentence, not a backtrace.
+fn install_panic_hook() {
+    std::panic::set_hook(Box::new(|info| {
+        let what = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown failure".to_owned());
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        eprintln!("wedgelight: internal error ({what}{at}); nothing was left half-written, please report this.");
+    }));
+}

@@ -65,15 +65,18 @@ pub struct RobustOptions {
     /// near-perfect data does not reject its own quantisation noise.
     pub min_scale_fraction: f32,
     pub max_iterations: u32,
+    /// The iteration stops when an update turns the normal by less than this.
+    pub convergence_rad: f64,
 }
 
 impl Default for RobustOptions {
     fn default() -> Self {
         Self {
             shadow_fraction: 0.05,
-            residual_sigmas: 3.0,
+            residual_sigmas: 2.0,
             min_scale_fraction: 0.004,
-            max_iterations: 10,
+            max_iterations: 4,
+            convergence_rad: 2e-4,
         }
     }
 }
@@ -168,28 +171,44 @@ impl PsResult {
     }
 }
 
+/// Lanes of the hand-vectorised reductions; light arrays are padded to a
+/// multiple of this with zero weight, so loops need no remainder.
+const LANES: usize = 4;
+
+/// Residual histogram: bins per |G|, and bins in all (the last catches the rest).
+const HIST_STEPS_PER_G: f32 = 2048.0;
+const HIST_BINS: usize = 512;
+
 /// Everything about the lights a pixel needs, laid out for the inner loop.
 struct Lighting {
+    /// Lights, and lights padded to a multiple of [`LANES`].
+    n: usize,
+    padded: usize,
     lx: Vec<f32>,
     ly: Vec<f32>,
     lz: Vec<f32>,
     /// 1 / e_jc, `[light * channels + c]`.
     inv_rgb: Vec<f32>,
-    /// Fall-off polynomial coefficients, `[light * 6 + k]`, or empty.
-    falloff: Vec<f32>,
+    /// Fall-off polynomial coefficients per light, or empty.
+    falloff: Vec<[f32; 6]>,
 }
 
 #[derive(Default)]
 struct Scratch {
     /// Calibrated per-channel values `[light * C + c]`.
     v: Vec<f32>,
-    /// Calibrated grey value per light.
+    /// Calibrated grey value per light (padded).
     g: Vec<f32>,
-    usable: Vec<bool>,
-    inlier: Vec<bool>,
-    /// The inlier set of the last successful fit.
-    saved: Vec<bool>,
-    tmp: Vec<f32>,
+    /// 1 where the measurement is usable at all (finite, unsaturated, in the window).
+    usable: Vec<f32>,
+    /// 1 for the lights of the current fit.
+    w: Vec<f32>,
+    /// |residual| per light; +inf where the light faces away from the normal.
+    r_abs: Vec<f32>,
+    /// Histogram of |residual| for the median.
+    hist: Vec<u32>,
+    /// Lights that changed side in the current iteration.
+    flipped: Vec<u32>,
 }
 
 struct PixelOut {
@@ -246,7 +265,6 @@ pub fn solve(input: &PsInput<'_>, options: &PsOptions, progress: &Progress<'_>) 
     let ctx = Ctx {
         lighting: &lighting,
         channels: stack.channels(),
-        n_lights,
         sat,
         options,
         width: w,
@@ -302,6 +320,7 @@ pub fn solve(input: &PsInput<'_>, options: &PsOptions, progress: &Progress<'_>) 
 
 fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsError> {
     let n = input.directions.len();
+    let padded = n.div_ceil(LANES) * LANES;
     let mut inv_rgb = vec![1.0; n * channels];
     let mut falloff = Vec::new();
     if let Some(cal) = input.calibration {
@@ -325,14 +344,21 @@ fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsEr
             falloff = cal
                 .lights
                 .iter()
-                .flat_map(|l| l.falloff.unwrap_or([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+                .map(|l| l.falloff.unwrap_or([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
                 .collect();
         }
     }
+    let pad = |f: fn(&Vec3) -> f32| -> Vec<f32> {
+        let mut v: Vec<f32> = input.directions.iter().map(f).collect();
+        v.resize(padded, 0.0);
+        v
+    };
     Ok(Lighting {
-        lx: input.directions.iter().map(|d| d.x).collect(),
-        ly: input.directions.iter().map(|d| d.y).collect(),
-        lz: input.directions.iter().map(|d| d.z).collect(),
+        n,
+        padded,
+        lx: pad(|d| d.x),
+        ly: pad(|d| d.y),
+        lz: pad(|d| d.z),
         inv_rgb,
         falloff,
     })
@@ -361,7 +387,6 @@ impl Sample for f32 {
 struct Ctx<'a> {
     lighting: &'a Lighting,
     channels: usize,
-    n_lights: usize,
     sat: f32,
     options: &'a PsOptions,
     width: usize,
@@ -384,226 +409,360 @@ pub fn falloff_eval(c: &[f32], u: f32, v: f32) -> f32 {
     c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v
 }
 
-/// Accumulated normal equations `A g = b` over a set of lights.
-#[derive(Default, Clone, Copy)]
-struct Normal3 {
-    a: [f64; 6], // xx xy xz yy yz zz
-    b: [f64; 3],
+/// Solves the 3x3 normal equations `A g = b` (A symmetric: xx xy xz yy yz zz).
+fn solve3(a: [f64; 6], b: [f64; 3]) -> Option<[f64; 3]> {
+    let [xx, xy, xz, yy, yz, zz] = a;
+    let c00 = yy * zz - yz * yz;
+    let c01 = xz * yz - xy * zz;
+    let c02 = xy * yz - xz * yy;
+    let det = xx * c00 + xy * c01 + xz * c02;
+    // Refuse near-degenerate light sets (e.g. three almost coplanar lights).
+    let trace = xx + yy + zz;
+    if !(det > 1e-6 * trace * trace * trace) {
+        return None;
+    }
+    let c11 = xx * zz - xz * xz;
+    let c12 = xy * xz - xx * yz;
+    let c22 = xx * yy - xy * xy;
+    let [b0, b1, b2] = b;
+    let inv = 1.0 / det;
+    Some([
+        (c00 * b0 + c01 * b1 + c02 * b2) * inv,
+        (c01 * b0 + c11 * b1 + c12 * b2) * inv,
+        (c02 * b0 + c12 * b1 + c22 * b2) * inv,
+    ])
 }
 
-impl Normal3 {
+/// Normal equations `A g = b` of a least-squares fit, and its light count.
+#[derive(Clone, Copy)]
+struct NormalEquations {
+    /// xx xy xz yy yz zz
+    a: [f64; 6],
+    b: [f64; 3],
+    count: f64,
+}
+
+impl NormalEquations {
     fn solve(&self) -> Option<[f64; 3]> {
-        let [xx, xy, xz, yy, yz, zz] = self.a;
-        let c00 = yy * zz - yz * yz;
-        let c01 = xz * yz - xy * zz;
-        let c02 = xy * yz - xz * yy;
-        let det = xx * c00 + xy * c01 + xz * c02;
-        // Refuse near-degenerate light sets (e.g. three almost coplanar lights).
-        let trace = xx + yy + zz;
-        if !(det > 1e-6 * trace * trace * trace) {
+        if self.count < 2.5 {
             return None;
         }
-        let c11 = xx * zz - xz * xz;
-        let c12 = xy * xz - xx * yz;
-        let c22 = xx * yy - xy * xy;
-        let [b0, b1, b2] = self.b;
-        let inv = 1.0 / det;
-        Some([
-            (c00 * b0 + c01 * b1 + c02 * b2) * inv,
-            (c01 * b0 + c11 * b1 + c12 * b2) * inv,
-            (c02 * b0 + c12 * b1 + c22 * b2) * inv,
-        ])
+        solve3(self.a, self.b)
+    }
+
+    /// Adds light `j` with measurement `g` and weight `w` (negative removes it).
+    fn add(&mut self, li: &Lighting, j: usize, g: f32, w: f32) {
+        let (x, y, z) = (f64::from(li.lx[j]), f64::from(li.ly[j]), f64::from(li.lz[j]));
+        let (w, g) = (f64::from(w), f64::from(g));
+        self.a[0] += w * x * x;
+        self.a[1] += w * x * y;
+        self.a[2] += w * x * z;
+        self.a[3] += w * y * y;
+        self.a[4] += w * y * z;
+        self.a[5] += w * z * z;
+        self.b[0] += w * g * x;
+        self.b[1] += w * g * y;
+        self.b[2] += w * g * z;
+        self.count += w;
+    }
+}
+
+/// Angle in radians between two (unnormalised) vectors.
+fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let cross = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    (cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2]).sqrt().atan2(dot)
+}
+
+/// Four f32 lanes with element-wise arithmetic, which LLVM maps onto SSE.
+#[derive(Clone, Copy)]
+struct F4([f32; LANES]);
+
+impl F4 {
+    const ZERO: Self = Self([0.0; LANES]);
+
+    #[inline(always)]
+    fn load(s: &[f32]) -> Self {
+        Self([s[0], s[1], s[2], s[3]])
+    }
+
+    fn sum(self) -> f64 {
+        self.0.iter().map(|&x| f64::from(x)).sum()
+    }
+}
+
+impl std::ops::Add for F4 {
+    type Output = Self;
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        Self([self.0[0] + o.0[0], self.0[1] + o.0[1], self.0[2] + o.0[2], self.0[3] + o.0[3]])
+    }
+}
+
+impl std::ops::Mul for F4 {
+    type Output = Self;
+    #[inline(always)]
+    fn mul(self, o: Self) -> Self {
+        Self([self.0[0] * o.0[0], self.0[1] * o.0[1], self.0[2] * o.0[2], self.0[3] * o.0[3]])
     }
 }
 
 impl Ctx<'_> {
     fn pixel<T: Sample>(&self, tile: &[T], k: usize, p: usize, s: &mut Scratch) -> PixelOut {
-        let (nl, ch) = (self.n_lights, self.channels);
-        let li = self.lighting;
-        s.v.resize(nl * ch, 0.0);
-        s.g.resize(nl, 0.0);
-        s.usable.resize(nl, false);
-        s.inlier.resize(nl, false);
-
-        // Per-pixel fall-off monomials.
-        let (u, v) = falloff_coords(p, self.width, self.height);
-        let mono = [1.0, u, v, u * u, u * v, v * v];
-        let stride = TILE_PIXELS * ch;
-        let mut saturated = 0u32;
-        let inv_ch = 1.0 / ch as f32;
-        for j in 0..nl {
-            let base = j * stride + k * ch;
-            let f = if li.falloff.is_empty() {
-                1.0
-            } else {
-                let c = &li.falloff[j * 6..j * 6 + 6];
-                c[0] * mono[0] + c[1] * mono[1] + c[2] * mono[2] + c[3] * mono[3] + c[4] * mono[4] + c[5] * mono[5]
-            };
-            let inv_f = if f > 0.0 { 1.0 / f } else { 0.0 };
-            let mut sum = 0.0;
-            let mut ok = inv_f > 0.0;
-            for c in 0..ch {
-                let raw = tile[base + c].to_f32();
-                ok &= raw.is_finite() && raw < self.sat;
-                let val = raw * li.inv_rgb[j * ch + c] * inv_f;
-                s.v[j * ch + c] = val;
-                sum += val;
-            }
-            if !ok && inv_f > 0.0 {
-                saturated += 1;
-            }
-            s.usable[j] = ok;
-            s.g[j] = sum * inv_ch;
-        }
-
-        let (mut g, count) = match self.options.solver {
-            SolverId::L2 => {
-                s.inlier.copy_from_slice(&s.usable);
-                match self.fit(s) {
-                    Some(g) => g,
-                    None => return UNDEFINED,
-                }
-            }
-            SolverId::Robust => match self.robust(s) {
-                Some(g) => g,
-                None => return UNDEFINED,
-            },
-        };
-        let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-        if !(norm > 0.0) || !norm.is_finite() {
-            return UNDEFINED;
-        }
-        for c in &mut g {
-            *c /= norm;
-        }
-        // Albedo per channel along the normal, and the relative residual.
-        let (mut num, mut den, mut res2) = ([0.0f64; 3], 0.0f64, 0.0f64);
-        for j in 0..nl {
-            if !s.inlier[j] {
-                continue;
-            }
-            let shade = f64::from(li.lx[j]) * g[0] + f64::from(li.ly[j]) * g[1] + f64::from(li.lz[j]) * g[2];
-            den += shade * shade;
-            for c in 0..ch {
-                num[c] += f64::from(s.v[j * ch + c]) * shade;
-            }
-            let r = f64::from(s.g[j]) - norm * shade;
-            res2 += r * r;
-        }
-        if !(den > 0.0) {
-            return UNDEFINED;
-        }
-        let albedo = if ch == 1 {
-            let a = (num[0] / den) as f32;
-            [a; 3]
-        } else {
-            [(num[0] / den) as f32, (num[1] / den) as f32, (num[2] / den) as f32]
-        };
-        PixelOut {
-            normal: [g[0] as f32, g[1] as f32, g[2] as f32],
-            albedo,
-            inliers: count.min(u16::MAX as usize) as u16,
-            residual: ((res2 / count as f64).sqrt() / norm) as f32,
-            saturated,
+        match self.channels {
+            1 => self.pixel_c::<T, 1>(tile, k, p, s),
+            _ => self.pixel_c::<T, 3>(tile, k, p, s),
         }
     }
 
-    /// Least squares over the lights marked in `s.inlier`: (G, count).
-    fn fit(&self, s: &Scratch) -> Option<([f64; 3], usize)> {
+    fn pixel_c<T: Sample, const C: usize>(&self, tile: &[T], k: usize, p: usize, s: &mut Scratch) -> PixelOut {
         let li = self.lighting;
-        let mut acc = [0.0f32; 9];
-        let mut count = 0usize;
-        for j in 0..self.n_lights {
-            if s.inlier[j] {
-                let (x, y, z, g) = (li.lx[j], li.ly[j], li.lz[j], s.g[j]);
-                acc[0] += x * x;
-                acc[1] += x * y;
-                acc[2] += x * z;
-                acc[3] += y * y;
-                acc[4] += y * z;
-                acc[5] += z * z;
-                acc[6] += g * x;
-                acc[7] += g * y;
-                acc[8] += g * z;
+        let (nl, np) = (li.n, li.padded);
+        s.v.resize(nl * C, 0.0);
+        s.g.resize(np, 0.0);
+        s.usable.resize(np, 0.0);
+        s.w.resize(np, 0.0);
+        s.r_abs.resize(np, 0.0);
+
+        // Gather and calibrate this pixel's measurements.
+        let (u, v) = falloff_coords(p, self.width, self.height);
+        let mono = [1.0, u, v, u * u, u * v, v * v];
+        let stride = TILE_PIXELS * C;
+        let inv_c = 1.0 / C as f32;
+        let mut saturated = 0u32;
+        for j in 0..nl {
+            let inv_f = match li.falloff.get(j) {
+                None => 1.0,
+                Some(c) => {
+                    let f = c[0] * mono[0] + c[1] * mono[1] + c[2] * mono[2] + c[3] * mono[3] + c[4] * mono[4] + c[5] * mono[5];
+                    if f > 0.0 {
+                        1.0 / f
+                    } else {
+                        0.0
+                    }
+                }
+            };
+            let px = &tile[j * stride + k * C..j * stride + k * C + C];
+            let inv = &li.inv_rgb[j * C..j * C + C];
+            let vals = &mut s.v[j * C..j * C + C];
+            let mut sum = 0.0;
+            let mut ok = inv_f > 0.0;
+            for c in 0..C {
+                let raw = px[c].to_f32();
+                ok &= raw < self.sat; // false for NaN too
+                let val = raw * inv[c] * inv_f;
+                vals[c] = val;
+                sum += val;
+            }
+            saturated += u32::from(!ok && inv_f > 0.0);
+            s.usable[j] = if ok { 1.0 } else { 0.0 };
+            s.g[j] = if ok { sum * inv_c } else { 0.0 };
+        }
+        for j in nl..np {
+            s.usable[j] = 0.0;
+            s.g[j] = 0.0;
+        }
+
+        s.w.copy_from_slice(&s.usable);
+        let Some(mut g) = self.fit(s) else { return UNDEFINED };
+        if self.options.solver == SolverId::Robust {
+            match self.robust(s, g) {
+                Some(next) => g = next,
+                None => return UNDEFINED,
+            }
+        }
+        self.finish::<C>(s, g, saturated)
+    }
+
+    /// Least squares over the lights weighted by `s.w` (0 or 1).
+    fn fit(&self, s: &Scratch) -> Option<[f64; 3]> {
+        self.accumulate(s).solve()
+    }
+
+    /// The normal equations over the lights weighted by `s.w`.
+    fn accumulate(&self, s: &Scratch) -> NormalEquations {
+        let li = self.lighting;
+        // Ten independent 4-lane sums; written on `F4` so that they compile
+        // to packed SSE arithmetic rather than ten serial scalar chains.
+        let mut acc = [F4::ZERO; 10];
+        let n = li.padded;
+        let mut j = 0;
+        while j < n {
+            let x = F4::load(&li.lx[j..j + LANES]);
+            let y = F4::load(&li.ly[j..j + LANES]);
+            let z = F4::load(&li.lz[j..j + LANES]);
+            let g = F4::load(&s.g[j..j + LANES]);
+            let w = F4::load(&s.w[j..j + LANES]);
+            let (wx, wy, wz) = (w * x, w * y, w * z);
+            acc[0] = acc[0] + wx * x;
+            acc[1] = acc[1] + wx * y;
+            acc[2] = acc[2] + wx * z;
+            acc[3] = acc[3] + wy * y;
+            acc[4] = acc[4] + wy * z;
+            acc[5] = acc[5] + wz * z;
+            acc[6] = acc[6] + wx * g;
+            acc[7] = acc[7] + wy * g;
+            acc[8] = acc[8] + wz * g;
+            acc[9] = acc[9] + w;
+            j += LANES;
+        }
+        NormalEquations {
+            a: [0, 1, 2, 3, 4, 5].map(|i| acc[i].sum()),
+            b: [6, 7, 8].map(|i| acc[i].sum()),
+            count: acc[9].sum(),
+        }
+    }
+
+    /// Fills `s.r_abs` for the fit `g`; returns the median |residual| of the
+    /// current fit set, or `None` if it has fewer than three lights.
+    ///
+    /// The median comes from a histogram in steps of 1/2048 of |G| (then
+    /// interpolated), not a selection: it is needed every iteration, and
+    /// sorting-based selection cost more than the rest of the solver.
+    fn residual_median(&self, s: &mut Scratch, g: [f64; 3], norm: f32) -> Option<f32> {
+        let li = self.lighting;
+        let (gx, gy, gz) = (g[0] as f32, g[1] as f32, g[2] as f32);
+        let step = norm / HIST_STEPS_PER_G;
+        let inv_step = 1.0 / step;
+        s.hist.clear();
+        s.hist.resize(HIST_BINS + 1, 0);
+        let mut count = 0u32;
+        let lights = li.lx.iter().zip(&li.ly).zip(&li.lz).zip(&s.g).zip(&s.w);
+        for (((((x, y), z), gj), w), ra) in lights.zip(s.r_abs.iter_mut()) {
+            let pred = x * gx + y * gy + z * gz;
+            let r = (gj - pred).abs();
+            // A light facing away from the normal cannot light the pixel.
+            *ra = if pred > 0.0 { r } else { f32::INFINITY };
+            if *w > 0.0 {
+                let bin = ((r * inv_step) as usize).min(HIST_BINS);
+                s.hist[bin] += 1;
                 count += 1;
             }
         }
         if count < 3 {
             return None;
         }
-        let ne = Normal3 {
-            a: [acc[0], acc[1], acc[2], acc[3], acc[4], acc[5]].map(f64::from),
-            b: [acc[6], acc[7], acc[8]].map(f64::from),
-        };
-        ne.solve().map(|g| (g, count))
+        let half = count / 2;
+        let mut below = 0u32;
+        for (bin, &c) in s.hist.iter().enumerate() {
+            if below + c > half {
+                let frac = (half - below) as f32 / c as f32;
+                return Some((bin as f32 + frac) * step);
+            }
+            below += c;
+        }
+        Some(HIST_BINS as f32 * step)
     }
 
-    fn robust(&self, s: &mut Scratch) -> Option<([f64; 3], usize)> {
+    /// The paper's iteration: residuals, keep the small ones, re-solve.
+    fn robust(&self, s: &mut Scratch, g0: [f64; 3]) -> Option<[f64; 3]> {
         let opt = &self.options.robust;
         let li = self.lighting;
-        let nl = self.n_lights;
-        // The pixel's bright level: its 90th percentile over usable lights,
-        // so that a few specular spikes do not set it.
-        s.tmp.clear();
-        s.tmp.extend((0..nl).filter(|&j| s.usable[j]).map(|j| s.g[j]));
-        if s.tmp.len() < 3 {
+        // The window: drop shadows and grazing lights, below a fraction of
+        // this pixel's own level (|G| of the first fit), whatever the bit
+        // depth or exposure.
+        let level = (g0[0] * g0[0] + g0[1] * g0[1] + g0[2] * g0[2]).sqrt() as f32;
+        if !(level > 0.0) {
             return None;
         }
-        let rank = ((s.tmp.len() as f32 * 0.9) as usize).min(s.tmp.len() - 1);
-        let bright = *s.tmp.select_nth_unstable_by(rank, f32::total_cmp).1;
-        if !(bright > 0.0) {
-            return None;
+        let floor = opt.shadow_fraction * level;
+        for (u, g) in s.usable.iter_mut().zip(&s.g) {
+            if *g <= floor {
+                *u = 0.0;
+            }
         }
-        let floor = opt.shadow_fraction * bright;
-        for j in 0..nl {
-            s.usable[j] &= s.g[j] > floor;
-            s.inlier[j] = s.usable[j];
-        }
-        let mut best = self.fit(s)?;
+        s.w.copy_from_slice(&s.usable);
+        let mut ne = self.accumulate(s);
+        let mut g = ne.solve()?;
         for _ in 0..opt.max_iterations {
-            let g = best.0;
             let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt() as f32;
-            // Residuals over the window; the scale is their median absolute
-            // value (MAD about zero), robust to up to half the lights.
-            s.tmp.clear();
-            for j in 0..nl {
-                if s.inlier[j] {
-                    let pred = li.lx[j] * g[0] as f32 + li.ly[j] * g[1] as f32 + li.lz[j] * g[2] as f32;
-                    s.tmp.push((s.g[j] - pred).abs());
+            // The residual scale: the median |residual| of the current fit
+            // set, robust to half of it being shadows or highlights; it
+            // shrinks as they leave, down to the noise (or the floor).
+            let median = self.residual_median(s, g, norm)?;
+            let scale = (1.4826 * median).max(opt.min_scale_fraction * norm);
+            let limit = opt.residual_sigmas * scale;
+            // Update the normal equations by the lights that changed side
+            // only: after the first passes, few do.
+            let before = ne;
+            s.flipped.clear();
+            for j in 0..li.n {
+                let keep = if s.r_abs[j] <= limit { s.usable[j] } else { 0.0 };
+                let delta = keep - s.w[j];
+                if delta != 0.0 {
+                    ne.add(li, j, s.g[j], delta);
+                    s.w[j] = keep;
+                    s.flipped.push(j as u32);
                 }
             }
-            let mid = s.tmp.len() / 2;
-            let mad = *s.tmp.select_nth_unstable_by(mid, f32::total_cmp).1;
-            let scale = (1.4826 * mad).max(opt.min_scale_fraction * norm);
-            let limit = opt.residual_sigmas * scale;
-            s.saved.clear();
-            s.saved.extend_from_slice(&s.inlier);
-            let mut changed = false;
-            for j in 0..nl {
-                let keep = s.usable[j] && {
-                    let pred = li.lx[j] * g[0] as f32 + li.ly[j] * g[1] as f32 + li.lz[j] * g[2] as f32;
-                    // A light facing away from the normal cannot light the pixel.
-                    pred > 0.0 && (s.g[j] - pred).abs() <= limit
-                };
-                changed |= keep != s.inlier[j];
-                s.inlier[j] = keep;
-            }
-            if !changed {
+            if s.flipped.is_empty() {
                 break;
             }
-            match self.fit(s) {
-                Some(next) => best = next,
+            match ne.solve() {
+                Some(next) => {
+                    // Settled: lights flipping at the threshold no longer move the normal.
+                    let moved = angle_between(g, next);
+                    g = next;
+                    if moved < opt.convergence_rad {
+                        break;
+                    }
+                }
                 None => {
-                    // Too few or degenerate inliers: keep the last good fit and its set.
-                    s.inlier.copy_from_slice(&s.saved);
+                    // Too few or degenerate inliers: keep the last good fit.
+                    for &j in &s.flipped {
+                        s.w[j as usize] = 1.0 - s.w[j as usize];
+                    }
+                    ne = before;
+                    let _ = ne;
                     break;
                 }
             }
         }
-        Some(best)
+        Some(g)
+    }
+
+    /// Normal, per-channel albedo and residual from the final fit set.
+    fn finish<const C: usize>(&self, s: &Scratch, g: [f64; 3], saturated: u32) -> PixelOut {
+        let li = self.lighting;
+        let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        if !(norm > 0.0) || !norm.is_finite() {
+            return UNDEFINED;
+        }
+        let n = g.map(|c| c / norm);
+        let (nx, ny, nz) = (n[0] as f32, n[1] as f32, n[2] as f32);
+        let normf = norm as f32;
+        let (mut num, mut den, mut res2, mut count) = ([0.0f32; 3], 0.0f32, 0.0f32, 0.0f32);
+        for j in 0..li.n {
+            let w = s.w[j];
+            let shade = w * (li.lx[j] * nx + li.ly[j] * ny + li.lz[j] * nz);
+            den += shade * shade;
+            for c in 0..C {
+                num[c] += s.v[j * C + c] * shade;
+            }
+            let r = w * s.g[j] - normf * shade;
+            res2 += r * r;
+            count += w;
+        }
+        let (num, den, res2, count) = (num.map(f64::from), f64::from(den), f64::from(res2), count as usize);
+        if !(den > 0.0) || count < 3 {
+            return UNDEFINED;
+        }
+        let albedo = if C == 1 {
+            [(num[0] / den) as f32; 3]
+        } else {
+            [(num[0] / den) as f32, (num[1] / den) as f32, (num[2] / den) as f32]
+        };
+        PixelOut {
+            normal: [nx, ny, nz],
+            albedo,
+            inliers: count.min(u16::MAX as usize) as u16,
+            residual: ((res2 / count as f64).sqrt() / norm) as f32,
+            saturated,
+        }
     }
 }
 
+pub static FITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 fn summarize(
     normals: &[[f32; 3]],
     inliers: &[u16],

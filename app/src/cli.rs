@@ -1,0 +1,208 @@
+//! Command-line parsing (clap) and dispatch.
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+use wedgelight_processing::stack::SampleDepth;
+
+use crate::commands::{bench, demo, process};
+use crate::CliError;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "wedgelight",
+    version,
+    about = "Relightable virtual cuneiform tablets from a light dome.",
+    long_about = "Relightable virtual cuneiform tablets from a light dome: light calibration, photometric stereo, normal and albedo maps."
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// The touch kiosk (arrives with its own issue; see README).
+    Kiosk,
+    /// The whole workflow headless on a simulated dome and tablet.
+    Demo {
+        /// Folder for the simulated capture and the results.
+        #[arg(long, default_value = "wedgelight-demo")]
+        out: PathBuf,
+        /// Image size, WIDTHxHEIGHT.
+        #[arg(long, default_value = "640x480", value_parser = parse_size)]
+        size: (usize, usize),
+        /// Number of LEDs of the simulated dome.
+        #[arg(long, default_value_t = 128)]
+        lights: usize,
+        /// Bit depth of the simulated camera: 8 or 16.
+        #[arg(long, default_value_t = 8, value_parser = parse_bits)]
+        bits: u32,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+    },
+    /// Images + lights to normal and albedo maps.
+    Process {
+        /// A .lp light file, or a folder holding exactly one.
+        input: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// White-sheet folder (same lights, its own .lp) to calibrate from.
+        #[arg(long)]
+        white: Option<PathBuf>,
+        /// A calibration file written by an earlier run (calibration.json).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Light intensities: N lines `r g b`, in the order of the lights.
+        #[arg(long = "light-intensities")]
+        light_intensities: Option<PathBuf>,
+        /// Mask image, non-zero = inside; only those pixels are solved.
+        #[arg(long)]
+        mask: Option<PathBuf>,
+        /// Solver id: ps-robust (default) or ps-l2.
+        #[arg(long)]
+        solver: Option<String>,
+        /// Dome model to record in a white-sheet calibration.
+        #[arg(long = "dome-model")]
+        dome_model: Option<String>,
+        /// Calibrate light intensities only, without the spatial fall-off field.
+        #[arg(long = "no-falloff")]
+        no_falloff: bool,
+        /// No progress bar.
+        #[arg(long, short)]
+        quiet: bool,
+    },
+    /// Time `process` on a realistic stack (256 RGB PNGs of 1600x1200 by default).
+    Bench {
+        /// Folder for the generated data set (reused between runs).
+        #[arg(long, default_value = "wedgelight-bench")]
+        dir: PathBuf,
+        #[arg(long, default_value_t = 256)]
+        images: usize,
+        #[arg(long, default_value = "1600x1200", value_parser = parse_size)]
+        size: (usize, usize),
+        #[arg(long, default_value = "ps-robust")]
+        solver: String,
+        /// Generate the data set again even if it exists.
+        #[arg(long)]
+        regenerate: bool,
+    },
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("{s:?} is not WIDTHxHEIGHT"));
+    let (w, h) = (p(w)?, p(h)?);
+    if w == 0 || h == 0 {
+        return Err(format!("{s:?} has a zero side"));
+    }
+    Ok((w, h))
+}
+
+fn parse_bits(s: &str) -> Result<u32, String> {
+    match s {
+        "8" => Ok(8),
+        "16" => Ok(16),
+        _ => Err(format!("{s:?} is not 8 or 16")),
+    }
+}
+
+/// Parses `args` (program name first) and runs the command.
+pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
+    let cli = match Cli::try_parse_from(args) {
+        Ok(c) => c,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) {
+                print!("{e}");
+                return Ok(());
+            }
+            // clap's own message, reduced to its first line: one sentence.
+            let text = e.to_string();
+            let first = text
+                .lines()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("invalid arguments")
+                .trim_start_matches("error: ")
+                .to_owned();
+            return Err(CliError::usage(format!("{first} (see wedgelight --help)")));
+        }
+    };
+    match cli.command {
+        None | Some(Command::Kiosk) => Err(CliError::usage(
+            "the kiosk is not part of this build yet; run `wedgelight demo --out DIR` for the whole workflow on simulated hardware, or `wedgelight --help`",
+        )),
+        Some(Command::Demo {
+            out,
+            size,
+            lights,
+            bits,
+            seed,
+        }) => demo::run(&demo::DemoArgs {
+            out,
+            width: size.0,
+            height: size.1,
+            lights,
+            depth: if bits == 16 { SampleDepth::U16 } else { SampleDepth::U8 },
+            seed,
+            quiet: false,
+        })
+        .map(|_| ()),
+        Some(Command::Process {
+            input,
+            out,
+            white,
+            calibration,
+            light_intensities,
+            mask,
+            solver,
+            dome_model,
+            no_falloff,
+            quiet,
+        }) => {
+            let outcome = process::run(&process::ProcessArgs {
+                input,
+                out: out.clone(),
+                white,
+                calibration,
+                light_intensities,
+                mask,
+                solver,
+                dome_model,
+                no_falloff,
+                quiet,
+            })?;
+            for w in &outcome.report.warnings {
+                eprintln!("warning: {w}");
+            }
+            let s = &outcome.result.stats;
+            println!(
+                "Solved {} of {} pixels with {} in {:.2} s (total {:.2} s); wrote:",
+                s.solved, s.pixels, outcome.report.solver, outcome.report.timings.solve_s, outcome.report.timings.total_s
+            );
+            for f in &outcome.outputs {
+                println!("  {}", f.display());
+            }
+            Ok(())
+        }
+        Some(Command::Bench {
+            dir,
+            images,
+            size,
+            solver,
+            regenerate,
+        }) => bench::run(&bench::BenchArgs {
+            dir,
+            images,
+            width: size.0,
+            height: size.1,
+            solver,
+            regenerate,
+        })
+        .map(|_| ()),
+    }
+}

@@ -1,0 +1,175 @@
+//! `wedgelight bench`: the speed and memory bars on a realistic stack.
+//!
+//! Generates (once, then reuses) a simulated capture of 256 RGB 8-bit PNGs
+//! of 1600x1200, then times `wedgelight process` on it in a child process, so
+//! that the wall time and peak memory are those a user sees.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use wedgelight_processing::geometry::fibonacci_hemisphere;
+use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
+use wedgelight_processing::stack::SampleDepth;
+
+use super::demo::write_capture_folder;
+use crate::CliError;
+
+#[derive(Debug, Clone)]
+pub struct BenchArgs {
+    pub dir: PathBuf,
+    pub images: usize,
+    pub width: usize,
+    pub height: usize,
+    pub solver: String,
+    pub regenerate: bool,
+}
+
+/// What the generated data set is, to decide whether it can be reused.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct DataSet {
+    images: usize,
+    width: usize,
+    height: usize,
+    generator: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchResult {
+    pub machine: String,
+    pub cores: usize,
+    pub images: usize,
+    pub width: usize,
+    pub height: usize,
+    pub solver: String,
+    pub wall_s: f64,
+    pub decode_s: f64,
+    pub solve_s: f64,
+    pub write_s: f64,
+    pub stack_bytes: u64,
+    pub peak_memory_bytes: u64,
+    pub peak_over_stack: f64,
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".to_owned())
+}
+
+fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
+    eprintln!(
+        "Generating {} simulated {}x{} RGB PNGs in {} (once; later runs reuse them)...",
+        set.images,
+        set.width,
+        set.height,
+        dir.display()
+    );
+    let t = Instant::now();
+    let tablet = VirtualTablet::generate(&TabletSpec {
+        width: set.width,
+        height: set.height,
+        seed: 3,
+        lines: 8,
+    });
+    let directions = fibonacci_hemisphere(set.images, 10.0);
+    let lights = SimLight::uneven(&directions, 3, 0.25, 0.1);
+    let options = CaptureOptions::realistic(SampleDepth::U8);
+    // Default PNG compression, as cameras and RTIBuilder write them.
+    write_capture_folder(&dir.join("capture"), "capture", &tablet, &lights, &options, false, false)?;
+    let text: String = lights
+        .iter()
+        .map(|l| format!("{} {} {}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
+        .collect();
+    let li = dir.join("light_intensities.txt");
+    std::fs::write(&li, text).map_err(|e| CliError::new(format!("{} cannot be written: {e}", li.display())))?;
+    let meta = dir.join("dataset.json");
+    std::fs::write(&meta, serde_json::to_string(set).unwrap_or_default())
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", meta.display())))?;
+    eprintln!("  generated in {:.1} s", t.elapsed().as_secs_f64());
+    Ok(())
+}
+
+pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
+    let set = DataSet {
+        images: args.images,
+        width: args.width,
+        height: args.height,
+        generator: 1,
+    };
+    std::fs::create_dir_all(&args.dir)
+        .map_err(|e| CliError::new(format!("bench folder {} cannot be created: {e}", args.dir.display())))?;
+    let existing: Option<DataSet> = std::fs::read_to_string(args.dir.join("dataset.json"))
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok());
+    if args.regenerate || existing.as_ref() != Some(&set) {
+        generate(&args.dir, &set)?;
+    }
+    let exe = std::env::current_exe()
+        .map_err(|e| CliError::new(format!("the wedgelight executable cannot be found: {e}")))?;
+    let out = args.dir.join("out");
+    eprintln!("Running: wedgelight process {} --out {}", args.dir.join("capture").display(), out.display());
+    let t = Instant::now();
+    let status = Command::new(&exe)
+        .arg("process")
+        .arg(args.dir.join("capture"))
+        .arg("--out")
+        .arg(&out)
+        .arg("--light-intensities")
+        .arg(args.dir.join("light_intensities.txt"))
+        .arg("--solver")
+        .arg(&args.solver)
+        .status()
+        .map_err(|e| CliError::new(format!("{} cannot be started: {e}", exe.display())))?;
+    let wall_s = t.elapsed().as_secs_f64();
+    if !status.success() {
+        return Err(CliError::new("the benchmarked process run failed; its message is above"));
+    }
+    let report_path = out.join("report.json");
+    let report: serde_json::Value = std::fs::read_to_string(&report_path)
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok())
+        .ok_or_else(|| CliError::new(format!("{} cannot be read", report_path.display())))?;
+    let num = |k: &str| report["timings"][k].as_f64().unwrap_or(f64::NAN);
+    let stack_bytes = report["stack_bytes"].as_u64().unwrap_or(0);
+    let peak = report["peak_memory_bytes"].as_u64().unwrap_or(0);
+    let result = BenchResult {
+        machine: cpu_model(),
+        cores: std::thread::available_parallelism().map_or(1, usize::from),
+        images: args.images,
+        width: args.width,
+        height: args.height,
+        solver: args.solver.clone(),
+        wall_s,
+        decode_s: num("decode_s"),
+        solve_s: num("solve_s"),
+        write_s: num("write_s"),
+        stack_bytes,
+        peak_memory_bytes: peak,
+        peak_over_stack: if stack_bytes > 0 { peak as f64 / stack_bytes as f64 } else { f64::NAN },
+    };
+    let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+    println!("Benchmark: process on {} RGB 8-bit PNGs of {}x{}", result.images, result.width, result.height);
+    println!("  machine: {} ({} cores)", result.machine, result.cores);
+    println!("  wall, whole command: {:.2} s   (bar: 20 s)", result.wall_s);
+    println!("  decode:              {:.2} s", result.decode_s);
+    println!("  solve ({}):   {:.2} s   (bar: 3 s)", result.solver, result.solve_s);
+    println!("  write outputs:       {:.2} s", result.write_s);
+    println!(
+        "  peak memory:         {:.0} MiB = {:.2} x the stack's {:.0} MiB   (bar: 1.5 x)",
+        mib(result.peak_memory_bytes),
+        result.peak_over_stack,
+        mib(result.stack_bytes)
+    );
+    let path = args.dir.join("bench.json");
+    let _ = std::fs::write(&path, serde_json::to_string_pretty(&result).unwrap_or_default());
+    println!("  written to {}", path.display());
+    Ok(result)
+}

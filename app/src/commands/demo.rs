@@ -1,0 +1,237 @@
+//! `wedgelight demo --out DIR`: the field workflow, headless, on a simulated tablet.
+//!
+//! Photographs a white sheet and a virtual clay tablet under a simulated dome
+//! (uneven, tinted LEDs with near-light fall-off, shadows, highlights,
+//! noise), calibrates from the sheet, processes the capture exactly as
+//! `wedgelight process` does, and reports the accuracy against the tablet's
+//! ground truth.
+
+use std::path::{Path, PathBuf};
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{DynamicImage, ImageEncoder};
+use rayon::prelude::*;
+use serde::Serialize;
+use wedgelight_processing::geometry::fibonacci_hemisphere;
+use wedgelight_processing::lp::{LightFile, LpEntry};
+use wedgelight_processing::maps;
+use wedgelight_processing::ps::angular_error_deg;
+use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
+use wedgelight_processing::stack::SampleDepth;
+
+use super::process::{self, ProcessArgs};
+use crate::CliError;
+
+#[derive(Debug, Clone)]
+pub struct DemoArgs {
+    pub out: PathBuf,
+    pub width: usize,
+    pub height: usize,
+    pub lights: usize,
+    pub depth: SampleDepth,
+    pub seed: u64,
+    pub quiet: bool,
+}
+
+impl Default for DemoArgs {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("wedgelight-demo"),
+            width: 640,
+            height: 480,
+            lights: 128,
+            depth: SampleDepth::U8,
+            seed: 7,
+            quiet: false,
+        }
+    }
+}
+
+/// Mean, median and maximum angular error in degrees, over the tablet.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Accuracy {
+    pub mean_deg: f64,
+    pub max_deg: f64,
+    pub pixels: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoReport {
+    pub robust: Accuracy,
+    pub least_squares: Accuracy,
+    pub capture: String,
+    pub white: String,
+    pub results: String,
+    pub results_least_squares: String,
+    pub ground_truth: String,
+}
+
+/// Encodes one image as PNG. `fast` trades file size for speed.
+pub fn write_png(path: &Path, img: &DynamicImage, fast: bool) -> Result<(), CliError> {
+    let fail = |e: &dyn std::fmt::Display| CliError::new(format!("{} cannot be written: {e}", path.display()));
+    let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
+    let writer = std::io::BufWriter::new(file);
+    let compression = if fast { CompressionType::Fast } else { CompressionType::Default };
+    let enc = PngEncoder::new_with_quality(writer, compression, FilterType::Adaptive);
+    enc.write_image(img.as_bytes(), img.width(), img.height(), img.color().into())
+        .map_err(|e| fail(&e))
+}
+
+/// Photographs `lights` one at a time into `dir` as `{prefix}_NNN.png` plus
+/// `{prefix}.lp`; the white sheet instead of the tablet when `white_sheet`.
+pub fn write_capture_folder(
+    dir: &Path,
+    prefix: &str,
+    tablet: &VirtualTablet,
+    lights: &[SimLight],
+    options: &CaptureOptions,
+    white_sheet: bool,
+    fast_png: bool,
+) -> Result<PathBuf, CliError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", dir.display())))?;
+    let names: Vec<String> = (0..lights.len()).map(|j| format!("{prefix}_{j:03}.png")).collect();
+    lights
+        .par_iter()
+        .enumerate()
+        .try_for_each(|(j, light)| {
+            let img = if white_sheet {
+                tablet.render_white_sheet(light, options, j as u64)
+            } else {
+                tablet.render(light, options, j as u64)
+            };
+            write_png(&dir.join(&names[j]), &img, fast_png)
+        })?;
+    let lp = LightFile {
+        entries: lights
+            .iter()
+            .zip(&names)
+            .map(|(l, n)| LpEntry {
+                image: dir.join(n),
+                direction: l.direction,
+            })
+            .collect(),
+    };
+    let lp_path = dir.join(format!("{prefix}.lp"));
+    lp.write(&lp_path)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", lp_path.display())))?;
+    Ok(lp_path)
+}
+
+/// Writes the tablet's ground truth (normals, heights, mask, true light intensities).
+fn write_ground_truth(dir: &Path, t: &VirtualTablet, lights: &[SimLight]) -> Result<(), CliError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", dir.display())))?;
+    let normals: Vec<[f32; 3]> = t.normals.iter().map(|n| n.to_array()).collect();
+    maps::write_exr_rgb(&dir.join("normals.exr"), t.width, t.height, &normals)?;
+    maps::write_exr_grey(&dir.join("height.exr"), t.width, t.height, &t.height_px)?;
+    maps::save_image(&dir.join("tablet_mask.png"), &maps::mask_png(t.width, t.height, &t.tablet_mask))?;
+    let text: String = lights
+        .iter()
+        .map(|l| format!("{:.6} {:.6} {:.6}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
+        .collect();
+    let p = dir.join("light_intensities.txt");
+    std::fs::write(&p, text).map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))
+}
+
+pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
+    if args.lights < 3 {
+        return Err(CliError::usage("the demo needs at least 3 lights"));
+    }
+    if args.width < 16 || args.height < 16 {
+        return Err(CliError::usage("the demo needs images of at least 16x16 pixels"));
+    }
+    let say = |s: String| {
+        if !args.quiet {
+            eprintln!("{s}");
+        }
+    };
+    let out = &args.out;
+    say(format!(
+        "Simulating a {}x{} tablet under a {}-LED dome ({}-bit)...",
+        args.width,
+        args.height,
+        args.lights,
+        args.depth.bits()
+    ));
+    let tablet = VirtualTablet::generate(&TabletSpec {
+        width: args.width,
+        height: args.height,
+        seed: args.seed,
+        lines: 5,
+    });
+    let directions = fibonacci_hemisphere(args.lights, 10.0);
+    let lights = SimLight::uneven(&directions, args.seed, 0.25, 0.1);
+    let mut options = CaptureOptions::realistic(args.depth);
+    options.seed = args.seed;
+
+    let white_dir = out.join("white");
+    let capture_dir = out.join("capture");
+    let truth_dir = out.join("ground_truth");
+    write_capture_folder(&white_dir, "white", &tablet, &lights, &options, true, true)?;
+    say(format!("  white sheet:  {}", white_dir.display()));
+    write_capture_folder(&capture_dir, "capture", &tablet, &lights, &options, false, true)?;
+    say(format!("  capture:      {}", capture_dir.display()));
+    write_ground_truth(&truth_dir, &tablet, &lights)?;
+    say(format!("  ground truth: {}", truth_dir.display()));
+
+    let results = out.join("results");
+    let l2_results = out.join("results-ps-l2");
+    let run_one = |dir: &Path, solver: &str| {
+        process::run(&ProcessArgs {
+            input: capture_dir.clone(),
+            out: dir.to_path_buf(),
+            white: Some(white_dir.clone()),
+            solver: Some(solver.to_owned()),
+            dome_model: Some("simulated dome".to_owned()),
+            quiet: args.quiet,
+            ..ProcessArgs::default()
+        })
+    };
+    say("Calibrating from the white sheet and solving (ps-robust)...".to_owned());
+    let robust = run_one(&results, "ps-robust")?;
+    say("Solving again with plain least squares (ps-l2) for comparison...".to_owned());
+    let l2 = run_one(&l2_results, "ps-l2")?;
+
+    let acc = |r: &process::ProcessOutcome| {
+        let (mean_deg, max_deg, pixels) = angular_error_deg(&r.result.normals, &tablet.normals, Some(&tablet.tablet_mask));
+        Accuracy {
+            mean_deg,
+            max_deg,
+            pixels,
+        }
+    };
+    let report = DemoReport {
+        robust: acc(&robust),
+        least_squares: acc(&l2),
+        capture: capture_dir.display().to_string(),
+        white: white_dir.display().to_string(),
+        results: results.display().to_string(),
+        results_least_squares: l2_results.display().to_string(),
+        ground_truth: truth_dir.display().to_string(),
+    };
+    let json = serde_json::to_string_pretty(&report).unwrap_or_default();
+    let acc_path = out.join("accuracy.json");
+    std::fs::write(&acc_path, json)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", acc_path.display())))?;
+
+    println!("Wedgelight demo finished.");
+    println!("  capture (images + capture.lp):  {}", report.capture);
+    println!("  white sheet (images + white.lp): {}", report.white);
+    println!("  ground truth:                    {}", report.ground_truth);
+    println!("  results (ps-robust):             {}", report.results);
+    for f in &robust.outputs {
+        println!("    {}", f.display());
+    }
+    println!("  results (ps-l2):                 {}", report.results_least_squares);
+    println!(
+        "  accuracy over the tablet ({} px): ps-robust mean {:.3} deg (max {:.2}), ps-l2 mean {:.3} deg (max {:.2})",
+        report.robust.pixels, report.robust.mean_deg, report.robust.max_deg, report.least_squares.mean_deg, report.least_squares.max_deg
+    );
+    println!(
+        "  timings (ps-robust): decode {:.2} s, solve {:.2} s, total {:.2} s",
+        robust.report.timings.decode_s, robust.report.timings.solve_s, robust.report.timings.total_s
+    );
+    println!("  accuracy report: {}", acc_path.display());
+    Ok(report)
+}

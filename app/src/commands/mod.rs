@@ -1,0 +1,5 @@
+//! One module per command.
+
+pub mod bench;
+pub mod demo;
+pub mod process;

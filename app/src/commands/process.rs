@@ -1,0 +1,369 @@
+//! `wedgelight process INPUT --out DIR`: images and lights to normal and albedo maps.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use wedgelight_processing::calibration::{self, DomeIdentity, LightCalibration, WhiteSheetOptions};
+use wedgelight_processing::geometry::angle_deg;
+use wedgelight_processing::lp::LightFile;
+use wedgelight_processing::maps;
+use wedgelight_processing::ps::{self, PsInput, PsOptions, PsResult, PsStats, SolverId};
+use wedgelight_processing::stack::ImageStack;
+use wedgelight_processing::{Progress, Vec3};
+
+use crate::outputs::Staged;
+use crate::term::Bar;
+use crate::CliError;
+
+/// Everything `process` takes; the CLI fills it from flags, the demo directly.
+#[derive(Debug, Clone, Default)]
+pub struct ProcessArgs {
+    /// A `.lp` file or a folder holding exactly one.
+    pub input: PathBuf,
+    pub out: PathBuf,
+    /// White-sheet folder with its own `.lp`.
+    pub white: Option<PathBuf>,
+    pub calibration: Option<PathBuf>,
+    pub light_intensities: Option<PathBuf>,
+    /// Non-zero = inside.
+    pub mask: Option<PathBuf>,
+    /// Solver id; `None` = `ps-robust`.
+    pub solver: Option<String>,
+    /// Dome model recorded in a white-sheet calibration.
+    pub dome_model: Option<String>,
+    /// Calibrate intensities only, without the spatial fall-off field.
+    pub no_falloff: bool,
+    pub quiet: bool,
+}
+
+/// What a finished run produced.
+#[derive(Debug)]
+pub struct ProcessOutcome {
+    pub result: PsResult,
+    pub report: Report,
+    pub outputs: Vec<PathBuf>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Timings {
+    pub read_lights_s: f64,
+    pub calibrate_s: f64,
+    pub decode_s: f64,
+    pub solve_s: f64,
+    pub write_s: f64,
+    pub total_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationSummary {
+    pub method: calibration::CalibrationMethod,
+    pub source: String,
+    pub dome: DomeIdentity,
+    pub created: String,
+    pub falloff: bool,
+}
+
+/// The contents of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub wedgelight_version: &'static str,
+    pub created: String,
+    pub input: String,
+    pub solver: String,
+    pub lights: usize,
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub bit_depth: u32,
+    pub calibration: Option<CalibrationSummary>,
+    /// Stage timings in seconds.
+    pub timings: Timings,
+    /// The solve stage alone, repeated at the top level for scripts.
+    pub solve_s: f64,
+    pub total_s: f64,
+    /// Pixel counts and per-pixel inlier statistics.
+    pub pixels: PsStats,
+    /// Inlier count as a share of the lights, averaged over solved pixels.
+    pub inlier_fraction_mean: f64,
+    /// Multiplier applied to the linear albedo before sRGB encoding in `albedo.png`.
+    pub albedo_png_scale: f32,
+    pub stack_bytes: usize,
+    /// Peak resident memory of this process (Linux).
+    pub peak_memory_bytes: Option<u64>,
+    pub warnings: Vec<String>,
+    pub outputs: Vec<String>,
+}
+
+/// Finds the `.lp` file for INPUT: the file itself or the only one in a folder.
+pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
+    if input.is_file() {
+        return Ok(input.to_path_buf());
+    }
+    if !input.exists() {
+        return Err(CliError::new(format!("{what} {} does not exist", input.display())));
+    }
+    let entries = std::fs::read_dir(input)
+        .map_err(|e| CliError::new(format!("{what} {} cannot be read: {e}", input.display())))?;
+    let mut lps: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x.eq_ignore_ascii_case("lp")))
+        .collect();
+    lps.sort();
+    match lps.len() {
+        1 => Ok(lps.remove(0)),
+        0 => Err(CliError::new(format!("{what} {} holds no .lp light file", input.display()))),
+        n => Err(CliError::new(format!(
+            "{what} {} holds {n} .lp light files ({}); name the one to use",
+            input.display(),
+            lps.iter()
+                .filter_map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))),
+    }
+}
+
+/// Peak resident set size of this process, from `/proc/self/status`.
+#[must_use]
+pub fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Path) -> Result<(), CliError> {
+    if white.len() != capture.len() {
+        return Err(CliError::new(format!(
+            "white-sheet light file {} has {} lights but the capture has {}",
+            white_lp.display(),
+            white.len(),
+            capture.len()
+        )));
+    }
+    for (j, (a, b)) in white.iter().zip(capture).enumerate() {
+        let angle = angle_deg(*a, *b);
+        if angle > calibration::DIRECTION_TOLERANCE_DEG {
+            return Err(CliError::new(format!(
+                "white-sheet light file {} differs from the capture's at light {j} by {angle:.1} degrees; use a white sheet taken with the same dome",
+                white_lp.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs the whole pipeline; outputs appear only when all are complete.
+pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
+    let t_start = Instant::now();
+    let solver = match args.solver.as_deref() {
+        None => SolverId::Robust,
+        Some(id) => SolverId::from_id(id).ok_or_else(|| {
+            CliError::usage(format!("solver {id:?} is not known; the solvers are ps-robust (default) and ps-l2"))
+        })?,
+    };
+    let given = [&args.white, &args.calibration, &args.light_intensities]
+        .iter()
+        .filter(|o| o.is_some())
+        .count();
+    if given > 1 {
+        return Err(CliError::usage(
+            "--white, --calibration and --light-intensities each give the light calibration; use only one",
+        ));
+    }
+
+    let lp_path = resolve_lp(&args.input, "input")?;
+    let lights = LightFile::read(&lp_path)?;
+    let directions = lights.directions();
+    // Check the destination before the long part, not after it.
+    let mut staged = Staged::new(&args.out)?;
+    let read_lights_s = t_start.elapsed().as_secs_f64();
+
+    let bar = Bar::new(args.quiet);
+    let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
+    let progress = Progress::new(&callback);
+    let mut warnings = Vec::new();
+
+    // Light calibration.
+    let t_cal = Instant::now();
+    let calibration: Option<LightCalibration> = if let Some(white) = &args.white {
+        let white_lp = resolve_lp(white, "white-sheet folder")?;
+        let white_lights = LightFile::read(&white_lp)?;
+        check_same_lights(&white_lights.directions(), &directions, &white_lp)?;
+        let sheet = ImageStack::load(&white_lights.images(), &progress)?;
+        let dome = DomeIdentity {
+            model: args.dome_model.clone().unwrap_or_else(|| "unknown".to_owned()),
+            firmware: String::new(),
+            led_count: directions.len(),
+        };
+        let options = WhiteSheetOptions {
+            falloff: !args.no_falloff,
+            ..WhiteSheetOptions::default()
+        };
+        let cal = LightCalibration::from_white_sheet(
+            &sheet,
+            &white_lights.directions(),
+            dome,
+            &white.display().to_string(),
+            &options,
+        )
+        .map_err(|e| CliError::new(format!("white-sheet folder {}: {e}", white.display())))?;
+        Some(cal)
+    } else if let Some(path) = &args.calibration {
+        let cal = LightCalibration::load(path)?;
+        cal.check_lights(&directions, path)?;
+        Some(cal)
+    } else if let Some(path) = &args.light_intensities {
+        let rgb = calibration::read_intensities(path, directions.len())?;
+        let dome = DomeIdentity {
+            model: args.dome_model.clone().unwrap_or_else(|| "unknown".to_owned()),
+            firmware: String::new(),
+            led_count: directions.len(),
+        };
+        Some(LightCalibration::from_intensities(&rgb, &directions, dome, &path.display().to_string()))
+    } else {
+        warnings.push("no light calibration was given (--white, --calibration or --light-intensities): all lights are assumed equally bright".to_owned());
+        None
+    };
+    if let Some(cal) = &calibration {
+        warnings.extend(cal.warnings.iter().cloned());
+    }
+    let calibrate_s = t_cal.elapsed().as_secs_f64();
+
+    // Decode.
+    let t_decode = Instant::now();
+    let stack = ImageStack::load(&lights.images(), &progress)?;
+    let decode_s = t_decode.elapsed().as_secs_f64();
+    if let (Some(cal), Some([cw, ch])) = (&calibration, calibration.as_ref().and_then(|c| c.image_size)) {
+        let _ = cal;
+        if cw * stack.height() != ch * stack.width() {
+            warnings.push(format!(
+                "the calibration was made on {cw}x{ch} images but these are {}x{}: its fall-off field is stretched to fit",
+                stack.width(),
+                stack.height()
+            ));
+        }
+    }
+    let mask = match &args.mask {
+        Some(path) => Some(maps::read_mask(path, stack.width(), stack.height())?),
+        None => None,
+    };
+
+    // Solve.
+    let t_solve = Instant::now();
+    let input = PsInput {
+        stack: &stack,
+        directions: &directions,
+        calibration: calibration.as_ref(),
+        mask: mask.as_deref(),
+    };
+    let options = PsOptions {
+        solver,
+        ..PsOptions::default()
+    };
+    let result = ps::solve(&input, &options, &progress)?;
+    let solve_s = t_solve.elapsed().as_secs_f64();
+    bar.finish();
+    warnings.extend(solution_warnings(&result.stats, stack.len()));
+
+    // Write.
+    let t_write = Instant::now();
+    let (w, h) = (result.width, result.height);
+    let defined = result.defined_mask();
+    let scale = maps::albedo_display_scale(&result.albedo);
+    staged.stage("normals.exr", |p| maps::write_exr_rgb(p, w, h, &result.normals))?;
+    staged.stage("normals.png", |p| maps::save_image(p, &maps::normals_png16(w, h, &result.normals)))?;
+    staged.stage("albedo.exr", |p| maps::write_exr_rgb(p, w, h, &result.albedo))?;
+    staged.stage("albedo.png", |p| maps::save_image(p, &maps::albedo_png8(w, h, &result.albedo, scale)))?;
+    staged.stage("mask.png", |p| maps::save_image(p, &maps::mask_png(w, h, &defined)))?;
+    if let (Some(cal), true) = (&calibration, args.white.is_some()) {
+        staged.stage_text("calibration.json", &cal.to_json())?;
+    }
+    let write_s = t_write.elapsed().as_secs_f64();
+    let total_s = t_start.elapsed().as_secs_f64();
+
+    let mut output_names = vec!["normals.exr", "normals.png", "albedo.exr", "albedo.png", "mask.png"];
+    if calibration.is_some() && args.white.is_some() {
+        output_names.push("calibration.json");
+    }
+    output_names.push("report.json");
+    let stats = result.stats.clone();
+    let report = Report {
+        wedgelight_version: env!("CARGO_PKG_VERSION"),
+        created: wedgelight_processing::time::now_rfc3339(),
+        input: lp_path.display().to_string(),
+        solver: solver.id().to_owned(),
+        lights: stack.len(),
+        width: w,
+        height: h,
+        channels: stack.channels(),
+        bit_depth: stack.depth().bits(),
+        calibration: calibration.as_ref().map(|c| CalibrationSummary {
+            method: c.method,
+            source: c.source.clone(),
+            dome: c.dome.clone(),
+            created: c.created.clone(),
+            falloff: c.lights.iter().any(|l| l.falloff.is_some()),
+        }),
+        timings: Timings {
+            read_lights_s,
+            calibrate_s,
+            decode_s,
+            solve_s,
+            write_s,
+            total_s,
+        },
+        solve_s,
+        total_s,
+        inlier_fraction_mean: stats.inliers_mean / stack.len() as f64,
+        pixels: stats,
+        albedo_png_scale: scale,
+        stack_bytes: stack.size_bytes(),
+        peak_memory_bytes: peak_memory_bytes(),
+        warnings,
+        outputs: output_names.iter().map(|s| (*s).to_owned()).collect(),
+    };
+    let json = serde_json::to_string_pretty(&report)
+        .map_err(|e| CliError::new(format!("the report cannot be encoded: {e}")))?;
+    // report.json goes last: its presence means the run is complete.
+    staged.stage_text("report.json", &json)?;
+    let outputs = staged.commit()?;
+    Ok(ProcessOutcome {
+        result,
+        report,
+        outputs,
+    })
+}
+
+fn solution_warnings(stats: &PsStats, lights: usize) -> Vec<String> {
+    let mut out = Vec::new();
+    let attempted = stats.pixels - stats.masked_out;
+    if attempted > 0 && stats.undefined * 100 > attempted {
+        out.push(format!(
+            "{} of {attempted} pixels ({:.1} %) had fewer than three usable lights and are left undefined",
+            stats.undefined,
+            100.0 * stats.undefined as f64 / attempted as f64
+        ));
+    }
+    if stats.solved > 0 {
+        let sat = stats.saturated_samples as f64 / (stats.solved as f64 * lights as f64);
+        if sat > 0.02 {
+            out.push(format!(
+                "{:.1} % of measurements are saturated: a shorter exposure would keep more of the highlights",
+                100.0 * sat
+            ));
+        }
+        if stats.inliers_mean < 0.5 * lights as f64 {
+            out.push(format!(
+                "on average only {:.0} of {lights} lights fit the model at a pixel: check the light directions and the calibration",
+                stats.inliers_mean
+            ));
+        }
+    }
+    if lights < 6 {
+        out.push(format!("only {lights} lights: the robust solver needs several more than three to reject shadows and highlights"));
+    }
+    out
+}

@@ -1,0 +1,73 @@
+//! The one error type of the CLI: a plain sentence and an exit status.
+
+use std::fmt;
+
+/// A user-facing failure: one sentence naming the file or device.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CliError {
+    message: String,
+    code: u8,
+}
+
+impl CliError {
+    /// A failure caused by the input (status 1).
+    #[must_use]
+    pub fn new(message: impl Into<String>) -> Self {
+        Self {
+            message: message.into(),
+            code: 1,
+        }
+    }
+
+    /// A command-line usage error (status 2).
+    #[must_use]
+    pub fn usage(message: impl Into<String>) -> Self {
+        Self {
+            message: message.into(),
+            code: 2,
+        }
+    }
+
+    #[must_use]
+    pub fn exit_code(&self) -> u8 {
+        self.code
+    }
+
+    #[must_use]
+    pub fn message(&self) -> &str {
+        &self.message
+    }
+}
+
+impl fmt::Display for CliError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let m = self.message.trim_end();
+        // Keep it one sentence: flatten line breaks from underlying errors.
+        let m = m.replace(['\n', '\r'], " ");
+        if m.ends_with(['.', '!', '?']) {
+            write!(f, "{m}")
+        } else {
+            write!(f, "{m}.")
+        }
+    }
+}
+
+impl std::error::Error for CliError {}
+
+macro_rules! from_display {
+    ($($t:ty),*) => {$(
+        impl From<$t> for CliError {
+            fn from(e: $t) -> Self {
+                Self::new(e.to_string())
+            }
+        }
+    )*};
+}
+
+from_display!(
+    wedgelight_processing::lp::LpError,
+    wedgelight_processing::stack::StackError,
+    wedgelight_processing::calibration::CalibrationError,
+    wedgelight_processing::ps::PsError,
+    wedgelight_processing::maps::MapError
+);

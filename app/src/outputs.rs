@@ -1,0 +1,89 @@
+//! Writing results so that nothing half-written ever looks complete.
+//!
+//! Each output is written to `NAME.tmp` in the output folder; only when every
+//! output of a run is complete are they renamed into place, `report.json`
+//! last. A failed run removes its temporaries and leaves earlier results as
+//! they were.
+
+use std::path::{Path, PathBuf};
+
+use crate::CliError;
+
+/// A set of outputs staged in one folder.
+#[derive(Debug)]
+pub struct Staged {
+    dir: PathBuf,
+    /// (temporary, final) paths, in commit order.
+    files: Vec<(PathBuf, PathBuf)>,
+    committed: bool,
+}
+
+impl Staged {
+    /// Creates `dir` if needed and checks that it can be written, before any
+    /// long computation starts.
+    pub fn new(dir: &Path) -> Result<Self, CliError> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| CliError::new(format!("output folder {} cannot be created: {e}", dir.display())))?;
+        let probe = dir.join(".wedgelight-write-test.tmp");
+        std::fs::write(&probe, b"")
+            .map_err(|e| CliError::new(format!("output folder {} cannot be written: {e}", dir.display())))?;
+        let _ = std::fs::remove_file(&probe);
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            files: Vec::new(),
+            committed: false,
+        })
+    }
+
+    #[must_use]
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Writes one output through `write(temporary_path)`.
+    pub fn stage<E: std::fmt::Display>(
+        &mut self,
+        name: &str,
+        write: impl FnOnce(&Path) -> Result<(), E>,
+    ) -> Result<(), CliError> {
+        let final_path = self.dir.join(name);
+        let tmp = self.dir.join(format!("{name}.tmp"));
+        if let Err(e) = write(&tmp) {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(CliError::new(format!("{} cannot be written: {e}", final_path.display())));
+        }
+        // Flush to disk: a capture kit loses power.
+        if let Ok(f) = std::fs::File::open(&tmp) {
+            let _ = f.sync_all();
+        }
+        self.files.push((tmp, final_path));
+        Ok(())
+    }
+
+    /// Stages a text file.
+    pub fn stage_text(&mut self, name: &str, text: &str) -> Result<(), CliError> {
+        self.stage(name, |p| std::fs::write(p, text))
+    }
+
+    /// Renames every staged file into place, in staging order.
+    pub fn commit(mut self) -> Result<Vec<PathBuf>, CliError> {
+        let mut done = Vec::new();
+        for (tmp, fin) in &self.files {
+            std::fs::rename(tmp, fin)
+                .map_err(|e| CliError::new(format!("{} cannot be written: {e}", fin.display())))?;
+            done.push(fin.clone());
+        }
+        self.committed = true;
+        Ok(done)
+    }
+}
+
+impl Drop for Staged {
+    fn drop(&mut self) {
+        if !self.committed {
+            for (tmp, _) in &self.files {
+                let _ = std::fs::remove_file(tmp);
+            }
+        }
+    }
+}

@@ -1,0 +1,48 @@
+//! Terminal progress: a bar on stderr when it is a terminal, nothing otherwise.
+
+use std::sync::Mutex;
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// Draws `(stage, done, total)` updates from processing as one bar.
+#[derive(Debug)]
+pub struct Bar {
+    bar: ProgressBar,
+    stage: Mutex<String>,
+}
+
+impl Bar {
+    #[must_use]
+    pub fn new(quiet: bool) -> Self {
+        let target = if quiet {
+            ProgressDrawTarget::hidden()
+        } else {
+            // Hidden by indicatif when stderr is not a terminal.
+            ProgressDrawTarget::stderr()
+        };
+        let bar = ProgressBar::with_draw_target(Some(0), target);
+        if let Ok(style) = ProgressStyle::with_template("{prefix:>10} [{bar:40}] {pos}/{len} {elapsed}") {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        Self {
+            bar,
+            stage: Mutex::new(String::new()),
+        }
+    }
+
+    /// The callback to hand to `processing::Progress::new`.
+    pub fn update(&self, stage: &str, done: usize, total: usize) {
+        if let Ok(mut s) = self.stage.lock() {
+            if *s != stage {
+                *s = stage.to_owned();
+                self.bar.set_prefix(stage.to_owned());
+                self.bar.set_length(total as u64);
+            }
+        }
+        self.bar.set_position(done as u64);
+    }
+
+    pub fn finish(&self) {
+        self.bar.finish_and_clear();
+    }
+}
