@@ -176,8 +176,8 @@ impl PsResult {
 const LANES: usize = 4;
 
 /// Residual histogram: bins per |G|, and bins in all (the last catches the rest).
-const HIST_STEPS_PER_G: f32 = 2048.0;
-const HIST_BINS: usize = 512;
+const HIST_STEPS_PER_G: f32 = 1024.0;
+const HIST_BINS: usize = 160;
 
 /// Everything about the lights a pixel needs, laid out for the inner loop.
 struct Lighting {
@@ -486,8 +486,51 @@ impl F4 {
         Self([s[0], s[1], s[2], s[3]])
     }
 
+    #[inline(always)]
+    fn splat(v: f32) -> Self {
+        Self([v; LANES])
+    }
+
+    #[inline(always)]
+    fn store(self, out: &mut [f32]) {
+        out[..LANES].copy_from_slice(&self.0);
+    }
+
+    #[inline(always)]
+    fn abs(self) -> Self {
+        Self(self.0.map(f32::abs))
+    }
+
+    /// Lane-wise `if cond > 0 { self } else { +inf }`.
+    #[inline(always)]
+    fn positive_or_inf(self, cond: Self) -> Self {
+        let mut out = self.0;
+        for i in 0..LANES {
+            out[i] = if cond.0[i] > 0.0 { self.0[i] } else { f32::INFINITY };
+        }
+        Self(out)
+    }
+
+    /// Lane-wise `if a <= b { self } else { 0 }`.
+    #[inline(always)]
+    fn where_le(self, a: Self, b: Self) -> Self {
+        let mut out = self.0;
+        for i in 0..LANES {
+            out[i] = if a.0[i] <= b.0[i] { self.0[i] } else { 0.0 };
+        }
+        Self(out)
+    }
+
     fn sum(self) -> f64 {
         self.0.iter().map(|&x| f64::from(x)).sum()
+    }
+}
+
+impl std::ops::Sub for F4 {
+    type Output = Self;
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        Self([self.0[0] - o.0[0], self.0[1] - o.0[1], self.0[2] - o.0[2], self.0[3] - o.0[3]])
     }
 }
 
@@ -616,7 +659,7 @@ impl Ctx<'_> {
     /// Fills `s.r_abs` for the fit `g`; returns the median |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     ///
-    /// The median comes from a histogram in steps of 1/2048 of |G| (then
+    /// The median comes from a histogram in steps of 1/1024 of |G| (then
     /// interpolated), not a selection: it is needed every iteration, and
     /// sorting-based selection cost more than the rest of the solver.
     fn residual_median(&self, s: &mut Scratch, g: [f64; 3], norm: f32) -> Option<f32> {
@@ -624,18 +667,29 @@ impl Ctx<'_> {
         let (gx, gy, gz) = (g[0] as f32, g[1] as f32, g[2] as f32);
         let step = norm / HIST_STEPS_PER_G;
         let inv_step = 1.0 / step;
+        // Four interleaved sub-histograms, so that runs of residuals in the
+        // same bin do not serialise on one counter.
         s.hist.clear();
-        s.hist.resize(HIST_BINS + 1, 0);
+        s.hist.resize((HIST_BINS + 1) * 4, 0);
+        // Packed pass: |residual|, +inf for lights facing away from the
+        // normal (they cannot light the pixel).
+        let (gx4, gy4, gz4) = (F4::splat(gx), F4::splat(gy), F4::splat(gz));
+        let mut j = 0;
+        while j < li.padded {
+            let pred = F4::load(&li.lx[j..j + LANES]) * gx4
+                + F4::load(&li.ly[j..j + LANES]) * gy4
+                + F4::load(&li.lz[j..j + LANES]) * gz4;
+            let r = (F4::load(&s.g[j..j + LANES]) - pred).abs();
+            r.positive_or_inf(pred).store(&mut s.r_abs[j..j + LANES]);
+            j += LANES;
+        }
+        // Scalar pass: the histogram of the fit set's residuals.
         let mut count = 0u32;
-        let lights = li.lx.iter().zip(&li.ly).zip(&li.lz).zip(&s.g).zip(&s.w);
-        for (((((x, y), z), gj), w), ra) in lights.zip(s.r_abs.iter_mut()) {
-            let pred = x * gx + y * gy + z * gz;
-            let r = (gj - pred).abs();
-            // A light facing away from the normal cannot light the pixel.
-            *ra = if pred > 0.0 { r } else { f32::INFINITY };
+        let top = HIST_BINS as f32;
+        for (j, (w, ra)) in s.w.iter().zip(&s.r_abs).enumerate() {
             if *w > 0.0 {
-                let bin = ((r * inv_step) as usize).min(HIST_BINS);
-                s.hist[bin] += 1;
+                let bin = (ra * inv_step).min(top) as usize;
+                s.hist[bin * 4 + (j & 3)] += 1;
                 count += 1;
             }
         }
@@ -644,14 +698,15 @@ impl Ctx<'_> {
         }
         let half = count / 2;
         let mut below = 0u32;
-        for (bin, &c) in s.hist.iter().enumerate() {
+        for (bin, c4) in s.hist.chunks_exact(4).enumerate() {
+            let c = c4[0] + c4[1] + c4[2] + c4[3];
             if below + c > half {
                 let frac = (half - below) as f32 / c as f32;
                 return Some((bin as f32 + frac) * step);
             }
             below += c;
         }
-        Some(HIST_BINS as f32 * step)
+        Some(top * step)
     }
 
     /// The paper's iteration: residuals, keep the small ones, re-solve.
@@ -686,14 +741,22 @@ impl Ctx<'_> {
             // only: after the first passes, few do.
             let before = ne;
             s.flipped.clear();
-            for j in 0..li.n {
-                let keep = if s.r_abs[j] <= limit { s.usable[j] } else { 0.0 };
-                let delta = keep - s.w[j];
-                if delta != 0.0 {
-                    ne.add(li, j, s.g[j], delta);
-                    s.w[j] = keep;
-                    s.flipped.push(j as u32);
+            let limit4 = F4::splat(limit);
+            let mut j = 0;
+            while j < li.padded {
+                let keep = F4::load(&s.usable[j..j + LANES]).where_le(F4::load(&s.r_abs[j..j + LANES]), limit4);
+                let old = F4::load(&s.w[j..j + LANES]);
+                if keep.0 != old.0 {
+                    for i in j..j + LANES {
+                        let delta = keep.0[i - j] - s.w[i];
+                        if delta != 0.0 {
+                            ne.add(li, i, s.g[i], delta);
+                            s.flipped.push(i as u32);
+                        }
+                    }
+                    keep.store(&mut s.w[j..j + LANES]);
                 }
+                j += LANES;
             }
             if s.flipped.is_empty() {
                 break;
