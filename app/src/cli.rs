@@ -95,7 +95,11 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("{s:?} is not WIDTHxHEIGHT"))?;
-    let p = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("{s:?} is not WIDTHxHEIGHT"));
+    let p = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("{s:?} is not WIDTHxHEIGHT"))
+    };
     let (w, h) = (p(w)?, p(h)?);
     if w == 0 || h == 0 {
         return Err(format!("{s:?} has a zero side"));

@@ -22,11 +22,19 @@ impl Staged {
     /// Creates `dir` if needed and checks that it can be written, before any
     /// long computation starts.
     pub fn new(dir: &Path) -> Result<Self, CliError> {
-        std::fs::create_dir_all(dir)
-            .map_err(|e| CliError::new(format!("output folder {} cannot be created: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(|e| {
+            CliError::new(format!(
+                "output folder {} cannot be created: {e}",
+                dir.display()
+            ))
+        })?;
         let probe = dir.join(".wedgelight-write-test.tmp");
-        std::fs::write(&probe, b"")
-            .map_err(|e| CliError::new(format!("output folder {} cannot be written: {e}", dir.display())))?;
+        std::fs::write(&probe, b"").map_err(|e| {
+            CliError::new(format!(
+                "output folder {} cannot be written: {e}",
+                dir.display()
+            ))
+        })?;
         let _ = std::fs::remove_file(&probe);
         Ok(Self {
             dir: dir.to_path_buf(),
@@ -50,7 +58,10 @@ impl Staged {
         let tmp = self.dir.join(format!("{name}.tmp"));
         if let Err(e) = write(&tmp) {
             let _ = std::fs::remove_file(&tmp);
-            return Err(CliError::new(format!("{} cannot be written: {e}", final_path.display())));
+            return Err(CliError::new(format!(
+                "{} cannot be written: {e}",
+                final_path.display()
+            )));
         }
         // Flush to disk: a capture kit loses power.
         if let Ok(f) = std::fs::File::open(&tmp) {

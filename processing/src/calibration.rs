@@ -79,7 +79,7 @@ pub struct LightCalibration {
 pub enum CalibrationError {
     #[error("the white sheet has {images} images for {lights} lights")]
     CountMismatch { images: usize, lights: usize },
-    #[error("white-sheet image {0} is black, so light {0} cannot be calibrated; is that LED dead?")]
+    #[error("white-sheet image {0} is black, so light {0} cannot be calibrated: check that its LED works")]
     DarkLight(usize),
     #[error("light-intensities file {path} has {found} lines for {lights} lights")]
     IntensityCount {
@@ -103,7 +103,7 @@ pub enum CalibrationError {
         calibrated: usize,
         lights: usize,
     },
-    #[error("calibration {path} was made with other light directions: light {index} differs by {angle_deg:.1} degrees; is it from another dome?")]
+    #[error("calibration {path} was made with other light directions: light {index} differs by {angle_deg:.1} degrees, so it belongs to another dome or light file")]
     DirectionMismatch {
         path: PathBuf,
         index: usize,
@@ -190,7 +190,12 @@ impl LightCalibration {
 
     /// Calibrates from per-light RGB intensities (no fall-off).
     #[must_use]
-    pub fn from_intensities(rgb: &[[f32; 3]], directions: &[Vec3], dome: DomeIdentity, source: &str) -> Self {
+    pub fn from_intensities(
+        rgb: &[[f32; 3]],
+        directions: &[Vec3],
+        dome: DomeIdentity,
+        source: &str,
+    ) -> Self {
         let mut lights: Vec<CalibratedLight> = rgb
             .iter()
             .zip(directions)
@@ -250,7 +255,10 @@ impl LightCalibration {
         };
         let cal: Self = serde_json::from_str(text).map_err(|e| invalid(e.to_string()))?;
         if cal.format != FORMAT {
-            return Err(invalid(format!("its format is {:?}, expected {FORMAT:?}", cal.format)));
+            return Err(invalid(format!(
+                "its format is {:?}, expected {FORMAT:?}",
+                cal.format
+            )));
         }
         if cal.version > VERSION {
             return Err(invalid(format!(
@@ -263,10 +271,14 @@ impl LightCalibration {
         }
         for (j, l) in cal.lights.iter().enumerate() {
             if !l.rgb.iter().all(|c| c.is_finite() && *c > 0.0) {
-                return Err(invalid(format!("light {j} has an intensity that is not a positive number")));
+                return Err(invalid(format!(
+                    "light {j} has an intensity that is not a positive number"
+                )));
             }
             if l.falloff.is_some_and(|f| !f.iter().all(|c| c.is_finite())) {
-                return Err(invalid(format!("light {j} has a fall-off that is not finite")));
+                return Err(invalid(format!(
+                    "light {j} has a fall-off that is not finite"
+                )));
             }
             if l.direction.normalized().is_none() {
                 return Err(invalid(format!("light {j} has no valid direction")));
@@ -298,7 +310,13 @@ fn normalise(lights: &mut [CalibratedLight]) {
     }
 }
 
-fn analyse_light(sheet: &ImageStack, j: usize, sat: f32, full: f32, opt: &WhiteSheetOptions) -> SheetLight {
+fn analyse_light(
+    sheet: &ImageStack,
+    j: usize,
+    sat: f32,
+    full: f32,
+    opt: &WhiteSheetOptions,
+) -> SheetLight {
     let (w, h, ch) = (sheet.width(), sheet.height(), sheet.channels());
     let img = sheet.image(j);
     let step = (w.max(h) / opt.grid.max(1)).max(1);
@@ -331,8 +349,10 @@ fn analyse_light(sheet: &ImageStack, j: usize, sat: f32, full: f32, opt: &WhiteS
                 continue;
             }
             let n = counts[b] as f64;
-            let cx = ((bx * step) as f32 + (step.min(w - bx * step) as f32) / 2.0) / w as f32 * 2.0 - 1.0;
-            let cy = 1.0 - ((by * step) as f32 + (step.min(h - by * step) as f32) / 2.0) / h as f32 * 2.0;
+            let cx = ((bx * step) as f32 + (step.min(w - bx * step) as f32) / 2.0) / w as f32 * 2.0
+                - 1.0;
+            let cy = 1.0
+                - ((by * step) as f32 + (step.min(h - by * step) as f32) / 2.0) / h as f32 * 2.0;
             blocks.push((cx, cy, sums[b].map(|s| s / n)));
         }
     }
@@ -351,7 +371,12 @@ fn analyse_light(sheet: &ImageStack, j: usize, sat: f32, full: f32, opt: &WhiteS
                 .iter()
                 .map(|(u, v, m)| grey(m) - f64::from(falloff_eval(&c, *u, *v)))
                 .collect();
-            let mut abs: Vec<f64> = resid.iter().zip(&keep).filter(|(_, k)| **k).map(|(r, _)| r.abs()).collect();
+            let mut abs: Vec<f64> = resid
+                .iter()
+                .zip(&keep)
+                .filter(|(_, k)| **k)
+                .map(|(r, _)| r.abs())
+                .collect();
             abs.sort_by(f64::total_cmp);
             let mad = abs.get(abs.len() / 2).copied().unwrap_or(0.0);
             let limit = (4.0 * 1.4826 * mad).max(1e-3 * grey(&blocks[0].2).abs());
@@ -396,19 +421,36 @@ fn analyse_light(sheet: &ImageStack, j: usize, sat: f32, full: f32, opt: &WhiteS
             n += 1;
         }
     }
-    let mean_rgb = if n > 0 { acc.map(|a| a / n as f64) } else { [0.0; 3] };
+    let mean_rgb = if n > 0 {
+        acc.map(|a| a / n as f64)
+    } else {
+        [0.0; 3]
+    };
     SheetLight {
         mean_rgb,
         falloff,
         saturated_fraction: saturated as f64 / total,
-        mean_fraction_of_full_scale: if full.is_finite() { grey(&mean_rgb) / f64::from(full) } else { 1.0 },
+        mean_fraction_of_full_scale: if full.is_finite() {
+            grey(&mean_rgb) / f64::from(full)
+        } else {
+            1.0
+        },
         unevenness,
     }
 }
 
 /// Least-squares quadratic in (u, v) through the kept blocks.
-fn fit_quadratic(blocks: &[(f32, f32, [f64; 3])], keep: &[bool], value: impl Fn(&[f64; 3]) -> f64) -> Option<[f32; 6]> {
-    let rows: Vec<_> = blocks.iter().zip(keep).filter(|(_, k)| **k).map(|(b, _)| b).collect();
+fn fit_quadratic(
+    blocks: &[(f32, f32, [f64; 3])],
+    keep: &[bool],
+    value: impl Fn(&[f64; 3]) -> f64,
+) -> Option<[f32; 6]> {
+    let rows: Vec<_> = blocks
+        .iter()
+        .zip(keep)
+        .filter(|(_, k)| **k)
+        .map(|(b, _)| b)
+        .collect();
     if rows.len() < 6 {
         return None;
     }
@@ -425,11 +467,20 @@ fn fit_quadratic(blocks: &[(f32, f32, [f64; 3])], keep: &[bool], value: impl Fn(
 fn sheet_warnings(lights: &[SheetLight]) -> Vec<String> {
     let mut out = Vec::new();
     let list = |f: &dyn Fn(&SheetLight) -> bool| -> Vec<usize> {
-        lights.iter().enumerate().filter(|(_, l)| f(l)).map(|(j, _)| j).collect()
+        lights
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| f(l))
+            .map(|(j, _)| j)
+            .collect()
     };
     let describe = |ids: &[usize]| -> String {
         let shown: Vec<String> = ids.iter().take(8).map(ToString::to_string).collect();
-        let more = if ids.len() > 8 { format!(" and {} more", ids.len() - 8) } else { String::new() };
+        let more = if ids.len() > 8 {
+            format!(" and {} more", ids.len() - 8)
+        } else {
+            String::new()
+        };
         format!("{}{more}", shown.join(", "))
     };
     let over = list(&|l| l.saturated_fraction > 0.005);
@@ -466,7 +517,11 @@ pub fn read_intensities(path: &Path, lights: usize) -> Result<Vec<[f32; 3]>, Cal
 }
 
 /// Parses the text of a light-intensities file; `path` names it in errors.
-pub fn parse_intensities(text: &str, path: &Path, lights: usize) -> Result<Vec<[f32; 3]>, CalibrationError> {
+pub fn parse_intensities(
+    text: &str,
+    path: &Path,
+    lights: usize,
+) -> Result<Vec<[f32; 3]>, CalibrationError> {
     let bad = |line: usize, message: String| CalibrationError::IntensityValue {
         path: path.to_path_buf(),
         line,
@@ -484,7 +539,10 @@ pub fn parse_intensities(text: &str, path: &Path, lights: usize) -> Result<Vec<[
                 Ok(v) if v.is_finite() && v > 0.0 => vals.push(v),
                 Ok(_) => return Err(bad(i + 1, format!("{f:?} is not a positive intensity"))),
                 Err(_) if f.contains(',') && f.replace(',', ".").parse::<f32>().is_ok() => {
-                    return Err(bad(i + 1, format!("{f:?} uses a comma as the decimal separator; write a point")))
+                    return Err(bad(
+                        i + 1,
+                        format!("{f:?} uses a comma as the decimal separator; write a point"),
+                    ))
                 }
                 Err(_) => return Err(bad(i + 1, format!("{f:?} is not a number"))),
             }
@@ -492,7 +550,12 @@ pub fn parse_intensities(text: &str, path: &Path, lights: usize) -> Result<Vec<[
         let rgb = match vals.as_slice() {
             [g] => [*g; 3],
             [r, g, b] => [*r, *g, *b],
-            _ => return Err(bad(i + 1, format!("expected `r g b`, found {} values", vals.len()))),
+            _ => {
+                return Err(bad(
+                    i + 1,
+                    format!("expected `r g b`, found {} values", vals.len()),
+                ))
+            }
         };
         out.push(rgb);
     }
@@ -525,8 +588,13 @@ mod tests {
         let v = parse_intensities("1 2 3\n\n0.5\n", p, 2).unwrap();
         assert_eq!(v, vec![[1.0, 2.0, 3.0], [0.5; 3]]);
         let e = parse_intensities("1 2 3\n", p, 2).unwrap_err().to_string();
-        assert!(e.contains("li.txt") && e.contains("1 lines for 2 lights"), "{e}");
-        let e = parse_intensities("1,5 2 3\n", p, 1).unwrap_err().to_string();
+        assert!(
+            e.contains("li.txt") && e.contains("1 lines for 2 lights"),
+            "{e}"
+        );
+        let e = parse_intensities("1,5 2 3\n", p, 1)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("comma"), "{e}");
         let e = parse_intensities("1 -2 3\n", p, 1).unwrap_err().to_string();
         assert!(e.contains("positive"), "{e}");
@@ -535,15 +603,25 @@ mod tests {
     #[test]
     fn json_round_trip_and_validation() {
         let dirs = [Vec3::new(0.0, 0.0, 1.0), Vec3::new(0.6, 0.0, 0.8)];
-        let cal = LightCalibration::from_intensities(&[[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]], &dirs, dome(), "x");
+        let cal = LightCalibration::from_intensities(
+            &[[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]],
+            &dirs,
+            dome(),
+            "x",
+        );
         assert!((cal.lights[0].rgb[0] - 0.5).abs() < 1e-6);
         let back = LightCalibration::from_json(&cal.to_json(), Path::new("c.json")).unwrap();
         assert_eq!(back, cal);
         back.check_lights(&dirs, Path::new("c.json")).unwrap();
         let other = [Vec3::new(0.0, 0.0, 1.0), Vec3::new(0.0, 0.6, 0.8)];
-        let e = back.check_lights(&other, Path::new("c.json")).unwrap_err().to_string();
+        let e = back
+            .check_lights(&other, Path::new("c.json"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("light 1 differs"), "{e}");
-        let e = LightCalibration::from_json("{\"format\":1}", Path::new("c.json")).unwrap_err().to_string();
+        let e = LightCalibration::from_json("{\"format\":1}", Path::new("c.json"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("c.json") && e.contains("not valid"), "{e}");
     }
 

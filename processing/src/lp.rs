@@ -68,10 +68,10 @@ pub struct LpError {
 
 impl std::fmt::Display for LpError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let name = self
-            .path
-            .as_ref()
-            .map_or_else(|| "the light file".to_owned(), |p| format!("light file {}", p.display()));
+        let name = self.path.as_ref().map_or_else(
+            || "the light file".to_owned(),
+            |p| format!("light file {}", p.display()),
+        );
         match self.line {
             Some(line) => write!(f, "{name}, line {line}, {}", self.kind),
             None => write!(f, "{name} {}", self.kind),
@@ -152,10 +152,12 @@ impl LightFile {
         let Some((count_line, count_text)) = lines.next() else {
             return Err(err(None, LpErrorKind::Empty));
         };
-        let declared: usize = count_text
-            .trim()
-            .parse()
-            .map_err(|_| err(Some(count_line), LpErrorKind::BadCount(count_text.trim().to_owned())))?;
+        let declared: usize = count_text.trim().parse().map_err(|_| {
+            err(
+                Some(count_line),
+                LpErrorKind::BadCount(count_text.trim().to_owned()),
+            )
+        })?;
         let body: Vec<(usize, &str)> = lines.collect();
         if body.len() != declared {
             return Err(err(
@@ -306,7 +308,10 @@ mod tests {
         let lp = dir.path().join("a.lp");
         std::fs::write(&lp, "1\nnothere.png 0 0 1\n").unwrap();
         let e = LightFile::read(&lp).unwrap_err().to_string();
-        assert!(e.contains("nothere.png") && e.contains("does not exist"), "{e}");
+        assert!(
+            e.contains("nothere.png") && e.contains("does not exist"),
+            "{e}"
+        );
         assert!(e.contains("line 2"), "{e}");
     }
 

@@ -34,7 +34,12 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> MapError {
 }
 
 /// Writes a float32 RGB OpenEXR file with channels R, G, B; row 0 is the top row.
-pub fn write_exr_rgb(path: &Path, width: usize, height: usize, px: &[[f32; 3]]) -> Result<(), MapError> {
+pub fn write_exr_rgb(
+    path: &Path,
+    width: usize,
+    height: usize,
+    px: &[[f32; 3]],
+) -> Result<(), MapError> {
     exr::prelude::write_rgb_file(path, width, height, |x, y| {
         let p = px[y * width + x];
         (p[0], p[1], p[2])
@@ -43,7 +48,12 @@ pub fn write_exr_rgb(path: &Path, width: usize, height: usize, px: &[[f32; 3]]) 
 }
 
 /// Writes a float32 single-channel OpenEXR file with channel `Y`.
-pub fn write_exr_grey(path: &Path, width: usize, height: usize, px: &[f32]) -> Result<(), MapError> {
+pub fn write_exr_grey(
+    path: &Path,
+    width: usize,
+    height: usize,
+    px: &[f32],
+) -> Result<(), MapError> {
     use exr::prelude::*;
     let channel = AnyChannel::new("Y", FlatSamples::F32(px.to_vec()));
     let layer = Layer::new(
@@ -52,7 +62,10 @@ pub fn write_exr_grey(path: &Path, width: usize, height: usize, px: &[f32]) -> R
         Encoding::FAST_LOSSLESS,
         AnyChannels::sort(SmallVec::from_vec(vec![channel])),
     );
-    Image::from_layer(layer).write().to_file(path).map_err(|e| write_err(path, e))
+    Image::from_layer(layer)
+        .write()
+        .to_file(path)
+        .map_err(|e| write_err(path, e))
 }
 
 /// Reads a float32 RGB OpenEXR file (normals or albedo) written by [`write_exr_rgb`] or another tool.
@@ -69,7 +82,11 @@ pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), MapErr
 
 /// The 16-bit normal-map PNG image: RGB = (n + 1) / 2, zero where undefined.
 #[must_use]
-pub fn normals_png16(width: usize, height: usize, normals: &[[f32; 3]]) -> ImageBuffer<Rgb<u16>, Vec<u16>> {
+pub fn normals_png16(
+    width: usize,
+    height: usize,
+    normals: &[[f32; 3]],
+) -> ImageBuffer<Rgb<u16>, Vec<u16>> {
     ImageBuffer::from_fn(width as u32, height as u32, |x, y| {
         let n = normals[y as usize * width + x as usize];
         if n[0].is_nan() {
@@ -135,7 +152,11 @@ pub fn albedo_png8(width: usize, height: usize, albedo: &[[f32; 3]], scale: f32)
 #[must_use]
 pub fn mask_png(width: usize, height: usize, mask: &[bool]) -> GrayImage {
     ImageBuffer::from_fn(width as u32, height as u32, |x, y| {
-        Luma([if mask[y as usize * width + x as usize] { 255 } else { 0 }])
+        Luma([if mask[y as usize * width + x as usize] {
+            255
+        } else {
+            0
+        }])
     })
 }
 
@@ -172,7 +193,8 @@ where
     // Guess the format from the final name: callers write to a temporary
     // name such as `normals.png.tmp`.
     let format = final_format(path).ok_or_else(|| write_err(path, "unknown image format"))?;
-    img.save_with_format(path, format).map_err(|e| write_err(path, e))
+    img.save_with_format(path, format)
+        .map_err(|e| write_err(path, e))
 }
 
 fn final_format(path: &Path) -> Option<image::ImageFormat> {
@@ -201,7 +223,12 @@ mod tests {
     fn exr_round_trip_keeps_nan_and_row_order() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("n.exr");
-        let px = vec![[0.0, 0.0, 1.0], [f32::NAN; 3], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8]];
+        let px = vec![
+            [0.0, 0.0, 1.0],
+            [f32::NAN; 3],
+            [0.6, 0.0, 0.8],
+            [0.0, 0.6, 0.8],
+        ];
         write_exr_rgb(&p, 2, 2, &px).unwrap();
         let (w, h, back) = read_exr_rgb(&p).unwrap();
         assert_eq!((w, h), (2, 2));

@@ -205,8 +205,9 @@ struct Scratch {
     w: Vec<f32>,
     /// |residual| per light; +inf where the light faces away from the normal.
     r_abs: Vec<f32>,
-    /// Histogram of |residual| for the median.
+    /// Histogram of |residual| for the median, and each light's bin.
     hist: Vec<u32>,
+    bins: Vec<u32>,
     /// Lights that changed side in the current iteration.
     flipped: Vec<u32>,
 }
@@ -229,7 +230,11 @@ const UNDEFINED: PixelOut = PixelOut {
 
 /// Solves every pixel of the stack. Pure and deterministic: the same input
 /// gives bit-identical output for any thread count.
-pub fn solve(input: &PsInput<'_>, options: &PsOptions, progress: &Progress<'_>) -> Result<PsResult, PsError> {
+pub fn solve(
+    input: &PsInput<'_>,
+    options: &PsOptions,
+    progress: &Progress<'_>,
+) -> Result<PsResult, PsError> {
     let stack = input.stack;
     let n_lights = stack.len();
     if input.directions.len() != n_lights {
@@ -276,36 +281,46 @@ pub fn solve(input: &PsInput<'_>, options: &PsOptions, progress: &Progress<'_>) 
         .zip(inliers.par_chunks_mut(TILE_PIXELS))
         .zip(residual.par_chunks_mut(TILE_PIXELS))
         .enumerate()
-        .map_init(Scratch::default, |scratch, (t, (((n_out, a_out), i_out), r_out))| {
-            if progress.is_cancelled() {
-                return 0;
-            }
-            let range = t * tile_len..(t + 1) * tile_len;
-            let mut sat_count = 0u64;
-            for k in 0..n_out.len() {
-                let p = t * TILE_PIXELS + k;
-                if input.mask.is_some_and(|m| !m[p]) {
-                    continue;
+        .map_init(
+            Scratch::default,
+            |scratch, (t, (((n_out, a_out), i_out), r_out))| {
+                if progress.is_cancelled() {
+                    return 0;
                 }
-                let out = match stack.data() {
-                    StackData::U8(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
-                    StackData::U16(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
-                    StackData::F32(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
-                };
-                n_out[k] = out.normal;
-                a_out[k] = out.albedo;
-                i_out[k] = out.inliers;
-                r_out[k] = out.residual;
-                sat_count += u64::from(out.saturated);
-            }
-            progress.advance("solve", 1, tiles);
-            sat_count
-        })
+                let range = t * tile_len..(t + 1) * tile_len;
+                let mut sat_count = 0u64;
+                for k in 0..n_out.len() {
+                    let p = t * TILE_PIXELS + k;
+                    if input.mask.is_some_and(|m| !m[p]) {
+                        continue;
+                    }
+                    let out = match stack.data() {
+                        StackData::U8(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
+                        StackData::U16(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
+                        StackData::F32(d) => ctx.pixel(&d[range.clone()], k, p, scratch),
+                    };
+                    n_out[k] = out.normal;
+                    a_out[k] = out.albedo;
+                    i_out[k] = out.inliers;
+                    r_out[k] = out.residual;
+                    sat_count += u64::from(out.saturated);
+                }
+                progress.advance("solve", 1, tiles);
+                sat_count
+            },
+        )
         .sum();
     if progress.is_cancelled() {
         return Err(PsError::Cancelled);
     }
-    let stats = summarize(&normals, &inliers, &residual, input.mask, n_lights, saturated_total);
+    let stats = summarize(
+        &normals,
+        &inliers,
+        &residual,
+        input.mask,
+        n_lights,
+        saturated_total,
+    );
     Ok(PsResult {
         width: w,
         height: h,
@@ -337,7 +352,11 @@ fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsEr
                 } else {
                     l.rgb[c]
                 };
-                inv_rgb[j * channels + c] = if e > 0.0 && e.is_finite() { 1.0 / e } else { 0.0 };
+                inv_rgb[j * channels + c] = if e > 0.0 && e.is_finite() {
+                    1.0 / e
+                } else {
+                    0.0
+                };
             }
         }
         if cal.lights.iter().any(|l| l.falloff.is_some()) {
@@ -452,7 +471,11 @@ impl NormalEquations {
 
     /// Adds light `j` with measurement `g` and weight `w` (negative removes it).
     fn add(&mut self, li: &Lighting, j: usize, g: f32, w: f32) {
-        let (x, y, z) = (f64::from(li.lx[j]), f64::from(li.ly[j]), f64::from(li.lz[j]));
+        let (x, y, z) = (
+            f64::from(li.lx[j]),
+            f64::from(li.ly[j]),
+            f64::from(li.lz[j]),
+        );
         let (w, g) = (f64::from(w), f64::from(g));
         self.a[0] += w * x * x;
         self.a[1] += w * x * y;
@@ -470,8 +493,14 @@ impl NormalEquations {
 /// Angle in radians between two (unnormalised) vectors.
 fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
     let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-    let cross = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
-    (cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2]).sqrt().atan2(dot)
+    let cross = [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ];
+    (cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])
+        .sqrt()
+        .atan2(dot)
 }
 
 /// Four f32 lanes with element-wise arithmetic, which LLVM maps onto SSE.
@@ -501,12 +530,26 @@ impl F4 {
         Self(self.0.map(f32::abs))
     }
 
+    #[inline(always)]
+    fn min(self, o: Self) -> Self {
+        Self([
+            self.0[0].min(o.0[0]),
+            self.0[1].min(o.0[1]),
+            self.0[2].min(o.0[2]),
+            self.0[3].min(o.0[3]),
+        ])
+    }
+
     /// Lane-wise `if cond > 0 { self } else { +inf }`.
     #[inline(always)]
     fn positive_or_inf(self, cond: Self) -> Self {
         let mut out = self.0;
         for i in 0..LANES {
-            out[i] = if cond.0[i] > 0.0 { self.0[i] } else { f32::INFINITY };
+            out[i] = if cond.0[i] > 0.0 {
+                self.0[i]
+            } else {
+                f32::INFINITY
+            };
         }
         Self(out)
     }
@@ -530,7 +573,12 @@ impl std::ops::Sub for F4 {
     type Output = Self;
     #[inline(always)]
     fn sub(self, o: Self) -> Self {
-        Self([self.0[0] - o.0[0], self.0[1] - o.0[1], self.0[2] - o.0[2], self.0[3] - o.0[3]])
+        Self([
+            self.0[0] - o.0[0],
+            self.0[1] - o.0[1],
+            self.0[2] - o.0[2],
+            self.0[3] - o.0[3],
+        ])
     }
 }
 
@@ -538,7 +586,12 @@ impl std::ops::Add for F4 {
     type Output = Self;
     #[inline(always)]
     fn add(self, o: Self) -> Self {
-        Self([self.0[0] + o.0[0], self.0[1] + o.0[1], self.0[2] + o.0[2], self.0[3] + o.0[3]])
+        Self([
+            self.0[0] + o.0[0],
+            self.0[1] + o.0[1],
+            self.0[2] + o.0[2],
+            self.0[3] + o.0[3],
+        ])
     }
 }
 
@@ -546,7 +599,12 @@ impl std::ops::Mul for F4 {
     type Output = Self;
     #[inline(always)]
     fn mul(self, o: Self) -> Self {
-        Self([self.0[0] * o.0[0], self.0[1] * o.0[1], self.0[2] * o.0[2], self.0[3] * o.0[3]])
+        Self([
+            self.0[0] * o.0[0],
+            self.0[1] * o.0[1],
+            self.0[2] * o.0[2],
+            self.0[3] * o.0[3],
+        ])
     }
 }
 
@@ -558,7 +616,13 @@ impl Ctx<'_> {
         }
     }
 
-    fn pixel_c<T: Sample, const C: usize>(&self, tile: &[T], k: usize, p: usize, s: &mut Scratch) -> PixelOut {
+    fn pixel_c<T: Sample, const C: usize>(
+        &self,
+        tile: &[T],
+        k: usize,
+        p: usize,
+        s: &mut Scratch,
+    ) -> PixelOut {
         let li = self.lighting;
         let (nl, np) = (li.n, li.padded);
         s.v.resize(nl * C, 0.0);
@@ -566,6 +630,7 @@ impl Ctx<'_> {
         s.usable.resize(np, 0.0);
         s.w.resize(np, 0.0);
         s.r_abs.resize(np, 0.0);
+        s.bins.resize(np, 0);
 
         // Gather and calibrate this pixel's measurements.
         let (u, v) = falloff_coords(p, self.width, self.height);
@@ -577,7 +642,12 @@ impl Ctx<'_> {
             let inv_f = match li.falloff.get(j) {
                 None => 1.0,
                 Some(c) => {
-                    let f = c[0] * mono[0] + c[1] * mono[1] + c[2] * mono[2] + c[3] * mono[3] + c[4] * mono[4] + c[5] * mono[5];
+                    let f = c[0] * mono[0]
+                        + c[1] * mono[1]
+                        + c[2] * mono[2]
+                        + c[3] * mono[3]
+                        + c[4] * mono[4]
+                        + c[5] * mono[5];
                     if f > 0.0 {
                         1.0 / f
                     } else {
@@ -607,7 +677,9 @@ impl Ctx<'_> {
         }
 
         s.w.copy_from_slice(&s.usable);
-        let Some(mut g) = self.fit(s) else { return UNDEFINED };
+        let Some(mut g) = self.fit(s) else {
+            return UNDEFINED;
+        };
         if self.options.solver == SolverId::Robust {
             match self.robust(s, g) {
                 Some(next) => g = next,
@@ -672,8 +744,9 @@ impl Ctx<'_> {
         s.hist.clear();
         s.hist.resize((HIST_BINS + 1) * 4, 0);
         // Packed pass: |residual|, +inf for lights facing away from the
-        // normal (they cannot light the pixel).
+        // normal (they cannot light the pixel), and its histogram bin.
         let (gx4, gy4, gz4) = (F4::splat(gx), F4::splat(gy), F4::splat(gz));
+        let (inv4, top4) = (F4::splat(inv_step), F4::splat(HIST_BINS as f32));
         let mut j = 0;
         while j < li.padded {
             let pred = F4::load(&li.lx[j..j + LANES]) * gx4
@@ -681,17 +754,20 @@ impl Ctx<'_> {
                 + F4::load(&li.lz[j..j + LANES]) * gz4;
             let r = (F4::load(&s.g[j..j + LANES]) - pred).abs();
             r.positive_or_inf(pred).store(&mut s.r_abs[j..j + LANES]);
+            // Round to the nearest bin without a float-to-int conversion:
+            // adding 2^23 leaves the integer in the mantissa.
+            let binned = (r * inv4).min(top4) + F4::splat(8_388_608.0);
+            for i in 0..LANES {
+                s.bins[j + i] = binned.0[i].to_bits() & 0x7F_FFFF;
+            }
             j += LANES;
         }
-        // Scalar pass: the histogram of the fit set's residuals.
+        // Scalar pass: the histogram of the fit set (weights are 0 or 1).
         let mut count = 0u32;
-        let top = HIST_BINS as f32;
-        for (j, (w, ra)) in s.w.iter().zip(&s.r_abs).enumerate() {
-            if *w > 0.0 {
-                let bin = (ra * inv_step).min(top) as usize;
-                s.hist[bin * 4 + (j & 3)] += 1;
-                count += 1;
-            }
+        for (j, (w, bin)) in s.w.iter().zip(&s.bins).enumerate() {
+            let w = *w as u32;
+            s.hist[*bin as usize * 4 + (j & 3)] += w;
+            count += w;
         }
         if count < 3 {
             return None;
@@ -701,12 +777,13 @@ impl Ctx<'_> {
         for (bin, c4) in s.hist.chunks_exact(4).enumerate() {
             let c = c4[0] + c4[1] + c4[2] + c4[3];
             if below + c > half {
+                // Bin b holds [b - 0.5, b + 0.5) steps (rounded binning).
                 let frac = (half - below) as f32 / c as f32;
-                return Some((bin as f32 + frac) * step);
+                return Some((bin as f32 - 0.5 + frac).max(0.0) * step);
             }
             below += c;
         }
-        Some(top * step)
+        Some(HIST_BINS as f32 * step)
     }
 
     /// The paper's iteration: residuals, keep the small ones, re-solve.
@@ -744,7 +821,8 @@ impl Ctx<'_> {
             let limit4 = F4::splat(limit);
             let mut j = 0;
             while j < li.padded {
-                let keep = F4::load(&s.usable[j..j + LANES]).where_le(F4::load(&s.r_abs[j..j + LANES]), limit4);
+                let keep = F4::load(&s.usable[j..j + LANES])
+                    .where_le(F4::load(&s.r_abs[j..j + LANES]), limit4);
                 let old = F4::load(&s.w[j..j + LANES]);
                 if keep.0 != old.0 {
                     for i in j..j + LANES {
@@ -806,14 +884,23 @@ impl Ctx<'_> {
             res2 += r * r;
             count += w;
         }
-        let (num, den, res2, count) = (num.map(f64::from), f64::from(den), f64::from(res2), count as usize);
+        let (num, den, res2, count) = (
+            num.map(f64::from),
+            f64::from(den),
+            f64::from(res2),
+            count as usize,
+        );
         if !(den > 0.0) || count < 3 {
             return UNDEFINED;
         }
         let albedo = if C == 1 {
             [(num[0] / den) as f32; 3]
         } else {
-            [(num[0] / den) as f32, (num[1] / den) as f32, (num[2] / den) as f32]
+            [
+                (num[0] / den) as f32,
+                (num[1] / den) as f32,
+                (num[2] / den) as f32,
+            ]
         };
         PixelOut {
             normal: [nx, ny, nz],
@@ -867,10 +954,20 @@ fn summarize(
         masked_out,
         solved,
         undefined: pixels - masked_out - solved,
-        inliers_mean: if solved > 0 { sum as f64 / solved as f64 } else { 0.0 },
+        inliers_mean: if solved > 0 {
+            sum as f64 / solved as f64
+        } else {
+            0.0
+        },
         inliers_min: if solved > 0 { min } else { 0 },
         inliers_max: max,
-        inlier_fraction_histogram: hist.map(|h| if solved > 0 { h as f64 / solved as f64 } else { 0.0 }),
+        inlier_fraction_histogram: hist.map(|h| {
+            if solved > 0 {
+                h as f64 / solved as f64
+            } else {
+                0.0
+            }
+        }),
         residual_median,
         saturated_samples,
     }
@@ -879,7 +976,11 @@ fn summarize(
 /// Mean and maximum angular error in degrees against ground-truth normals,
 /// over pixels defined in both and selected by `mask` (if any).
 #[must_use]
-pub fn angular_error_deg(normals: &[[f32; 3]], truth: &[Vec3], mask: Option<&[bool]>) -> (f64, f64, usize) {
+pub fn angular_error_deg(
+    normals: &[[f32; 3]],
+    truth: &[Vec3],
+    mask: Option<&[bool]>,
+) -> (f64, f64, usize) {
     let mut sum = 0.0f64;
     let mut max = 0.0f64;
     let mut n = 0usize;

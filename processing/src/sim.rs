@@ -66,7 +66,13 @@ impl SimLight {
     /// Equal white lights.
     #[must_use]
     pub fn white(directions: &[Vec3]) -> Vec<Self> {
-        directions.iter().map(|&d| Self { direction: d, rgb: [1.0; 3] }).collect()
+        directions
+            .iter()
+            .map(|&d| Self {
+                direction: d,
+                rgb: [1.0; 3],
+            })
+            .collect()
     }
 
     /// Uneven, tinted lights: intensity within +-`spread`, each channel
@@ -81,7 +87,11 @@ impl SimLight {
                 let i = 1.0 + spread * r(0);
                 Self {
                     direction: d,
-                    rgb: [i * (1.0 + tint * r(1)), i * (1.0 + tint * r(2)), i * (1.0 + tint * r(3))],
+                    rgb: [
+                        i * (1.0 + tint * r(1)),
+                        i * (1.0 + tint * r(2)),
+                        i * (1.0 + tint * r(3)),
+                    ],
                 }
             })
             .collect()
@@ -205,7 +215,13 @@ fn value_noise(seed: u64, x: f32, y: f32, cell: f32) -> f32 {
     let (ix, iy) = (fx.floor(), fy.floor());
     let (tx, ty) = (fx - ix, fy - iy);
     let s = |t: f32| t * t * (3.0 - 2.0 * t);
-    let at = |dx: f32, dy: f32| uniform(hash3(seed, (ix + dx) as i64 as u64, (iy + dy) as i64 as u64));
+    let at = |dx: f32, dy: f32| {
+        uniform(hash3(
+            seed,
+            (ix + dx) as i64 as u64,
+            (iy + dy) as i64 as u64,
+        ))
+    };
     let top = at(0.0, 0.0) + (at(1.0, 0.0) - at(0.0, 0.0)) * s(tx);
     let bot = at(0.0, 1.0) + (at(1.0, 1.0) - at(0.0, 1.0)) * s(tx);
     top + (bot - top) * s(ty)
@@ -232,7 +248,10 @@ impl Wedge {
     }
 
     fn bounds(&self) -> (f32, f32, f32, f32) {
-        let tail = (self.head.0 + self.axis.0 * self.length, self.head.1 + self.axis.1 * self.length);
+        let tail = (
+            self.head.0 + self.axis.0 * self.length,
+            self.head.1 + self.axis.1 * self.length,
+        );
         let r = self.width;
         (
             self.head.0.min(tail.0) - r,
@@ -297,7 +316,10 @@ impl VirtualTablet {
         for wdg in &wedges {
             let (x0, y0, x1, y1) = wdg.bounds();
             let (x0, y0) = (x0.max(0.0) as usize, y0.max(0.0) as usize);
-            let (x1, y1) = ((x1.max(0.0) as usize).min(w - 1), (y1.max(0.0) as usize).min(h - 1));
+            let (x1, y1) = (
+                (x1.max(0.0) as usize).min(w - 1),
+                (y1.max(0.0) as usize).min(h - 1),
+            );
             for row in y0..=y1 {
                 for x in x0..=x1 {
                     let d = wdg.depth_at(x as f32 + 0.5, row as f32 + 0.5);
@@ -352,7 +374,13 @@ impl VirtualTablet {
             self.height,
             |p| {
                 let lit = shadow.is_empty() || !shadow[p];
-                (self.normals[p], self.albedo[p], self.height_px[p], lit, opt.specular)
+                (
+                    self.normals[p],
+                    self.albedo[p],
+                    self.height_px[p],
+                    lit,
+                    opt.specular,
+                )
             },
             light,
             opt,
@@ -362,7 +390,12 @@ impl VirtualTablet {
 
     /// Renders a flat matte white sheet (albedo 0.85) in the tablet's place.
     #[must_use]
-    pub fn render_white_sheet(&self, light: &SimLight, opt: &CaptureOptions, index: u64) -> DynamicImage {
+    pub fn render_white_sheet(
+        &self,
+        light: &SimLight,
+        opt: &CaptureOptions,
+        index: u64,
+    ) -> DynamicImage {
         let up = Vec3::new(0.0, 0.0, 1.0);
         render_surface(
             self.width,
@@ -387,7 +420,9 @@ pub fn normals_from_height(hf: &[f32], w: usize, h: usize) -> Vec<Vec3> {
             let dhdx = (at(xr, row) - at(xl, row)) / (xr - xl).max(1) as f32;
             // +y is toward row 0.
             let dhdy = (at(x, ru) - at(x, rd)) / (rd - ru).max(1) as f32;
-            Vec3::new(-dhdx, -dhdy, 1.0).normalized().unwrap_or(Vec3::new(0.0, 0.0, 1.0))
+            Vec3::new(-dhdx, -dhdy, 1.0)
+                .normalized()
+                .unwrap_or(Vec3::new(0.0, 0.0, 1.0))
         })
         .collect()
 }
@@ -409,7 +444,11 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
         let step_c: isize = if dc > 0.0 { 1 } else { -1 };
         let step_r = dr / dc.abs();
         let rise = l.z / dc.abs();
-        let cols: Vec<usize> = if step_c > 0 { (0..w).rev().collect() } else { (0..w).collect() };
+        let cols: Vec<usize> = if step_c > 0 {
+            (0..w).rev().collect()
+        } else {
+            (0..w).collect()
+        };
         for &c in &cols {
             let nc = c as isize + step_c;
             if nc < 0 || nc >= w as isize {
@@ -430,7 +469,11 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
                 };
                 let (a, b) = (top(r0 as isize), top(r0 as isize + 1));
                 let m = if t < 1e-6 { a } else { a * (1.0 - t) + b * t };
-                let hz = if m.is_finite() { m - rise } else { a.max(b) - rise };
+                let hz = if m.is_finite() {
+                    m - rise
+                } else {
+                    a.max(b) - rise
+                };
                 horizon[r * w + c] = hz;
                 shadow[r * w + c] = hz > hf[r * w + c] + eps;
             }
@@ -439,7 +482,11 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
         let step_r: isize = if dr > 0.0 { 1 } else { -1 };
         let step_c = dc / dr.abs();
         let rise = l.z / dr.abs();
-        let rows: Vec<usize> = if step_r > 0 { (0..h).rev().collect() } else { (0..h).collect() };
+        let rows: Vec<usize> = if step_r > 0 {
+            (0..h).rev().collect()
+        } else {
+            (0..h).collect()
+        };
         for &r in &rows {
             let nr = r as isize + step_r;
             if nr < 0 || nr >= h as isize {
@@ -460,7 +507,11 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
                 };
                 let (a, b) = (top(c0 as isize), top(c0 as isize + 1));
                 let m = if t < 1e-6 { a } else { a * (1.0 - t) + b * t };
-                let hz = if m.is_finite() { m - rise } else { a.max(b) - rise };
+                let hz = if m.is_finite() {
+                    m - rise
+                } else {
+                    a.max(b) - rise
+                };
                 horizon[r * w + c] = hz;
                 shadow[r * w + c] = hz > hf[r * w + c] + eps;
             }
@@ -472,7 +523,9 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
 /// Torrance-Sparrow specular radiance factor for view +z: D G F / (4 n.v).
 fn torrance_sparrow(n: Vec3, l: Vec3, s: &Specular) -> f32 {
     let v = Vec3::new(0.0, 0.0, 1.0);
-    let Some(hv) = l.add(v).normalized() else { return 0.0 };
+    let Some(hv) = l.add(v).normalized() else {
+        return 0.0;
+    };
     let (nh, nv, nl, vh) = (n.dot(hv), n.dot(v), n.dot(l), v.dot(hv));
     if nh <= 0.0 || nv <= 0.0 || nl <= 0.0 {
         return 0.0;
@@ -505,71 +558,105 @@ fn render_surface(
     let half_diag2 = (w * w + h * h) as f32 / 4.0;
     let channels = if opt.grey { 1 } else { 3 };
     let mut values = vec![0.0f32; w * h * channels];
-    values.par_chunks_mut(w * channels).enumerate().for_each(|(row, out)| {
-        for x in 0..w {
-            let p = row * w + x;
-            let (n, albedo, height, lit, spec) = surface(p);
-            let nl = n.dot(l);
-            let mut irradiance = 1.0;
-            if let (Some(nearl), Some(mm)) = (opt.near_lights, mm_per_px) {
-                // LED at R l; surface point in mm, origin at the image centre.
-                let led = l.scale(nearl.dome_radius_mm);
-                let pt = Vec3::new(
-                    (x as f32 + 0.5 - w as f32 / 2.0) * mm,
-                    (h as f32 / 2.0 - row as f32 - 0.5) * mm,
-                    height * mm,
-                );
-                let d2 = led.sub(pt).dot(led.sub(pt));
-                irradiance = nearl.dome_radius_mm * nearl.dome_radius_mm / d2;
-            }
-            let (dx, dy) = (x as f32 + 0.5 - w as f32 / 2.0, row as f32 + 0.5 - h as f32 / 2.0);
-            let vignette = 1.0 - opt.vignetting * (dx * dx + dy * dy) / half_diag2;
-            let spec_term = match (spec, lit) {
-                (Some(s), true) => torrance_sparrow(n, l, &s),
-                _ => 0.0,
-            };
-            let shade = if lit { nl.max(0.0) } else { 0.0 };
-            for c in 0..channels {
-                let (a, e) = if channels == 1 {
-                    ((albedo[0] + albedo[1] + albedo[2]) / 3.0, (light.rgb[0] + light.rgb[1] + light.rgb[2]) / 3.0)
-                } else {
-                    (albedo[c], light.rgb[c])
-                };
-                let mut v = opt.exposure * e * irradiance * vignette * (a * shade + spec_term);
-                if let Some(noise) = opt.noise {
-                    let hsh = hash3(opt.seed ^ index.wrapping_mul(0x1000_0001), p as u64, c as u64);
-                    let sigma = (noise.read_sigma * noise.read_sigma
-                        + noise.shot_sigma_at_full_scale * noise.shot_sigma_at_full_scale * v.max(0.0))
-                    .sqrt();
-                    v += sigma * gaussian(hsh);
+    values
+        .par_chunks_mut(w * channels)
+        .enumerate()
+        .for_each(|(row, out)| {
+            for x in 0..w {
+                let p = row * w + x;
+                let (n, albedo, height, lit, spec) = surface(p);
+                let nl = n.dot(l);
+                let mut irradiance = 1.0;
+                if let (Some(nearl), Some(mm)) = (opt.near_lights, mm_per_px) {
+                    // LED at R l; surface point in mm, origin at the image centre.
+                    let led = l.scale(nearl.dome_radius_mm);
+                    let pt = Vec3::new(
+                        (x as f32 + 0.5 - w as f32 / 2.0) * mm,
+                        (h as f32 / 2.0 - row as f32 - 0.5) * mm,
+                        height * mm,
+                    );
+                    let d2 = led.sub(pt).dot(led.sub(pt));
+                    irradiance = nearl.dome_radius_mm * nearl.dome_radius_mm / d2;
                 }
-                out[x * channels + c] = v;
+                let (dx, dy) = (
+                    x as f32 + 0.5 - w as f32 / 2.0,
+                    row as f32 + 0.5 - h as f32 / 2.0,
+                );
+                let vignette = 1.0 - opt.vignetting * (dx * dx + dy * dy) / half_diag2;
+                let spec_term = match (spec, lit) {
+                    (Some(s), true) => torrance_sparrow(n, l, &s),
+                    _ => 0.0,
+                };
+                let shade = if lit { nl.max(0.0) } else { 0.0 };
+                for c in 0..channels {
+                    let (a, e) = if channels == 1 {
+                        (
+                            (albedo[0] + albedo[1] + albedo[2]) / 3.0,
+                            (light.rgb[0] + light.rgb[1] + light.rgb[2]) / 3.0,
+                        )
+                    } else {
+                        (albedo[c], light.rgb[c])
+                    };
+                    let mut v = opt.exposure * e * irradiance * vignette * (a * shade + spec_term);
+                    if let Some(noise) = opt.noise {
+                        let hsh = hash3(
+                            opt.seed ^ index.wrapping_mul(0x1000_0001),
+                            p as u64,
+                            c as u64,
+                        );
+                        let sigma = (noise.read_sigma * noise.read_sigma
+                            + noise.shot_sigma_at_full_scale
+                                * noise.shot_sigma_at_full_scale
+                                * v.max(0.0))
+                        .sqrt();
+                        v += sigma * gaussian(hsh);
+                    }
+                    out[x * channels + c] = v;
+                }
             }
-        }
-    });
+        });
     let q = |v: f32| (v.clamp(0.0, 1.0) * full).round();
     match (opt.depth, channels) {
         (SampleDepth::U8, 1) => DynamicImage::ImageLuma8(
-            ImageBuffer::from_raw(w as u32, h as u32, values.iter().map(|&v| q(v) as u8).collect())
-                .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Luma([0]))),
+            ImageBuffer::from_raw(
+                w as u32,
+                h as u32,
+                values.iter().map(|&v| q(v) as u8).collect(),
+            )
+            .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Luma([0]))),
         ),
         (SampleDepth::U8, _) => DynamicImage::ImageRgb8(
-            ImageBuffer::from_raw(w as u32, h as u32, values.iter().map(|&v| q(v) as u8).collect())
-                .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Rgb([0; 3]))),
+            ImageBuffer::from_raw(
+                w as u32,
+                h as u32,
+                values.iter().map(|&v| q(v) as u8).collect(),
+            )
+            .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Rgb([0; 3]))),
         ),
         (SampleDepth::U16, 1) => DynamicImage::ImageLuma16(
-            ImageBuffer::from_raw(w as u32, h as u32, values.iter().map(|&v| q(v) as u16).collect())
-                .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Luma([0]))),
+            ImageBuffer::from_raw(
+                w as u32,
+                h as u32,
+                values.iter().map(|&v| q(v) as u16).collect(),
+            )
+            .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Luma([0]))),
         ),
         (SampleDepth::U16, _) => DynamicImage::ImageRgb16(
-            ImageBuffer::from_raw(w as u32, h as u32, values.iter().map(|&v| q(v) as u16).collect())
-                .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Rgb([0; 3]))),
+            ImageBuffer::from_raw(
+                w as u32,
+                h as u32,
+                values.iter().map(|&v| q(v) as u16).collect(),
+            )
+            .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Rgb([0; 3]))),
         ),
         (SampleDepth::F32, _) => DynamicImage::ImageRgb32F(
             ImageBuffer::from_raw(
                 w as u32,
                 h as u32,
-                values.chunks(channels).flat_map(|c| [c[0], c[c.len().min(2) - 1], c[c.len() - 1]].map(|v| v.max(0.0))).collect(),
+                values
+                    .chunks(channels)
+                    .flat_map(|c| [c[0], c[c.len().min(2) - 1], c[c.len() - 1]].map(|v| v.max(0.0)))
+                    .collect(),
             )
             .unwrap_or_else(|| ImageBuffer::from_pixel(1, 1, Rgb([0.0; 3]))),
         ),
@@ -584,7 +671,12 @@ mod tests {
     fn tablet_has_wedges_and_unit_normals() {
         let t = VirtualTablet::generate(&TabletSpec::default());
         assert!(t.normals.iter().all(|n| (n.norm() - 1.0).abs() < 1e-4));
-        let tilted = t.normals.iter().zip(&t.tablet_mask).filter(|(n, m)| **m && n.z < 0.95).count();
+        let tilted = t
+            .normals
+            .iter()
+            .zip(&t.tablet_mask)
+            .filter(|(n, m)| **m && n.z < 0.95)
+            .count();
         assert!(tilted > 1000, "only {tilted} tilted pixels: no wedges?");
         assert!(t.tablet_mask.iter().filter(|m| **m).count() > t.width * t.height / 2);
     }
@@ -605,7 +697,10 @@ mod tests {
     #[test]
     fn render_is_deterministic_and_quantised() {
         let t = VirtualTablet::generate(&TabletSpec::default());
-        let light = SimLight { direction: Vec3::new(0.3, 0.2, 0.93).normalized().unwrap(), rgb: [1.0; 3] };
+        let light = SimLight {
+            direction: Vec3::new(0.3, 0.2, 0.93).normalized().unwrap(),
+            rgb: [1.0; 3],
+        };
         let opt = CaptureOptions::realistic(SampleDepth::U16);
         let a = t.render(&light, &opt, 3);
         let b = t.render(&light, &opt, 3);

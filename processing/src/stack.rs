@@ -76,7 +76,7 @@ pub enum StackError {
     Empty,
     #[error("image {0} cannot be opened: {1}")]
     Open(PathBuf, String),
-    #[error("image {0} cannot be decoded ({1}); is it truncated, corrupt or not an image?")]
+    #[error("image {0} is truncated, corrupt or not an image ({1})")]
     Decode(PathBuf, String),
     #[error("image {path} is {found}, but the first image is {expected}; every image of a stack must have the same size")]
     SizeMismatch {
@@ -224,9 +224,8 @@ impl ImageStack {
     /// Builds a stack from images already in memory (simulations, the kiosk's
     /// live capture). `names` label the images in error messages.
     pub fn from_images(images: Vec<DynamicImage>, names: &[String]) -> Result<Self, StackError> {
-        let name = |i: usize| {
-            PathBuf::from(names.get(i).cloned().unwrap_or_else(|| format!("#{i}")))
-        };
+        let name =
+            |i: usize| PathBuf::from(names.get(i).cloned().unwrap_or_else(|| format!("#{i}")));
         let count = images.len();
         let mut iter = images.into_iter().enumerate();
         let (_, first) = iter.next().ok_or(StackError::Empty)?;
@@ -406,7 +405,11 @@ impl Builder {
     }
 
     /// Scatters images `first..first + batch.len()` into the tiles.
-    fn insert_batch(&mut self, first: usize, batch: Vec<(PathBuf, Decoded)>) -> Result<(), StackError> {
+    fn insert_batch(
+        &mut self,
+        first: usize,
+        batch: Vec<(PathBuf, Decoded)>,
+    ) -> Result<(), StackError> {
         for (path, d) in &batch {
             self.check(path, d)?;
             let (m, c) = d.max_and_count();
@@ -431,14 +434,16 @@ impl Builder {
                         _ => &[],
                     })
                     .collect();
-                $dst.par_chunks_mut(tile_len).enumerate().for_each(|(t, tile)| {
-                    let p0 = t * TILE_PIXELS;
-                    let n = (pixels - p0).min(TILE_PIXELS) * ch;
-                    for (k, src) in srcs.iter().enumerate() {
-                        let off = (first + k) * run;
-                        tile[off..off + n].copy_from_slice(&src[p0 * ch..p0 * ch + n]);
-                    }
-                });
+                $dst.par_chunks_mut(tile_len)
+                    .enumerate()
+                    .for_each(|(t, tile)| {
+                        let p0 = t * TILE_PIXELS;
+                        let n = (pixels - p0).min(TILE_PIXELS) * ch;
+                        for (k, src) in srcs.iter().enumerate() {
+                            let off = (first + k) * run;
+                            tile[off..off + n].copy_from_slice(&src[p0 * ch..p0 * ch + n]);
+                        }
+                    });
             }};
         }
         match &mut self.data {
@@ -479,7 +484,10 @@ mod tests {
         // 70x3 crosses a tile boundary and leaves a partial last tile.
         let imgs: Vec<_> = (0..5).map(|i| rgb8(70, 3, i * 10)).collect();
         let s = ImageStack::from_images(imgs, &[]).unwrap();
-        assert_eq!((s.width(), s.height(), s.channels(), s.len()), (70, 3, 3, 5));
+        assert_eq!(
+            (s.width(), s.height(), s.channels(), s.len()),
+            (70, 3, 3, 5)
+        );
         for p in [0usize, 63, 64, 69, 70, 209] {
             let (x, y) = (p % 70, p / 70);
             for j in 0..5 {
@@ -502,14 +510,18 @@ mod tests {
         let imgs = vec![rgb8(8, 8, 0), rgb8(8, 9, 0)];
         let e = ImageStack::from_images(imgs, &["a.png".into(), "b.png".into()]).unwrap_err();
         let msg = e.to_string();
-        assert!(msg.contains("b.png") && msg.contains("8x9") && msg.contains("8x8"), "{msg}");
+        assert!(
+            msg.contains("b.png") && msg.contains("8x9") && msg.contains("8x8"),
+            "{msg}"
+        );
     }
 
     #[test]
     fn mismatched_channels_name_the_image() {
         let grey = DynamicImage::ImageLuma8(ImageBuffer::from_pixel(8, 8, image::Luma([3u8])));
-        let e = ImageStack::from_images(vec![rgb8(8, 8, 0), grey], &["a.png".into(), "b.png".into()])
-            .unwrap_err();
+        let e =
+            ImageStack::from_images(vec![rgb8(8, 8, 0), grey], &["a.png".into(), "b.png".into()])
+                .unwrap_err();
         assert!(e.to_string().contains("b.png"), "{e}");
     }
 

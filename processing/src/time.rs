@@ -41,7 +41,13 @@ mod tests {
     #[test]
     fn known_dates() {
         assert_eq!(super::rfc3339_from_unix(0), "1970-01-01T00:00:00Z");
-        assert_eq!(super::rfc3339_from_unix(951_782_400), "2000-02-29T00:00:00Z");
-        assert_eq!(super::rfc3339_from_unix(1_797_198_499), "2026-12-13T21:48:19Z");
+        assert_eq!(
+            super::rfc3339_from_unix(951_782_400),
+            "2000-02-29T00:00:00Z"
+        );
+        assert_eq!(
+            super::rfc3339_from_unix(1_797_198_499),
+            "2026-12-13T21:48:19Z"
+        );
     }
 }

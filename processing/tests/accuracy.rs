@@ -21,26 +21,55 @@ fn tablet() -> VirtualTablet {
 }
 
 fn capture(t: &VirtualTablet, lights: &[SimLight], opt: &CaptureOptions) -> ImageStack {
-    let imgs = lights.iter().enumerate().map(|(j, l)| t.render(l, opt, j as u64)).collect();
+    let imgs = lights
+        .iter()
+        .enumerate()
+        .map(|(j, l)| t.render(l, opt, j as u64))
+        .collect();
     ImageStack::from_images(imgs, &[]).unwrap()
 }
 
 fn white(t: &VirtualTablet, lights: &[SimLight], opt: &CaptureOptions) -> ImageStack {
-    let imgs = lights.iter().enumerate().map(|(j, l)| t.render_white_sheet(l, opt, j as u64)).collect();
+    let imgs = lights
+        .iter()
+        .enumerate()
+        .map(|(j, l)| t.render_white_sheet(l, opt, j as u64))
+        .collect();
     ImageStack::from_images(imgs, &[]).unwrap()
 }
 
-fn error(t: &VirtualTablet, stack: &ImageStack, dirs: &[Vec3], cal: Option<&LightCalibration>, solver: SolverId) -> f64 {
-    let input = PsInput { stack, directions: dirs, calibration: cal, mask: None };
-    let opts = PsOptions { solver, ..PsOptions::default() };
+fn error(
+    t: &VirtualTablet,
+    stack: &ImageStack,
+    dirs: &[Vec3],
+    cal: Option<&LightCalibration>,
+    solver: SolverId,
+) -> f64 {
+    let input = PsInput {
+        stack,
+        directions: dirs,
+        calibration: cal,
+        mask: None,
+    };
+    let opts = PsOptions {
+        solver,
+        ..PsOptions::default()
+    };
     let r = solve(&input, &opts, &Progress::none()).unwrap();
     let (mean, max, n) = angular_error_deg(&r.normals, &t.normals, Some(&t.tablet_mask));
-    eprintln!("{solver:?}: mean {mean:.4} deg, max {max:.2} deg over {n} px; undefined {}", r.stats.undefined);
+    eprintln!(
+        "{solver:?}: mean {mean:.4} deg, max {max:.2} deg over {n} px; undefined {}",
+        r.stats.undefined
+    );
     mean
 }
 
 fn dome() -> DomeIdentity {
-    DomeIdentity { model: "sim".into(), firmware: "1".into(), led_count: LIGHTS }
+    DomeIdentity {
+        model: "sim".into(),
+        firmware: "1".into(),
+        led_count: LIGHTS,
+    }
 }
 
 #[test]
@@ -79,7 +108,10 @@ fn dark_16_bit_capture_keeps_its_accuracy() {
     let mut opt = CaptureOptions::realistic(SampleDepth::U16);
     opt.exposure = 0.05;
     opt.near_lights = None;
-    opt.noise = Some(wedgelight_processing::sim::Noise { read_sigma: 0.0002, shot_sigma_at_full_scale: 0.004 });
+    opt.noise = Some(wedgelight_processing::sim::Noise {
+        read_sigma: 0.0002,
+        shot_sigma_at_full_scale: 0.004,
+    });
     let stack = capture(&t, &lights, &opt);
     let l2 = error(&t, &stack, &dirs, None, SolverId::L2);
     let robust = error(&t, &stack, &dirs, None, SolverId::Robust);
@@ -98,13 +130,25 @@ fn white_sheet_calibration_matches_true_intensities() {
     let sheet = white(&t, &lights, &opt);
     let truth: Vec<[f32; 3]> = lights.iter().map(|l| l.rgb).collect();
     let true_cal = LightCalibration::from_intensities(&truth, &dirs, dome(), "truth");
-    let sheet_cal =
-        LightCalibration::from_white_sheet(&sheet, &dirs, dome(), "sheet", &WhiteSheetOptions::default()).unwrap();
+    let sheet_cal = LightCalibration::from_white_sheet(
+        &sheet,
+        &dirs,
+        dome(),
+        "sheet",
+        &WhiteSheetOptions::default(),
+    )
+    .unwrap();
     let with_truth = error(&t, &stack, &dirs, Some(&true_cal), SolverId::Robust);
     let with_sheet = error(&t, &stack, &dirs, Some(&sheet_cal), SolverId::Robust);
     let without = error(&t, &stack, &dirs, None, SolverId::Robust);
-    assert!((with_sheet - with_truth).abs() < 0.05, "sheet {with_sheet} vs truth {with_truth}");
-    assert!(without > 3.0 * with_sheet && without > 0.3, "uncalibrated {without} vs {with_sheet}");
+    assert!(
+        (with_sheet - with_truth).abs() < 0.05,
+        "sheet {with_sheet} vs truth {with_truth}"
+    );
+    assert!(
+        without > 3.0 * with_sheet && without > 0.3,
+        "uncalibrated {without} vs {with_sheet}"
+    );
 }
 
 #[test]
@@ -116,14 +160,23 @@ fn falloff_field_corrects_near_lights() {
     opt.near_lights = CaptureOptions::realistic(SampleDepth::U16).near_lights;
     let stack = capture(&t, &lights, &opt);
     let sheet = white(&t, &lights, &opt);
-    let with_field =
-        LightCalibration::from_white_sheet(&sheet, &dirs, dome(), "sheet", &WhiteSheetOptions::default()).unwrap();
+    let with_field = LightCalibration::from_white_sheet(
+        &sheet,
+        &dirs,
+        dome(),
+        "sheet",
+        &WhiteSheetOptions::default(),
+    )
+    .unwrap();
     let flat = LightCalibration::from_white_sheet(
         &sheet,
         &dirs,
         dome(),
         "sheet",
-        &WhiteSheetOptions { falloff: false, ..WhiteSheetOptions::default() },
+        &WhiteSheetOptions {
+            falloff: false,
+            ..WhiteSheetOptions::default()
+        },
     )
     .unwrap();
     let e_field = error(&t, &stack, &dirs, Some(&with_field), SolverId::Robust);

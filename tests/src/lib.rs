@@ -1,0 +1,130 @@
+//! Shared fixtures of the end-to-end tests: small simulated captures, and the
+//! real `wedgelight` binary.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use wedgelight::commands::demo::write_capture_folder;
+use wedgelight_processing::geometry::fibonacci_hemisphere;
+use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
+use wedgelight_processing::stack::SampleDepth;
+
+/// The `wedgelight` binary of this build (`cargo build --workspace` makes it).
+#[must_use]
+pub fn binary() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>/wedgelight
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target directory");
+    let bin = dir.join(format!("wedgelight{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.is_file(),
+        "{} is missing: run `cargo build --workspace` before the tests (the README's test command does)",
+        bin.display()
+    );
+    bin
+}
+
+/// Runs `wedgelight ARGS`.
+#[must_use]
+pub fn wedgelight(args: &[&std::ffi::OsStr]) -> Output {
+    Command::new(binary())
+        .args(args)
+        .output()
+        .expect("run wedgelight")
+}
+
+/// A small simulated capture: `capture/` and `white/` folders with their
+/// `.lp` files, plus the tablet for ground truth.
+#[derive(Debug)]
+pub struct Fixture {
+    pub dir: tempfile::TempDir,
+    pub tablet: VirtualTablet,
+    pub lights: Vec<SimLight>,
+    pub capture_lp: PathBuf,
+    pub white_lp: PathBuf,
+}
+
+impl Fixture {
+    #[must_use]
+    pub fn new(width: usize, height: usize, lights: usize, depth: SampleDepth) -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let tablet = VirtualTablet::generate(&TabletSpec {
+            width,
+            height,
+            seed: 5,
+            lines: 3,
+        });
+        let sim_lights = SimLight::uneven(&fibonacci_hemisphere(lights, 12.0), 5, 0.25, 0.1);
+        let mut options = CaptureOptions::realistic(depth);
+        options.near_lights = None;
+        let capture_lp = write_capture_folder(
+            &dir.path().join("capture"),
+            "img",
+            &tablet,
+            &sim_lights,
+            &options,
+            false,
+            true,
+        )
+        .expect("capture");
+        let white_lp = write_capture_folder(
+            &dir.path().join("white"),
+            "white",
+            &tablet,
+            &sim_lights,
+            &options,
+            true,
+            true,
+        )
+        .expect("white");
+        Self {
+            dir,
+            tablet,
+            lights: sim_lights,
+            capture_lp,
+            white_lp,
+        }
+    }
+
+    #[must_use]
+    pub fn path(&self, rel: &str) -> PathBuf {
+        self.dir.path().join(rel)
+    }
+
+    /// Mean angular error in degrees of `normals.exr` in `out` over the tablet.
+    #[must_use]
+    pub fn error_deg(&self, out: &Path) -> f64 {
+        let (_, _, n) = wedgelight_processing::maps::read_exr_rgb(&out.join("normals.exr"))
+            .expect("normals.exr");
+        wedgelight_processing::ps::angular_error_deg(
+            &n,
+            &self.tablet.normals,
+            Some(&self.tablet.tablet_mask),
+        )
+        .0
+    }
+}
+
+/// Asserts a failed run: non-zero status, one plain sentence on stderr naming `needle`.
+pub fn assert_one_sentence_error(out: &Output, needle: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "expected failure, got success; stderr: {stderr}"
+    );
+    assert!(
+        !stderr.contains("panicked") && !stderr.contains("backtrace"),
+        "panic: {stderr}"
+    );
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "want one line on stderr, got: {stderr}");
+    assert!(lines[0].starts_with("wedgelight: "), "{stderr}");
+    assert!(lines[0].ends_with('.'), "not a sentence: {stderr}");
+    assert!(
+        lines[0].to_lowercase().contains(&needle.to_lowercase()),
+        "stderr {stderr:?} does not mention {needle:?}"
+    );
+}

@@ -83,13 +83,22 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     let lights = SimLight::uneven(&directions, 3, 0.25, 0.1);
     let options = CaptureOptions::realistic(SampleDepth::U8);
     // Default PNG compression, as cameras and RTIBuilder write them.
-    write_capture_folder(&dir.join("capture"), "capture", &tablet, &lights, &options, false, false)?;
+    write_capture_folder(
+        &dir.join("capture"),
+        "capture",
+        &tablet,
+        &lights,
+        &options,
+        false,
+        false,
+    )?;
     let text: String = lights
         .iter()
         .map(|l| format!("{} {} {}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
         .collect();
     let li = dir.join("light_intensities.txt");
-    std::fs::write(&li, text).map_err(|e| CliError::new(format!("{} cannot be written: {e}", li.display())))?;
+    std::fs::write(&li, text)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", li.display())))?;
     let meta = dir.join("dataset.json");
     std::fs::write(&meta, serde_json::to_string(set).unwrap_or_default())
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", meta.display())))?;
@@ -104,8 +113,12 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         height: args.height,
         generator: 1,
     };
-    std::fs::create_dir_all(&args.dir)
-        .map_err(|e| CliError::new(format!("bench folder {} cannot be created: {e}", args.dir.display())))?;
+    std::fs::create_dir_all(&args.dir).map_err(|e| {
+        CliError::new(format!(
+            "bench folder {} cannot be created: {e}",
+            args.dir.display()
+        ))
+    })?;
     let existing: Option<DataSet> = std::fs::read_to_string(args.dir.join("dataset.json"))
         .ok()
         .and_then(|s| serde_json::from_str(&s).ok());
@@ -115,7 +128,11 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
     let exe = std::env::current_exe()
         .map_err(|e| CliError::new(format!("the wedgelight executable cannot be found: {e}")))?;
     let out = args.dir.join("out");
-    eprintln!("Running: wedgelight process {} --out {}", args.dir.join("capture").display(), out.display());
+    eprintln!(
+        "Running: wedgelight process {} --out {}",
+        args.dir.join("capture").display(),
+        out.display()
+    );
     let t = Instant::now();
     let status = Command::new(&exe)
         .arg("process")
@@ -130,7 +147,9 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         .map_err(|e| CliError::new(format!("{} cannot be started: {e}", exe.display())))?;
     let wall_s = t.elapsed().as_secs_f64();
     if !status.success() {
-        return Err(CliError::new("the benchmarked process run failed; its message is above"));
+        return Err(CliError::new(
+            "the benchmarked process run failed; its message is above",
+        ));
     }
     let report_path = out.join("report.json");
     let report: serde_json::Value = std::fs::read_to_string(&report_path)
@@ -153,14 +172,27 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         write_s: num("write_s"),
         stack_bytes,
         peak_memory_bytes: peak,
-        peak_over_stack: if stack_bytes > 0 { peak as f64 / stack_bytes as f64 } else { f64::NAN },
+        peak_over_stack: if stack_bytes > 0 {
+            peak as f64 / stack_bytes as f64
+        } else {
+            f64::NAN
+        },
     };
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
-    println!("Benchmark: process on {} RGB 8-bit PNGs of {}x{}", result.images, result.width, result.height);
+    println!(
+        "Benchmark: process on {} RGB 8-bit PNGs of {}x{}",
+        result.images, result.width, result.height
+    );
     println!("  machine: {} ({} cores)", result.machine, result.cores);
-    println!("  wall, whole command: {:.2} s   (bar: 20 s)", result.wall_s);
+    println!(
+        "  wall, whole command: {:.2} s   (bar: 20 s)",
+        result.wall_s
+    );
     println!("  decode:              {:.2} s", result.decode_s);
-    println!("  solve ({}):   {:.2} s   (bar: 3 s)", result.solver, result.solve_s);
+    println!(
+        "  solve ({}):   {:.2} s   (bar: 3 s)",
+        result.solver, result.solve_s
+    );
     println!("  write outputs:       {:.2} s", result.write_s);
     println!(
         "  peak memory:         {:.0} MiB = {:.2} x the stack's {:.0} MiB   (bar: 1.5 x)",
@@ -169,7 +201,10 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         mib(result.stack_bytes)
     );
     let path = args.dir.join("bench.json");
-    let _ = std::fs::write(&path, serde_json::to_string_pretty(&result).unwrap_or_default());
+    let _ = std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&result).unwrap_or_default(),
+    );
     println!("  written to {}", path.display());
     Ok(result)
 }

@@ -68,13 +68,24 @@ pub struct DemoReport {
 
 /// Encodes one image as PNG. `fast` trades file size for speed.
 pub fn write_png(path: &Path, img: &DynamicImage, fast: bool) -> Result<(), CliError> {
-    let fail = |e: &dyn std::fmt::Display| CliError::new(format!("{} cannot be written: {e}", path.display()));
+    let fail = |e: &dyn std::fmt::Display| {
+        CliError::new(format!("{} cannot be written: {e}", path.display()))
+    };
     let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
     let writer = std::io::BufWriter::new(file);
-    let compression = if fast { CompressionType::Fast } else { CompressionType::Default };
+    let compression = if fast {
+        CompressionType::Fast
+    } else {
+        CompressionType::Default
+    };
     let enc = PngEncoder::new_with_quality(writer, compression, FilterType::Adaptive);
-    enc.write_image(img.as_bytes(), img.width(), img.height(), img.color().into())
-        .map_err(|e| fail(&e))
+    enc.write_image(
+        img.as_bytes(),
+        img.width(),
+        img.height(),
+        img.color().into(),
+    )
+    .map_err(|e| fail(&e))
 }
 
 /// Photographs `lights` one at a time into `dir` as `{prefix}_NNN.png` plus
@@ -90,18 +101,17 @@ pub fn write_capture_folder(
 ) -> Result<PathBuf, CliError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", dir.display())))?;
-    let names: Vec<String> = (0..lights.len()).map(|j| format!("{prefix}_{j:03}.png")).collect();
-    lights
-        .par_iter()
-        .enumerate()
-        .try_for_each(|(j, light)| {
-            let img = if white_sheet {
-                tablet.render_white_sheet(light, options, j as u64)
-            } else {
-                tablet.render(light, options, j as u64)
-            };
-            write_png(&dir.join(&names[j]), &img, fast_png)
-        })?;
+    let names: Vec<String> = (0..lights.len())
+        .map(|j| format!("{prefix}_{j:03}.png"))
+        .collect();
+    lights.par_iter().enumerate().try_for_each(|(j, light)| {
+        let img = if white_sheet {
+            tablet.render_white_sheet(light, options, j as u64)
+        } else {
+            tablet.render(light, options, j as u64)
+        };
+        write_png(&dir.join(&names[j]), &img, fast_png)
+    })?;
     let lp = LightFile {
         entries: lights
             .iter()
@@ -125,13 +135,17 @@ fn write_ground_truth(dir: &Path, t: &VirtualTablet, lights: &[SimLight]) -> Res
     let normals: Vec<[f32; 3]> = t.normals.iter().map(|n| n.to_array()).collect();
     maps::write_exr_rgb(&dir.join("normals.exr"), t.width, t.height, &normals)?;
     maps::write_exr_grey(&dir.join("height.exr"), t.width, t.height, &t.height_px)?;
-    maps::save_image(&dir.join("tablet_mask.png"), &maps::mask_png(t.width, t.height, &t.tablet_mask))?;
+    maps::save_image(
+        &dir.join("tablet_mask.png"),
+        &maps::mask_png(t.width, t.height, &t.tablet_mask),
+    )?;
     let text: String = lights
         .iter()
         .map(|l| format!("{:.6} {:.6} {:.6}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
         .collect();
     let p = dir.join("light_intensities.txt");
-    std::fs::write(&p, text).map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))
+    std::fs::write(&p, text)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))
 }
 
 pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
@@ -139,7 +153,9 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         return Err(CliError::usage("the demo needs at least 3 lights"));
     }
     if args.width < 16 || args.height < 16 {
-        return Err(CliError::usage("the demo needs images of at least 16x16 pixels"));
+        return Err(CliError::usage(
+            "the demo needs images of at least 16x16 pixels",
+        ));
     }
     let say = |s: String| {
         if !args.quiet {
@@ -170,7 +186,15 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let truth_dir = out.join("ground_truth");
     write_capture_folder(&white_dir, "white", &tablet, &lights, &options, true, true)?;
     say(format!("  white sheet:  {}", white_dir.display()));
-    write_capture_folder(&capture_dir, "capture", &tablet, &lights, &options, false, true)?;
+    write_capture_folder(
+        &capture_dir,
+        "capture",
+        &tablet,
+        &lights,
+        &options,
+        false,
+        true,
+    )?;
     say(format!("  capture:      {}", capture_dir.display()));
     write_ground_truth(&truth_dir, &tablet, &lights)?;
     say(format!("  ground truth: {}", truth_dir.display()));
@@ -194,7 +218,11 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let l2 = run_one(&l2_results, "ps-l2")?;
 
     let acc = |r: &process::ProcessOutcome| {
-        let (mean_deg, max_deg, pixels) = angular_error_deg(&r.result.normals, &tablet.normals, Some(&tablet.tablet_mask));
+        let (mean_deg, max_deg, pixels) = angular_error_deg(
+            &r.result.normals,
+            &tablet.normals,
+            Some(&tablet.tablet_mask),
+        );
         Accuracy {
             mean_deg,
             max_deg,
@@ -223,14 +251,19 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     for f in &robust.outputs {
         println!("    {}", f.display());
     }
-    println!("  results (ps-l2):                 {}", report.results_least_squares);
+    println!(
+        "  results (ps-l2):                 {}",
+        report.results_least_squares
+    );
     println!(
         "  accuracy over the tablet ({} px): ps-robust mean {:.3} deg (max {:.2}), ps-l2 mean {:.3} deg (max {:.2})",
         report.robust.pixels, report.robust.mean_deg, report.robust.max_deg, report.least_squares.mean_deg, report.least_squares.max_deg
     );
     println!(
         "  timings (ps-robust): decode {:.2} s, solve {:.2} s, total {:.2} s",
-        robust.report.timings.decode_s, robust.report.timings.solve_s, robust.report.timings.total_s
+        robust.report.timings.decode_s,
+        robust.report.timings.solve_s,
+        robust.report.timings.total_s
     );
     println!("  accuracy report: {}", acc_path.display());
     Ok(report)

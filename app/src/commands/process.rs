@@ -101,7 +101,10 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
         return Ok(input.to_path_buf());
     }
     if !input.exists() {
-        return Err(CliError::new(format!("{what} {} does not exist", input.display())));
+        return Err(CliError::new(format!(
+            "{what} {} does not exist",
+            input.display()
+        )));
     }
     let entries = std::fs::read_dir(input)
         .map_err(|e| CliError::new(format!("{what} {} cannot be read: {e}", input.display())))?;
@@ -113,7 +116,10 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
     lps.sort();
     match lps.len() {
         1 => Ok(lps.remove(0)),
-        0 => Err(CliError::new(format!("{what} {} holds no .lp light file", input.display()))),
+        0 => Err(CliError::new(format!(
+            "{what} {} holds no .lp light file",
+            input.display()
+        ))),
         n => Err(CliError::new(format!(
             "{what} {} holds {n} .lp light files ({}); name the one to use",
             input.display(),
@@ -161,7 +167,9 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let solver = match args.solver.as_deref() {
         None => SolverId::Robust,
         Some(id) => SolverId::from_id(id).ok_or_else(|| {
-            CliError::usage(format!("solver {id:?} is not known; the solvers are ps-robust (default) and ps-l2"))
+            CliError::usage(format!(
+                "solver {id:?} is not known; the solvers are ps-robust (default) and ps-l2"
+            ))
         })?,
     };
     let given = [&args.white, &args.calibration, &args.light_intensities]
@@ -194,7 +202,10 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         check_same_lights(&white_lights.directions(), &directions, &white_lp)?;
         let sheet = ImageStack::load(&white_lights.images(), &progress)?;
         let dome = DomeIdentity {
-            model: args.dome_model.clone().unwrap_or_else(|| "unknown".to_owned()),
+            model: args
+                .dome_model
+                .clone()
+                .unwrap_or_else(|| "unknown".to_owned()),
             firmware: String::new(),
             led_count: directions.len(),
         };
@@ -218,11 +229,19 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     } else if let Some(path) = &args.light_intensities {
         let rgb = calibration::read_intensities(path, directions.len())?;
         let dome = DomeIdentity {
-            model: args.dome_model.clone().unwrap_or_else(|| "unknown".to_owned()),
+            model: args
+                .dome_model
+                .clone()
+                .unwrap_or_else(|| "unknown".to_owned()),
             firmware: String::new(),
             led_count: directions.len(),
         };
-        Some(LightCalibration::from_intensities(&rgb, &directions, dome, &path.display().to_string()))
+        Some(LightCalibration::from_intensities(
+            &rgb,
+            &directions,
+            dome,
+            &path.display().to_string(),
+        ))
     } else {
         warnings.push("no light calibration was given (--white, --calibration or --light-intensities): all lights are assumed equally bright".to_owned());
         None
@@ -236,7 +255,10 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let t_decode = Instant::now();
     let stack = ImageStack::load(&lights.images(), &progress)?;
     let decode_s = t_decode.elapsed().as_secs_f64();
-    if let (Some(cal), Some([cw, ch])) = (&calibration, calibration.as_ref().and_then(|c| c.image_size)) {
+    if let (Some(cal), Some([cw, ch])) = (
+        &calibration,
+        calibration.as_ref().and_then(|c| c.image_size),
+    ) {
         let _ = cal;
         if cw * stack.height() != ch * stack.width() {
             warnings.push(format!(
@@ -273,18 +295,34 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let (w, h) = (result.width, result.height);
     let defined = result.defined_mask();
     let scale = maps::albedo_display_scale(&result.albedo);
-    staged.stage("normals.exr", |p| maps::write_exr_rgb(p, w, h, &result.normals))?;
-    staged.stage("normals.png", |p| maps::save_image(p, &maps::normals_png16(w, h, &result.normals)))?;
-    staged.stage("albedo.exr", |p| maps::write_exr_rgb(p, w, h, &result.albedo))?;
-    staged.stage("albedo.png", |p| maps::save_image(p, &maps::albedo_png8(w, h, &result.albedo, scale)))?;
-    staged.stage("mask.png", |p| maps::save_image(p, &maps::mask_png(w, h, &defined)))?;
+    staged.stage("normals.exr", |p| {
+        maps::write_exr_rgb(p, w, h, &result.normals)
+    })?;
+    staged.stage("normals.png", |p| {
+        maps::save_image(p, &maps::normals_png16(w, h, &result.normals))
+    })?;
+    staged.stage("albedo.exr", |p| {
+        maps::write_exr_rgb(p, w, h, &result.albedo)
+    })?;
+    staged.stage("albedo.png", |p| {
+        maps::save_image(p, &maps::albedo_png8(w, h, &result.albedo, scale))
+    })?;
+    staged.stage("mask.png", |p| {
+        maps::save_image(p, &maps::mask_png(w, h, &defined))
+    })?;
     if let (Some(cal), true) = (&calibration, args.white.is_some()) {
         staged.stage_text("calibration.json", &cal.to_json())?;
     }
     let write_s = t_write.elapsed().as_secs_f64();
     let total_s = t_start.elapsed().as_secs_f64();
 
-    let mut output_names = vec!["normals.exr", "normals.png", "albedo.exr", "albedo.png", "mask.png"];
+    let mut output_names = vec![
+        "normals.exr",
+        "normals.png",
+        "albedo.exr",
+        "albedo.png",
+        "mask.png",
+    ];
     if calibration.is_some() && args.white.is_some() {
         output_names.push("calibration.json");
     }

@@ -1,0 +1,210 @@
+//! Every error a user can cause: a non-zero exit, one plain sentence on
+//! stderr naming the file, no panic, and no `normals.exr` left behind.
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+
+use wedgelight_processing::stack::SampleDepth;
+use wedgelight_tests::{assert_one_sentence_error, wedgelight, Fixture};
+
+fn fixture() -> Fixture {
+    Fixture::new(48, 36, 12, SampleDepth::U8)
+}
+
+/// Runs `process LP --out OUT extra...`; checks the failure and that nothing was written.
+fn fails(lp: &Path, out: &Path, extra: &[&OsStr], needle: &str) {
+    let mut args: Vec<&OsStr> = vec![
+        OsStr::new("process"),
+        lp.as_os_str(),
+        OsStr::new("--out"),
+        out.as_os_str(),
+    ];
+    args.extend_from_slice(extra);
+    let r = wedgelight(&args);
+    assert_one_sentence_error(&r, needle);
+    assert!(!out.join("normals.exr").exists(), "normals.exr left behind");
+    assert!(
+        !out.join("normals.exr.tmp").exists(),
+        "temporary left behind"
+    );
+}
+
+/// Writes an `.lp` beside the fixture's images with the given body.
+fn lp_with(fx: &Fixture, name: &str, text: &str) -> PathBuf {
+    let p = fx.path("capture").join(name);
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn lines(fx: &Fixture) -> Vec<String> {
+    std::fs::read_to_string(&fx.capture_lp)
+        .unwrap()
+        .lines()
+        .map(str::to_owned)
+        .collect()
+}
+
+#[test]
+fn malformed_light_files() {
+    let fx = fixture();
+    let good = lines(&fx);
+    let body = good[1..].join("\n");
+    let out = fx.path("out");
+    let cases: Vec<(&str, String, &str)> = vec![
+        (
+            "count.lp",
+            format!("13\n{body}\n"),
+            "declares 13 lights but lists 12",
+        ),
+        (
+            "comma.lp",
+            format!("12\n{}\n", body.replacen('.', ",", 3)),
+            "comma",
+        ),
+        (
+            "nan.lp",
+            format!("1\n{} abc 0 1\n", "img_000.png"),
+            "\"abc\"",
+        ),
+        (
+            "zero.lp",
+            "1\nimg_000.png 0 0 0\n".to_owned(),
+            "zero light direction",
+        ),
+        (
+            "long.lp",
+            "1\nimg_000.png 0 0 2\n".to_owned(),
+            "unit vector",
+        ),
+        (
+            "below.lp",
+            "1\nimg_000.png 0.6 0 -0.8\n".to_owned(),
+            "below the horizon",
+        ),
+        (
+            "missing.lp",
+            "1\nnot_there.png 0 0 1\n".to_owned(),
+            "not_there.png",
+        ),
+        ("empty.lp", String::new(), "is empty"),
+    ];
+    for (name, text, needle) in cases {
+        let lp = lp_with(&fx, name, &text);
+        fails(&lp, &out, &[], needle);
+        // The message names the light file.
+        let r = wedgelight(&[
+            OsStr::new("process"),
+            lp.as_os_str(),
+            OsStr::new("--out"),
+            out.as_os_str(),
+        ]);
+        assert!(
+            String::from_utf8_lossy(&r.stderr).contains(name),
+            "{name}: message must name the file"
+        );
+    }
+}
+
+#[test]
+fn bad_images() {
+    let fx = fixture();
+    let out = fx.path("out");
+    let dir = fx.path("capture");
+    // Truncated PNG.
+    let bytes = std::fs::read(dir.join("img_003.png")).unwrap();
+    std::fs::write(dir.join("img_003.png"), &bytes[..bytes.len() / 2]).unwrap();
+    fails(&fx.capture_lp, &out, &[], "img_003.png");
+    // A text file named .png.
+    std::fs::write(dir.join("img_003.png"), "this is not an image").unwrap();
+    fails(&fx.capture_lp, &out, &[], "img_003.png");
+    // A size mismatch.
+    image::RgbImage::new(20, 20)
+        .save(dir.join("img_003.png"))
+        .unwrap();
+    fails(&fx.capture_lp, &out, &[], "img_003.png");
+    // A missing image.
+    std::fs::remove_file(dir.join("img_003.png")).unwrap();
+    fails(&fx.capture_lp, &out, &[], "img_003.png");
+}
+
+#[test]
+fn bad_options() {
+    let fx = fixture();
+    let out = fx.path("out");
+    // Light intensities with the wrong count.
+    let li = fx.path("li.txt");
+    std::fs::write(&li, "1 1 1\n1 1 1\n").unwrap();
+    fails(
+        &fx.capture_lp,
+        &out,
+        &[OsStr::new("--light-intensities"), li.as_os_str()],
+        "li.txt",
+    );
+    // A mask of the wrong size.
+    let mask = fx.path("mask.png");
+    image::GrayImage::new(10, 10).save(&mask).unwrap();
+    fails(
+        &fx.capture_lp,
+        &out,
+        &[OsStr::new("--mask"), mask.as_os_str()],
+        "mask.png",
+    );
+    // A corrupt calibration file.
+    let cal = fx.path("cal.json");
+    std::fs::write(&cal, "{ not json").unwrap();
+    fails(
+        &fx.capture_lp,
+        &out,
+        &[OsStr::new("--calibration"), cal.as_os_str()],
+        "cal.json",
+    );
+    // An unknown solver.
+    fails(
+        &fx.capture_lp,
+        &out,
+        &[OsStr::new("--solver"), OsStr::new("ps-magic")],
+        "ps-magic",
+    );
+    // An output folder that cannot be written (a path through a file).
+    let blocker = fx.path("blocker");
+    std::fs::write(&blocker, "a file, not a folder").unwrap();
+    fails(&fx.capture_lp, &blocker.join("out"), &[], "blocker");
+    // INPUT that does not exist, and a folder with two light files.
+    fails(&fx.path("nowhere"), &out, &[], "nowhere");
+    std::fs::copy(&fx.capture_lp, fx.path("capture").join("second.lp")).unwrap();
+    fails(&fx.path("capture"), &out, &[], "2 .lp light files");
+}
+
+#[test]
+fn a_failed_run_keeps_earlier_results() {
+    let fx = fixture();
+    let out = fx.path("out");
+    let ok = wedgelight(&[
+        OsStr::new("process"),
+        fx.capture_lp.as_os_str(),
+        OsStr::new("--out"),
+        out.as_os_str(),
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let before = std::fs::read(out.join("normals.exr")).unwrap();
+    let mask = fx.path("mask.png");
+    image::GrayImage::new(3, 3).save(&mask).unwrap();
+    let r = wedgelight(&[
+        OsStr::new("process"),
+        fx.capture_lp.as_os_str(),
+        OsStr::new("--out"),
+        out.as_os_str(),
+        OsStr::new("--mask"),
+        mask.as_os_str(),
+    ]);
+    assert_one_sentence_error(&r, "mask.png");
+    assert_eq!(
+        std::fs::read(out.join("normals.exr")).unwrap(),
+        before,
+        "earlier results must survive"
+    );
+}
