@@ -786,6 +786,28 @@ impl Ctx<'_> {
         Some(HIST_BINS as f32 * step)
     }
 
+    /// Fills `s.r_abs` for the fit `g`; returns the mean |residual| of the
+    /// current fit set, or `None` if it has fewer than three lights.
+    fn residual_mean_abs(&self, s: &mut Scratch, g: [f64; 3]) -> Option<f32> {
+        let li = self.lighting;
+        let (gx4, gy4, gz4) = (F4::splat(g[0] as f32), F4::splat(g[1] as f32), F4::splat(g[2] as f32));
+        let (mut sum, mut count) = (F4::ZERO, F4::ZERO);
+        let mut j = 0;
+        while j < li.padded {
+            let pred = F4::load(&li.lx[j..j + LANES]) * gx4
+                + F4::load(&li.ly[j..j + LANES]) * gy4
+                + F4::load(&li.lz[j..j + LANES]) * gz4;
+            let r = (F4::load(&s.g[j..j + LANES]) - pred).abs();
+            r.positive_or_inf(pred).store(&mut s.r_abs[j..j + LANES]);
+            let w = F4::load(&s.w[j..j + LANES]);
+            sum = sum + w * r;
+            count = count + w;
+            j += LANES;
+        }
+        let n = count.sum();
+        (n >= 3.0).then(|| (sum.sum() / n) as f32)
+    }
+
     /// The paper's iteration: residuals, keep the small ones, re-solve.
     fn robust(&self, s: &mut Scratch, g0: [f64; 3]) -> Option<[f64; 3]> {
         let opt = &self.options.robust;
@@ -806,13 +828,18 @@ impl Ctx<'_> {
         s.w.copy_from_slice(&s.usable);
         let mut ne = self.accumulate(s);
         let mut g = ne.solve()?;
-        for _ in 0..opt.max_iterations {
+        for it in 0..opt.max_iterations {
             let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt() as f32;
-            // The residual scale: the median |residual| of the current fit
-            // set, robust to half of it being shadows or highlights; it
-            // shrinks as they leave, down to the noise (or the floor).
-            let median = self.residual_median(s, g, norm)?;
-            let scale = (1.4826 * median).max(opt.min_scale_fraction * norm);
+            // The residual scale. First the median |residual| of the window,
+            // robust to half of it being shadows or highlights; then, with the
+            // gross outliers gone, the mean |residual| of the fit set, which
+            // keeps shrinking while a highlight's tail remains.
+            let sigma = if it == 0 {
+                1.4826 * self.residual_median(s, g, norm)?
+            } else {
+                1.2533 * self.residual_mean_abs(s, g)?
+            };
+            let scale = sigma.max(opt.min_scale_fraction * norm);
             let limit = opt.residual_sigmas * scale;
             // Update the normal equations by the lights that changed side
             // only: after the first passes, few do.
