@@ -189,8 +189,8 @@ struct Lighting {
     lz: Vec<f32>,
     /// 1 / e_jc, `[light * channels + c]`.
     inv_rgb: Vec<f32>,
-    /// Fall-off polynomial coefficients per light, or empty.
-    falloff: Vec<[f32; 6]>,
+    /// Fall-off polynomial coefficients, planar `[k * padded + light]`, or empty.
+    falloff: Vec<f32>,
 }
 
 #[derive(Default)]
@@ -360,11 +360,18 @@ fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsEr
             }
         }
         if cal.lights.iter().any(|l| l.falloff.is_some()) {
-            falloff = cal
-                .lights
-                .iter()
-                .map(|l| l.falloff.unwrap_or([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
-                .collect();
+            // Padded lights get a field of 1 (and weight 0 anyway).
+            falloff = vec![0.0; 6 * padded];
+            for j in 0..padded {
+                let c = cal
+                    .lights
+                    .get(j)
+                    .and_then(|l| l.falloff)
+                    .unwrap_or([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+                for m in 0..6 {
+                    falloff[m * padded + j] = c[m];
+                }
+            }
         }
     }
     let pad = |f: fn(&Vec3) -> f32| -> Vec<f32> {
@@ -530,6 +537,22 @@ impl F4 {
         Self(self.0.map(f32::abs))
     }
 
+    /// Lane-wise `if cond > 0 { self } else { 0 }`.
+    #[inline(always)]
+    fn where_positive(self, cond: Self) -> Self {
+        let mut out = self.0;
+        for i in 0..LANES {
+            out[i] = if cond.0[i] > 0.0 { self.0[i] } else { 0.0 };
+        }
+        Self(out)
+    }
+
+    /// Lane-wise `1 / x` where `x > 0`, else 0.
+    #[inline(always)]
+    fn recip_or_zero(self) -> Self {
+        Self(self.0.map(|x| if x > 0.0 { 1.0 / x } else { 0.0 }))
+    }
+
     #[inline(always)]
     fn min(self, o: Self) -> Self {
         Self([
@@ -625,55 +648,65 @@ impl Ctx<'_> {
     ) -> PixelOut {
         let li = self.lighting;
         let (nl, np) = (li.n, li.padded);
-        s.v.resize(nl * C, 0.0);
+        s.v.resize(C * np, 0.0);
         s.g.resize(np, 0.0);
         s.usable.resize(np, 0.0);
         s.w.resize(np, 0.0);
         s.r_abs.resize(np, 0.0);
         s.bins.resize(np, 0);
 
-        // Gather and calibrate this pixel's measurements.
-        let (u, v) = falloff_coords(p, self.width, self.height);
-        let mono = [1.0, u, v, u * u, u * v, v * v];
+        // Gather this pixel's samples into planar, intensity-calibrated
+        // values `v[c * np + j]`; flag saturated ones (NaN counts too).
         let stride = TILE_PIXELS * C;
-        let inv_c = 1.0 / C as f32;
         let mut saturated = 0u32;
-        for j in 0..nl {
-            let inv_f = match li.falloff.get(j) {
-                None => 1.0,
-                Some(c) => {
-                    let f = c[0] * mono[0]
-                        + c[1] * mono[1]
-                        + c[2] * mono[2]
-                        + c[3] * mono[3]
-                        + c[4] * mono[4]
-                        + c[5] * mono[5];
-                    if f > 0.0 {
-                        1.0 / f
-                    } else {
-                        0.0
-                    }
-                }
-            };
-            let px = &tile[j * stride + k * C..j * stride + k * C + C];
-            let inv = &li.inv_rgb[j * C..j * C + C];
-            let vals = &mut s.v[j * C..j * C + C];
-            let mut sum = 0.0;
-            let mut ok = inv_f > 0.0;
+        let runs = tile.chunks_exact(stride).zip(li.inv_rgb.chunks_exact(C));
+        for (j, (run, inv)) in runs.enumerate().take(nl) {
+            let px = &run[k * C..k * C + C];
+            let mut ok = true;
             for c in 0..C {
                 let raw = px[c].to_f32();
-                ok &= raw < self.sat; // false for NaN too
-                let val = raw * inv[c] * inv_f;
-                vals[c] = val;
-                sum += val;
+                ok &= raw < self.sat;
+                s.v[c * np + j] = raw * inv[c];
             }
-            saturated += u32::from(!ok && inv_f > 0.0);
+            saturated += u32::from(!ok);
             s.usable[j] = if ok { 1.0 } else { 0.0 };
-            s.g[j] = if ok { sum * inv_c } else { 0.0 };
         }
         for j in nl..np {
             s.usable[j] = 0.0;
-            s.g[j] = 0.0;
+            for c in 0..C {
+                s.v[c * np + j] = 0.0;
+            }
+        }
+        // Packed: divide by the fall-off field, average the channels.
+        let (u, v) = falloff_coords(p, self.width, self.height);
+        let mono = [1.0, u, v, u * u, u * v, v * v].map(F4::splat);
+        let third = F4::splat(1.0 / C as f32);
+        let mut j = 0;
+        while j < np {
+            let mut sum = F4::ZERO;
+            let usable = F4::load(&s.usable[j..j + LANES]);
+            if li.falloff.is_empty() {
+                for c in 0..C {
+                    sum = sum + F4::load(&s.v[c * np + j..c * np + j + LANES]);
+                }
+                (usable * sum * third).store(&mut s.g[j..j + LANES]);
+            } else {
+                let mut f = F4::ZERO;
+                for (m, mono_m) in mono.iter().enumerate() {
+                    f = f + F4::load(&li.falloff[m * np + j..m * np + j + LANES]) * *mono_m;
+                }
+                let inv_f = f.recip_or_zero();
+                for c in 0..C {
+                    let vc = F4::load(&s.v[c * np + j..c * np + j + LANES]) * inv_f;
+                    vc.store(&mut s.v[c * np + j..c * np + j + LANES]);
+                    sum = sum + vc;
+                }
+                // A non-positive field value makes the light unusable here.
+                let usable = usable.where_positive(f);
+                usable.store(&mut s.usable[j..j + LANES]);
+                (usable * sum * third).store(&mut s.g[j..j + LANES]);
+            }
+            j += LANES;
         }
 
         s.w.copy_from_slice(&s.usable);
@@ -790,7 +823,11 @@ impl Ctx<'_> {
     /// current fit set, or `None` if it has fewer than three lights.
     fn residual_mean_abs(&self, s: &mut Scratch, g: [f64; 3]) -> Option<f32> {
         let li = self.lighting;
-        let (gx4, gy4, gz4) = (F4::splat(g[0] as f32), F4::splat(g[1] as f32), F4::splat(g[2] as f32));
+        let (gx4, gy4, gz4) = (
+            F4::splat(g[0] as f32),
+            F4::splat(g[1] as f32),
+            F4::splat(g[2] as f32),
+        );
         let (mut sum, mut count) = (F4::ZERO, F4::ZERO);
         let mut j = 0;
         while j < li.padded {
@@ -898,25 +935,27 @@ impl Ctx<'_> {
         }
         let n = g.map(|c| c / norm);
         let (nx, ny, nz) = (n[0] as f32, n[1] as f32, n[2] as f32);
-        let normf = norm as f32;
-        let (mut num, mut den, mut res2, mut count) = ([0.0f32; 3], 0.0f32, 0.0f32, 0.0f32);
-        for j in 0..li.n {
-            let w = s.w[j];
-            let shade = w * (li.lx[j] * nx + li.ly[j] * ny + li.lz[j] * nz);
-            den += shade * shade;
+        let normf = F4::splat(norm as f32);
+        let (nx4, ny4, nz4) = (F4::splat(nx), F4::splat(ny), F4::splat(nz));
+        let (mut num, mut den, mut res2, mut cnt) = ([F4::ZERO; 3], F4::ZERO, F4::ZERO, F4::ZERO);
+        let np = li.padded;
+        let mut j = 0;
+        while j < np {
+            let w = F4::load(&s.w[j..j + LANES]);
+            let shade = w
+                * (F4::load(&li.lx[j..j + LANES]) * nx4
+                    + F4::load(&li.ly[j..j + LANES]) * ny4
+                    + F4::load(&li.lz[j..j + LANES]) * nz4);
+            den = den + shade * shade;
             for c in 0..C {
-                num[c] += s.v[j * C + c] * shade;
+                num[c] = num[c] + F4::load(&s.v[c * np + j..c * np + j + LANES]) * shade;
             }
-            let r = w * s.g[j] - normf * shade;
-            res2 += r * r;
-            count += w;
+            let r = w * F4::load(&s.g[j..j + LANES]) - normf * shade;
+            res2 = res2 + r * r;
+            cnt = cnt + w;
+            j += LANES;
         }
-        let (num, den, res2, count) = (
-            num.map(f64::from),
-            f64::from(den),
-            f64::from(res2),
-            count as usize,
-        );
+        let (num, den, res2, count) = (num.map(F4::sum), den.sum(), res2.sum(), cnt.sum() as usize);
         if !(den > 0.0) || count < 3 {
             return UNDEFINED;
         }
