@@ -41,6 +41,6 @@ fn install_panic_hook() {
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
             .unwrap_or_default();
-        eprintln!("wedgelight: internal error ({what}{at}); nothing was left half-written, please report this.");
+        eprintln!("wedgelight: internal error ({what}{at}); outputs without a report.json are incomplete; please report this.");
     }));
 }

@@ -3,7 +3,8 @@
 //! Each output is written to `NAME.tmp` in the output folder; only when every
 //! output of a run is complete are they renamed into place, `report.json`
 //! last. A failed run removes its temporaries and leaves earlier results as
-//! they were.
+//! they were; should a rename itself fail part-way, the folder is left
+//! without a `report.json`, so it never looks complete.
 
 use std::path::{Path, PathBuf};
 
@@ -58,10 +59,14 @@ impl Staged {
         let tmp = self.dir.join(format!("{name}.tmp"));
         if let Err(e) = write(&tmp) {
             let _ = std::fs::remove_file(&tmp);
-            return Err(CliError::new(format!(
-                "{} cannot be written: {e}",
-                final_path.display()
-            )));
+            // Writers name the temporary path: say the final one, once.
+            let prefix = format!("{} cannot be written: ", final_path.display());
+            let inner = e.to_string().replace(
+                &tmp.display().to_string(),
+                &final_path.display().to_string(),
+            );
+            let inner = inner.strip_prefix(&prefix).unwrap_or(&inner).to_owned();
+            return Err(CliError::new(format!("{prefix}{inner}")));
         }
         // Flush to disk: a capture kit loses power.
         if let Ok(f) = std::fs::File::open(&tmp) {
@@ -77,7 +82,24 @@ impl Staged {
     }
 
     /// Renames every staged file into place, in staging order.
+    ///
+    /// `report.json` marks a complete set: an earlier one is removed before
+    /// any output is replaced, and the new one (staged last) goes in last.
     pub fn commit(mut self) -> Result<Vec<PathBuf>, CliError> {
+        for (_, fin) in &self.files {
+            if fin.is_dir() {
+                return Err(CliError::new(format!(
+                    "{} cannot be written: a folder of that name is in the way",
+                    fin.display()
+                )));
+            }
+        }
+        let report = self.dir.join("report.json");
+        if report.exists() && self.files.iter().any(|(_, f)| *f == report) {
+            std::fs::remove_file(&report).map_err(|e| {
+                CliError::new(format!("{} cannot be replaced: {e}", report.display()))
+            })?;
+        }
         let mut done = Vec::new();
         for (tmp, fin) in &self.files {
             std::fs::rename(tmp, fin)

@@ -79,8 +79,10 @@ pub struct LightCalibration {
 pub enum CalibrationError {
     #[error("the white sheet has {images} images for {lights} lights")]
     CountMismatch { images: usize, lights: usize },
-    #[error("white-sheet image {0} is black, so light {0} cannot be calibrated: check that its LED works")]
+    #[error("white-sheet image {} (light {}) is black, so that light cannot be calibrated: check that its LED works", .0 + 1, .0)]
     DarkLight(usize),
+    #[error("white-sheet image {} (light {}) is saturated almost everywhere, so that light cannot be calibrated: shorten the exposure", .0 + 1, .0)]
+    OverExposed(usize),
     #[error("light-intensities file {path} has {found} lines for {lights} lights")]
     IntensityCount {
         path: PathBuf,
@@ -164,7 +166,11 @@ impl LightCalibration {
         for (j, (a, d)) in analysed.iter().zip(directions).enumerate() {
             let grey = (a.mean_rgb[0] + a.mean_rgb[1] + a.mean_rgb[2]) / 3.0;
             if !(grey > 0.0) {
-                return Err(CalibrationError::DarkLight(j));
+                return Err(if a.saturated_fraction > 0.5 {
+                    CalibrationError::OverExposed(j)
+                } else {
+                    CalibrationError::DarkLight(j)
+                });
             }
             let lz = f64::from(d.z.max(1e-3));
             lights.push(CalibratedLight {

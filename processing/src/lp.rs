@@ -35,6 +35,8 @@ pub enum LpErrorKind {
     Io(String),
     #[error("is empty")]
     Empty,
+    #[error("is not UTF-8 text; save it as UTF-8 so that its image names can be read")]
+    NotUtf8,
     #[error("must start with the light count, found {0:?}")]
     BadCount(String),
     #[error("declares {declared} lights but lists {found}")]
@@ -200,7 +202,9 @@ impl LightFile {
         };
         let bytes = std::fs::read(path)
             .map_err(|e| with_path(err(None, LpErrorKind::Io(e.to_string()))))?;
-        let text = String::from_utf8_lossy(&bytes);
+        // A lossy decode would garble non-UTF-8 names into "missing" files.
+        let text =
+            String::from_utf8(bytes).map_err(|_| with_path(err(None, LpErrorKind::NotUtf8)))?;
         let base = path.parent().unwrap_or_else(|| Path::new("."));
         let file = Self::parse(&text, base).map_err(with_path)?;
         for (i, e) in file.entries.iter().enumerate() {

@@ -70,10 +70,15 @@ pub fn write_exr_grey(
 
 /// Reads a float32 RGB OpenEXR file (normals or albedo) written by [`write_exr_rgb`] or another tool.
 pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), MapError> {
-    let img = image::open(path).map_err(|e| MapError::Read {
+    let read_err = |e: &dyn std::fmt::Display| MapError::Read {
         path: path.to_path_buf(),
         message: e.to_string(),
-    })?;
+    };
+    let mut reader = image::ImageReader::open(path)
+        .and_then(image::ImageReader::with_guessed_format)
+        .map_err(|e| read_err(&e))?;
+    reader.limits(image::Limits::no_limits());
+    let img = reader.decode().map_err(|e| read_err(&e))?;
     let rgb = img.to_rgb32f();
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
     let px = rgb.pixels().map(|p| p.0).collect();

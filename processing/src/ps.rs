@@ -12,9 +12,10 @@
 //! - [`SolverId::Robust`] (`ps-robust`): the Portable Light Dome's method. A
 //!   window keeps measurements between a shadow floor and the saturation
 //!   level; least squares; residuals; keep the small-residual lights;
-//!   re-solve; until the inlier set stops changing. The window follows each
-//!   pixel's own data (a fraction of its bright lights), not fixed 10..240
-//!   levels, so dark 16-bit captures and any exposure work unchanged.
+//!   re-solve; until the inlier set stops changing, the normal stops moving
+//!   or `max_iterations` passes. The window follows each pixel's own data
+//!   (a fraction of |G| of its first fit), not fixed 10..240 levels, so dark
+//!   16-bit captures and any exposure work unchanged.
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -56,8 +57,9 @@ impl SolverId {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RobustOptions {
-    /// Shadow floor as a fraction of the pixel's bright level (its 90th
-    /// percentile over lights). Plays the role of the paper's I_low = 10/255.
+    /// Shadow floor as a fraction of the pixel's own level, |G| of a first
+    /// least-squares fit over its unsaturated lights. Plays the role of the
+    /// paper's I_low = 10/255, whatever the bit depth or exposure.
     pub shadow_fraction: f32,
     /// Inliers have |residual| <= `residual_sigmas` x the robust residual scale.
     pub residual_sigmas: f32,
@@ -662,13 +664,18 @@ impl Ctx<'_> {
         let runs = tile.chunks_exact(stride).zip(li.inv_rgb.chunks_exact(C));
         for (j, (run, inv)) in runs.enumerate().take(nl) {
             let px = &run[k * C..k * C + C];
-            let mut ok = true;
+            // Saturated, non-finite, or a channel this LED does not emit.
+            let (mut ok, mut clipped) = (true, false);
             for c in 0..C {
                 let raw = px[c].to_f32();
-                ok &= raw < self.sat;
-                s.v[c * np + j] = raw * inv[c];
+                clipped |= raw >= self.sat;
+                ok &= raw < self.sat && raw > -f32::INFINITY && inv[c] > 0.0;
             }
-            saturated += u32::from(!ok);
+            for c in 0..C {
+                // Zero, not NaN, where unusable: it is summed with weight 0.
+                s.v[c * np + j] = if ok { px[c].to_f32() * inv[c] } else { 0.0 };
+            }
+            saturated += u32::from(clipped);
             s.usable[j] = if ok { 1.0 } else { 0.0 };
         }
         for j in nl..np {
@@ -978,7 +985,6 @@ impl Ctx<'_> {
     }
 }
 
-pub static FITS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
 fn summarize(
     normals: &[[f32; 3]],
     inliers: &[u16],

@@ -13,6 +13,9 @@ use rayon::prelude::*;
 
 use crate::progress::Progress;
 
+/// Samples at one value needed before it counts as a clipping plateau.
+pub const PLATEAU_MIN_SAMPLES: u64 = 64;
+
 /// Pixels per tile. 64 RGB pixels x 256 lights of 8 bits is 48 KiB.
 pub const TILE_PIXELS: usize = 64;
 
@@ -33,6 +36,15 @@ impl SampleDepth {
             Self::U8 => 255.0,
             Self::U16 => 65535.0,
             Self::F32 => f32::INFINITY,
+        }
+    }
+
+    #[must_use]
+    pub fn bytes(self) -> usize {
+        match self {
+            Self::U8 => 1,
+            Self::U16 => 2,
+            Self::F32 => 4,
         }
     }
 
@@ -92,10 +104,18 @@ pub enum StackError {
     },
     #[error("image {0} has a pixel format that is not supported ({1}); use grey or RGB at 8 or 16 bits, or float")]
     Unsupported(PathBuf, String),
-    #[error("the stack would need {0} bytes, more than this machine can address")]
-    TooLarge(u128),
+    #[error("the stack would need {:.1} GiB of memory{}", *.0 as f64 / 1073741824.0, .1.map_or(String::new(), |t| format!(", but this machine has {:.1} GiB", t as f64 / 1073741824.0)))]
+    TooLarge(u128, Option<u64>),
     #[error("cancelled")]
     Cancelled,
+}
+
+/// Physical memory of this machine in bytes (Linux), if known.
+fn total_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// One decoded image, reduced to what the stack stores.
@@ -131,6 +151,11 @@ impl Decoded {
             let mut max = None::<T>;
             let mut count = 0u64;
             for &s in v {
+                // NaN compares false both ways: skip it, or it would reset the maximum.
+                #[allow(clippy::eq_op)]
+                if s != s {
+                    continue;
+                }
                 match max {
                     Some(m) if s < m => {}
                     Some(m) if s == m => count += 1,
@@ -145,7 +170,6 @@ impl Decoded {
         match &self.pixels {
             Planar::U8(v) => scan(v),
             Planar::U16(v) => scan(v),
-            // NaN never compares greater, so it is skipped.
             Planar::F32(v) => scan(v),
         }
     }
@@ -184,9 +208,17 @@ fn decode_file(path: &Path) -> Result<Decoded, StackError> {
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
         .with_guessed_format()
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?;
-    let img = reader
-        .decode()
-        .map_err(|e| StackError::Decode(path.to_path_buf(), e.to_string()))?;
+    let mut reader = reader;
+    // A stack holds hundreds of camera frames: the default 512 MiB per-image
+    // limit would refuse a legitimate 100-megapixel 16-bit frame.
+    reader.limits(image::Limits::no_limits());
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Unsupported(u) => {
+            StackError::Unsupported(path.to_path_buf(), u.to_string())
+        }
+        image::ImageError::Limits(l) => StackError::Open(path.to_path_buf(), l.to_string()),
+        other => StackError::Decode(path.to_path_buf(), other.to_string()),
+    })?;
     from_dynamic(img, path)
 }
 
@@ -294,23 +326,26 @@ impl ImageStack {
 
     /// The level at and above which a sample is treated as saturated.
     ///
-    /// Integer data: just under the largest value present, if that value is
-    /// common enough to be a clipping plateau (cameras that clip at 12 or 14
-    /// bits inside 16-bit files included), else just under full scale.
+    /// Integer data: just under the largest value present if that value is a
+    /// clipping plateau (at least [`PLATEAU_MIN_SAMPLES`] samples and 1e-5 of
+    /// them: cameras that clip at 12 or 14 bits inside 16-bit files), else
+    /// just under full scale. Float data (HDR) has no saturation level; only
+    /// non-finite samples are refused.
     #[must_use]
     pub fn saturation_level(&self) -> f32 {
+        let full = self.depth.full_scale();
+        if !full.is_finite() {
+            return f32::INFINITY;
+        }
         let total = (self.size_bytes() / self.depth_bytes()).max(1) as f64;
-        let plateau = self.samples_at_max as f64 / total > 1e-5;
-        let top = if plateau && self.max_sample > 0.0 {
+        let plateau =
+            self.samples_at_max >= PLATEAU_MIN_SAMPLES && self.samples_at_max as f64 / total > 1e-5;
+        let top = if plateau && self.max_sample > 0.0 && self.max_sample < full {
             self.max_sample
         } else {
-            self.depth.full_scale()
+            full
         };
-        if top.is_finite() {
-            top - (0.005 * top).max(1.0)
-        } else {
-            f32::INFINITY
-        }
+        top - (0.005 * top).max(1.0)
     }
 
     fn depth_bytes(&self) -> usize {
@@ -367,7 +402,15 @@ impl Builder {
         let pixels = head.width * head.height;
         let tiles = pixels.div_ceil(TILE_PIXELS);
         let len_u128 = tiles as u128 * TILE_PIXELS as u128 * count as u128 * head.channels as u128;
-        let len = usize::try_from(len_u128).map_err(|_| StackError::TooLarge(len_u128))?;
+        let bytes = len_u128 * head.depth().bytes() as u128;
+        let len =
+            usize::try_from(len_u128).map_err(|_| StackError::TooLarge(bytes, total_memory()))?;
+        // Allocation failure aborts the process; refuse what cannot fit first.
+        if let Some(total) = total_memory() {
+            if bytes > u128::from(total) {
+                return Err(StackError::TooLarge(bytes, Some(total)));
+            }
+        }
         let data = match head.depth() {
             SampleDepth::U8 => StackData::U8(vec![0; len]),
             SampleDepth::U16 => StackData::U16(vec![0; len]),
@@ -534,5 +577,32 @@ mod tests {
         let s = ImageStack::from_images(vec![img], &[]).unwrap();
         let sat = s.saturation_level();
         assert!(sat < 4095.0 && sat > 4000.0, "{sat}");
+    }
+}
+
+#[cfg(test)]
+mod saturation_tests {
+    use super::*;
+    use image::{ImageBuffer, Luma, Rgb};
+
+    #[test]
+    fn small_clean_stacks_have_no_plateau() {
+        let imgs = (0..3)
+            .map(|i| {
+                DynamicImage::ImageLuma16(ImageBuffer::from_pixel(1, 1, Luma([1000 + i as u16])))
+            })
+            .collect();
+        let s = ImageStack::from_images(imgs, &[]).unwrap();
+        assert!(s.saturation_level() > 65000.0, "{}", s.saturation_level());
+    }
+
+    #[test]
+    fn float_stacks_have_no_saturation_level_and_skip_nan() {
+        let img = DynamicImage::ImageRgb32F(ImageBuffer::from_fn(16, 16, |x, _| {
+            Rgb([if x == 0 { f32::NAN } else { 1.0 }, 0.5, 0.25])
+        }));
+        let s = ImageStack::from_images(vec![img], &[]).unwrap();
+        assert_eq!(s.saturation_level(), f32::INFINITY);
+        assert_eq!(s.max_sample, 1.0, "NaN must not reset the running maximum");
     }
 }

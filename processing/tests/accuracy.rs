@@ -183,3 +183,37 @@ fn falloff_field_corrects_near_lights() {
     let e_flat = error(&t, &stack, &dirs, Some(&flat), SolverId::Robust);
     assert!(e_field < 0.7 * e_flat, "field {e_field} vs flat {e_flat}");
 }
+
+#[test]
+fn float_input_with_nan_samples_drops_only_those_samples() {
+    // HDR float images in [0, 1] with a clipped patch and a few NaN samples.
+    let t = tablet();
+    let dirs = fibonacci_hemisphere(LIGHTS, 12.0);
+    let lights = SimLight::white(&dirs);
+    let opt = CaptureOptions::ideal(SampleDepth::F32);
+    let imgs = lights
+        .iter()
+        .enumerate()
+        .map(|(j, l)| {
+            let mut img = t.render(l, &opt, j as u64).to_rgb32f();
+            if j % 7 == 0 {
+                img.put_pixel(100, 90, image::Rgb([f32::NAN, f32::INFINITY, 0.5]));
+            }
+            image::DynamicImage::ImageRgb32F(img)
+        })
+        .collect();
+    let stack = ImageStack::from_images(imgs, &[]).unwrap();
+    let input = PsInput {
+        stack: &stack,
+        directions: &dirs,
+        calibration: None,
+        mask: None,
+    };
+    let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
+    assert_eq!(
+        r.stats.undefined, 0,
+        "a bad sample must not undefine its pixel"
+    );
+    let (mean, _, _) = angular_error_deg(&r.normals, &t.normals, Some(&t.tablet_mask));
+    assert!(mean < 0.1, "{mean}");
+}

@@ -87,6 +87,11 @@ fn malformed_light_files() {
             "not_there.png",
         ),
         ("empty.lp", String::new(), "is empty"),
+        (
+            "two.lp",
+            "2\nimg_000.png 0 0 1\nimg_001.png 0.6 0 0.8\n".to_owned(),
+            "at least 3",
+        ),
     ];
     for (name, text, needle) in cases {
         let lp = lp_with(&fx, name, &text);
@@ -173,6 +178,40 @@ fn bad_options() {
     fails(&fx.path("nowhere"), &out, &[], "nowhere");
     std::fs::copy(&fx.capture_lp, fx.path("capture").join("second.lp")).unwrap();
     fails(&fx.path("capture"), &out, &[], "2 .lp light files");
+}
+
+#[test]
+fn a_folder_in_the_way_fails_before_anything_is_replaced() {
+    let fx = fixture();
+    let out = fx.path("out");
+    std::fs::create_dir_all(out.join("albedo.png")).unwrap();
+    fails(&fx.capture_lp, &out, &[], "albedo.png");
+    assert!(!out.join("report.json").exists());
+}
+
+#[test]
+fn an_over_exposed_white_sheet_names_its_image() {
+    let fx = fixture();
+    let white = fx.path("white");
+    let first = std::fs::read_to_string(&fx.white_lp).unwrap();
+    let name = first
+        .lines()
+        .nth(3)
+        .unwrap()
+        .rsplitn(4, ' ')
+        .last()
+        .unwrap()
+        .to_owned();
+    image::RgbImage::from_pixel(48, 36, image::Rgb([255, 255, 255]))
+        .save(white.join(&name))
+        .unwrap();
+    let out = fx.path("out");
+    fails(
+        &fx.capture_lp,
+        &out,
+        &[OsStr::new("--white"), white.as_os_str()],
+        &name,
+    );
 }
 
 #[test]

@@ -9,7 +9,7 @@ use wedgelight_processing::geometry::angle_deg;
 use wedgelight_processing::lp::LightFile;
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::{self, PsInput, PsOptions, PsResult, PsStats, SolverId};
-use wedgelight_processing::stack::ImageStack;
+use wedgelight_processing::stack::{ImageStack, StackError};
 use wedgelight_processing::{Progress, Vec3};
 
 use crate::outputs::Staged;
@@ -220,7 +220,17 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             &white.display().to_string(),
             &options,
         )
-        .map_err(|e| CliError::new(format!("white-sheet folder {}: {e}", white.display())))?;
+        .map_err(|e| match e {
+            calibration::CalibrationError::DarkLight(j)
+            | calibration::CalibrationError::OverExposed(j) => {
+                let image = white_lights
+                    .entries
+                    .get(j)
+                    .map_or_else(String::new, |e| e.image.display().to_string());
+                CliError::new(format!("{image}: {e}"))
+            }
+            other => CliError::new(format!("white-sheet folder {}: {other}", white.display())),
+        })?;
         Some(cal)
     } else if let Some(path) = &args.calibration {
         let cal = LightCalibration::load(path)?;
@@ -253,7 +263,13 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
 
     // Decode.
     let t_decode = Instant::now();
-    let stack = ImageStack::load(&lights.images(), &progress)?;
+    let stack = ImageStack::load(&lights.images(), &progress).map_err(|e| match e {
+        StackError::TooLarge(..) => CliError::new(format!(
+            "the images of light file {}: {e}",
+            lp_path.display()
+        )),
+        other => other.into(),
+    })?;
     let decode_s = t_decode.elapsed().as_secs_f64();
     if let (Some(cal), Some([cw, ch])) = (
         &calibration,
@@ -285,9 +301,21 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         solver,
         ..PsOptions::default()
     };
-    let result = ps::solve(&input, &options, &progress)?;
+    let result = ps::solve(&input, &options, &progress).map_err(|e| match e {
+        ps::PsError::TooFewLights(n) => CliError::new(format!(
+            "light file {} lists only {n} lights, and photometric stereo needs at least 3",
+            lp_path.display()
+        )),
+        other => CliError::from(other),
+    })?;
     let solve_s = t_solve.elapsed().as_secs_f64();
     bar.finish();
+    if result.stats.solved == 0 {
+        return Err(CliError::new(format!(
+            "no pixel of the capture in {} could be solved: every pixel had fewer than three usable lights (over- or under-exposed, or a wrong mask)",
+            lp_path.display()
+        )));
+    }
     warnings.extend(solution_warnings(&result.stats, stack.len()));
 
     // Write.
