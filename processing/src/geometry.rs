@@ -40,16 +40,6 @@ impl Vec3 {
         Self::new(self.x * s, self.y * s, self.z * s)
     }
 
-    #[must_use]
-    pub fn add(self, o: Self) -> Self {
-        Self::new(self.x + o.x, self.y + o.y, self.z + o.z)
-    }
-
-    #[must_use]
-    pub fn sub(self, o: Self) -> Self {
-        Self::new(self.x - o.x, self.y - o.y, self.z - o.z)
-    }
-
     /// Unit vector in the same direction; `None` for a zero or non-finite vector.
     #[must_use]
     pub fn normalized(self) -> Option<Self> {
@@ -65,6 +55,20 @@ impl Vec3 {
     #[must_use]
     pub fn to_array(self) -> [f32; 3] {
         [self.x, self.y, self.z]
+    }
+}
+
+impl std::ops::Add for Vec3 {
+    type Output = Self;
+    fn add(self, o: Self) -> Self {
+        Self::new(self.x + o.x, self.y + o.y, self.z + o.z)
+    }
+}
+
+impl std::ops::Sub for Vec3 {
+    type Output = Self;
+    fn sub(self, o: Self) -> Self {
+        Self::new(self.x - o.x, self.y - o.y, self.z - o.z)
     }
 }
 

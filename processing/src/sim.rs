@@ -523,7 +523,7 @@ pub fn shadow_map(hf: &[f32], w: usize, h: usize, l: Vec3) -> Vec<bool> {
 /// Torrance-Sparrow specular radiance factor for view +z: D G F / (4 n.v).
 fn torrance_sparrow(n: Vec3, l: Vec3, s: &Specular) -> f32 {
     let v = Vec3::new(0.0, 0.0, 1.0);
-    let Some(hv) = l.add(v).normalized() else {
+    let Some(hv) = (l + v).normalized() else {
         return 0.0;
     };
     let (nh, nv, nl, vh) = (n.dot(hv), n.dot(v), n.dot(l), v.dot(hv));
@@ -575,7 +575,7 @@ fn render_surface(
                         (h as f32 / 2.0 - row as f32 - 0.5) * mm,
                         height * mm,
                     );
-                    let d2 = led.sub(pt).dot(led.sub(pt));
+                    let d2 = (led - pt).dot(led - pt);
                     irradiance = nearl.dome_radius_mm * nearl.dome_radius_mm / d2;
                 }
                 let (dx, dy) = (

@@ -1,6 +1,8 @@
 //! Accuracy of the solvers and the calibration against the simulated
 //! tablet's exact ground truth (the bars of issue 2 / DESIGN.md section 7).
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use wedgelight_processing::calibration::{DomeIdentity, LightCalibration, WhiteSheetOptions};
 use wedgelight_processing::geometry::fibonacci_hemisphere;
 use wedgelight_processing::progress::Progress;

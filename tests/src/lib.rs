@@ -1,6 +1,8 @@
 //! Shared fixtures of the end-to-end tests: small simulated captures, and the
 //! real `wedgelight` binary.
 
+#![allow(clippy::unwrap_used, clippy::missing_panics_doc)] // test support: failing loudly is the point
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

@@ -1,6 +1,8 @@
 //! Every error a user can cause: a non-zero exit, one plain sentence on
 //! stderr naming the file, no panic, and no `normals.exr` left behind.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 

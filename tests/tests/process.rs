@@ -1,5 +1,7 @@
 //! `wedgelight process` and `wedgelight demo` as a user runs them.
 
+#![allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
+
 use std::ffi::OsStr;
 
 use wedgelight_processing::stack::SampleDepth;
