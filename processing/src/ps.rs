@@ -61,8 +61,11 @@ pub struct RobustOptions {
     /// least-squares fit over its unsaturated lights. Plays the role of the
     /// paper's I_low = 10/255, whatever the bit depth or exposure.
     pub shadow_fraction: f32,
-    /// Inliers have |residual| <= `residual_sigmas` x the robust residual scale.
+    /// Inliers have residual >= -`residual_sigmas` x the robust residual scale
+    /// (measurements darker than the model: shadow edges)...
     pub residual_sigmas: f32,
+    /// ...and residual <= `highlight_sigmas` x the scale (brighter: highlights).
+    pub highlight_sigmas: f32,
     /// The residual scale never drops below this fraction of |G|, so that
     /// near-perfect data does not reject its own quantisation noise.
     pub min_scale_fraction: f32,
@@ -75,7 +78,8 @@ impl Default for RobustOptions {
     fn default() -> Self {
         Self {
             shadow_fraction: 0.05,
-            residual_sigmas: 2.0,
+            residual_sigmas: 2.5,
+            highlight_sigmas: 1.5,
             min_scale_fraction: 0.004,
             max_iterations: 4,
             convergence_rad: 2e-4,
@@ -205,8 +209,9 @@ struct Scratch {
     usable: Vec<f32>,
     /// 1 for the lights of the current fit.
     w: Vec<f32>,
-    /// |residual| per light; +inf where the light faces away from the normal.
-    r_abs: Vec<f32>,
+    /// Residual (measured - predicted) per light; +inf where the light faces
+    /// away from the normal.
+    resid: Vec<f32>,
     /// Histogram of |residual| for the median, and each light's bin.
     hist: Vec<u32>,
     bins: Vec<u32>,
@@ -654,7 +659,7 @@ impl Ctx<'_> {
         s.g.resize(np, 0.0);
         s.usable.resize(np, 0.0);
         s.w.resize(np, 0.0);
-        s.r_abs.resize(np, 0.0);
+        s.resid.resize(np, 0.0);
         s.bins.resize(np, 0);
 
         // Gather this pixel's samples into planar, intensity-calibrated
@@ -768,7 +773,7 @@ impl Ctx<'_> {
         }
     }
 
-    /// Fills `s.r_abs` for the fit `g`; returns the median |residual| of the
+    /// Fills `s.resid` for the fit `g`; returns the median |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     ///
     /// The median comes from a histogram in steps of 1/1024 of |G| (then
@@ -792,8 +797,11 @@ impl Ctx<'_> {
             let pred = F4::load(&li.lx[j..j + LANES]) * gx4
                 + F4::load(&li.ly[j..j + LANES]) * gy4
                 + F4::load(&li.lz[j..j + LANES]) * gz4;
-            let r = (F4::load(&s.g[j..j + LANES]) - pred).abs();
-            r.positive_or_inf(pred).store(&mut s.r_abs[j..j + LANES]);
+            let signed = F4::load(&s.g[j..j + LANES]) - pred;
+            let r = signed.abs();
+            signed
+                .positive_or_inf(pred)
+                .store(&mut s.resid[j..j + LANES]);
             // Round to the nearest bin without a float-to-int conversion:
             // adding 2^23 leaves the integer in the mantissa.
             let binned = (r * inv4).min(top4) + F4::splat(8_388_608.0);
@@ -826,7 +834,7 @@ impl Ctx<'_> {
         Some(HIST_BINS as f32 * step)
     }
 
-    /// Fills `s.r_abs` for the fit `g`; returns the mean |residual| of the
+    /// Fills `s.resid` for the fit `g`; returns the mean |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     fn residual_mean_abs(&self, s: &mut Scratch, g: [f64; 3]) -> Option<f32> {
         let li = self.lighting;
@@ -841,8 +849,11 @@ impl Ctx<'_> {
             let pred = F4::load(&li.lx[j..j + LANES]) * gx4
                 + F4::load(&li.ly[j..j + LANES]) * gy4
                 + F4::load(&li.lz[j..j + LANES]) * gz4;
-            let r = (F4::load(&s.g[j..j + LANES]) - pred).abs();
-            r.positive_or_inf(pred).store(&mut s.r_abs[j..j + LANES]);
+            let signed = F4::load(&s.g[j..j + LANES]) - pred;
+            let r = signed.abs();
+            signed
+                .positive_or_inf(pred)
+                .store(&mut s.resid[j..j + LANES]);
             let w = F4::load(&s.w[j..j + LANES]);
             sum = sum + w * r;
             count = count + w;
@@ -884,16 +895,22 @@ impl Ctx<'_> {
                 1.2533 * self.residual_mean_abs(s, g)?
             };
             let scale = sigma.max(opt.min_scale_fraction * norm);
-            let limit = opt.residual_sigmas * scale;
+            // Asymmetric: a highlight (brighter than the model) is cut sooner
+            // than a shadow-edge darkening; Lambertian noise is symmetric.
+            let (below4, above4) = (
+                F4::splat(-opt.residual_sigmas * scale),
+                F4::splat(opt.highlight_sigmas * scale),
+            );
             // Update the normal equations by the lights that changed side
             // only: after the first passes, few do.
             let before = ne;
             s.flipped.clear();
-            let limit4 = F4::splat(limit);
             let mut j = 0;
             while j < li.padded {
+                let r = F4::load(&s.resid[j..j + LANES]);
                 let keep = F4::load(&s.usable[j..j + LANES])
-                    .where_le(F4::load(&s.r_abs[j..j + LANES]), limit4);
+                    .where_le(r, above4)
+                    .where_le(below4, r);
                 let old = F4::load(&s.w[j..j + LANES]);
                 if keep.0 != old.0 {
                     for i in j..j + LANES {
