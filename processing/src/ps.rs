@@ -903,7 +903,6 @@ impl Ctx<'_> {
             );
             // Update the normal equations by the lights that changed side
             // only: after the first passes, few do.
-            let before = ne;
             s.flipped.clear();
             let mut j = 0;
             while j < li.padded {
@@ -941,8 +940,6 @@ impl Ctx<'_> {
                     for &j in &s.flipped {
                         s.w[j as usize] = 1.0 - s.w[j as usize];
                     }
-                    ne = before;
-                    let _ = ne;
                     break;
                 }
             }

@@ -606,3 +606,75 @@ mod saturation_tests {
         assert_eq!(s.max_sample, 1.0, "NaN must not reset the running maximum");
     }
 }
+
+#[cfg(test)]
+mod format_tests {
+    use super::*;
+    use image::{ImageBuffer, Luma, Rgb};
+
+    fn load(paths: &[PathBuf]) -> ImageStack {
+        ImageStack::load(paths, &Progress::none()).unwrap()
+    }
+
+    #[test]
+    fn png_tiff_jpeg_and_exr_in_grey_and_rgb() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = |name: &str| dir.path().join(name);
+        let grey16 = ImageBuffer::from_fn(10, 6, |x, y| Luma([(x * 1000 + y) as u16]));
+        let rgb8 = ImageBuffer::from_fn(10, 6, |x, y| Rgb([x as u8 * 20, y as u8 * 30, 7u8]));
+        let mut paths = Vec::new();
+        for (i, ext) in ["png", "tiff"].iter().enumerate() {
+            let path = p(&format!("g{i}.{ext}"));
+            grey16.save(&path).unwrap();
+            paths.push(path);
+        }
+        let s = load(&paths);
+        assert_eq!((s.channels(), s.depth(), s.len()), (1, SampleDepth::U16, 2));
+        assert_eq!(s.sample(3 + 2 * 10, 1, 0), 3002.0, "TIFF 16-bit grey");
+
+        let mut paths = Vec::new();
+        for (i, ext) in ["png", "tiff", "jpg"].iter().enumerate() {
+            let path = p(&format!("c{i}.{ext}"));
+            rgb8.save(&path).unwrap();
+            paths.push(path);
+        }
+        let s = load(&paths);
+        assert_eq!((s.channels(), s.depth(), s.len()), (3, SampleDepth::U8, 3));
+        assert_eq!(s.sample(4, 1, 0), 80.0, "TIFF 8-bit RGB");
+        assert!(
+            (s.sample(4, 2, 0) - 80.0).abs() < 12.0,
+            "JPEG is lossy but close"
+        );
+
+        let px: Vec<[f32; 3]> = (0..60).map(|i| [i as f32 * 0.01, 0.5, 0.25]).collect();
+        let mut paths = Vec::new();
+        for i in 0..2 {
+            let path = p(&format!("f{i}.exr"));
+            crate::maps::write_exr_rgb(&path, 10, 6, &px).unwrap();
+            paths.push(path);
+        }
+        let s = load(&paths);
+        assert_eq!((s.channels(), s.depth()), (3, SampleDepth::F32));
+        assert!((s.sample(7, 1, 0) - 0.07).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_mismatched_file_on_disk_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("a.png");
+        let b = dir.path().join("b.png");
+        ImageBuffer::from_pixel(4, 4, Rgb([1u8, 2, 3]))
+            .save(&a)
+            .unwrap();
+        ImageBuffer::from_pixel(4, 4, Luma([1u16]))
+            .save(&b)
+            .unwrap();
+        let e = ImageStack::load(&[a, b], &Progress::none())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("b.png") && e.contains("grey 16-bit") && e.contains("RGB 8-bit"),
+            "{e}"
+        );
+    }
+}
