@@ -198,6 +198,8 @@ struct Lighting {
     lz: Vec<f32>,
     /// 1 / e_jc, `[light * channels + c]`.
     inv_rgb: Vec<f32>,
+    /// Whether the light emits in every channel (else it is never usable).
+    emits: Vec<bool>,
     /// Fall-off polynomial coefficients, planar `[k * padded + light]`, or empty.
     falloff: Vec<f32>,
 }
@@ -389,6 +391,10 @@ fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsEr
         lx: pad(|d| d.x),
         ly: pad(|d| d.y),
         lz: pad(|d| d.z),
+        emits: inv_rgb
+            .chunks_exact(channels)
+            .map(|c| c.iter().all(|&x| x > 0.0))
+            .collect(),
         inv_rgb,
         falloff,
     })
@@ -591,6 +597,16 @@ impl Lanes {
         Self(out)
     }
 
+    /// Bitwise equality of all lanes, as one vectorisable reduction.
+    #[inline(always)]
+    fn same(self, o: Self) -> bool {
+        let mut diff = 0u32;
+        for i in 0..LANES {
+            diff |= self.0[i].to_bits() ^ o.0[i].to_bits();
+        }
+        diff == 0
+    }
+
     #[inline(always)]
     fn sum(self) -> f64 {
         self.0.iter().map(|&x| f64::from(x)).sum()
@@ -682,17 +698,17 @@ impl Ctx<'_> {
 
         // Gather this pixel's samples into planar, intensity-calibrated
         // values `v[c * np + j]`; flag saturated ones (NaN counts too).
-        let stride = TILE_PIXELS * C;
         let mut saturated = 0u32;
-        let runs = tile.chunks_exact(stride).zip(li.inv_rgb.chunks_exact(C));
-        for (j, (run, inv)) in runs.enumerate().take(nl) {
-            let px = &run[k * C..k * C + C];
-            // Saturated, non-finite, or a channel this LED does not emit.
-            let (mut ok, mut clipped) = (true, false);
+        let block = &tile[k * nl * C..(k + 1) * nl * C];
+        let lights = block.chunks_exact(C).zip(li.inv_rgb.chunks_exact(C));
+        for (j, (px, inv)) in lights.enumerate() {
+            // Usable unless saturated, non-finite, or from a channel this LED
+            // does not emit. Non-short-circuit `&` and `|` keep it branch-free.
+            let (mut ok, mut clipped) = (li.emits[j], false);
             for c in 0..C {
                 let raw = px[c].to_f32();
                 clipped |= raw >= self.sat;
-                ok &= raw < self.sat && raw > -f32::INFINITY && inv[c] > 0.0;
+                ok &= (raw < self.sat) & (raw > -f32::INFINITY);
             }
             for c in 0..C {
                 // Zero, not NaN, where unusable: it is summed with weight 0.
@@ -934,7 +950,7 @@ impl Ctx<'_> {
                     .where_le(r, above4)
                     .where_le(below4, r);
                 let old = Lanes::load(&s.w[j..j + LANES]);
-                if keep.0 != old.0 {
+                if !keep.same(old) {
                     for i in j..j + LANES {
                         let delta = keep.0[i - j] - s.w[i];
                         if delta != 0.0 {

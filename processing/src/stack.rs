@@ -1,9 +1,9 @@
 //! The image stack: one image per light, held compactly for per-pixel solving.
 //!
 //! Layout: pixels in raster order are grouped into tiles of [`TILE_PIXELS`];
-//! inside a tile, samples are ordered `[light][pixel][channel]`. A solver
-//! walks one tile at a time, so all of a pixel's measurements sit in a few
-//! kilobytes, and samples keep the images' own bit depth (no f64, no f32 for
+//! inside a tile, samples are ordered `[pixel][light][channel]`, so all of a
+//! pixel's measurements are one contiguous run (768 bytes for 256 RGB 8-bit
+//! lights), and samples keep the images' own bit depth (no f64, no f32 for
 //! 8-bit input): 256 RGB 8-bit images of 1600x1200 take 1.0x their raw size.
 
 use std::path::{Path, PathBuf};
@@ -16,7 +16,7 @@ use crate::progress::Progress;
 /// Samples at one value needed before it counts as a clipping plateau.
 pub const PLATEAU_MIN_SAMPLES: u64 = 64;
 
-/// Pixels per tile. 64 RGB pixels x 256 lights of 8 bits is 48 KiB.
+/// Pixels per tile (the unit of parallel work). 64 RGB pixels x 256 lights of 8 bits is 48 KiB.
 pub const TILE_PIXELS: usize = 64;
 
 /// How samples are stored.
@@ -235,7 +235,8 @@ impl ImageStack {
         progress.advance("decode", 1, paths.len());
         // Decode a few images per thread at a time, then scatter them into
         // tiles in parallel: bounded extra memory, no unsafe shared writes.
-        let batch = (rayon::current_num_threads() * 2).max(2);
+        // Large enough that each pixel block is written in few passes.
+        let batch = (rayon::current_num_threads() * 2).max(16);
         let mut start = 1;
         while start < paths.len() {
             if progress.is_cancelled() {
@@ -361,8 +362,8 @@ impl ImageStack {
     #[must_use]
     pub fn sample(&self, pixel: usize, light: usize, channel: usize) -> f32 {
         let i = (pixel / TILE_PIXELS) * self.tile_len()
-            + light * TILE_PIXELS * self.channels
-            + (pixel % TILE_PIXELS) * self.channels
+            + (pixel % TILE_PIXELS) * self.count * self.channels
+            + light * self.channels
             + channel;
         match &self.data {
             StackData::U8(v) => f32::from(v[i]),
@@ -467,7 +468,7 @@ impl Builder {
         let count = self.count;
         let pixels = self.width * self.height;
         let tile_len = TILE_PIXELS * count * ch;
-        let run = TILE_PIXELS * ch;
+        let pixel_len = count * ch;
         macro_rules! scatter {
             ($dst:expr, $variant:ident) => {{
                 let srcs: Vec<&[_]> = batch
@@ -481,10 +482,24 @@ impl Builder {
                     .enumerate()
                     .for_each(|(t, tile)| {
                         let p0 = t * TILE_PIXELS;
-                        let n = (pixels - p0).min(TILE_PIXELS) * ch;
-                        for (k, src) in srcs.iter().enumerate() {
-                            let off = (first + k) * run;
-                            tile[off..off + n].copy_from_slice(&src[p0 * ch..p0 * ch + n]);
+                        let n = (pixels - p0).min(TILE_PIXELS);
+                        // Each pixel's block holds all its lights: write this
+                        // batch's lights, which are adjacent, pixel by pixel.
+                        for (k, block) in tile.chunks_exact_mut(pixel_len).take(n).enumerate() {
+                            let dst = &mut block[first * ch..(first + srcs.len()) * ch];
+                            let at = (p0 + k) * ch;
+                            // Fixed-size copies: a 3-byte `copy_from_slice` is a memcpy call.
+                            if ch == 3 {
+                                for (d, src) in dst.chunks_exact_mut(3).zip(&srcs) {
+                                    d[0] = src[at];
+                                    d[1] = src[at + 1];
+                                    d[2] = src[at + 2];
+                                }
+                            } else {
+                                for (d, src) in dst.iter_mut().zip(&srcs) {
+                                    *d = src[at];
+                                }
+                            }
                         }
                     });
             }};
