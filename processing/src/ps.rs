@@ -809,6 +809,21 @@ impl Ctx<'_> {
         }
     }
 
+    /// Stores the residuals of lights `j..j + LANES` for the fit `g` in
+    /// `s.resid` (+inf for lights facing away from the normal: they cannot
+    /// light the pixel) and returns their absolute values.
+    #[inline(always)]
+    fn residual_lanes(li: &Lighting, s: &mut Scratch, j: usize, g: [Lanes; 3]) -> Lanes {
+        let pred = Lanes::load(&li.lx[j..j + LANES]) * g[0]
+            + Lanes::load(&li.ly[j..j + LANES]) * g[1]
+            + Lanes::load(&li.lz[j..j + LANES]) * g[2];
+        let signed = Lanes::load(&s.g[j..j + LANES]) - pred;
+        signed
+            .positive_or_inf(pred)
+            .store(&mut s.resid[j..j + LANES]);
+        signed.abs()
+    }
+
     /// Fills `s.resid` for the fit `g`; returns the median |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     ///
@@ -825,20 +840,12 @@ impl Ctx<'_> {
         // same bin do not serialise on one counter.
         s.hist.clear();
         s.hist.resize((HIST_BINS + 1) * 4, 0);
-        // Packed pass: |residual|, +inf for lights facing away from the
-        // normal (they cannot light the pixel), and its histogram bin.
+        // Packed pass: residuals and their histogram bins.
         let (gx4, gy4, gz4) = (Lanes::splat(gx), Lanes::splat(gy), Lanes::splat(gz));
         let (inv4, top4) = (Lanes::splat(inv_step), Lanes::splat(HIST_BINS as f32));
         let mut j = 0;
         while j < li.padded {
-            let pred = Lanes::load(&li.lx[j..j + LANES]) * gx4
-                + Lanes::load(&li.ly[j..j + LANES]) * gy4
-                + Lanes::load(&li.lz[j..j + LANES]) * gz4;
-            let signed = Lanes::load(&s.g[j..j + LANES]) - pred;
-            let r = signed.abs();
-            signed
-                .positive_or_inf(pred)
-                .store(&mut s.resid[j..j + LANES]);
+            let r = Self::residual_lanes(li, s, j, [gx4, gy4, gz4]);
             // Round to the nearest bin without a float-to-int conversion:
             // adding 2^23 leaves the integer in the mantissa.
             let binned = (r * inv4).min(top4) + Lanes::splat(8_388_608.0);
@@ -884,14 +891,7 @@ impl Ctx<'_> {
         let (mut sum, mut count) = (Lanes::ZERO, Lanes::ZERO);
         let mut j = 0;
         while j < li.padded {
-            let pred = Lanes::load(&li.lx[j..j + LANES]) * gx4
-                + Lanes::load(&li.ly[j..j + LANES]) * gy4
-                + Lanes::load(&li.lz[j..j + LANES]) * gz4;
-            let signed = Lanes::load(&s.g[j..j + LANES]) - pred;
-            let r = signed.abs();
-            signed
-                .positive_or_inf(pred)
-                .store(&mut s.resid[j..j + LANES]);
+            let r = Self::residual_lanes(li, s, j, [gx4, gy4, gz4]);
             let w = Lanes::load(&s.w[j..j + LANES]);
             sum = sum + w * r;
             count = count + w;

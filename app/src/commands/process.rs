@@ -196,19 +196,19 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
 
     // Light calibration.
     let t_cal = Instant::now();
+    let dome = DomeIdentity {
+        model: args
+            .dome_model
+            .clone()
+            .unwrap_or_else(|| "unknown".to_owned()),
+        firmware: String::new(),
+        led_count: directions.len(),
+    };
     let calibration: Option<LightCalibration> = if let Some(white) = &args.white {
         let white_lp = resolve_lp(white, "white-sheet folder")?;
         let white_lights = LightFile::read(&white_lp)?;
         check_same_lights(&white_lights.directions(), &directions, &white_lp)?;
         let sheet = ImageStack::load(&white_lights.images(), &progress)?;
-        let dome = DomeIdentity {
-            model: args
-                .dome_model
-                .clone()
-                .unwrap_or_else(|| "unknown".to_owned()),
-            firmware: String::new(),
-            led_count: directions.len(),
-        };
         let options = WhiteSheetOptions {
             falloff: !args.no_falloff,
             ..WhiteSheetOptions::default()
@@ -238,14 +238,6 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         Some(cal)
     } else if let Some(path) = &args.light_intensities {
         let rgb = calibration::read_intensities(path, directions.len())?;
-        let dome = DomeIdentity {
-            model: args
-                .dome_model
-                .clone()
-                .unwrap_or_else(|| "unknown".to_owned()),
-            firmware: String::new(),
-            led_count: directions.len(),
-        };
         Some(LightCalibration::from_intensities(
             &rgb,
             &directions,
