@@ -14,7 +14,7 @@
 //!   level; least squares; residuals; keep the small-residual lights;
 //!   re-solve; until the inlier set stops changing, the normal stops moving
 //!   or `max_iterations` passes. The window follows each pixel's own data
-//!   (a fraction of |G| of its first fit), not fixed 10..240 levels, so dark
+//!   (a fraction of its own mean level), not fixed 10..240 levels, so dark
 //!   16-bit captures and any exposure work unchanged.
 
 use rayon::prelude::*;
@@ -57,9 +57,10 @@ impl SolverId {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RobustOptions {
-    /// Shadow floor as a fraction of the pixel's own level, |G| of a first
-    /// least-squares fit over its unsaturated lights. Plays the role of the
-    /// paper's I_low = 10/255, whatever the bit depth or exposure.
+    /// Shadow floor as a fraction of the pixel's own level: twice its mean
+    /// calibrated value over unsaturated lights (about |G| for lights spread
+    /// over the hemisphere). Plays the role of the paper's I_low = 10/255,
+    /// whatever the bit depth or exposure.
     pub shadow_fraction: f32,
     /// Inliers have residual >= -`residual_sigmas` x the robust residual scale
     /// (measurements darker than the model: shadow edges)...
@@ -756,16 +757,14 @@ impl Ctx<'_> {
         }
 
         s.w.copy_from_slice(&s.usable);
-        let Some(mut g) = self.fit(s) else {
-            return UNDEFINED;
+        let g = match self.options.solver {
+            SolverId::L2 => self.fit(s),
+            SolverId::Robust => self.robust(s),
         };
-        if self.options.solver == SolverId::Robust {
-            match self.robust(s, g) {
-                Some(next) => g = next,
-                None => return UNDEFINED,
-            }
+        match g {
+            Some(g) => self.finish::<C>(s, g, saturated),
+            None => UNDEFINED,
         }
-        self.finish::<C>(s, g, saturated)
     }
 
     /// Least squares over the lights weighted by `s.w` (0 or 1).
@@ -903,13 +902,26 @@ impl Ctx<'_> {
 
     /// The paper's iteration: residuals, keep the small ones, re-solve.
     #[inline(always)]
-    fn robust(&self, s: &mut Scratch, g0: [f64; 3]) -> Option<[f64; 3]> {
+    fn robust(&self, s: &mut Scratch) -> Option<[f64; 3]> {
         let opt = &self.options.robust;
         let li = self.lighting;
         // The window: drop shadows and grazing lights, below a fraction of
-        // this pixel's own level (|G| of the first fit), whatever the bit
-        // depth or exposure.
-        let level = (g0[0] * g0[0] + g0[1] * g0[1] + g0[2] * g0[2]).sqrt() as f32;
+        // this pixel's own level, whatever the bit depth or exposure. The
+        // level is twice the mean over its unsaturated lights: about |G| for
+        // lights spread over the hemisphere, and one cheap pass.
+        let (mut sum, mut count) = (Lanes::ZERO, Lanes::ZERO);
+        let mut j = 0;
+        while j < li.padded {
+            let u = Lanes::load(&s.usable[j..j + LANES]);
+            sum = sum + u * Lanes::load(&s.g[j..j + LANES]);
+            count = count + u;
+            j += LANES;
+        }
+        let n = count.sum();
+        if n < 3.0 {
+            return None;
+        }
+        let level = (2.0 * sum.sum() / n) as f32;
         if !(level > 0.0) {
             return None;
         }
