@@ -276,7 +276,11 @@ impl LightCalibration {
             return Err(invalid("it lists no lights".to_owned()));
         }
         for (j, l) in cal.lights.iter().enumerate() {
-            if !l.rgb.iter().all(|c| c.is_finite() && *c > 0.0) {
+            if !l
+                .rgb
+                .iter()
+                .all(|c| c.is_finite() && *c >= f32::MIN_POSITIVE)
+            {
                 return Err(invalid(format!(
                     "light {j} has an intensity that is not a positive number"
                 )));

@@ -121,6 +121,8 @@ pub enum PsError {
     LightCountMismatch { lights: usize, images: usize },
     #[error("photometric stereo needs at least 3 lights, got {0}")]
     TooFewLights(usize),
+    #[error("light {0} has no valid direction (zero or not finite)")]
+    BadDirection(usize),
     #[error("the mask is {found} pixels but the images are {expected}")]
     MaskSize { found: usize, expected: usize },
     #[error("the calibration has {calibrated} lights but there are {lights} images")]
@@ -185,7 +187,8 @@ impl PsResult {
 /// the kernel was no faster than this portable one).
 const LANES: usize = 16;
 
-/// Residual histogram: bins per |G|, and bins in all (the last catches the rest).
+/// Residual histogram: bins per |G|, and the number of bins; one more bin
+/// catches everything above HIST_BINS / HIST_STEPS_PER_G = 0.16 |G|.
 const HIST_STEPS_PER_G: f32 = 1024.0;
 const HIST_BINS: usize = 160;
 
@@ -207,7 +210,7 @@ struct Lighting {
 
 #[derive(Default)]
 struct Scratch {
-    /// Calibrated per-channel values `[light * C + c]`.
+    /// Calibrated per-channel values, planar `[c * padded + light]`.
     v: Vec<f32>,
     /// Calibrated grey value per light (padded).
     g: Vec<f32>,
@@ -258,6 +261,13 @@ pub fn solve(
     }
     if n_lights < 3 {
         return Err(PsError::TooFewLights(n_lights));
+    }
+    if let Some(j) = input
+        .directions
+        .iter()
+        .position(|d| !d.is_finite() || d.normalized().is_none())
+    {
+        return Err(PsError::BadDirection(j));
     }
     let (w, h) = (stack.width(), stack.height());
     let pixels = w * h;
@@ -359,11 +369,10 @@ fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsEr
                 } else {
                     l.rgb[c]
                 };
-                inv_rgb[j * channels + c] = if e > 0.0 && e.is_finite() {
-                    1.0 / e
-                } else {
-                    0.0
-                };
+                // 0 marks "does not emit": also for intensities so small that
+                // their reciprocal overflows.
+                let inv = 1.0 / e;
+                inv_rgb[j * channels + c] = if e > 0.0 && inv.is_finite() { inv } else { 0.0 };
             }
         }
         if cal.lights.iter().any(|l| l.falloff.is_some()) {
@@ -698,7 +707,8 @@ impl Ctx<'_> {
         s.bins.resize(np, 0);
 
         // Gather this pixel's samples into planar, intensity-calibrated
-        // values `v[c * np + j]`; flag saturated ones (NaN counts too).
+        // values `v[c * np + j]`; count saturated ones (NaN is unusable but
+        // not counted as saturated).
         let mut saturated = 0u32;
         let block = &tile[k * nl * C..(k + 1) * nl * C];
         let lights = block.chunks_exact(C).zip(li.inv_rgb.chunks_exact(C));
@@ -988,6 +998,7 @@ impl Ctx<'_> {
                 }
                 None => {
                     // Too few or degenerate inliers: keep the last good fit.
+                    // `ne` keeps the failed updates; harmless, as the loop ends.
                     for &j in &s.flipped {
                         s.w[j as usize] = 1.0 - s.w[j as usize];
                     }
@@ -1083,7 +1094,8 @@ fn summarize(
         max = max.max(c);
         let frac = c as f64 / n_lights as f64;
         hist[((frac * 10.0) as usize).min(9)] += 1;
-        if p % 7 == 0 {
+        // Every 7th solved pixel, the first included: enough for a median.
+        if (solved - 1) % 7 == 0 {
             res.push(residual[p]);
         }
     }

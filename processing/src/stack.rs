@@ -338,7 +338,8 @@ impl ImageStack {
         if !full.is_finite() {
             return f32::INFINITY;
         }
-        let total = (self.size_bytes() / self.depth_bytes()).max(1) as f64;
+        // Real samples only, not the zero padding of the last tile.
+        let total = (self.pixel_count() * self.count * self.channels).max(1) as f64;
         let plateau =
             self.samples_at_max >= PLATEAU_MIN_SAMPLES && self.samples_at_max as f64 / total > 1e-5;
         let top = if plateau && self.max_sample > 0.0 && self.max_sample < full {
@@ -349,18 +350,11 @@ impl ImageStack {
         top - (0.005 * top).max(1.0)
     }
 
-    fn depth_bytes(&self) -> usize {
-        match self.depth {
-            SampleDepth::U8 => 1,
-            SampleDepth::U16 => 2,
-            SampleDepth::F32 => 4,
-        }
-    }
-
     /// Sample `(pixel, light, channel)` as f32; for tests and small tools,
     /// the solvers walk tiles instead.
     #[must_use]
     pub fn sample(&self, pixel: usize, light: usize, channel: usize) -> f32 {
+        debug_assert!(pixel < self.pixel_count() && light < self.count && channel < self.channels);
         let i = (pixel / TILE_PIXELS) * self.tile_len()
             + (pixel % TILE_PIXELS) * self.count * self.channels
             + light * self.channels

@@ -219,3 +219,23 @@ fn float_input_with_nan_samples_drops_only_those_samples() {
     let (mean, _, _) = angular_error_deg(&r.normals, &t.normals, Some(&t.tablet_mask));
     assert!(mean < 0.1, "{mean}");
 }
+
+#[test]
+fn a_vanishing_light_intensity_only_loses_that_light() {
+    let t = tablet();
+    let dirs = fibonacci_hemisphere(24, 12.0);
+    let lights = SimLight::white(&dirs);
+    let stack = capture(&t, &lights, &CaptureOptions::ideal(SampleDepth::U8));
+    let mut rgb = vec![[1.0f32; 3]; dirs.len()];
+    rgb[3] = [1e-39, 1.0, 1.0];
+    let cal = LightCalibration::from_intensities(&rgb, &dirs, dome(), "test");
+    let input = PsInput {
+        stack: &stack,
+        directions: &dirs,
+        calibration: Some(&cal),
+        mask: None,
+    };
+    let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
+    assert_eq!(r.stats.undefined, 0);
+    assert!(r.stats.residual_median.is_finite());
+}
