@@ -711,28 +711,37 @@ impl Ctx<'_> {
         // not counted as saturated).
         let mut saturated = 0u32;
         let block = &tile[k * nl * C..(k + 1) * nl * C];
-        let lights = block.chunks_exact(C).zip(li.inv_rgb.chunks_exact(C));
-        for (j, (px, inv)) in lights.enumerate() {
-            // Usable unless saturated, non-finite, or from a channel this LED
-            // does not emit. Non-short-circuit `&` and `|` keep it branch-free.
-            let (mut ok, mut clipped) = (li.emits[j], false);
-            for c in 0..C {
-                let raw = px[c].to_f32();
+        // Usable unless saturated, non-finite, or from a channel this LED
+        // does not emit. Non-short-circuit `&` and `|` keep it branch-free.
+        let flags = s.usable[..nl]
+            .iter_mut()
+            .zip(block.chunks_exact(C))
+            .zip(&li.emits);
+        for ((u, px), &emits) in flags {
+            let (mut ok, mut clipped) = (emits, false);
+            for &x in px {
+                let raw = x.to_f32();
                 clipped |= raw >= self.sat;
                 ok &= (raw < self.sat) & (raw > -f32::INFINITY);
             }
-            for c in 0..C {
-                // Zero, not NaN, where unusable: it is summed with weight 0.
-                s.v[c * np + j] = if ok { px[c].to_f32() * inv[c] } else { 0.0 };
-            }
             saturated += u32::from(clipped);
-            s.usable[j] = if ok { 1.0 } else { 0.0 };
+            *u = if ok { 1.0 } else { 0.0 };
         }
-        for j in nl..np {
-            s.usable[j] = 0.0;
-            for c in 0..C {
-                s.v[c * np + j] = 0.0;
+        s.usable[nl..].fill(0.0);
+        // Planar values `v[c * np + j]`, zero (not NaN) where unusable: they
+        // are summed with weight 0.
+        for (c, plane) in s.v.chunks_exact_mut(np).enumerate() {
+            let (used, pad) = plane.split_at_mut(nl);
+            let vals = used
+                .iter_mut()
+                .zip(block.chunks_exact(C))
+                .zip(li.inv_rgb.chunks_exact(C))
+                .zip(&s.usable);
+            for (((dst, px), inv), &u) in vals {
+                let x = px[c].to_f32() * inv[c];
+                *dst = if u > 0.0 { x } else { 0.0 };
             }
+            pad.fill(0.0);
         }
         // Packed: divide by the fall-off field, average the channels.
         let (u, v) = falloff_coords(p, self.width, self.height);
@@ -790,14 +799,21 @@ impl Ctx<'_> {
         // Ten independent 4-lane sums; written on `Lanes` so that they compile
         // to packed SSE arithmetic rather than ten serial scalar chains.
         let mut acc = [Lanes::ZERO; 10];
-        let n = li.padded;
-        let mut j = 0;
-        while j < n {
-            let x = Lanes::load(&li.lx[j..j + LANES]);
-            let y = Lanes::load(&li.ly[j..j + LANES]);
-            let z = Lanes::load(&li.lz[j..j + LANES]);
-            let g = Lanes::load(&s.g[j..j + LANES]);
-            let w = Lanes::load(&s.w[j..j + LANES]);
+        let groups = li
+            .lx
+            .chunks_exact(LANES)
+            .zip(li.ly.chunks_exact(LANES))
+            .zip(li.lz.chunks_exact(LANES))
+            .zip(s.g.chunks_exact(LANES))
+            .zip(s.w.chunks_exact(LANES));
+        for ((((x, y), z), g), w) in groups {
+            let (x, y, z, g, w) = (
+                Lanes::load(x),
+                Lanes::load(y),
+                Lanes::load(z),
+                Lanes::load(g),
+                Lanes::load(w),
+            );
             let (wx, wy, wz) = (w * x, w * y, w * z);
             acc[0] = acc[0] + wx * x;
             acc[1] = acc[1] + wx * y;
@@ -809,7 +825,6 @@ impl Ctx<'_> {
             acc[7] = acc[7] + wy * g;
             acc[8] = acc[8] + wz * g;
             acc[9] = acc[9] + w;
-            j += LANES;
         }
         NormalEquations {
             a: [0, 1, 2, 3, 4, 5].map(|i| acc[i].sum()),
@@ -818,19 +833,20 @@ impl Ctx<'_> {
         }
     }
 
-    /// Stores the residuals of lights `j..j + LANES` for the fit `g` in
-    /// `s.resid` (+inf for lights facing away from the normal: they cannot
-    /// light the pixel) and returns their absolute values.
+    /// Residuals of one group of lights for the fit `g`: (residual, +inf
+    /// for lights facing away from the normal, which cannot light the pixel;
+    /// |residual|).
     #[inline(always)]
-    fn residual_lanes(li: &Lighting, s: &mut Scratch, j: usize, g: [Lanes; 3]) -> Lanes {
-        let pred = Lanes::load(&li.lx[j..j + LANES]) * g[0]
-            + Lanes::load(&li.ly[j..j + LANES]) * g[1]
-            + Lanes::load(&li.lz[j..j + LANES]) * g[2];
-        let signed = Lanes::load(&s.g[j..j + LANES]) - pred;
-        signed
-            .positive_or_inf(pred)
-            .store(&mut s.resid[j..j + LANES]);
-        signed.abs()
+    fn residual_lanes(
+        x: &[f32],
+        y: &[f32],
+        z: &[f32],
+        meas: &[f32],
+        g: [Lanes; 3],
+    ) -> (Lanes, Lanes) {
+        let pred = Lanes::load(x) * g[0] + Lanes::load(y) * g[1] + Lanes::load(z) * g[2];
+        let signed = Lanes::load(meas) - pred;
+        (signed.positive_or_inf(pred), signed.abs())
     }
 
     /// Fills `s.resid` for the fit `g`; returns the median |residual| of the
@@ -852,16 +868,23 @@ impl Ctx<'_> {
         // Packed pass: residuals and their histogram bins.
         let (gx4, gy4, gz4) = (Lanes::splat(gx), Lanes::splat(gy), Lanes::splat(gz));
         let (inv4, top4) = (Lanes::splat(inv_step), Lanes::splat(HIST_BINS as f32));
-        let mut j = 0;
-        while j < li.padded {
-            let r = Self::residual_lanes(li, s, j, [gx4, gy4, gz4]);
+        let groups = li
+            .lx
+            .chunks_exact(LANES)
+            .zip(li.ly.chunks_exact(LANES))
+            .zip(li.lz.chunks_exact(LANES))
+            .zip(s.g.chunks_exact(LANES))
+            .zip(s.resid.chunks_exact_mut(LANES))
+            .zip(s.bins.chunks_exact_mut(LANES));
+        for (((((x, y), z), meas), resid), bins) in groups {
+            let (signed, r) = Self::residual_lanes(x, y, z, meas, [gx4, gy4, gz4]);
+            signed.store(resid);
             // Round to the nearest bin without a float-to-int conversion:
             // adding 2^23 leaves the integer in the mantissa.
             let binned = (r * inv4).min(top4) + Lanes::splat(8_388_608.0);
-            for i in 0..LANES {
-                s.bins[j + i] = binned.0[i].to_bits() & 0x7F_FFFF;
+            for (b, v) in bins.iter_mut().zip(binned.0) {
+                *b = v.to_bits() & 0x7F_FFFF;
             }
-            j += LANES;
         }
         // Scalar pass: the histogram of the fit set (weights are 0 or 1).
         let mut count = 0u32;
@@ -898,13 +921,20 @@ impl Ctx<'_> {
             Lanes::splat(g[2] as f32),
         );
         let (mut sum, mut count) = (Lanes::ZERO, Lanes::ZERO);
-        let mut j = 0;
-        while j < li.padded {
-            let r = Self::residual_lanes(li, s, j, [gx4, gy4, gz4]);
-            let w = Lanes::load(&s.w[j..j + LANES]);
+        let groups = li
+            .lx
+            .chunks_exact(LANES)
+            .zip(li.ly.chunks_exact(LANES))
+            .zip(li.lz.chunks_exact(LANES))
+            .zip(s.g.chunks_exact(LANES))
+            .zip(s.resid.chunks_exact_mut(LANES))
+            .zip(s.w.chunks_exact(LANES));
+        for (((((x, y), z), meas), resid), w) in groups {
+            let (signed, r) = Self::residual_lanes(x, y, z, meas, [gx4, gy4, gz4]);
+            signed.store(resid);
+            let w = Lanes::load(w);
             sum = sum + w * r;
             count = count + w;
-            j += LANES;
         }
         let n = count.sum();
         (n >= 3.0).then(|| (sum.sum() / n) as f32)
@@ -965,24 +995,27 @@ impl Ctx<'_> {
             // Update the normal equations by the lights that changed side
             // only: after the first passes, few do.
             s.flipped.clear();
-            let mut j = 0;
-            while j < li.padded {
-                let r = Lanes::load(&s.resid[j..j + LANES]);
-                let keep = Lanes::load(&s.usable[j..j + LANES])
-                    .where_le(r, above4)
-                    .where_le(below4, r);
-                let old = Lanes::load(&s.w[j..j + LANES]);
+            let groups = s
+                .resid
+                .chunks_exact(LANES)
+                .zip(s.usable.chunks_exact(LANES))
+                .zip(s.w.chunks_exact_mut(LANES))
+                .enumerate();
+            for (group, ((r, usable), w)) in groups {
+                let r = Lanes::load(r);
+                let keep = Lanes::load(usable).where_le(r, above4).where_le(below4, r);
+                let old = Lanes::load(w);
                 if !keep.same(old) {
-                    for i in j..j + LANES {
-                        let delta = keep.0[i - j] - s.w[i];
+                    for (i, (new_w, old_w)) in keep.0.iter().zip(old.0).enumerate() {
+                        let delta = new_w - old_w;
                         if delta != 0.0 {
-                            ne.add(li, i, s.g[i], delta);
-                            s.flipped.push(i as u32);
+                            let light = group * LANES + i;
+                            ne.add(li, light, s.g[light], delta);
+                            s.flipped.push(light as u32);
                         }
                     }
-                    keep.store(&mut s.w[j..j + LANES]);
+                    keep.store(w);
                 }
-                j += LANES;
             }
             if s.flipped.is_empty() {
                 break;
