@@ -747,16 +747,24 @@ impl Ctx<'_> {
         let (u, v) = falloff_coords(p, self.width, self.height);
         let mono = [1.0, u, v, u * u, u * v, v * v].map(Lanes::splat);
         let third = Lanes::splat(1.0 / C as f32);
-        let mut j = 0;
-        while j < np {
-            let mut sum = Lanes::ZERO;
-            let usable = Lanes::load(&s.usable[j..j + LANES]);
-            if li.falloff.is_empty() {
-                for c in 0..C {
-                    sum = sum + Lanes::load(&s.v[c * np + j..c * np + j + LANES]);
+        if li.falloff.is_empty() {
+            let mut planes: [std::slice::ChunksExact<'_, f32>; C] =
+                std::array::from_fn(|c| s.v[c * np..(c + 1) * np].chunks_exact(LANES));
+            for (g, usable) in
+                s.g.chunks_exact_mut(LANES)
+                    .zip(s.usable.chunks_exact(LANES))
+            {
+                let mut sum = Lanes::ZERO;
+                for plane in &mut planes {
+                    sum = sum + plane.next().map_or(Lanes::ZERO, Lanes::load);
                 }
-                (usable * sum * third).store(&mut s.g[j..j + LANES]);
-            } else {
+                (Lanes::load(usable) * sum * third).store(g);
+            }
+        } else {
+            let mut j = 0;
+            while j < np {
+                let mut sum = Lanes::ZERO;
+                let usable = Lanes::load(&s.usable[j..j + LANES]);
                 let mut f = Lanes::ZERO;
                 for (m, mono_m) in mono.iter().enumerate() {
                     f = f + Lanes::load(&li.falloff[m * np + j..m * np + j + LANES]) * *mono_m;
@@ -771,8 +779,8 @@ impl Ctx<'_> {
                 let usable = usable.where_positive(f);
                 usable.store(&mut s.usable[j..j + LANES]);
                 (usable * sum * third).store(&mut s.g[j..j + LANES]);
+                j += LANES;
             }
-            j += LANES;
         }
 
         s.w.copy_from_slice(&s.usable);
@@ -1057,21 +1065,25 @@ impl Ctx<'_> {
         let (mut num, mut den, mut res2, mut cnt) =
             ([Lanes::ZERO; 3], Lanes::ZERO, Lanes::ZERO, Lanes::ZERO);
         let np = li.padded;
-        let mut j = 0;
-        while j < np {
-            let w = Lanes::load(&s.w[j..j + LANES]);
-            let shade = w
-                * (Lanes::load(&li.lx[j..j + LANES]) * nx4
-                    + Lanes::load(&li.ly[j..j + LANES]) * ny4
-                    + Lanes::load(&li.lz[j..j + LANES]) * nz4);
+        let mut planes: [std::slice::ChunksExact<'_, f32>; C] =
+            std::array::from_fn(|c| s.v[c * np..(c + 1) * np].chunks_exact(LANES));
+        let groups = li
+            .lx
+            .chunks_exact(LANES)
+            .zip(li.ly.chunks_exact(LANES))
+            .zip(li.lz.chunks_exact(LANES))
+            .zip(s.g.chunks_exact(LANES))
+            .zip(s.w.chunks_exact(LANES));
+        for ((((x, y), z), g), w) in groups {
+            let w = Lanes::load(w);
+            let shade = w * (Lanes::load(x) * nx4 + Lanes::load(y) * ny4 + Lanes::load(z) * nz4);
             den = den + shade * shade;
-            for c in 0..C {
-                num[c] = num[c] + Lanes::load(&s.v[c * np + j..c * np + j + LANES]) * shade;
+            for (acc, plane) in num.iter_mut().zip(&mut planes) {
+                *acc = *acc + plane.next().map_or(Lanes::ZERO, Lanes::load) * shade;
             }
-            let r = w * Lanes::load(&s.g[j..j + LANES]) - normf * shade;
+            let r = w * Lanes::load(g) - normf * shade;
             res2 = res2 + r * r;
             cnt = cnt + w;
-            j += LANES;
         }
         let (num, den, res2, count) = (
             num.map(Lanes::sum),
