@@ -187,11 +187,6 @@ impl PsResult {
 /// the kernel was no faster than this portable one).
 const LANES: usize = 16;
 
-/// Residual histogram: bins per |G|, and the number of bins; one more bin
-/// catches everything above HIST_BINS / HIST_STEPS_PER_G = 0.16 |G|.
-const HIST_STEPS_PER_G: f32 = 1024.0;
-const HIST_BINS: usize = 160;
-
 /// Everything about the lights a pixel needs, laid out for the inner loop.
 struct Lighting {
     /// Lights, and lights padded to a multiple of [`LANES`].
@@ -221,9 +216,6 @@ struct Scratch {
     /// Residual (measured - predicted) per light; +inf where the light faces
     /// away from the normal.
     resid: Vec<f32>,
-    /// Histogram of |residual| for the median, and each light's bin.
-    hist: Vec<u32>,
-    bins: Vec<u32>,
     /// Lights that changed side in the current iteration.
     flipped: Vec<u32>,
 }
@@ -586,11 +578,6 @@ impl Lanes {
         Self(self.0.map(|x| if x > 0.0 { 1.0 / x } else { 0.0 }))
     }
 
-    #[inline(always)]
-    fn min(self, o: Self) -> Self {
-        self.zip(o, f32::min)
-    }
-
     /// Lane-wise `if cond > 0 { self } else { +inf }`.
     #[inline(always)]
     fn positive_or_inf(self, cond: Self) -> Self {
@@ -704,7 +691,6 @@ impl Ctx<'_> {
         s.usable.resize(np, 0.0);
         s.w.resize(np, 0.0);
         s.resid.resize(np, 0.0);
-        s.bins.resize(np, 0);
 
         // Gather this pixel's samples into planar, intensity-calibrated
         // values `v[c * np + j]`; count saturated ones (NaN is unusable but
@@ -857,67 +843,6 @@ impl Ctx<'_> {
         (signed.positive_or_inf(pred), signed.abs())
     }
 
-    /// Fills `s.resid` for the fit `g`; returns the median |residual| of the
-    /// current fit set, or `None` if it has fewer than three lights.
-    ///
-    /// The median comes from a histogram in steps of 1/1024 of |G| (then
-    /// interpolated), not a selection: it is needed every iteration, and
-    /// sorting-based selection cost more than the rest of the solver.
-    #[inline(always)]
-    fn residual_median(&self, s: &mut Scratch, g: [f64; 3], norm: f32) -> Option<f32> {
-        let li = self.lighting;
-        let (gx, gy, gz) = (g[0] as f32, g[1] as f32, g[2] as f32);
-        let step = norm / HIST_STEPS_PER_G;
-        let inv_step = 1.0 / step;
-        // Four interleaved sub-histograms, so that runs of residuals in the
-        // same bin do not serialise on one counter.
-        s.hist.clear();
-        s.hist.resize((HIST_BINS + 1) * 4, 0);
-        // Packed pass: residuals and their histogram bins.
-        let (gx4, gy4, gz4) = (Lanes::splat(gx), Lanes::splat(gy), Lanes::splat(gz));
-        let (inv4, top4) = (Lanes::splat(inv_step), Lanes::splat(HIST_BINS as f32));
-        let groups = li
-            .lx
-            .chunks_exact(LANES)
-            .zip(li.ly.chunks_exact(LANES))
-            .zip(li.lz.chunks_exact(LANES))
-            .zip(s.g.chunks_exact(LANES))
-            .zip(s.resid.chunks_exact_mut(LANES))
-            .zip(s.bins.chunks_exact_mut(LANES));
-        for (((((x, y), z), meas), resid), bins) in groups {
-            let (signed, r) = Self::residual_lanes(x, y, z, meas, [gx4, gy4, gz4]);
-            signed.store(resid);
-            // Round to the nearest bin without a float-to-int conversion:
-            // adding 2^23 leaves the integer in the mantissa.
-            let binned = (r * inv4).min(top4) + Lanes::splat(8_388_608.0);
-            for (b, v) in bins.iter_mut().zip(binned.0) {
-                *b = v.to_bits() & 0x7F_FFFF;
-            }
-        }
-        // Scalar pass: the histogram of the fit set (weights are 0 or 1).
-        let mut count = 0u32;
-        for (j, (w, bin)) in s.w.iter().zip(&s.bins).enumerate() {
-            let w = *w as u32;
-            s.hist[*bin as usize * 4 + (j & 3)] += w;
-            count += w;
-        }
-        if count < 3 {
-            return None;
-        }
-        let half = count / 2;
-        let mut below = 0u32;
-        for (bin, c4) in s.hist.chunks_exact(4).enumerate() {
-            let c = c4[0] + c4[1] + c4[2] + c4[3];
-            if below + c > half {
-                // Bin b holds [b - 0.5, b + 0.5) steps (rounded binning).
-                let frac = (half - below) as f32 / c as f32;
-                return Some((bin as f32 - 0.5 + frac).max(0.0) * step);
-            }
-            below += c;
-        }
-        Some(HIST_BINS as f32 * step)
-    }
-
     /// Fills `s.resid` for the fit `g`; returns the mean |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     #[inline(always)]
@@ -946,6 +871,25 @@ impl Ctx<'_> {
         }
         let n = count.sum();
         (n >= 3.0).then(|| (sum.sum() / n) as f32)
+    }
+
+    /// Mean |residual| (from `s.resid`) of the fit set's lights within `limit`.
+    #[inline(always)]
+    fn trimmed_mean_abs(&self, s: &Scratch, limit: f32) -> f32 {
+        let lim = Lanes::splat(limit);
+        let (mut sum, mut count) = (Lanes::ZERO, Lanes::ZERO);
+        for (r, w) in s.resid.chunks_exact(LANES).zip(s.w.chunks_exact(LANES)) {
+            let r = Lanes::load(r).abs();
+            let w = Lanes::load(w).where_le(r, lim);
+            sum = sum + w * r.where_le(r, lim);
+            count = count + w;
+        }
+        let n = count.sum();
+        if n > 0.0 {
+            (sum.sum() / n) as f32
+        } else {
+            limit
+        }
     }
 
     /// The paper's iteration: residuals, keep the small ones, re-solve.
@@ -984,12 +928,15 @@ impl Ctx<'_> {
         let mut g = ne.solve()?;
         for it in 0..opt.max_iterations {
             let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt() as f32;
-            // The residual scale. First the median |residual| of the window,
-            // robust to half of it being shadows or highlights; then, with the
-            // gross outliers gone, the mean |residual| of the fit set, which
-            // keeps shrinking while a highlight's tail remains.
+            // The residual scale: the mean |residual| of the fit set, which
+            // keeps shrinking while outliers leave; on the first pass, over
+            // the window's lights within twice that mean, so that a few
+            // gross outliers (shadows, a highlight's peak) do not set it.
             let sigma = if it == 0 {
-                1.4826 * self.residual_median(s, g, norm)?
+                // Robust start without sorting: the mean |residual| of the
+                // lights within twice the plain mean |residual|.
+                let m1 = self.residual_mean_abs(s, g)?;
+                1.2533 * self.trimmed_mean_abs(s, 2.0 * m1)
             } else {
                 1.2533 * self.residual_mean_abs(s, g)?
             };
