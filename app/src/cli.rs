@@ -70,6 +70,9 @@ pub enum Command {
         /// Calibrate light intensities only, without the spatial fall-off field.
         #[arg(long = "no-falloff")]
         no_falloff: bool,
+        /// Iterate ps-robust to a tight convergence: about 30 % slower, a little more accurate.
+        #[arg(long)]
+        precise: bool,
         /// No progress bar.
         #[arg(long, short)]
         quiet: bool,
@@ -166,6 +169,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             solver,
             dome_model,
             no_falloff,
+            precise,
             quiet,
         }) => {
             let outcome = process::run(&process::ProcessArgs {
@@ -178,6 +182,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 solver,
                 dome_model,
                 no_falloff,
+                precise,
                 quiet,
             })?;
             for w in &outcome.report.warnings {

@@ -72,7 +72,15 @@ pub struct RobustOptions {
     pub min_scale_fraction: f32,
     pub max_iterations: u32,
     /// The iteration stops when an update turns the normal by less than this.
+    /// The default (0.29 degrees) meets the 3 s bar on 256 images of
+    /// 1600x1200; [`RobustOptions::PRECISE_CONVERGENCE_RAD`] iterates further
+    /// (about 30 % slower; 0.21 -> 0.14 degrees on the glossy simulated tablet).
     pub convergence_rad: f64,
+}
+
+impl RobustOptions {
+    /// A tight convergence threshold, for `process --precise`.
+    pub const PRECISE_CONVERGENCE_RAD: f64 = 2e-4;
 }
 
 impl Default for RobustOptions {
@@ -83,7 +91,7 @@ impl Default for RobustOptions {
             highlight_sigmas: 1.5,
             min_scale_fraction: 0.004,
             max_iterations: 4,
-            convergence_rad: 2e-4,
+            convergence_rad: 5e-3,
         }
     }
 }

@@ -99,6 +99,23 @@ fn robust_beats_least_squares_with_shadows_highlights_and_noise() {
     let robust = error(&t, &stack, &dirs, None, SolverId::Robust);
     assert!(robust < 0.5, "robust {robust} deg");
     assert!(robust <= l2 / 3.0, "robust {robust} vs l2 {l2}");
+    // Iterating to a tight convergence buys a little more accuracy.
+    let input = PsInput {
+        stack: &stack,
+        directions: &dirs,
+        calibration: None,
+        mask: None,
+    };
+    let mut precise = PsOptions::default();
+    precise.robust.convergence_rad =
+        wedgelight_processing::ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
+    let r = solve(&input, &precise, &Progress::none()).unwrap();
+    let (precise_err, _, _) = angular_error_deg(&r.normals, &t.normals, Some(&t.tablet_mask));
+    eprintln!("precise: {precise_err:.4} deg");
+    assert!(
+        precise_err < robust,
+        "precise {precise_err} vs default {robust}"
+    );
 }
 
 #[test]

@@ -112,6 +112,19 @@ fn light_intensities_and_l2_solver() {
     }
     // The robust solver beats least squares on the shadowed, glossy tablet.
     assert!(fx.error_deg(&fx.path("ps-robust")) < fx.error_deg(&fx.path("ps-l2")));
+    // --precise runs and is no worse.
+    let precise = fx.path("precise");
+    let r = wedgelight(&[
+        os("process"),
+        fx.capture_lp.as_os_str(),
+        os("--out"),
+        precise.as_os_str(),
+        os("--light-intensities"),
+        li.as_os_str(),
+        os("--precise"),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(fx.error_deg(&precise) <= fx.error_deg(&fx.path("ps-robust")) + 0.01);
 }
 
 #[test]

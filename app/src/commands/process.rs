@@ -34,6 +34,8 @@ pub struct ProcessArgs {
     pub dome_model: Option<String>,
     /// Calibrate intensities only, without the spatial fall-off field.
     pub no_falloff: bool,
+    /// Iterate the robust solver to a tight convergence (slower).
+    pub precise: bool,
     pub quiet: bool,
 }
 
@@ -289,10 +291,13 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         calibration: calibration.as_ref(),
         mask: mask.as_deref(),
     };
-    let options = PsOptions {
+    let mut options = PsOptions {
         solver,
         ..PsOptions::default()
     };
+    if args.precise {
+        options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
+    }
     let result = ps::solve(&input, &options, &progress).map_err(|e| match e {
         ps::PsError::TooFewLights(n) => CliError::new(format!(
             "light file {} lists only {n} lights, and photometric stereo needs at least 3",
