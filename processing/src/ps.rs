@@ -190,9 +190,10 @@ impl PsResult {
 
 /// Lanes of the hand-vectorised passes; light arrays are padded to a
 /// multiple of this with zero weight, so loops need no remainder. Measured
-/// on the benchmark stack: 4 lanes 7.0 s, 8 lanes 5.2 s, 16 lanes 4.9 s
-/// (wider arrays give LLVM independent chains to overlap; an AVX2 copy of
-/// the kernel was no faster than this portable one).
+/// on the benchmark stack (same solver otherwise): 4 lanes 7.0 s, 8 lanes
+/// 5.2 s, 16 lanes 4.9 s, 32 lanes slower again (wider arrays give LLVM
+/// independent chains to overlap; an AVX2 copy of the kernel was no faster
+/// than this portable one).
 const LANES: usize = 16;
 
 /// Everything about the lights a pixel needs, laid out for the inner loop.
