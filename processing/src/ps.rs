@@ -212,6 +212,24 @@ struct Lighting {
     falloff: Vec<f32>,
 }
 
+impl Lighting {
+    /// Groups of LANES lights: directions x, y, z and two per-light arrays.
+    #[inline(always)]
+    fn groups<'a>(
+        &'a self,
+        a: &'a [f32],
+        b: &'a [f32],
+    ) -> impl Iterator<Item = [&'a [f32]; 5]> + 'a {
+        self.lx
+            .chunks_exact(LANES)
+            .zip(self.ly.chunks_exact(LANES))
+            .zip(self.lz.chunks_exact(LANES))
+            .zip(a.chunks_exact(LANES))
+            .zip(b.chunks_exact(LANES))
+            .map(|((((x, y), z), a), b)| [x, y, z, a, b])
+    }
+}
+
 #[derive(Default)]
 struct Scratch {
     /// Calibrated per-channel values, planar `[c * padded + light]`.
@@ -799,17 +817,10 @@ impl Ctx<'_> {
     #[inline(always)]
     fn accumulate(&self, s: &Scratch) -> NormalEquations {
         let li = self.lighting;
-        // Ten independent 4-lane sums; written on `Lanes` so that they compile
-        // to packed SSE arithmetic rather than ten serial scalar chains.
+        // Ten independent sums of LANES lanes; written on `Lanes` so that
+        // they compile to packed arithmetic rather than serial scalar chains.
         let mut acc = [Lanes::ZERO; 10];
-        let groups = li
-            .lx
-            .chunks_exact(LANES)
-            .zip(li.ly.chunks_exact(LANES))
-            .zip(li.lz.chunks_exact(LANES))
-            .zip(s.g.chunks_exact(LANES))
-            .zip(s.w.chunks_exact(LANES));
-        for ((((x, y), z), g), w) in groups {
+        for [x, y, z, g, w] in li.groups(&s.g, &s.w) {
             let (x, y, z, g, w) = (
                 Lanes::load(x),
                 Lanes::load(y),
@@ -1023,14 +1034,7 @@ impl Ctx<'_> {
         let np = li.padded;
         let mut planes: [std::slice::ChunksExact<'_, f32>; C] =
             std::array::from_fn(|c| s.v[c * np..(c + 1) * np].chunks_exact(LANES));
-        let groups = li
-            .lx
-            .chunks_exact(LANES)
-            .zip(li.ly.chunks_exact(LANES))
-            .zip(li.lz.chunks_exact(LANES))
-            .zip(s.g.chunks_exact(LANES))
-            .zip(s.w.chunks_exact(LANES));
-        for ((((x, y), z), g), w) in groups {
+        for [x, y, z, g, w] in li.groups(&s.g, &s.w) {
             let w = Lanes::load(w);
             let shade = w * (Lanes::load(x) * nx4 + Lanes::load(y) * ny4 + Lanes::load(z) * nz4);
             den = den + shade * shade;
@@ -1096,7 +1100,7 @@ fn summarize(
         let frac = c as f64 / n_lights as f64;
         hist[((frac * 10.0) as usize).min(9)] += 1;
         // Every 7th solved pixel, the first included: enough for a median.
-        if (solved - 1) % 7 == 0 {
+        if (solved - 1).is_multiple_of(7) {
             res.push(residual[p]);
         }
     }
