@@ -43,40 +43,7 @@ pub enum Command {
         seed: u64,
     },
     /// Images + lights to normal and albedo maps.
-    Process {
-        /// A .lp light file, or a folder holding exactly one.
-        input: PathBuf,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// White-sheet folder (same lights, its own .lp) to calibrate from.
-        #[arg(long)]
-        white: Option<PathBuf>,
-        /// A calibration file written by an earlier run (calibration.json).
-        #[arg(long)]
-        calibration: Option<PathBuf>,
-        /// Light intensities: N lines `r g b`, in the order of the lights.
-        #[arg(long = "light-intensities")]
-        light_intensities: Option<PathBuf>,
-        /// Mask image, non-zero = inside; only those pixels are solved.
-        #[arg(long)]
-        mask: Option<PathBuf>,
-        /// Solver id: ps-robust (default) or ps-l2.
-        #[arg(long)]
-        solver: Option<String>,
-        /// Dome model to record in a white-sheet calibration.
-        #[arg(long = "dome-model")]
-        dome_model: Option<String>,
-        /// Calibrate light intensities only, without the spatial fall-off field.
-        #[arg(long = "no-falloff")]
-        no_falloff: bool,
-        /// Iterate ps-robust to a tight convergence: about 30 % slower, a little more accurate.
-        #[arg(long)]
-        precise: bool,
-        /// No progress bar.
-        #[arg(long, short)]
-        quiet: bool,
-    },
+    Process(process::ProcessArgs),
     /// Time `process` on a realistic stack (256 RGB PNGs of 1600x1200 by default).
     Bench {
         /// Folder for the generated data set (reused between runs).
@@ -128,14 +95,22 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 print!("{e}");
                 return Ok(());
             }
-            // clap's own message, reduced to its first line: one sentence.
+            // clap's own message as one sentence: its first line, plus the
+            // indented list (e.g. the missing arguments) when it ends in ':'.
             let text = e.to_string();
-            let first = text
-                .lines()
-                .find(|l| !l.trim().is_empty())
+            let mut lines = text.lines().skip_while(|l| l.trim().is_empty());
+            let mut first = lines
+                .next()
                 .unwrap_or("invalid arguments")
                 .trim_start_matches("error: ")
                 .to_owned();
+            if first.ends_with(':') {
+                let items: Vec<&str> = lines
+                    .take_while(|l| l.starts_with(' ') && !l.trim().is_empty())
+                    .map(str::trim)
+                    .collect();
+                first = format!("{} {}", first, items.join(", "));
+            }
             return Err(CliError::usage(format!("{first} (see wedgelight --help)")));
         }
     };
@@ -159,32 +134,8 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             quiet: false,
         })
         .map(|_| ()),
-        Some(Command::Process {
-            input,
-            out,
-            white,
-            calibration,
-            light_intensities,
-            mask,
-            solver,
-            dome_model,
-            no_falloff,
-            precise,
-            quiet,
-        }) => {
-            let outcome = process::run(&process::ProcessArgs {
-                input,
-                out: out.clone(),
-                white,
-                calibration,
-                light_intensities,
-                mask,
-                solver,
-                dome_model,
-                no_falloff,
-                precise,
-                quiet,
-            })?;
+        Some(Command::Process(args)) => {
+            let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {
                 eprintln!("warning: {w}");
             }

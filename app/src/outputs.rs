@@ -44,11 +44,6 @@ impl Staged {
         })
     }
 
-    #[must_use]
-    pub fn dir(&self) -> &Path {
-        &self.dir
-    }
-
     /// Writes one output through `write(temporary_path)`.
     pub fn stage<E: std::fmt::Display>(
         &mut self,

@@ -517,6 +517,15 @@ fn sheet_warnings(lights: &[SheetLight]) -> Vec<String> {
     out
 }
 
+/// The text of a light-intensities file: one line `r g b` per light, in the
+/// format [`parse_intensities`] reads.
+#[must_use]
+pub fn intensities_text(rgb: &[[f32; 3]]) -> String {
+    rgb.iter()
+        .map(|c| format!("{} {} {}\n", c[0], c[1], c[2]))
+        .collect()
+}
+
 /// Reads a light-intensities file: one line per light, `r g b` (or one grey value).
 pub fn read_intensities(path: &Path, lights: usize) -> Result<Vec<[f32; 3]>, CalibrationError> {
     let text = std::fs::read_to_string(path).map_err(|e| CalibrationError::Read {
@@ -636,6 +645,12 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn intensities_round_trip(rgb in proptest::collection::vec(proptest::array::uniform3(1e-3f32..10.0), 1..20)) {
+            let back = parse_intensities(&intensities_text(&rgb), Path::new("li.txt"), rgb.len()).unwrap();
+            prop_assert_eq!(back, rgb);
+        }
+
         #[test]
         fn json_parser_never_panics(text in "\\PC{0,300}") {
             let _ = LightCalibration::from_json(&text, Path::new("c.json"));

@@ -183,6 +183,14 @@ fn bad_options() {
 }
 
 #[test]
+fn usage_errors_name_what_is_missing() {
+    let fx = fixture();
+    let r = wedgelight(&[OsStr::new("process"), fx.capture_lp.as_os_str()]);
+    assert_one_sentence_error(&r, "--out");
+    assert_eq!(r.status.code(), Some(2));
+}
+
+#[test]
 fn a_folder_in_the_way_fails_before_anything_is_replaced() {
     let fx = fixture();
     let out = fx.path("out");

@@ -88,11 +88,8 @@ fn process_with_white_sheet_writes_every_output() {
 fn light_intensities_and_l2_solver() {
     let fx = Fixture::new(80, 60, 32, SampleDepth::U16);
     let li = fx.path("li.txt");
-    let text: String = fx
-        .lights
-        .iter()
-        .map(|l| format!("{} {} {}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
-        .collect();
+    let rgb: Vec<[f32; 3]> = fx.lights.iter().map(|l| l.rgb).collect();
+    let text = wedgelight_processing::calibration::intensities_text(&rgb);
     std::fs::write(&li, text).unwrap();
     for solver in ["ps-l2", "ps-robust"] {
         let out = fx.path(solver);

@@ -92,10 +92,8 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
         false,
         false,
     )?;
-    let text: String = lights
-        .iter()
-        .map(|l| format!("{} {} {}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
-        .collect();
+    let rgb: Vec<[f32; 3]> = lights.iter().map(|l| l.rgb).collect();
+    let text = wedgelight_processing::calibration::intensities_text(&rgb);
     let li = dir.join("light_intensities.txt");
     std::fs::write(&li, text)
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", li.display())))?;

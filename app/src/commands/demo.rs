@@ -139,10 +139,8 @@ fn write_ground_truth(dir: &Path, t: &VirtualTablet, lights: &[SimLight]) -> Res
         &dir.join("tablet_mask.png"),
         &maps::mask_png(t.width, t.height, &t.tablet_mask),
     )?;
-    let text: String = lights
-        .iter()
-        .map(|l| format!("{:.6} {:.6} {:.6}\n", l.rgb[0], l.rgb[1], l.rgb[2]))
-        .collect();
+    let rgb: Vec<[f32; 3]> = lights.iter().map(|l| l.rgb).collect();
+    let text = wedgelight_processing::calibration::intensities_text(&rgb);
     let p = dir.join("light_intensities.txt");
     std::fs::write(&p, text)
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))

@@ -16,26 +16,41 @@ use crate::outputs::Staged;
 use crate::term::Bar;
 use crate::CliError;
 
-/// Everything `process` takes; the CLI fills it from flags, the demo directly.
-#[derive(Debug, Clone, Default)]
+/// Everything `process` takes: the CLI's flags (clap reads them straight
+/// into this struct), and what the demo fills in directly.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct ProcessArgs {
-    /// A `.lp` file or a folder holding exactly one.
+    /// A .lp light file, or a folder holding exactly one.
     pub input: PathBuf,
+    /// Output folder.
+    #[arg(long)]
     pub out: PathBuf,
-    /// White-sheet folder with its own `.lp`.
+    /// White-sheet folder (same lights, its own .lp) to calibrate from.
+    #[arg(long)]
     pub white: Option<PathBuf>,
+    /// A calibration file written by an earlier run (calibration.json).
+    #[arg(long)]
     pub calibration: Option<PathBuf>,
+    /// Light intensities: N lines `r g b`, in the order of the lights.
+    #[arg(long = "light-intensities")]
     pub light_intensities: Option<PathBuf>,
-    /// Non-zero = inside.
+    /// Mask image, non-zero = inside; only those pixels are solved.
+    #[arg(long)]
     pub mask: Option<PathBuf>,
-    /// Solver id; `None` = `ps-robust`.
+    /// Solver id: ps-robust (default) or ps-l2.
+    #[arg(long)]
     pub solver: Option<String>,
-    /// Dome model recorded in a white-sheet calibration.
+    /// Dome model to record in a white-sheet calibration.
+    #[arg(long = "dome-model")]
     pub dome_model: Option<String>,
-    /// Calibrate intensities only, without the spatial fall-off field.
+    /// Calibrate light intensities only, without the spatial fall-off field.
+    #[arg(long = "no-falloff")]
     pub no_falloff: bool,
-    /// Iterate the robust solver to a tight convergence (slower).
+    /// Iterate ps-robust to a tight convergence: about 30 % slower, a little more accurate.
+    #[arg(long)]
     pub precise: bool,
+    /// No progress bar.
+    #[arg(long, short)]
     pub quiet: bool,
 }
 
