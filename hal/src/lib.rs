@@ -1,45 +1,24 @@
-//! Hardware abstraction of Wedgelight: one trait per device role.
+//! Hardware abstraction of Wedgelight: one trait per device role, shaped
+//! like embedded-hal (every method fallible, errors with a `kind()`), and
+//! the backends behind them.
 //!
-//! The device traits (camera, dome) and their backends arrive with the HAL
-//! issue. What is here already is the error vocabulary they share, so that
-//! the kiosk can decide "retry" or "reconnect" without knowing the backend.
+//! - [`Camera`]: nokhwa (V4L2/UVC, `uvc:INDEX`) and a simulated camera (`mock`).
+//! - [`Dome`]: serial (`serial:PATH`), USB (`usb:VID:PID`) and a simulated dome
+//!   (`mock`). Serial and USB speak one line protocol ([`protocol`],
+//!   documented in `hal/PROTOCOL.md`), implemented once over a byte stream.
+//!
+//! The crate depends on no other crate of Wedgelight. The simulated camera
+//! renders whatever [`sim::Scene`] it is given; the app supplies the virtual
+//! tablet, which lives in `processing`.
 
-/// The small set of failure kinds every device error maps onto.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum ErrorKind {
-    /// The device is gone (cable pulled, powered off): reconnect.
-    Disconnected,
-    /// The device did not answer in time: retry.
-    Timeout,
-    /// The device is in use elsewhere: wait, then retry.
-    Busy,
-    /// The request does not fit what the device can do: change the settings.
-    InvalidConfiguration,
-    /// The operating system failed to talk to the device.
-    Io,
-    Other,
-}
+pub mod camera;
+pub mod dome;
+pub mod error;
+pub mod geodesic;
 
-impl ErrorKind {
-    /// Whether repeating the same call may succeed.
-    #[must_use]
-    pub fn is_transient(self) -> bool {
-        matches!(self, Self::Timeout | Self::Busy)
-    }
-}
-
-/// Implemented by every backend's error type.
-pub trait Error: std::error::Error {
-    fn kind(&self) -> ErrorKind;
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn transient_kinds() {
-        assert!(ErrorKind::Timeout.is_transient());
-        assert!(!ErrorKind::Disconnected.is_transient());
-    }
-}
+pub use camera::{
+    AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, Frame, FrameData,
+    FrameMeta, PixelFormat,
+};
+pub use dome::{Dome, DomeIdentity, DomeStatus};
+pub use error::{DeviceError, Error, ErrorKind, ErrorType};

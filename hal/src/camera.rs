@@ -1,0 +1,213 @@
+//! The camera role.
+
+use std::time::SystemTime;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ErrorType;
+
+/// How a frame's samples are laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PixelFormat {
+    Grey8,
+    Rgb8,
+    /// 16-bit containers; the significant bits are given by [`Frame::bits`],
+    /// left-aligned (a 12-bit sensor's full scale is 65520).
+    Grey16,
+    Rgb16,
+}
+
+impl PixelFormat {
+    #[must_use]
+    pub fn channels(self) -> usize {
+        match self {
+            Self::Grey8 | Self::Grey16 => 1,
+            Self::Rgb8 | Self::Rgb16 => 3,
+        }
+    }
+
+    #[must_use]
+    pub fn is_16bit(self) -> bool {
+        matches!(self, Self::Grey16 | Self::Rgb16)
+    }
+
+    #[must_use]
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Grey8 => "grey8",
+            Self::Rgb8 => "rgb8",
+            Self::Grey16 => "grey16",
+            Self::Rgb16 => "rgb16",
+        }
+    }
+
+    /// Parses `grey8`, `rgb8`, `grey16` or `rgb16`.
+    #[must_use]
+    pub fn parse(s: &str) -> Option<Self> {
+        [Self::Grey8, Self::Rgb8, Self::Grey16, Self::Rgb16]
+            .into_iter()
+            .find(|f| f.name().eq_ignore_ascii_case(s))
+    }
+}
+
+/// What a camera can do, learnt when it is opened.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraCapabilities {
+    /// Model or product name.
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    /// Supported formats, the preferred one first.
+    pub formats: Vec<PixelFormat>,
+    /// Significant bits per sample of the sensor in 16-bit formats.
+    pub sensor_bits: u8,
+    /// Range of manual exposure; `None` when the camera has only automatic exposure.
+    pub exposure_ms_range: Option<(f64, f64)>,
+    /// Range of analogue gain (1 = unity); `None` when fixed.
+    pub gain_range: Option<(f64, f64)>,
+}
+
+/// What the host asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraSettings {
+    /// Exposure time; `None` leaves the camera's automatic exposure on.
+    pub exposure_ms: Option<f64>,
+    pub gain: f64,
+    /// `None` takes the camera's preferred format.
+    pub pixel_format: Option<PixelFormat>,
+}
+
+impl Default for CameraSettings {
+    fn default() -> Self {
+        Self {
+            exposure_ms: None,
+            gain: 1.0,
+            pixel_format: None,
+        }
+    }
+}
+
+/// What the camera actually applied, which may differ from what was asked
+/// (exposure is rounded to the sensor's steps, for example).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AppliedSettings {
+    /// `None` when the exposure is automatic and the camera does not report it.
+    pub exposure_ms: Option<f64>,
+    pub auto_exposure: bool,
+    pub gain: f64,
+    pub pixel_format: PixelFormat,
+    pub width: u32,
+    pub height: u32,
+    /// Significant bits per sample.
+    pub bits: u8,
+}
+
+/// One frame request. It names the lit LED so that a simulated camera can
+/// render the right light with any dome, real or emulated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CaptureRequest {
+    /// The LED lit for this frame, `None` for none (a dark frame).
+    pub led: Option<usize>,
+    /// Its drive level, 0..=255.
+    pub level: u8,
+}
+
+/// Samples of one frame, row 0 at the top, channels interleaved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrameData {
+    U8(Vec<u8>),
+    U16(Vec<u16>),
+}
+
+impl FrameData {
+    #[must_use]
+    pub fn len(&self) -> usize {
+        match self {
+            Self::U8(v) => v.len(),
+            Self::U16(v) => v.len(),
+        }
+    }
+
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Metadata that comes back with every frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMeta {
+    pub exposure_ms: Option<f64>,
+    pub gain: f64,
+    pub timestamp: SystemTime,
+    /// Counts frames since the camera was opened, from 0.
+    pub sequence: u64,
+    pub led: Option<usize>,
+}
+
+/// A captured frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+    /// Significant bits per sample (8 for 8-bit formats).
+    pub bits: u8,
+    pub data: FrameData,
+    pub meta: FrameMeta,
+}
+
+impl Frame {
+    /// Whether the sample buffer matches the frame's size and format; a
+    /// camera can hand back a short buffer when a transfer is cut.
+    #[must_use]
+    pub fn is_consistent(&self) -> bool {
+        let expected = self.width as usize * self.height as usize * self.format.channels();
+        let depth_ok = matches!(
+            (&self.data, self.format.is_16bit()),
+            (FrameData::U8(_), false) | (FrameData::U16(_), true)
+        );
+        expected > 0 && depth_ok && self.data.len() == expected
+    }
+
+    /// Mean sample as a fraction of full scale: the dead-LED check uses it.
+    #[must_use]
+    pub fn mean_fraction(&self) -> f64 {
+        match &self.data {
+            FrameData::U8(v) if !v.is_empty() => {
+                v.iter().map(|&x| f64::from(x)).sum::<f64>() / (v.len() as f64 * 255.0)
+            }
+            FrameData::U16(v) if !v.is_empty() => {
+                v.iter().map(|&x| f64::from(x)).sum::<f64>() / (v.len() as f64 * 65535.0)
+            }
+            _ => 0.0,
+        }
+    }
+}
+
+/// A camera, opened by its backend's constructor, which also checks its
+/// capabilities. Every method is fallible.
+pub trait Camera: ErrorType {
+    /// What the camera can do (learnt at open).
+    fn capabilities(&self) -> Result<CameraCapabilities, Self::Error>;
+
+    /// Applies settings and reports what was actually applied. Settings
+    /// outside the capabilities fail with `InvalidConfiguration`.
+    fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, Self::Error>;
+
+    /// Captures one frame with the current settings.
+    fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, Self::Error>;
+}
+
+impl<T: Camera + ?Sized> Camera for Box<T> {
+    fn capabilities(&self) -> Result<CameraCapabilities, Self::Error> {
+        (**self).capabilities()
+    }
+    fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, Self::Error> {
+        (**self).configure(settings)
+    }
+    fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, Self::Error> {
+        (**self).capture(request)
+    }
+}
