@@ -77,6 +77,8 @@ pub struct DeviceError {
     pub kind: ErrorKind,
     pub device: String,
     pub message: String,
+    /// Set when a dome reports that one LED is faulty (the rest still work).
+    pub led_fault: Option<usize>,
 }
 
 impl DeviceError {
@@ -85,6 +87,15 @@ impl DeviceError {
             kind,
             device: device.into(),
             message: message.into(),
+            led_fault: None,
+        }
+    }
+
+    /// A dome's report that LED `led` is faulty.
+    pub fn led_fault(device: impl Into<String>, led: usize, message: impl Into<String>) -> Self {
+        Self {
+            led_fault: Some(led),
+            ..Self::new(ErrorKind::Other, device, message)
         }
     }
 

@@ -15,6 +15,8 @@ pub mod camera;
 pub mod dome;
 pub mod error;
 pub mod geodesic;
+pub mod protocol;
+pub mod serial;
 
 pub use camera::{
     AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, Frame, FrameData,
