@@ -17,6 +17,8 @@ pub mod error;
 pub mod geodesic;
 pub mod protocol;
 pub mod serial;
+pub mod usb;
+pub mod uvc;
 
 pub use camera::{
     AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, Frame, FrameData,
