@@ -364,12 +364,21 @@ impl VirtualTablet {
     /// Renders the tablet under one light.
     #[must_use]
     pub fn render(&self, light: &SimLight, opt: &CaptureOptions, index: u64) -> DynamicImage {
+        let values = self.render_linear(light, opt, index);
+        quantise(self.width, self.height, &values, opt)
+    }
+
+    /// Renders the tablet under one light as linear samples (1 = full
+    /// scale, channels interleaved, row 0 at the top), unclipped and
+    /// unquantised: for a camera model that adds its own sensor.
+    #[must_use]
+    pub fn render_linear(&self, light: &SimLight, opt: &CaptureOptions, index: u64) -> Vec<f32> {
         let shadow = if opt.shadows {
             shadow_map(&self.height_px, self.width, self.height, light.direction)
         } else {
             Vec::new()
         };
-        render_surface(
+        render_surface_linear(
             self.width,
             self.height,
             |p| {
@@ -388,6 +397,25 @@ impl VirtualTablet {
         )
     }
 
+    /// The white sheet of [`Self::render_white_sheet`], as linear samples.
+    #[must_use]
+    pub fn render_white_sheet_linear(
+        &self,
+        light: &SimLight,
+        opt: &CaptureOptions,
+        index: u64,
+    ) -> Vec<f32> {
+        let up = Vec3::new(0.0, 0.0, 1.0);
+        render_surface_linear(
+            self.width,
+            self.height,
+            |_| (up, [0.85; 3], 0.0, true, None),
+            light,
+            opt,
+            index ^ 0x5EE7,
+        )
+    }
+
     /// Renders a flat matte white sheet (albedo 0.85) in the tablet's place.
     #[must_use]
     pub fn render_white_sheet(
@@ -396,15 +424,8 @@ impl VirtualTablet {
         opt: &CaptureOptions,
         index: u64,
     ) -> DynamicImage {
-        let up = Vec3::new(0.0, 0.0, 1.0);
-        render_surface(
-            self.width,
-            self.height,
-            |_| (up, [0.85; 3], 0.0, true, None),
-            light,
-            opt,
-            index ^ 0x5EE7,
-        )
+        let values = self.render_white_sheet_linear(light, opt, index);
+        quantise(self.width, self.height, &values, opt)
     }
 }
 
@@ -540,19 +561,16 @@ fn torrance_sparrow(n: Vec3, l: Vec3, s: &Specular) -> f32 {
 }
 
 /// Shared image formation for the tablet and the white sheet.
-fn render_surface(
+/// Linear sample values (1 = full scale, channels interleaved), before
+/// quantisation and clipping; noise is added when `opt.noise` asks for it.
+fn render_surface_linear(
     w: usize,
     h: usize,
     surface: impl Fn(usize) -> (Vec3, [f32; 3], f32, bool, Option<Specular>) + Sync,
     light: &SimLight,
     opt: &CaptureOptions,
     index: u64,
-) -> DynamicImage {
-    let full = match opt.depth {
-        SampleDepth::U8 => 255.0,
-        SampleDepth::U16 => 65535.0,
-        SampleDepth::F32 => 1.0,
-    };
+) -> Vec<f32> {
     let l = light.direction;
     let mm_per_px = opt.near_lights.map(|n| n.field_width_mm / w as f32);
     let half_diag2 = (w * w + h * h) as f32 / 4.0;
@@ -615,6 +633,17 @@ fn render_surface(
                 }
             }
         });
+    values
+}
+
+/// Clips and quantises linear samples to the capture's depth.
+fn quantise(w: usize, h: usize, values: &[f32], opt: &CaptureOptions) -> DynamicImage {
+    let full = match opt.depth {
+        SampleDepth::U8 => 255.0,
+        SampleDepth::U16 => 65535.0,
+        SampleDepth::F32 => 1.0,
+    };
+    let channels = if opt.grey { 1 } else { 3 };
     let q = |v: f32| (v.clamp(0.0, 1.0) * full).round();
     match (opt.depth, channels) {
         (SampleDepth::U8, 1) => DynamicImage::ImageLuma8(
