@@ -166,6 +166,28 @@ pub fn default_dome() -> Vec<[f64; 3]> {
     kept
 }
 
+/// `n` LED directions spread evenly over the same band of the hemisphere
+/// as the default dome (a Fibonacci spiral); the default dome for 256. For
+/// simulated domes of other sizes.
+#[must_use]
+pub fn hemisphere(n: usize) -> Vec<[f64; 3]> {
+    if n == 256 {
+        return default_dome();
+    }
+    let z_lo = RIM_ELEVATION_DEG.to_radians().sin();
+    let z_hi = CAMERA_PORT_DEG.to_radians().cos();
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            // Equal-area steps in z, from the top down.
+            let z = z_hi - (z_hi - z_lo) * (i as f64 + 0.5) / n as f64;
+            let r = (1.0 - z * z).sqrt();
+            let phi = golden * i as f64;
+            [r * phi.cos(), r * phi.sin(), z]
+        })
+        .collect()
+}
+
 /// For each LED, the angle to its nearest neighbour, in degrees.
 #[must_use]
 pub fn nearest_neighbour_deg(directions: &[V3]) -> Vec<f64> {
@@ -266,6 +288,18 @@ mod tests {
         println!("edge midpoints lie within {worst:.3} deg of an LED");
         assert!(worst < 0.5, "{worst}");
         assert_eq!(knots.len() + edges.len(), net.len());
+    }
+
+    #[test]
+    fn other_sizes_fill_the_same_band() {
+        for n in [1, 8, 64, 100] {
+            let d = hemisphere(n);
+            assert_eq!(d.len(), n);
+            assert!(d
+                .iter()
+                .all(|p| p[2] > 0.2 && (dot(*p, *p) - 1.0).abs() < 1e-12));
+        }
+        assert_eq!(hemisphere(256), default_dome());
     }
 
     #[test]

@@ -17,6 +17,8 @@ pub mod error;
 pub mod geodesic;
 pub mod protocol;
 pub mod serial;
+pub mod sim;
+pub mod spec;
 pub mod usb;
 pub mod uvc;
 
@@ -26,3 +28,4 @@ pub use camera::{
 };
 pub use dome::{Dome, DomeIdentity, DomeStatus};
 pub use error::{DeviceError, Error, ErrorKind, ErrorType};
+pub use spec::{discover, CameraSpec, DomeSpec, DynCamera, DynDome};

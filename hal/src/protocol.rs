@@ -241,13 +241,20 @@ impl<L: Link> ProtocolDome<L> {
                         }
                     }
                 }
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                // The link waited the whole time we gave it.
                 Err(e)
                     if matches!(
                         e.kind(),
-                        io::ErrorKind::TimedOut
-                            | io::ErrorKind::WouldBlock
-                            | io::ErrorKind::Interrupted
-                    ) => {}
+                        io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock
+                    ) =>
+                {
+                    return Err(if line.is_empty() {
+                        TryFailure::Silent
+                    } else {
+                        TryFailure::Garbage(show_bytes(&line))
+                    });
+                }
                 Err(e) => return Err(TryFailure::Io(e)),
             }
         }
@@ -727,5 +734,29 @@ ERR 1 unknown command\nERR 2 bad argument: GEOM\nERR 1 empty command\n";
         assert_eq!(dome.link.firmware.lit, None);
         dome.link.firmware.faults.silent_after = Some(0);
         assert_eq!(dome.status().expect_err("silent").kind, ErrorKind::Timeout);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn host_never_panics_on_any_reply(reply in proptest::collection::vec(proptest::num::u8::ANY, 0..300)) {
+            let mut script = OPEN_2.to_vec();
+            script.extend([Some(&reply[..]), Some(&reply[..]), Some(&reply[..])]);
+            if let Ok(mut dome) = ProtocolDome::open(Scripted::new(&script), "t", fast()) {
+                let _ = dome.light(0, 255);
+            }
+            // Also as the very first reply.
+            let first = [Some(&reply[..]), Some(&reply[..]), Some(&reply[..])];
+            let _ = ProtocolDome::open(Scripted::new(&first), "t", fast());
+        }
+
+        #[test]
+        fn firmware_never_panics_and_answers_every_line(input in proptest::collection::vec(proptest::num::u8::ANY, 0..400)) {
+            let mut fw = Firmware::new("M", "1", vec![[0.0, 0.0, 1.0]; 3]);
+            let mut pending = Vec::new();
+            let out = fw.feed(&mut pending, &input);
+            let lines_in = input.iter().filter(|&&b| b == b'\n').count();
+            let lines_out = out.iter().filter(|&&b| b == b'\n').count();
+            proptest::prop_assert!(lines_out >= lines_in);
+        }
     }
 }

@@ -3,7 +3,7 @@
 //!
 //! It prints `PTY <path>` on its first line of stdout, then serves until it
 //! is killed. Options:
-//!   --leds N            LED count (the default dome's first N; default 256)
+//!   --leds N            LED count (default 256, the default dome)
 //!   --model NAME        model reported by ID (default PLD-256-EMU)
 //!   --faulty-led I      answer `ON I` with `ERR 3` (repeatable)
 //!   --silent-after N    stop answering after N commands
@@ -31,10 +31,10 @@ fn parse_args() -> Result<(Firmware, Option<String>), String> {
         match flag.as_str() {
             "--leds" => {
                 let n = number(value()?)?;
-                if n == 0 || n > fw.directions.len() {
-                    return Err(format!("--leds must be 1 to {}", fw.directions.len()));
+                if n == 0 || n > 4096 {
+                    return Err("--leds must be 1 to 4096".into());
                 }
-                fw.directions.truncate(n);
+                fw.directions = wedgelight_hal::geodesic::hemisphere(n);
             }
             "--model" => fw.model = value()?,
             "--faulty-led" => fw.faults.faulty_leds.push(number(value()?)?),
