@@ -225,6 +225,20 @@ impl LightCalibration {
         }
     }
 
+    /// The calibration of a subset of its lights, in the order given (for a
+    /// capture that leaves out LEDs that failed). `None` if an index is out of range.
+    #[must_use]
+    pub fn subset(&self, lights: &[usize]) -> Option<Self> {
+        let picked = lights
+            .iter()
+            .map(|&j| self.lights.get(j).cloned())
+            .collect::<Option<Vec<_>>>()?;
+        Some(Self {
+            lights: picked,
+            ..self.clone()
+        })
+    }
+
     /// Checks that this calibration fits the given lights.
     pub fn check_lights(&self, directions: &[Vec3], path: &Path) -> Result<(), CalibrationError> {
         if self.lights.len() != directions.len() {

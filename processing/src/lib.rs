@@ -9,6 +9,7 @@
 //! row), +z toward the camera; row 0 of an image is its top row.
 
 pub mod calibration;
+pub mod capture;
 pub mod geometry;
 pub mod lp;
 pub mod maps;
