@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, demo, process};
+use crate::commands::{bench, capture, demo, process};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -41,6 +41,16 @@ pub enum Command {
         bits: u32,
         #[arg(long, default_value_t = 7)]
         seed: u64,
+    },
+    /// White-sheet light calibration: captures the sheet under every LED and writes FILE.
+    Calibrate(capture::CalibrateArgs),
+    /// One frame per LED into a capture folder (PNG frames, .lp, manifest.json).
+    Capture(capture::CaptureArgs),
+    /// The cameras and domes attached to this machine.
+    Devices {
+        /// As JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Images + lights to normal and albedo maps.
     Process(process::ProcessArgs),
@@ -134,6 +144,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             quiet: false,
         })
         .map(|_| ()),
+        Some(Command::Calibrate(args)) => capture::calibrate(&args).map(|_| ()),
+        Some(Command::Capture(args)) => capture::capture(&args).map(|_| ()),
+        Some(Command::Devices { json }) => capture::devices(json),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {

@@ -69,5 +69,6 @@ from_display!(
     wedgelight_processing::stack::StackError,
     wedgelight_processing::calibration::CalibrationError,
     wedgelight_processing::ps::PsError,
-    wedgelight_processing::maps::MapError
+    wedgelight_processing::maps::MapError,
+    wedgelight_processing::capture::CaptureFolderError
 );

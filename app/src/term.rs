@@ -44,6 +44,11 @@ impl Bar {
         self.bar.set_position(done as u64);
     }
 
+    /// Prints a line on stderr without tearing the bar.
+    pub fn println(&self, line: &str) {
+        self.bar.suspend(|| eprintln!("{line}"));
+    }
+
     pub fn finish(&self) {
         self.bar.finish_and_clear();
     }

@@ -102,23 +102,25 @@ pub struct PortInfo {
     pub usb: Option<String>,
 }
 
-/// The serial ports present. Pseudo-terminals are never listed (give them by path).
+/// USB serial ports present: where a dome controller appears. Built-in
+/// ports (`/dev/ttyS*`, which every PC lists whether or not anything is
+/// attached) and pseudo-terminals are not listed; give those by path.
 #[must_use]
 pub fn list_ports() -> Vec<PortInfo> {
     serialport::available_ports()
         .unwrap_or_default()
         .into_iter()
-        .map(|p| PortInfo {
-            path: p.port_name,
-            usb: match p.port_type {
-                serialport::SerialPortType::UsbPort(u) => Some(format!(
+        .filter_map(|p| match p.port_type {
+            serialport::SerialPortType::UsbPort(u) => Some(PortInfo {
+                path: p.port_name,
+                usb: Some(format!(
                     "{:04x}:{:04x} {}",
                     u.vid,
                     u.pid,
                     u.product.unwrap_or_default()
                 )),
-                _ => None,
-            },
+            }),
+            _ => None,
         })
         .collect()
 }

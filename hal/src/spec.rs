@@ -79,8 +79,11 @@ fn number<T: FromStr>(spec: &str, key: &str, v: &str) -> Result<T, SpecError> {
         .map_err(|_| SpecError(format!("`{spec}`: option {key} takes a number, not `{v}`")))
 }
 
+/// `KEY=VALUE` options of a simulated device (`realtime` alone has an empty value).
+type Options<'a> = Vec<(&'a str, &'a str)>;
+
 /// Splits `mock[:ARG][,k=v...]` into its argument and options.
-fn mock_parts(spec: &str) -> Option<(Option<&str>, Vec<(&str, &str)>)> {
+fn mock_parts(spec: &str) -> Option<(Option<&str>, Options<'_>)> {
     let mut parts = spec.split(',');
     let head = parts.next()?;
     let arg = match head.strip_prefix("mock") {

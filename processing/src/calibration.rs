@@ -239,6 +239,25 @@ impl LightCalibration {
         })
     }
 
+    /// For each of `directions`, the calibrated light within
+    /// [`DIRECTION_TOLERANCE_DEG`] of it, if any: pairs a capture with a
+    /// calibration even when either left out LEDs that failed.
+    #[must_use]
+    pub fn match_lights(&self, directions: &[Vec3]) -> Vec<Option<usize>> {
+        directions
+            .iter()
+            .map(|d| {
+                self.lights
+                    .iter()
+                    .enumerate()
+                    .map(|(j, l)| (j, angle_deg(l.direction, *d)))
+                    .filter(|&(_, a)| a <= DIRECTION_TOLERANCE_DEG)
+                    .min_by(|a, b| a.1.total_cmp(&b.1))
+                    .map(|(j, _)| j)
+            })
+            .collect()
+    }
+
     /// Checks that this calibration fits the given lights.
     pub fn check_lights(&self, directions: &[Vec3], path: &Path) -> Result<(), CalibrationError> {
         if self.lights.len() != directions.len() {

@@ -29,6 +29,63 @@ pub fn binary() -> PathBuf {
     bin
 }
 
+/// The dome firmware emulator of this build.
+#[must_use]
+pub fn emulator_binary() -> PathBuf {
+    let bin = binary().with_file_name(format!(
+        "wedgelight-dome-emulator{}",
+        std::env::consts::EXE_SUFFIX
+    ));
+    assert!(
+        bin.is_file(),
+        "{} is missing: run `cargo build --workspace` first",
+        bin.display()
+    );
+    bin
+}
+
+/// The emulator on a pseudo-terminal, killed on drop.
+#[derive(Debug)]
+pub struct Emulator {
+    pub child: std::process::Child,
+    /// The pty to give as `serial:PATH`.
+    pub path: String,
+}
+
+impl Emulator {
+    #[must_use]
+    pub fn start(args: &[&str]) -> Self {
+        use std::io::BufRead;
+        let mut child = Command::new(emulator_binary())
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("start the emulator");
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("PTY line");
+        let path = line
+            .trim()
+            .strip_prefix("PTY ")
+            .expect("PTY line")
+            .to_owned();
+        Self { child, path }
+    }
+
+    #[must_use]
+    pub fn spec(&self) -> String {
+        format!("serial:{}", self.path)
+    }
+}
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// Runs `wedgelight ARGS`.
 #[must_use]
 pub fn wedgelight(args: &[&std::ffi::OsStr]) -> Output {

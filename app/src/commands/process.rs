@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 use wedgelight_processing::calibration::{self, DomeIdentity, LightCalibration, WhiteSheetOptions};
+use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
 use wedgelight_processing::geometry::angle_deg;
 use wedgelight_processing::lp::LightFile;
 use wedgelight_processing::maps;
@@ -20,7 +21,7 @@ use crate::CliError;
 /// into this struct), and what the demo fills in directly.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ProcessArgs {
-    /// A .lp light file, or a folder holding exactly one.
+    /// A capture folder (its manifest.json), a .lp light file, or a folder holding exactly one.
     pub input: PathBuf,
     /// Output folder.
     #[arg(long)]
@@ -108,8 +109,101 @@ pub struct Report {
     pub stack_bytes: usize,
     /// Peak resident memory of this process (Linux).
     pub peak_memory_bytes: Option<u64>,
+    /// LEDs of a capture folder left out, with the reason (dead or faulty LEDs).
+    pub excluded_leds: Vec<ExcludedLed>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ExcludedLed {
+    pub led: usize,
+    pub reason: String,
+}
+
+/// What INPUT resolved to.
+struct Input {
+    /// Names the input in messages and the report.
+    path: PathBuf,
+    lights: LightFile,
+    /// For a capture folder: the LEDs used, in order, and the folder's own calibration.
+    capture: Option<CaptureInput>,
+}
+
+struct CaptureInput {
+    leds: Vec<usize>,
+    calibration: Option<PathBuf>,
+    excluded: Vec<ExcludedLed>,
+}
+
+/// A capture folder through its manifest: complete, each usable frame
+/// present at its recorded size (the PNG decoder checks the rest).
+fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
+    let manifest = Manifest::read(dir)?;
+    let (ok, dark, faulty, pending) = manifest.counts();
+    if manifest.state != CaptureState::Complete || pending > 0 {
+        return Err(CliError::new(format!(
+            "capture folder {} is incomplete ({} of {} frames); finish it with `wedgelight capture ... --out {} --resume`",
+            dir.display(),
+            ok + dark + faulty,
+            manifest.frames.len(),
+            dir.display()
+        )));
+    }
+    for f in manifest.frames.iter().filter(|f| f.state == FrameState::Ok) {
+        let path = dir.join(&f.file);
+        let len = std::fs::metadata(&path).map(|m| m.len()).map_err(|e| {
+            CliError::new(format!(
+                "capture folder {}: frame {} is missing ({e})",
+                dir.display(),
+                path.display()
+            ))
+        })?;
+        if Some(len) != f.bytes {
+            return Err(CliError::new(format!(
+                "capture folder {}: frame {} has {len} bytes but the manifest recorded {:?}; it was changed or damaged after capture",
+                dir.display(),
+                path.display(),
+                f.bytes.unwrap_or(0)
+            )));
+        }
+    }
+    let excluded = manifest
+        .frames
+        .iter()
+        .filter(|f| f.state != FrameState::Ok)
+        .map(|f| ExcludedLed {
+            led: f.led,
+            reason: match f.state {
+                FrameState::Dark => "the LED gave no light during capture".to_owned(),
+                FrameState::Faulty => "the dome reported the LED faulty".to_owned(),
+                _ => "not captured".to_owned(),
+            },
+        })
+        .collect();
+    let calibration = manifest.calibration.as_ref().map(|c| dir.join(&c.file));
+    Ok(Input {
+        path: dir.join(wedgelight_processing::capture::MANIFEST_NAME),
+        lights: manifest.light_file(dir),
+        capture: Some(CaptureInput {
+            leds: manifest.usable_leds(),
+            calibration,
+            excluded,
+        }),
+    })
+}
+
+fn resolve_input(input: &Path) -> Result<Input, CliError> {
+    if input.is_dir() && Manifest::exists_in(input) {
+        return read_capture_folder(input);
+    }
+    let lp_path = resolve_lp(input, "input")?;
+    let lights = LightFile::read(&lp_path)?;
+    Ok(Input {
+        path: lp_path,
+        lights,
+        capture: None,
+    })
 }
 
 /// Finds the `.lp` file for INPUT: the file itself or the only one in a folder.
@@ -199,9 +293,13 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         ));
     }
 
-    let lp_path = resolve_lp(&args.input, "input")?;
-    let lights = LightFile::read(&lp_path)?;
-    let directions = lights.directions();
+    let Input {
+        path: lp_path,
+        lights,
+        capture,
+    } = resolve_input(&args.input)?;
+    let mut lights = lights;
+    let mut directions = lights.directions();
     // Check the destination before the long part, not after it.
     let mut staged = Staged::new(&args.out)?;
     let read_lights_s = t_start.elapsed().as_secs_f64();
@@ -210,6 +308,12 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
     let progress = Progress::new(&callback);
     let mut warnings = Vec::new();
+    let mut excluded_extra: Vec<ExcludedLed> = Vec::new();
+    if let Some(c) = &capture {
+        for e in &c.excluded {
+            warnings.push(format!("LED {} is left out: {}", e.led, e.reason));
+        }
+    }
 
     // Light calibration.
     let t_cal = Instant::now();
@@ -249,10 +353,50 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             other => CliError::new(format!("white-sheet folder {}: {other}", white.display())),
         })?;
         Some(cal)
-    } else if let Some(path) = &args.calibration {
+    } else if let Some(path) = args
+        .calibration
+        .as_ref()
+        .or(capture.as_ref().and_then(|c| c.calibration.as_ref()))
+    {
         let cal = LightCalibration::load(path)?;
-        cal.check_lights(&directions, path)?;
-        Some(cal)
+        match &capture {
+            None => {
+                cal.check_lights(&directions, path)?;
+                Some(cal)
+            }
+            // A capture and its calibration may each lack LEDs that failed:
+            // pair them by direction and use the LEDs both have.
+            Some(c) => {
+                let matched = cal.match_lights(&directions);
+                let keep: Vec<usize> = (0..directions.len())
+                    .filter(|&i| matched[i].is_some())
+                    .collect();
+                if keep.len() < directions.len() {
+                    let missing: Vec<usize> = (0..directions.len())
+                        .filter(|&i| matched[i].is_none())
+                        .map(|i| c.leds[i])
+                        .collect();
+                    if keep.is_empty() {
+                        return Err(CliError::new(format!(
+                            "calibration {} matches none of the capture's LEDs; it belongs to another dome",
+                            path.display()
+                        )));
+                    }
+                    warnings.push(format!(
+                        "calibration {} has no entry for LEDs {missing:?}; they are left out",
+                        path.display()
+                    ));
+                    lights.entries = keep.iter().map(|&i| lights.entries[i].clone()).collect();
+                    directions = lights.directions();
+                    excluded_extra.extend(missing.into_iter().map(|led| ExcludedLed {
+                        led,
+                        reason: "no entry in the light calibration".to_owned(),
+                    }));
+                }
+                let picked: Vec<usize> = keep.iter().filter_map(|&i| matched[i]).collect();
+                cal.subset(&picked)
+            }
+        }
     } else if let Some(path) = &args.light_intensities {
         let rgb = calibration::read_intensities(path, directions.len())?;
         Some(LightCalibration::from_intensities(
@@ -400,6 +544,12 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         albedo_png_scale: scale,
         stack_bytes: stack.size_bytes(),
         peak_memory_bytes: peak_memory_bytes(),
+        excluded_leds: capture
+            .map(|c| c.excluded)
+            .unwrap_or_default()
+            .into_iter()
+            .chain(excluded_extra)
+            .collect(),
         warnings,
         outputs: output_names.iter().map(|s| (*s).to_owned()).collect(),
     };

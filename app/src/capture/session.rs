@@ -1,0 +1,811 @@
+//! The capture session: one LED at a time, light, settle, capture, switch
+//! off, hand the frame to a writer thread, and record it in the manifest.
+//! The CLI's `capture` and `calibrate` and the kiosk all run this.
+//!
+//! Nothing is lost: each frame file is written to a temporary name, synced
+//! and renamed before the manifest (rewritten atomically after every frame)
+//! calls it done, so after a crash, a pulled cable or an abort, `resume`
+//! re-verifies what is on disk and retakes only what is missing.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{DynamicImage, ImageBuffer, Luma, Rgb};
+use rayon::prelude::*;
+use wedgelight_hal::{
+    Camera, CameraSettings, CaptureRequest, DeviceError, Dome, ErrorKind, Frame, FrameData,
+    PixelFormat,
+};
+use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::capture::{
+    self, CalibrationRecord, CameraRecord, CaptureState, DomeRecord, FrameState, Manifest, Subject,
+};
+use wedgelight_processing::Vec3;
+
+/// What to capture and how.
+#[derive(Debug, Clone)]
+pub struct SessionOptions {
+    pub out: PathBuf,
+    pub subject: Subject,
+    /// `None`: the camera's automatic exposure.
+    pub exposure_ms: Option<f64>,
+    pub gain: f64,
+    /// `None`: the camera's preferred format.
+    pub pixel_format: Option<PixelFormat>,
+    /// LED drive level.
+    pub level: u8,
+    /// Wait after lighting an LED before exposing.
+    pub settle_ms: u64,
+    /// Continue the capture already in `out`.
+    pub resume: bool,
+    /// A light calibration to record with (and copy into) the capture.
+    pub calibration: Option<PathBuf>,
+    /// The specs the devices were opened with, for the manifest.
+    pub dome_spec: String,
+    pub camera_spec: String,
+    /// Free-form details for the manifest (museum number, side, operator).
+    pub metadata: std::collections::BTreeMap<String, String>,
+    /// Tries per frame when the camera hands back a corrupt one.
+    pub frame_attempts: u32,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("capture"),
+            subject: Subject::Tablet,
+            exposure_ms: None,
+            gain: 1.0,
+            pixel_format: None,
+            level: 255,
+            settle_ms: 0,
+            resume: false,
+            calibration: None,
+            dome_spec: "mock".into(),
+            camera_spec: "mock".into(),
+            metadata: std::collections::BTreeMap::new(),
+            frame_attempts: 3,
+        }
+    }
+}
+
+/// Pause and abort, shared with whoever drives the session.
+#[derive(Debug, Default)]
+pub struct Control {
+    paused: AtomicBool,
+    aborted: AtomicBool,
+}
+
+impl Control {
+    #[must_use]
+    pub fn new() -> Arc<Self> {
+        Arc::new(Self::default())
+    }
+    pub fn pause(&self) {
+        self.paused.store(true, Ordering::SeqCst);
+    }
+    pub fn resume(&self) {
+        self.paused.store(false, Ordering::SeqCst);
+    }
+    pub fn abort(&self) {
+        self.aborted.store(true, Ordering::SeqCst);
+    }
+    #[must_use]
+    pub fn is_paused(&self) -> bool {
+        self.paused.load(Ordering::SeqCst)
+    }
+    #[must_use]
+    pub fn is_aborted(&self) -> bool {
+        self.aborted.load(Ordering::SeqCst)
+    }
+}
+
+/// Progress, for a bar or the kiosk's dome diagram.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// `done` of `total` frames are already complete (on a resume).
+    Started {
+        total: usize,
+        done: usize,
+    },
+    /// LED `led` is lit now.
+    Lit {
+        led: usize,
+    },
+    /// Frame of `led` is saved; `done` of `total` are complete.
+    Saved {
+        led: usize,
+        state: FrameState,
+        done: usize,
+        total: usize,
+        eta_s: Option<f64>,
+    },
+    Warning(String),
+    Paused,
+    Resumed,
+}
+
+/// How a session ended well.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    pub folder: PathBuf,
+    pub total: usize,
+    /// Frames taken in this run.
+    pub taken: usize,
+    /// Frames kept from before (verified).
+    pub kept: usize,
+    pub dark_leds: Vec<usize>,
+    pub faulty_leds: Vec<usize>,
+    pub warnings: Vec<String>,
+    pub elapsed_s: f64,
+}
+
+/// Why a session stopped. The message is one sentence; what was saved stays saved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SessionError {
+    /// The device error kind when a device failed, to choose "retry" or "reconnect".
+    pub kind: Option<ErrorKind>,
+    pub aborted: bool,
+    pub message: String,
+}
+
+impl std::fmt::Display for SessionError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+
+impl std::error::Error for SessionError {}
+
+impl From<SessionError> for crate::CliError {
+    fn from(e: SessionError) -> Self {
+        Self::new(e.message)
+    }
+}
+
+fn folder_err(message: impl Into<String>) -> SessionError {
+    SessionError {
+        kind: None,
+        aborted: false,
+        message: message.into(),
+    }
+}
+
+/// A frame is "dark" (the LED gave no light) when its signal above the
+/// dark frame is below this share of the typical lit frame's.
+const DARK_SHARE: f64 = 0.05;
+/// Before there is a typical frame: an absolute signal floor, of full scale.
+const DARK_FLOOR: f64 = 0.002;
+
+/// Why the LED loop stopped early.
+enum Stop {
+    Device(DeviceError),
+    Session(SessionError),
+    Aborted,
+}
+
+/// What the writer thread is asked to do.
+enum Job {
+    Frame {
+        led: usize,
+        frame: Frame,
+        state: FrameState,
+        note: Option<String>,
+    },
+    Faulty {
+        led: usize,
+        note: String,
+    },
+}
+
+/// The writer's answer: LED saved, or the failure that stops the session.
+type Ack = Result<(usize, FrameState), String>;
+
+fn encode_png(frame: &Frame) -> Result<Vec<u8>, String> {
+    let (w, h) = (frame.width, frame.height);
+    let img = match (&frame.data, frame.format) {
+        (FrameData::U8(v), PixelFormat::Rgb8) => {
+            ImageBuffer::<Rgb<u8>, _>::from_raw(w, h, v.clone()).map(DynamicImage::ImageRgb8)
+        }
+        (FrameData::U8(v), PixelFormat::Grey8) => {
+            ImageBuffer::<Luma<u8>, _>::from_raw(w, h, v.clone()).map(DynamicImage::ImageLuma8)
+        }
+        (FrameData::U16(v), PixelFormat::Rgb16) => {
+            ImageBuffer::<Rgb<u16>, _>::from_raw(w, h, v.clone()).map(DynamicImage::ImageRgb16)
+        }
+        (FrameData::U16(v), PixelFormat::Grey16) => {
+            ImageBuffer::<Luma<u16>, _>::from_raw(w, h, v.clone()).map(DynamicImage::ImageLuma16)
+        }
+        _ => None,
+    }
+    .ok_or("the frame's samples do not match its size and format")?;
+    let mut bytes = Vec::with_capacity(frame.data.len() * 2);
+    // Fast compression: the writer must keep up with the camera.
+    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub);
+    img.write_with_encoder(encoder)
+        .map_err(|e| format!("PNG encoding failed: {e}"))?;
+    Ok(bytes)
+}
+
+/// Saves frames and keeps the manifest; runs on its own thread so that
+/// encoding and syncing do not slow the capture.
+fn writer(
+    dir: &Path,
+    mut manifest: Manifest,
+    jobs: mpsc::Receiver<Job>,
+    acks: mpsc::Sender<Ack>,
+) -> Manifest {
+    for job in jobs {
+        let result = (|| -> Result<(usize, FrameState), String> {
+            match job {
+                Job::Frame {
+                    led,
+                    frame,
+                    state,
+                    note,
+                } => {
+                    let bytes = encode_png(&frame)?;
+                    let rec = &mut manifest.frames[led];
+                    let path = dir.join(&rec.file);
+                    capture::write_atomic(&path, &bytes)
+                        .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+                    rec.state = state;
+                    rec.sha256 = Some(capture::sha256_hex(&bytes));
+                    rec.bytes = Some(bytes.len() as u64);
+                    rec.captured = Some(rfc3339(frame.meta.timestamp));
+                    rec.exposure_ms = frame.meta.exposure_ms;
+                    rec.sequence = Some(frame.meta.sequence);
+                    rec.mean_level = Some(frame.mean_fraction());
+                    rec.note = note;
+                    manifest
+                        .write(dir)
+                        .map_err(|e| format!("cannot save the manifest: {e}"))?;
+                    Ok((led, state))
+                }
+                Job::Faulty { led, note } => {
+                    let rec = &mut manifest.frames[led];
+                    rec.state = FrameState::Faulty;
+                    rec.note = Some(note);
+                    manifest
+                        .write(dir)
+                        .map_err(|e| format!("cannot save the manifest: {e}"))?;
+                    Ok((led, FrameState::Faulty))
+                }
+            }
+        })();
+        let failed = result.is_err();
+        if acks.send(result).is_err() || failed {
+            break;
+        }
+    }
+    manifest
+}
+
+fn rfc3339(t: std::time::SystemTime) -> String {
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() as i64);
+    wedgelight_processing::time::rfc3339_from_unix(secs)
+}
+
+fn device_error(e: &DeviceError, out: &Path, done: usize, total: usize) -> SessionError {
+    let resume = if e.kind == ErrorKind::InvalidConfiguration {
+        "fix the settings and run the same command with --resume".to_owned()
+    } else {
+        format!(
+            "{}, then run the same command with --resume",
+            e.kind.advice()
+        )
+    };
+    SessionError {
+        kind: Some(e.kind),
+        aborted: false,
+        message: format!(
+            "{e}; {done} of {total} frames are saved in {}; {resume}",
+            out.display()
+        ),
+    }
+}
+
+/// Removes temporary files a crash may have left.
+fn clean_temporaries(dir: &Path) {
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.ends_with(".tmp") {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// Opens or creates the capture folder's manifest. On a resume, checks that
+/// the devices are the ones the capture began with and re-verifies every
+/// saved frame, marking for retake any that does not verify.
+fn prepare(
+    opts: &SessionOptions,
+    dome: &DomeRecord,
+    camera: &CameraRecord,
+    directions: &[[f64; 3]],
+    events: &mut dyn FnMut(Event),
+) -> Result<(Manifest, usize), SessionError> {
+    let out = &opts.out;
+    let has_manifest = Manifest::exists_in(out);
+    if has_manifest && !opts.resume {
+        return Err(folder_err(format!(
+            "{} already holds a capture; add --resume to continue it, or choose another --out",
+            out.display()
+        )));
+    }
+    if !has_manifest {
+        if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
+            return Err(folder_err(format!(
+                "{} exists and is not a capture folder; choose an empty or new --out",
+                out.display()
+            )));
+        }
+        std::fs::create_dir_all(out)
+            .map_err(|e| folder_err(format!("cannot create {}: {e}", out.display())))?;
+        let manifest = Manifest::new(
+            opts.subject,
+            dome.clone(),
+            camera.clone(),
+            directions,
+            opts.level,
+            opts.settle_ms,
+        );
+        return Ok((manifest, 0));
+    }
+    clean_temporaries(out);
+    let mut m = Manifest::read(out).map_err(|e| folder_err(e.to_string()))?;
+    let mismatch = |what: &str, was: String, now: String| {
+        folder_err(format!(
+            "cannot resume the capture in {}: it was taken with {what} {was}, and now it is {now}; reconnect the same devices",
+            out.display()
+        ))
+    };
+    if m.subject != opts.subject {
+        return Err(mismatch(
+            "subject",
+            format!("{:?}", m.subject),
+            format!("{:?}", opts.subject),
+        ));
+    }
+    if m.dome.led_count != dome.led_count || m.dome.model != dome.model {
+        return Err(mismatch(
+            "the dome",
+            format!("{} ({} LEDs)", m.dome.model, m.dome.led_count),
+            format!("{} ({} LEDs)", dome.model, dome.led_count),
+        ));
+    }
+    for (f, d) in m.frames.iter().zip(directions) {
+        let a = Vec3::new(
+            f.direction[0] as f32,
+            f.direction[1] as f32,
+            f.direction[2] as f32,
+        );
+        let b = Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32);
+        if wedgelight_processing::geometry::angle_deg(a, b) > 0.5 {
+            return Err(mismatch(
+                "LED directions",
+                "as recorded".into(),
+                format!("different at LED {}", f.led),
+            ));
+        }
+    }
+    let c = &m.camera;
+    if (c.width, c.height, c.pixel_format.as_str(), c.bits)
+        != (
+            camera.width,
+            camera.height,
+            camera.pixel_format.as_str(),
+            camera.bits,
+        )
+    {
+        return Err(mismatch(
+            "the camera at",
+            format!(
+                "{}x{} {} ({} bits)",
+                c.width, c.height, c.pixel_format, c.bits
+            ),
+            format!(
+                "{}x{} {} ({} bits)",
+                camera.width, camera.height, camera.pixel_format, camera.bits
+            ),
+        ));
+    }
+    if c.exposure_ms_applied != camera.exposure_ms_applied || (c.gain - camera.gain).abs() > 1e-9 {
+        return Err(mismatch(
+            "exposure and gain",
+            format!("{:?} ms, gain {}", c.exposure_ms_applied, c.gain),
+            format!("{:?} ms, gain {}", camera.exposure_ms_applied, camera.gain),
+        ));
+    }
+    if m.level != opts.level {
+        return Err(mismatch(
+            "LED level",
+            m.level.to_string(),
+            opts.level.to_string(),
+        ));
+    }
+    // Re-verify every saved frame, in parallel; retake those that fail.
+    let saved: Vec<usize> = m
+        .frames
+        .iter()
+        .filter(|f| matches!(f.state, FrameState::Ok | FrameState::Dark))
+        .map(|f| f.led)
+        .collect();
+    let failures: Vec<(usize, String)> = saved
+        .par_iter()
+        .filter_map(|&led| m.verify_frame(out, led).err().map(|e| (led, e)))
+        .collect();
+    for (led, why) in failures {
+        events(Event::Warning(format!("LED {led} will be retaken: {why}")));
+        let f = &mut m.frames[led];
+        f.state = FrameState::Pending;
+        f.sha256 = None;
+        f.bytes = None;
+    }
+    let kept = m
+        .frames
+        .iter()
+        .filter(|f| f.state != FrameState::Pending)
+        .count();
+    Ok((m, kept))
+}
+
+/// Runs a capture session against any dome and camera.
+pub fn run<C, D>(
+    camera: &mut C,
+    dome: &mut D,
+    opts: &SessionOptions,
+    control: &Control,
+    events: &mut dyn FnMut(Event),
+) -> Result<Summary, SessionError>
+where
+    C: Camera<Error = DeviceError> + ?Sized,
+    D: Dome<Error = DeviceError> + ?Sized,
+{
+    let t0 = Instant::now();
+    let out = opts.out.clone();
+    let setup = |e: DeviceError| device_error(&e, &out, 0, 0);
+    let identity = dome.identity().map_err(setup)?;
+    let directions = dome.directions().map_err(setup)?;
+    let caps = camera.capabilities().map_err(setup)?;
+    let applied = camera
+        .configure(&CameraSettings {
+            exposure_ms: opts.exposure_ms,
+            gain: opts.gain,
+            pixel_format: opts.pixel_format,
+        })
+        .map_err(|e| SessionError {
+            kind: Some(e.kind),
+            aborted: false,
+            message: format!("{e}"),
+        })?;
+    let dome_rec = DomeRecord {
+        spec: opts.dome_spec.clone(),
+        model: identity.model.clone(),
+        firmware: identity.firmware.clone(),
+        led_count: identity.led_count,
+    };
+    let camera_rec = CameraRecord {
+        spec: opts.camera_spec.clone(),
+        name: caps.name.clone(),
+        width: applied.width,
+        height: applied.height,
+        pixel_format: applied.pixel_format.name().to_owned(),
+        bits: applied.bits,
+        exposure_ms_requested: opts.exposure_ms,
+        exposure_ms_applied: applied.exposure_ms,
+        auto_exposure: applied.auto_exposure,
+        gain: applied.gain,
+    };
+    let (mut manifest, kept) = prepare(opts, &dome_rec, &camera_rec, &directions, events)?;
+
+    // The calibration travels with the capture.
+    if let Some(path) = &opts.calibration {
+        let cal = LightCalibration::load(path).map_err(|e| folder_err(e.to_string()))?;
+        let dirs: Vec<Vec3> = directions
+            .iter()
+            .map(|d| Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32))
+            .collect();
+        let matched = cal.match_lights(&dirs);
+        let used = matched.iter().flatten().count();
+        if used < cal.lights.len() {
+            return Err(folder_err(format!(
+                "calibration {} has {} lights and only {used} match this dome's LEDs (within 1 degree); it belongs to another dome",
+                path.display(),
+                cal.lights.len()
+            )));
+        }
+        let missing: Vec<usize> = matched
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| m.is_none())
+            .map(|(i, _)| i)
+            .collect();
+        if !missing.is_empty() {
+            events(Event::Warning(format!(
+                "calibration {} has no entry for LEDs {missing:?} (they failed during calibration); processing will leave them out",
+                path.display()
+            )));
+        }
+        let text = cal.to_json();
+        let copy = out.join(capture::CALIBRATION_NAME);
+        capture::write_atomic(&copy, text.as_bytes())
+            .map_err(|e| folder_err(format!("cannot write {}: {e}", copy.display())))?;
+        manifest.calibration = Some(CalibrationRecord {
+            source: path.display().to_string(),
+            file: capture::CALIBRATION_NAME.into(),
+            sha256: capture::sha256_hex(text.as_bytes()),
+        });
+    }
+    manifest.metadata.extend(opts.metadata.clone());
+    manifest
+        .write(&out)
+        .map_err(|e| folder_err(format!("cannot save the manifest: {e}")))?;
+
+    let total = manifest.frames.len();
+    let pending: Vec<usize> = manifest
+        .frames
+        .iter()
+        .filter(|f| f.state == FrameState::Pending)
+        .map(|f| f.led)
+        .collect();
+    events(Event::Started { total, done: kept });
+
+    // A dark frame first: the reference for spotting LEDs that give no light.
+    let dark_mean = if pending.is_empty() {
+        0.0
+    } else {
+        dome.all_off()
+            .map_err(|e| device_error(&e, &out, kept, total))?;
+        camera
+            .capture(&CaptureRequest {
+                led: None,
+                level: 0,
+            })
+            .map_err(|e| device_error(&e, &out, kept, total))?
+            .mean_fraction()
+    };
+    let mut lit_signals: Vec<f64> = manifest
+        .frames
+        .iter()
+        .filter(|f| f.state == FrameState::Ok)
+        .filter_map(|f| f.mean_level.map(|m| m - dark_mean))
+        .collect();
+
+    let (job_tx, job_rx) = mpsc::sync_channel::<Job>(4);
+    let (ack_tx, ack_rx) = mpsc::channel::<Ack>();
+    let dir = out.clone();
+    let writer_thread = std::thread::Builder::new()
+        .name("capture-writer".into())
+        .spawn(move || writer(&dir, manifest, job_rx, ack_tx))
+        .map_err(|e| folder_err(format!("cannot start the frame writer: {e}")))?;
+
+    let mut done = kept;
+    let mut taken = 0usize;
+    let t_loop = Instant::now();
+    let mut outcome: Result<(), Stop> = Ok(());
+    let mut warnings = Vec::new();
+    let handle_ack = |ack: Ack,
+                      done: &mut usize,
+                      taken: &mut usize,
+                      events: &mut dyn FnMut(Event)|
+     -> Result<(), SessionError> {
+        let (led, state) = ack.map_err(folder_err)?;
+        *done += 1;
+        *taken += 1;
+        let per_frame = t_loop.elapsed().as_secs_f64() / *taken as f64;
+        let eta_s = Some(per_frame * (total - *done) as f64);
+        events(Event::Saved {
+            led,
+            state,
+            done: *done,
+            total,
+            eta_s,
+        });
+        Ok(())
+    };
+
+    'leds: for &led in &pending {
+        // Acknowledge what the writer has finished.
+        while let Ok(ack) = ack_rx.try_recv() {
+            if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
+                outcome = Err(Stop::Session(e));
+                break 'leds;
+            }
+        }
+        if control.is_paused() {
+            events(Event::Paused);
+            while control.is_paused() && !control.is_aborted() {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            events(Event::Resumed);
+        }
+        if control.is_aborted() {
+            outcome = Err(Stop::Aborted);
+            break;
+        }
+        match dome.light(led, opts.level) {
+            Ok(()) => {}
+            Err(e) if e.led_fault.is_some() => {
+                let note = e.message.clone();
+                warnings.push(format!("LED {led} is faulty and was skipped ({note})"));
+                events(Event::Warning(format!(
+                    "LED {led} is faulty and was skipped"
+                )));
+                if job_tx.send(Job::Faulty { led, note }).is_err() {
+                    break;
+                }
+                continue;
+            }
+            Err(e) => {
+                outcome = Err(Stop::Device(e));
+                break;
+            }
+        }
+        events(Event::Lit { led });
+        if opts.settle_ms > 0 {
+            std::thread::sleep(Duration::from_millis(opts.settle_ms));
+        }
+        let mut frame = None;
+        let mut last_corrupt = String::new();
+        for _ in 0..opts.frame_attempts.max(1) {
+            match camera.capture(&CaptureRequest {
+                led: Some(led),
+                level: opts.level,
+            }) {
+                Ok(f) if f.is_consistent() => {
+                    frame = Some(f);
+                    break;
+                }
+                Ok(f) => {
+                    last_corrupt = format!(
+                        "{} samples for {}x{} {}",
+                        f.data.len(),
+                        f.width,
+                        f.height,
+                        f.format.name()
+                    );
+                    events(Event::Warning(format!(
+                        "the camera sent a corrupt frame for LED {led}; taking it again"
+                    )));
+                }
+                Err(e) => {
+                    let _ = dome.all_off();
+                    outcome = Err(Stop::Device(e));
+                    break 'leds;
+                }
+            }
+        }
+        if let Err(e) = dome.all_off() {
+            outcome = Err(Stop::Device(e));
+            break;
+        }
+        let Some(frame) = frame else {
+            outcome = Err(Stop::Device(DeviceError::new(
+                ErrorKind::Other,
+                &opts.camera_spec,
+                format!("the camera sent only corrupt frames for LED {led} ({last_corrupt})"),
+            )));
+            break;
+        };
+        let signal = frame.mean_fraction() - dark_mean;
+        let typical = median(&lit_signals);
+        let is_dark = match typical {
+            Some(t) if lit_signals.len() >= 3 => signal < DARK_SHARE * t,
+            _ => signal < DARK_FLOOR,
+        };
+        let (state, note) = if is_dark {
+            warnings.push(format!("LED {led} gave no light (its frame is as dark as the dark frame); it is left out of processing"));
+            events(Event::Warning(format!("LED {led} gave no light")));
+            (
+                FrameState::Dark,
+                Some(format!(
+                    "signal {signal:.5} of full scale above the dark frame"
+                )),
+            )
+        } else {
+            lit_signals.push(signal);
+            (FrameState::Ok, None)
+        };
+        if job_tx
+            .send(Job::Frame {
+                led,
+                frame,
+                state,
+                note,
+            })
+            .is_err()
+        {
+            break;
+        }
+    }
+    drop(job_tx);
+    // The writer finishes what it was given, even after a failure.
+    let joined = writer_thread.join();
+    for ack in ack_rx.try_iter() {
+        if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
+            if outcome.is_ok() {
+                outcome = Err(Stop::Session(e));
+            }
+        }
+    }
+    let Ok(mut manifest) = joined else {
+        return Err(folder_err(format!(
+            "the frame writer failed; the frames saved so far in {} are intact; run the same command with --resume",
+            out.display()
+        )));
+    };
+    // Counted now that the writer has saved everything it was handed.
+    match outcome {
+        Ok(()) => {}
+        Err(Stop::Device(e)) => return Err(device_error(&e, &out, done, total)),
+        Err(Stop::Session(e)) => return Err(e),
+        Err(Stop::Aborted) => {
+            return Err(SessionError {
+                kind: None,
+                aborted: true,
+                message: format!(
+                    "the capture was aborted; {done} of {total} frames are saved in {}; run the same command with --resume to finish it",
+                    out.display()
+                ),
+            })
+        }
+    }
+    let (ok, dark, faulty, left) = manifest.counts();
+    if left > 0 {
+        return Err(folder_err(format!(
+            "{left} frames are still missing in {}; run the same command with --resume",
+            out.display()
+        )));
+    }
+    manifest.state = CaptureState::Complete;
+    manifest
+        .write_lp(&out)
+        .map_err(|e| folder_err(e.to_string()))?;
+    manifest
+        .write(&out)
+        .map_err(|e| folder_err(format!("cannot save the manifest: {e}")))?;
+    if ok < 3 {
+        warnings.push(format!(
+            "only {ok} LEDs gave usable frames; photometric stereo needs at least 3"
+        ));
+    }
+    let _ = (dark, faulty);
+    Ok(Summary {
+        folder: out.clone(),
+        total,
+        taken,
+        kept,
+        dark_leds: manifest
+            .frames
+            .iter()
+            .filter(|f| f.state == FrameState::Dark)
+            .map(|f| f.led)
+            .collect(),
+        faulty_leds: manifest
+            .frames
+            .iter()
+            .filter(|f| f.state == FrameState::Faulty)
+            .map(|f| f.led)
+            .collect(),
+        warnings,
+        elapsed_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn median(v: &[f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    Some(s[s.len() / 2])
+}

@@ -1,0 +1,537 @@
+//! End to end on simulated hardware: calibration, a 256-LED capture,
+//! processing of the capture folder against the virtual tablet's ground
+//! truth, and every fault the HAL issue names.
+
+use std::ffi::OsStr;
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use wedgelight::capture::bench::TabletScene;
+use wedgelight_processing::capture::{FrameState, Manifest};
+use wedgelight_processing::ps::angular_error_deg;
+use wedgelight_tests::{assert_one_sentence_error, binary, Emulator};
+
+fn run(args: &[&str]) -> Output {
+    let os: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
+    wedgelight_tests::wedgelight(&os)
+}
+
+fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+/// Every ok frame verifies against its checksum; returns the LED → sha256 map.
+fn verified_frames(dir: &Path) -> Vec<(usize, FrameState, Option<String>)> {
+    let m = Manifest::read(dir).expect("manifest");
+    for f in &m.frames {
+        if f.state == FrameState::Ok {
+            m.verify_frame(dir, f.led).expect("frame verifies");
+        }
+    }
+    m.frames
+        .iter()
+        .map(|f| (f.led, f.state, f.sha256.clone()))
+        .collect()
+}
+
+fn mean_error(out: &Path, width: u32, height: u32) -> f64 {
+    let scene = TabletScene::new(width, height, &wedgelight_hal::geodesic::default_dome());
+    let (_, _, n) =
+        wedgelight_processing::maps::read_exr_rgb(&out.join("normals.exr")).expect("normals");
+    angular_error_deg(&n, &scene.tablet.normals, Some(&scene.tablet.tablet_mask)).0
+}
+
+#[test]
+fn calibrate_capture_process_meets_the_accuracy_bars() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cal = dir.path().join("cal.json");
+    let cap = dir.path().join("cap");
+    ok(&run(&[
+        "calibrate",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:320x240",
+        "--out",
+        s(&cal),
+        "-q",
+    ]));
+    let text = std::fs::read_to_string(&cal).expect("calibration");
+    assert!(text.contains("\"method\": \"white-sheet\""), "{text}");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:320x240",
+        "--calibration",
+        s(&cal),
+        "--exposure-ms",
+        "0",
+        "--out",
+        s(&cap),
+        "-q",
+        "--set",
+        "museum-number=BM 92668",
+    ]));
+    let m = Manifest::read(&cap).expect("manifest");
+    assert_eq!(m.frames.len(), 256);
+    assert!(m.frames.iter().all(|f| f.state == FrameState::Ok));
+    assert_eq!(
+        m.metadata.get("museum-number").map(String::as_str),
+        Some("BM 92668")
+    );
+    assert!(m.calibration.is_some());
+    // Peer tools read the folder through its .lp.
+    let lp = wedgelight_processing::lp::LightFile::read(&cap.join("capture.lp")).expect("lp");
+    assert_eq!(lp.entries.len(), 256);
+
+    let robust = dir.path().join("robust");
+    let l2 = dir.path().join("l2");
+    ok(&run(&["process", s(&cap), "--out", s(&robust), "-q"]));
+    ok(&run(&[
+        "process",
+        s(&cap),
+        "--out",
+        s(&l2),
+        "--solver",
+        "ps-l2",
+        "-q",
+    ]));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(robust.join("report.json")).expect("report"))
+            .expect("json");
+    assert_eq!(report["lights"], 256);
+    assert_eq!(
+        report["calibration"]["method"], "white-sheet",
+        "the folder's calibration is used"
+    );
+    let (e_robust, e_l2) = (mean_error(&robust, 320, 240), mean_error(&l2, 320, 240));
+    println!("256-LED simulated capture, 320x240, 12-bit: ps-robust {e_robust:.3} deg, ps-l2 {e_l2:.3} deg");
+    assert!(e_robust < 0.5, "{e_robust}");
+    assert!(e_robust <= e_l2 / 3.0, "robust {e_robust} vs l2 {e_l2}");
+}
+
+#[test]
+fn camera_lost_at_frame_100_resumes_to_the_uninterrupted_result() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let whole = dir.path().join("whole");
+    let cut = dir.path().join("cut");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72",
+        "--out",
+        s(&whole),
+        "-q",
+    ]));
+    // Camera frame 0 is the dark reference; LED frames follow, so 101 frames = 100 LEDs.
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72,disconnect-after=101",
+        "--out",
+        s(&cut),
+        "-q",
+    ]);
+    assert_one_sentence_error(&out, "unplugged");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("100 of 256 frames are saved"), "{stderr}");
+    assert!(stderr.contains("--resume"), "{stderr}");
+    let partial = verified_frames(&cut);
+    assert_eq!(
+        partial.iter().filter(|f| f.1 == FrameState::Ok).count(),
+        100
+    );
+    let out = run(&["process", s(&cut), "--out", s(&dir.path().join("r")), "-q"]);
+    assert_one_sentence_error(&out, "incomplete");
+    // Without --resume the folder is refused, not overwritten.
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72",
+        "--out",
+        s(&cut),
+        "-q",
+    ]);
+    assert_one_sentence_error(&out, "--resume");
+    let stdout = ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72",
+        "--out",
+        s(&cut),
+        "--resume",
+        "-q",
+    ]));
+    assert!(stdout.contains("156 taken now, 100 kept"), "{stdout}");
+    assert_eq!(
+        verified_frames(&cut),
+        verified_frames(&whole),
+        "resumed = uninterrupted, frame for frame"
+    );
+}
+
+#[test]
+fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let whole = dir.path().join("whole");
+    let cut = dir.path().join("cut");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72",
+        "--out",
+        s(&whole),
+        "-q",
+    ]));
+    // A pseudo-random frame, different on every run.
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.subsec_nanos());
+    let target = 10 + (nanos as usize % 230);
+    // `realtime` makes each frame take its 5 ms exposure, so the kill lands mid-capture.
+    let mut child = Command::new(binary())
+        .args([
+            "capture",
+            "--dome",
+            "mock",
+            "--camera",
+            "mock:96x72,realtime",
+            "--exposure-ms",
+            "5",
+            "--out",
+            s(&cut),
+            "-q",
+        ])
+        .spawn()
+        .expect("spawn");
+    let t0 = Instant::now();
+    loop {
+        let done = Manifest::read(&cut).map_or(0, |m| m.counts().0);
+        if done >= target || t0.elapsed() > Duration::from_secs(60) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().expect("SIGKILL");
+    let _ = child.wait();
+    let partial = verified_frames(&cut);
+    let done = partial.iter().filter(|f| f.1 == FrameState::Ok).count();
+    println!("killed after {done} frames (aimed at {target})");
+    assert!(done < 256, "the kill came too late to test anything");
+    let stdout = ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72,realtime",
+        "--exposure-ms",
+        "5",
+        "--out",
+        s(&cut),
+        "--resume",
+        "-q",
+    ]));
+    assert!(stdout.contains(&format!("{done} kept")), "{stdout}");
+    // Same exposure as `whole`? No: compare with an uninterrupted 5 ms capture.
+    let whole5 = dir.path().join("whole5");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:96x72",
+        "--exposure-ms",
+        "5",
+        "--out",
+        s(&whole5),
+        "-q",
+    ]));
+    assert_eq!(verified_frames(&cut), verified_frames(&whole5));
+    let leftovers: Vec<String> = std::fs::read_dir(&cut)
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+    let _ = whole;
+}
+
+#[test]
+fn a_dead_led_is_flagged_and_processing_goes_on_without_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    let stdout = ok(&run(&[
+        "capture",
+        "--dome",
+        "mock,dead=17",
+        "--camera",
+        "mock:96x72",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    assert!(
+        stdout.contains("gave no light (left out): [17]"),
+        "{stdout}"
+    );
+    let m = Manifest::read(&cap).expect("manifest");
+    assert_eq!(m.frames[17].state, FrameState::Dark);
+    assert!(m
+        .frames
+        .iter()
+        .filter(|f| f.led != 17)
+        .all(|f| f.state == FrameState::Ok));
+    let res = dir.path().join("res");
+    ok(&run(&["process", s(&cap), "--out", s(&res), "-q"]));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(res.join("report.json")).expect("report"))
+            .expect("json");
+    assert_eq!(report["lights"], 255);
+    assert_eq!(report["excluded_leds"][0]["led"], 17);
+    let lp = wedgelight_processing::lp::LightFile::read(&cap.join("capture.lp")).expect("lp");
+    assert_eq!(lp.entries.len(), 255);
+}
+
+#[test]
+fn a_faulty_led_reported_by_the_dome_is_skipped() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    let stdout = ok(&run(&[
+        "capture",
+        "--dome",
+        "mock,faulty=3+200",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    assert!(stdout.contains("faulty (left out): [3, 200]"), "{stdout}");
+}
+
+#[test]
+fn a_corrupt_frame_is_taken_again() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    let whole = dir.path().join("whole");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36,corrupt=5+6",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&whole),
+        "-q",
+    ]));
+    assert_eq!(verified_frames(&cap), verified_frames(&whole));
+}
+
+#[test]
+fn a_silent_mock_dome_fails_with_a_timeout_and_keeps_its_frames() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    let t0 = Instant::now();
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock,silent-after=40",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&cap),
+        "-q",
+    ]);
+    assert_one_sentence_error(&out, "did not answer");
+    assert!(t0.elapsed() < Duration::from_secs(10));
+    assert!(
+        verified_frames(&cap)
+            .iter()
+            .filter(|f| f.1 == FrameState::Ok)
+            .count()
+            > 10
+    );
+}
+
+#[test]
+fn full_capture_through_the_emulator_on_a_pty() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let log = dir.path().join("dome.log");
+    let emu = Emulator::start(&["--log", s(&log)]);
+    let cap = dir.path().join("cap");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        &emu.spec(),
+        "--camera",
+        "mock:48x36",
+        "--settle-ms",
+        "0",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    let sent = std::fs::read_to_string(&log).expect("log");
+    let lines: Vec<&str> = sent.lines().collect();
+    assert_eq!(lines[0], "ID");
+    assert!((0..256).all(|i| lines[1 + i] == format!("GEOM {i}")));
+    let ons: Vec<&str> = lines
+        .iter()
+        .copied()
+        .filter(|l| l.starts_with("ON "))
+        .collect();
+    let expected: Vec<String> = (0..256).map(|i| format!("ON {i} 255")).collect();
+    assert_eq!(ons, expected, "each LED lit once, in order");
+    assert_eq!(lines.last(), Some(&"OFF"), "the capture ends with OFF");
+    let m = Manifest::read(&cap).expect("manifest");
+    assert_eq!(m.dome.model, "PLD-256-EMU");
+    assert!(m.frames.iter().all(|f| f.state == FrameState::Ok));
+}
+
+#[test]
+fn silent_and_garbling_serial_domes_time_out_within_seconds() {
+    for flag in ["--silent-after", "--garble-after"] {
+        let dir = tempfile::tempdir().expect("tmp");
+        let emu = Emulator::start(&[flag, "300"]);
+        let t0 = Instant::now();
+        let out = run(&[
+            "capture",
+            "--dome",
+            &emu.spec(),
+            "--camera",
+            "mock:48x36",
+            "--settle-ms",
+            "0",
+            "--out",
+            s(&dir.path().join("c")),
+            "-q",
+        ]);
+        let took = t0.elapsed();
+        assert_one_sentence_error(&out, &emu.spec());
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains("tries of 500 ms"), "{flag}: {stderr}");
+        assert!(took < Duration::from_secs(10), "{flag}: {took:?}");
+    }
+}
+
+#[test]
+fn devices_on_a_machine_without_hardware_lists_nothing_and_exits_0() {
+    let stdout = ok(&run(&["devices"]));
+    if wedgelight_hal::discover().cameras.is_empty() {
+        assert!(stdout.contains("Cameras:\n  (none)"), "{stdout}");
+    }
+    let json = ok(&run(&["devices", "--json"]));
+    let v: serde_json::Value = serde_json::from_str(&json).expect("json");
+    assert!(v["cameras"].is_array() && v["usb_domes"].is_array());
+}
+
+#[test]
+fn bad_specs_and_settings_are_one_sentence_errors() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out_dir = dir.path().join("c");
+    let o = s(&out_dir);
+    for (args, needle) in [
+        (
+            vec!["capture", "--dome", "tcp:1", "--camera", "mock", "--out", o],
+            "tcp:1",
+        ),
+        (
+            vec![
+                "capture", "--dome", "mock", "--camera", "mock:0x0", "--out", o,
+            ],
+            "mock:0x0",
+        ),
+        (
+            vec![
+                "capture",
+                "--dome",
+                "serial:/dev/ttyNOPE",
+                "--camera",
+                "mock",
+                "--out",
+                o,
+            ],
+            "serial:/dev/ttyNOPE",
+        ),
+        (
+            vec![
+                "capture",
+                "--dome",
+                "usb:1209:d07f",
+                "--camera",
+                "mock",
+                "--out",
+                o,
+            ],
+            "usb:1209:d07f",
+        ),
+        (
+            vec!["capture", "--dome", "mock", "--camera", "uvc:7", "--out", o],
+            "uvc:7",
+        ),
+        (
+            vec![
+                "capture",
+                "--dome",
+                "mock",
+                "--camera",
+                "mock",
+                "--exposure-ms",
+                "1e9",
+                "--out",
+                o,
+            ],
+            "exposure",
+        ),
+        (
+            vec![
+                "capture",
+                "--dome",
+                "mock",
+                "--camera",
+                "mock",
+                "--calibration",
+                "/nope.json",
+                "--out",
+                o,
+            ],
+            "/nope.json",
+        ),
+    ] {
+        let out = run(&args);
+        assert_one_sentence_error(&out, needle);
+    }
+}
