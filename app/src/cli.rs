@@ -33,12 +33,13 @@ pub enum Command {
         /// Image size, WIDTHxHEIGHT.
         #[arg(long, default_value = "640x480", value_parser = parse_size)]
         size: (usize, usize),
-        /// Number of LEDs of the simulated dome.
-        #[arg(long, default_value_t = 128)]
+        /// LEDs of the simulated dome (256: the paper's geodesic dome).
+        #[arg(long, default_value_t = 256)]
         lights: usize,
-        /// Bit depth of the simulated camera: 8 or 16.
-        #[arg(long, default_value_t = 8, value_parser = parse_bits)]
+        /// Bit depth of the frames: 8, or 16 (the simulated 12-bit sensor).
+        #[arg(long, default_value_t = 16, value_parser = parse_bits)]
         bits: u32,
+        /// Seed of the simulated sensor noise.
         #[arg(long, default_value_t = 7)]
         seed: u64,
     },

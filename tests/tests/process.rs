@@ -177,5 +177,12 @@ fn demo_runs_headless_and_reports_accuracy() {
     let robust = acc["robust"]["mean_deg"].as_f64().unwrap();
     let l2 = acc["least_squares"]["mean_deg"].as_f64().unwrap();
     assert!(robust < 1.0 && robust < l2, "robust {robust}, l2 {l2}");
-    assert!(out.join("results/calibration.json").is_file());
+    // The demo went through the HAL: a white-sheet capture, its calibration, a capture folder.
+    assert!(out.join("calibration.json").is_file());
+    assert!(out.join("capture/manifest.json").is_file());
+    assert!(out.join("white/manifest.json").is_file());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results/report.json")).unwrap()).unwrap();
+    assert_eq!(report["lights"], 48);
+    assert_eq!(report["calibration"]["method"], "white-sheet");
 }

@@ -1,10 +1,11 @@
-//! `wedgelight demo --out DIR`: the field workflow, headless, on a simulated tablet.
+//! `wedgelight demo --out DIR`: the field workflow, headless, on simulated
+//! hardware.
 //!
-//! Photographs a white sheet and a virtual clay tablet under a simulated dome
-//! (uneven, tinted LEDs with near-light fall-off, shadows, highlights,
-//! noise), calibrates from the sheet, processes the capture exactly as
-//! `wedgelight process` does, and reports the accuracy against the tablet's
-//! ground truth.
+//! Runs what a user runs, through the same library calls: a white-sheet
+//! calibration and a capture with the simulated dome and camera (the HAL's
+//! bench: the virtual clay tablet under uneven, tinted LEDs 50 cm away, with
+//! shadows, highlights, vignetting and sensor noise), then `process` on the
+//! capture folder, and reports the accuracy against the tablet's ground truth.
 
 use std::path::{Path, PathBuf};
 
@@ -12,14 +13,20 @@ use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{DynamicImage, ImageEncoder};
 use rayon::prelude::*;
 use serde::Serialize;
-use wedgelight_processing::geometry::fibonacci_hemisphere;
 use wedgelight_processing::lp::{LightFile, LpEntry};
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::angular_error_deg;
-use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
+use wedgelight_processing::sim::{CaptureOptions, SimLight, VirtualTablet};
 use wedgelight_processing::stack::SampleDepth;
 
+use wedgelight_hal::PixelFormat;
+use wedgelight_processing::capture::{Manifest, Subject};
+
 use super::process::{self, ProcessArgs};
+use crate::capture::bench::TabletScene;
+use crate::capture::session::{self, Control, Event, SessionOptions};
+use crate::capture::{hal_subject, open_devices, Devices};
+use crate::term::Bar;
 use crate::CliError;
 
 #[derive(Debug, Clone)]
@@ -27,8 +34,10 @@ pub struct DemoArgs {
     pub out: PathBuf,
     pub width: usize,
     pub height: usize,
+    /// LEDs of the simulated dome: 256 is the paper's geodesic dome.
     pub lights: usize,
     pub depth: SampleDepth,
+    /// Seed of the simulated sensor noise.
     pub seed: u64,
     pub quiet: bool,
 }
@@ -39,7 +48,7 @@ impl Default for DemoArgs {
             out: PathBuf::from("wedgelight-demo"),
             width: 640,
             height: 480,
-            lights: 128,
+            lights: 256,
             depth: SampleDepth::U8,
             seed: 7,
             quiet: false,
@@ -61,6 +70,7 @@ pub struct DemoReport {
     pub least_squares: Accuracy,
     pub capture: String,
     pub white: String,
+    pub calibration: String,
     pub results: String,
     pub results_least_squares: String,
     pub ground_truth: String,
@@ -146,6 +156,21 @@ fn write_ground_truth(dir: &Path, t: &VirtualTablet, lights: &[SimLight]) -> Res
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))
 }
 
+/// Clears a capture folder an earlier demo left (only one of ours: it has a manifest).
+fn clear_previous(dir: &Path) -> Result<(), CliError> {
+    if !dir.exists() {
+        return Ok(());
+    }
+    if !Manifest::exists_in(dir) {
+        return Err(CliError::new(format!(
+            "{} exists and is not a capture folder of an earlier demo; choose another --out",
+            dir.display()
+        )));
+    }
+    std::fs::remove_dir_all(dir)
+        .map_err(|e| CliError::new(format!("cannot clear {}: {e}", dir.display())))
+}
+
 pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     if args.lights < 3 {
         return Err(CliError::usage("the demo needs at least 3 lights"));
@@ -161,41 +186,73 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         }
     };
     let out = &args.out;
+    let dome_spec = if args.lights == 256 {
+        "mock".to_owned()
+    } else {
+        format!("mock,leds={}", args.lights)
+    };
+    let camera_spec = format!("mock:{}x{},seed={}", args.width, args.height, args.seed);
+    let pixel_format = match args.depth {
+        SampleDepth::U8 => PixelFormat::Rgb8,
+        _ => PixelFormat::Rgb16,
+    };
     say(format!(
-        "Simulating a {}x{} tablet under a {}-LED dome ({}-bit)...",
-        args.width,
-        args.height,
+        "Simulated bench: dome `{dome_spec}` ({} LEDs), camera `{camera_spec}` ({}).",
         args.lights,
-        args.depth.bits()
+        pixel_format.name()
     ));
-    let tablet = VirtualTablet::generate(&TabletSpec {
-        width: args.width,
-        height: args.height,
-        seed: args.seed,
-        lines: 5,
-    });
-    let directions = fibonacci_hemisphere(args.lights, 10.0);
-    let lights = SimLight::uneven(&directions, args.seed, 0.25, 0.1);
-    let mut options = CaptureOptions::realistic(args.depth);
-    options.seed = args.seed;
-
     let white_dir = out.join("white");
     let capture_dir = out.join("capture");
     let truth_dir = out.join("ground_truth");
-    write_capture_folder(&white_dir, "white", &tablet, &lights, &options, true, true)?;
-    say(format!("  white sheet:  {}", white_dir.display()));
-    write_capture_folder(
-        &capture_dir,
-        "capture",
-        &tablet,
-        &lights,
-        &options,
-        false,
-        true,
-    )?;
-    say(format!("  capture:      {}", capture_dir.display()));
-    write_ground_truth(&truth_dir, &tablet, &lights)?;
-    say(format!("  ground truth: {}", truth_dir.display()));
+    let cal_path = out.join("calibration.json");
+    clear_previous(&white_dir)?;
+    clear_previous(&capture_dir)?;
+    std::fs::create_dir_all(out)
+        .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", out.display())))?;
+
+    let session_args = |dir: &Path, subject: Subject| SessionOptions {
+        out: dir.to_path_buf(),
+        subject,
+        pixel_format: Some(pixel_format),
+        dome_spec: dome_spec.clone(),
+        camera_spec: camera_spec.clone(),
+        ..SessionOptions::default()
+    };
+    let bar = Bar::new(args.quiet);
+    let run_session = |opts: &SessionOptions, stage: &str| -> Result<Devices, CliError> {
+        let mut devices = open_devices(&dome_spec, &camera_spec, hal_subject(opts.subject))?;
+        let mut events = |e: Event| match e {
+            Event::Started { total, done } | Event::Saved { done, total, .. } => bar.update(stage, done, total),
+            Event::Warning(w) => bar.println(&format!("warning: {w}")),
+            _ => {}
+        };
+        session::run(&mut devices.camera, &mut devices.dome, opts, &Control::default(), &mut events)?;
+        bar.finish();
+        Ok(devices)
+    };
+
+    say("1. White-sheet calibration: the sheet under every LED...".to_owned());
+    run_session(&session_args(&white_dir, Subject::WhiteSheet), "white sheet")?;
+    let cal = super::capture::calibration_from_folder(&white_dir, true, args.quiet)?;
+    wedgelight_processing::capture::write_atomic(&cal_path, cal.to_json().as_bytes())
+        .map_err(|e| CliError::new(format!("cannot write {}: {e}", cal_path.display())))?;
+    say(format!("   calibration of {} LEDs: {}", cal.lights.len(), cal_path.display()));
+
+    say("2. Capture: the tablet under every LED...".to_owned());
+    let mut capture_opts = session_args(&capture_dir, Subject::Tablet);
+    capture_opts.calibration = Some(cal_path.clone());
+    capture_opts
+        .metadata
+        .insert("museum-number".into(), "SIM 1 (simulated tablet)".into());
+    capture_opts.metadata.insert("side".into(), "obverse".into());
+    run_session(&capture_opts, "capture")?;
+    say(format!("   capture folder: {}", capture_dir.display()));
+
+    // Ground truth: the very scene the simulated camera photographed.
+    let manifest = Manifest::read(&capture_dir)?;
+    let directions: Vec<[f64; 3]> = manifest.frames.iter().map(|f| f.direction).collect();
+    let scene = TabletScene::new(args.width as u32, args.height as u32, &directions);
+    write_ground_truth(&truth_dir, &scene.tablet, &scene.lights)?;
 
     let results = out.join("results");
     let l2_results = out.join("results-ps-l2");
@@ -203,18 +260,17 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         process::run(&ProcessArgs {
             input: capture_dir.clone(),
             out: dir.to_path_buf(),
-            white: Some(white_dir.clone()),
             solver: Some(solver.to_owned()),
-            dome_model: Some("simulated dome".to_owned()),
             quiet: args.quiet,
             ..ProcessArgs::default()
         })
     };
-    say("Calibrating from the white sheet and solving (ps-robust)...".to_owned());
+    say("3. Processing the capture folder (ps-robust)...".to_owned());
     let robust = run_one(&results, "ps-robust")?;
-    say("Solving again with plain least squares (ps-l2) for comparison...".to_owned());
+    say("   and again with plain least squares (ps-l2) for comparison...".to_owned());
     let l2 = run_one(&l2_results, "ps-l2")?;
 
+    let tablet = &scene.tablet;
     let acc = |r: &process::ProcessOutcome| {
         let (mean_deg, max_deg, pixels) = angular_error_deg(
             &r.result.normals,
@@ -232,6 +288,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         least_squares: acc(&l2),
         capture: capture_dir.display().to_string(),
         white: white_dir.display().to_string(),
+        calibration: cal_path.display().to_string(),
         results: results.display().to_string(),
         results_least_squares: l2_results.display().to_string(),
         ground_truth: truth_dir.display().to_string(),
@@ -242,15 +299,16 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", acc_path.display())))?;
 
     println!("Wedgelight demo finished.");
-    println!("  capture (images + capture.lp):  {}", report.capture);
-    println!("  white sheet (images + white.lp): {}", report.white);
-    println!("  ground truth:                    {}", report.ground_truth);
-    println!("  results (ps-robust):             {}", report.results);
+    println!("  white sheet (frames, .lp, manifest): {}", report.white);
+    println!("  light calibration:                   {}", report.calibration);
+    println!("  capture (frames, .lp, manifest):     {}", report.capture);
+    println!("  ground truth:                        {}", report.ground_truth);
+    println!("  results (ps-robust):                 {}", report.results);
     for f in &robust.outputs {
         println!("    {}", f.display());
     }
     println!(
-        "  results (ps-l2):                 {}",
+        "  results (ps-l2):                     {}",
         report.results_least_squares
     );
     println!(
