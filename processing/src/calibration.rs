@@ -540,7 +540,8 @@ fn sheet_warnings(lights: &[SheetLight]) -> Vec<String> {
             describe(&under)
         ));
     }
-    let uneven = list(&|l| l.unevenness > 0.03);
+    // Noise swamps an under-exposed sheet: that is said already, not unevenness.
+    let uneven = list(&|l| l.unevenness > 0.03 && l.mean_fraction_of_full_scale >= 0.02);
     if !uneven.is_empty() {
         out.push(format!(
             "the white sheet is uneven beyond what the fall-off model explains under lights {}: check for folds, dust or shadows",

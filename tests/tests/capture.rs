@@ -535,3 +535,48 @@ fn bad_specs_and_settings_are_one_sentence_errors() {
         assert_one_sentence_error(&out, needle);
     }
 }
+
+#[test]
+fn calibrate_warns_about_a_badly_exposed_sheet() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let dim = dir.path().join("dim.json");
+    let out = run(&[
+        "calibrate",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36",
+        "--exposure-ms",
+        "4",
+        "--out",
+        s(&dim),
+        "-q",
+    ]);
+    ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("under-exposed") && stderr.contains("lengthen the exposure"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("uneven"), "{stderr}");
+    let text = std::fs::read_to_string(&dim).expect("written");
+    assert!(
+        text.contains("under-exposed"),
+        "the warning is kept in the calibration"
+    );
+    let bright = dir.path().join("bright.json");
+    let out = run(&[
+        "calibrate",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36",
+        "--exposure-ms",
+        "1000",
+        "--out",
+        s(&bright),
+        "-q",
+    ]);
+    assert_one_sentence_error(&out, "shorten the exposure");
+    assert!(!bright.exists(), "no calibration from a saturated sheet");
+}

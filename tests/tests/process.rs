@@ -182,7 +182,8 @@ fn demo_runs_headless_and_reports_accuracy() {
     assert!(out.join("capture/manifest.json").is_file());
     assert!(out.join("white/manifest.json").is_file());
     let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("results/report.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("results/report.json")).unwrap())
+            .unwrap();
     assert_eq!(report["lights"], 48);
     assert_eq!(report["calibration"]["method"], "white-sheet");
 }

@@ -590,6 +590,7 @@ where
 
     let mut done = kept;
     let mut taken = 0usize;
+    let mut sent = 0usize;
     let t_loop = Instant::now();
     let mut outcome: Result<(), Stop> = Ok(());
     let mut warnings = Vec::new();
@@ -622,6 +623,14 @@ where
             }
         }
         if control.is_paused() {
+            // Paused means everything taken so far is saved.
+            while taken < sent {
+                let Ok(ack) = ack_rx.recv() else { break };
+                if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
+                    outcome = Err(Stop::Session(e));
+                    break 'leds;
+                }
+            }
             events(Event::Paused);
             while control.is_paused() && !control.is_aborted() {
                 std::thread::sleep(Duration::from_millis(20));
@@ -643,6 +652,7 @@ where
                 if job_tx.send(Job::Faulty { led, note }).is_err() {
                     break;
                 }
+                sent += 1;
                 continue;
             }
             Err(e) => {
@@ -726,6 +736,7 @@ where
         {
             break;
         }
+        sent += 1;
     }
     drop(job_tx);
     // The writer finishes what it was given, even after a failure.
@@ -808,4 +819,149 @@ fn median(v: &[f64]) -> Option<f64> {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     Some(s[s.len() / 2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::mpsc::channel;
+    use wedgelight_hal::sim::{DomeFaults, GreyCard, SimBench, SimCameraConfig};
+
+    fn bench_devices(
+        leds: usize,
+    ) -> (wedgelight_hal::sim::SimCamera, wedgelight_hal::sim::SimDome) {
+        let bench = SimBench::new();
+        let dirs = wedgelight_hal::geodesic::hemisphere(leds);
+        let dome = bench.dome(dirs.clone(), DomeFaults::default());
+        let scene = Arc::new(GreyCard {
+            width: 16,
+            height: 12,
+            directions: dirs,
+            albedo: 0.5,
+        });
+        // `realtime` with 2 ms exposures: slow enough to pause mid-way.
+        let camera = bench.camera(
+            scene,
+            SimCameraConfig {
+                realtime: true,
+                ..SimCameraConfig::default()
+            },
+        );
+        (camera, dome)
+    }
+
+    #[test]
+    fn pause_holds_the_capture_and_abort_keeps_what_was_saved() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let out = dir.path().join("cap");
+        let opts = SessionOptions {
+            out: out.clone(),
+            exposure_ms: Some(2.0),
+            ..SessionOptions::default()
+        };
+        let control = Control::new();
+        let (tx, rx) = channel();
+        let worker = {
+            let control = Arc::clone(&control);
+            let opts = opts.clone();
+            std::thread::spawn(move || {
+                let (mut cam, mut dome) = bench_devices(64);
+                run(&mut cam, &mut dome, &opts, &control, &mut |e| {
+                    let _ = tx.send(e);
+                })
+            })
+        };
+        // Pause after 10 frames are saved.
+        let mut saved = 0;
+        while saved < 10 {
+            if let Ok(Event::Saved { done, .. }) = rx.recv() {
+                saved = done;
+            }
+        }
+        control.pause();
+        let mut paused = false;
+        for e in rx.iter() {
+            if e == Event::Paused {
+                paused = true;
+                break;
+            }
+        }
+        assert!(paused);
+        let held = Manifest::read(&out).expect("manifest").counts().0;
+        std::thread::sleep(Duration::from_millis(200));
+        let still = Manifest::read(&out).expect("manifest").counts().0;
+        assert_eq!(held, still, "no frame is taken while paused");
+        assert!(held < 64);
+        control.abort();
+        let err = worker.join().expect("thread").expect_err("aborted");
+        assert!(err.aborted);
+        assert!(err.message.contains("--resume"), "{}", err.message);
+        let m = Manifest::read(&out).expect("manifest");
+        let (ok, _, _, pending) = m.counts();
+        assert!(ok >= 10 && pending > 0);
+        for led in m.usable_leds() {
+            m.verify_frame(&out, led).expect("verified");
+        }
+        // Resume finishes it, retaking nothing already saved.
+        let (mut cam, mut dome) = bench_devices(64);
+        let resumed = SessionOptions {
+            resume: true,
+            ..opts
+        };
+        let s = run(
+            &mut cam,
+            &mut dome,
+            &resumed,
+            &Control::default(),
+            &mut |_| {},
+        )
+        .expect("resume");
+        assert_eq!((s.kept, s.taken), (ok, 64 - ok));
+    }
+
+    #[test]
+    fn eta_is_reported_and_shrinks() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let opts = SessionOptions {
+            out: dir.path().join("cap"),
+            exposure_ms: Some(2.0),
+            ..SessionOptions::default()
+        };
+        let (mut cam, mut dome) = bench_devices(32);
+        let mut etas = Vec::new();
+        run(&mut cam, &mut dome, &opts, &Control::default(), &mut |e| {
+            if let Event::Saved { eta_s: Some(t), .. } = e {
+                etas.push(t);
+            }
+        })
+        .expect("capture");
+        assert_eq!(etas.len(), 32);
+        assert!(etas[0] > etas[31] && etas[31] == 0.0, "{etas:?}");
+    }
+
+    #[test]
+    fn resume_refuses_other_devices() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let out = dir.path().join("cap");
+        let opts = SessionOptions {
+            out: out.clone(),
+            ..SessionOptions::default()
+        };
+        let (mut cam, mut dome) = bench_devices(16);
+        run(&mut cam, &mut dome, &opts, &Control::default(), &mut |_| {}).expect("capture");
+        let (mut cam, mut dome) = bench_devices(20);
+        let resumed = SessionOptions {
+            resume: true,
+            ..opts
+        };
+        let e = run(
+            &mut cam,
+            &mut dome,
+            &resumed,
+            &Control::default(),
+            &mut |_| {},
+        )
+        .expect_err("other dome");
+        assert!(e.message.contains("cannot resume"), "{}", e.message);
+    }
 }

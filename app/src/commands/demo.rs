@@ -222,21 +222,36 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let run_session = |opts: &SessionOptions, stage: &str| -> Result<Devices, CliError> {
         let mut devices = open_devices(&dome_spec, &camera_spec, hal_subject(opts.subject))?;
         let mut events = |e: Event| match e {
-            Event::Started { total, done } | Event::Saved { done, total, .. } => bar.update(stage, done, total),
+            Event::Started { total, done } | Event::Saved { done, total, .. } => {
+                bar.update(stage, done, total)
+            }
             Event::Warning(w) => bar.println(&format!("warning: {w}")),
             _ => {}
         };
-        session::run(&mut devices.camera, &mut devices.dome, opts, &Control::default(), &mut events)?;
+        session::run(
+            &mut devices.camera,
+            &mut devices.dome,
+            opts,
+            &Control::default(),
+            &mut events,
+        )?;
         bar.finish();
         Ok(devices)
     };
 
     say("1. White-sheet calibration: the sheet under every LED...".to_owned());
-    run_session(&session_args(&white_dir, Subject::WhiteSheet), "white sheet")?;
+    run_session(
+        &session_args(&white_dir, Subject::WhiteSheet),
+        "white sheet",
+    )?;
     let cal = super::capture::calibration_from_folder(&white_dir, true, args.quiet)?;
     wedgelight_processing::capture::write_atomic(&cal_path, cal.to_json().as_bytes())
         .map_err(|e| CliError::new(format!("cannot write {}: {e}", cal_path.display())))?;
-    say(format!("   calibration of {} LEDs: {}", cal.lights.len(), cal_path.display()));
+    say(format!(
+        "   calibration of {} LEDs: {}",
+        cal.lights.len(),
+        cal_path.display()
+    ));
 
     say("2. Capture: the tablet under every LED...".to_owned());
     let mut capture_opts = session_args(&capture_dir, Subject::Tablet);
@@ -244,7 +259,9 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     capture_opts
         .metadata
         .insert("museum-number".into(), "SIM 1 (simulated tablet)".into());
-    capture_opts.metadata.insert("side".into(), "obverse".into());
+    capture_opts
+        .metadata
+        .insert("side".into(), "obverse".into());
     run_session(&capture_opts, "capture")?;
     say(format!("   capture folder: {}", capture_dir.display()));
 
@@ -300,9 +317,15 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
 
     println!("Wedgelight demo finished.");
     println!("  white sheet (frames, .lp, manifest): {}", report.white);
-    println!("  light calibration:                   {}", report.calibration);
+    println!(
+        "  light calibration:                   {}",
+        report.calibration
+    );
     println!("  capture (frames, .lp, manifest):     {}", report.capture);
-    println!("  ground truth:                        {}", report.ground_truth);
+    println!(
+        "  ground truth:                        {}",
+        report.ground_truth
+    );
     println!("  results (ps-robust):                 {}", report.results);
     for f in &robust.outputs {
         println!("    {}", f.display());
