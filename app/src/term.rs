@@ -22,7 +22,7 @@ impl Bar {
         };
         let bar = ProgressBar::with_draw_target(Some(0), target);
         if let Ok(style) =
-            ProgressStyle::with_template("{prefix:>10} [{bar:40}] {pos}/{len} {elapsed}")
+            ProgressStyle::with_template("{prefix:>11} [{bar:40}] {pos}/{len} {elapsed}, ETA {eta}")
         {
             bar.set_style(style.progress_chars("=> "));
         }

@@ -580,3 +580,77 @@ fn calibrate_warns_about_a_badly_exposed_sheet() {
     assert_one_sentence_error(&out, "shorten the exposure");
     assert!(!bright.exists(), "no calibration from a saturated sheet");
 }
+
+#[test]
+fn a_damaged_frame_is_refused_by_process_and_retaken_by_resume() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    let before = verified_frames(&cap);
+    let frame = cap.join("led_010.png");
+    let bytes = std::fs::read(&frame).expect("frame");
+    std::fs::write(&frame, &bytes[..bytes.len() / 2]).expect("truncate");
+    let out = run(&["process", s(&cap), "--out", s(&dir.path().join("r")), "-q"]);
+    assert_one_sentence_error(&out, "led_010.png");
+    // Same size, other bytes: only the checksum can tell.
+    let mut flipped = bytes.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x55;
+    std::fs::write(&frame, &flipped).expect("flip");
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&cap),
+        "--resume",
+    ]);
+    let stdout = ok(&out);
+    assert!(stdout.contains("1 taken now, 255 kept"), "{stdout}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("LED 10 will be retaken"));
+    assert_eq!(verified_frames(&cap), before);
+}
+
+#[test]
+fn a_malformed_manifest_is_one_sentence_naming_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let cap = dir.path().join("cap");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:16x12",
+        "--out",
+        s(&cap),
+        "-q",
+    ]));
+    let manifest = cap.join("manifest.json");
+    let text = std::fs::read_to_string(&manifest).expect("manifest");
+    std::fs::write(&manifest, &text[..text.len() / 3]).expect("truncate");
+    let out = run(&["process", s(&cap), "--out", s(&dir.path().join("r")), "-q"]);
+    assert_one_sentence_error(&out, "manifest.json");
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock",
+        "--camera",
+        "mock:16x12",
+        "--out",
+        s(&cap),
+        "--resume",
+        "-q",
+    ]);
+    assert_one_sentence_error(&out, "manifest.json");
+}

@@ -455,6 +455,9 @@ fn prepare(
         .iter()
         .filter(|f| f.state != FrameState::Pending)
         .count();
+    if kept < m.frames.len() {
+        m.state = CaptureState::InProgress;
+    }
     Ok((m, kept))
 }
 
