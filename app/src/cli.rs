@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, capture, demo, process};
+use crate::commands::{bench, capture, demo, plugins, process};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -49,6 +49,14 @@ pub enum Command {
     Capture(capture::CaptureArgs),
     /// The cameras and domes attached to this machine.
     Devices {
+        /// As JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The plugins found (solvers, PTM fitters, filters, annotation stores) and any refused.
+    Plugins {
+        #[command(flatten)]
+        plugins: crate::plugins::PluginArgs,
         /// As JSON.
         #[arg(long)]
         json: bool,
@@ -148,6 +156,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         Some(Command::Calibrate(args)) => capture::calibrate(&args).map(|_| ()),
         Some(Command::Capture(args)) => capture::capture(&args).map(|_| ()),
         Some(Command::Devices { json }) => capture::devices(json),
+        Some(Command::Plugins { plugins: p, json }) => plugins::run(&p, json),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {

@@ -65,6 +65,15 @@ impl<'a> Progress<'a> {
         }
     }
 
+    /// Reports an absolute position (for progress relayed from elsewhere,
+    /// such as a plugin).
+    pub fn set(&self, stage: &str, done: usize, total: usize) {
+        self.done.store(done, Ordering::Relaxed);
+        if let Some(cb) = self.callback {
+            cb(stage, done.min(total), total);
+        }
+    }
+
     #[must_use]
     pub fn is_cancelled(&self) -> bool {
         self.cancel.is_some_and(|c| c.load(Ordering::Relaxed))

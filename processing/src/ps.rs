@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::calibration::LightCalibration;
 use crate::geometry::Vec3;
 use crate::progress::Progress;
-use crate::stack::{ImageStack, StackData, TILE_PIXELS};
+use crate::stack::{Samples, StackView, TILE_PIXELS};
 
 /// A solver id, as given to `--solver`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -114,7 +114,7 @@ impl Default for PsOptions {
 /// What goes into a solve.
 #[derive(Debug, Clone, Copy)]
 pub struct PsInput<'a> {
-    pub stack: &'a ImageStack,
+    pub stack: StackView<'a>,
     /// One unit direction per image, image frame.
     pub directions: &'a [Vec3],
     /// Per-light intensities and fall-off; `None` treats all lights as equal.
@@ -133,6 +133,8 @@ pub enum PsError {
     BadDirection(usize),
     #[error("the mask is {found} pixels but the images are {expected}")]
     MaskSize { found: usize, expected: usize },
+    #[error("the output buffers hold {found} pixels but the images have {expected}")]
+    OutputSize { found: usize, expected: usize },
     #[error("the calibration has {calibrated} lights but there are {lights} images")]
     CalibrationCount { calibrated: usize, lights: usize },
     #[error("cancelled")]
@@ -270,6 +272,47 @@ pub fn solve(
     options: &PsOptions,
     progress: &Progress<'_>,
 ) -> Result<PsResult, PsError> {
+    let pixels = input.stack.width() * input.stack.height();
+    let mut normals = vec![[f32::NAN; 3]; pixels];
+    let mut albedo = vec![[f32::NAN; 3]; pixels];
+    let mut inliers = vec![0u16; pixels];
+    let mut residual = vec![f32::NAN; pixels];
+    let out = PsOutputs {
+        normals: &mut normals,
+        albedo: &mut albedo,
+        inliers: &mut inliers,
+        residual: &mut residual,
+    };
+    let stats = solve_into(input, options, progress, out)?;
+    Ok(PsResult {
+        width: input.stack.width(),
+        height: input.stack.height(),
+        solver: options.solver,
+        normals,
+        albedo,
+        inliers,
+        residual,
+        stats,
+    })
+}
+
+/// Where [`solve_into`] writes: one entry per pixel, row-major.
+#[derive(Debug)]
+pub struct PsOutputs<'a> {
+    pub normals: &'a mut [[f32; 3]],
+    pub albedo: &'a mut [[f32; 3]],
+    pub inliers: &'a mut [u16],
+    pub residual: &'a mut [f32],
+}
+
+/// [`solve`] into buffers the caller owns (a plugin writes straight into
+/// the host's). Every entry is overwritten.
+pub fn solve_into(
+    input: &PsInput<'_>,
+    options: &PsOptions,
+    progress: &Progress<'_>,
+    out: PsOutputs<'_>,
+) -> Result<PsStats, PsError> {
     let stack = input.stack;
     let n_lights = stack.len();
     if input.directions.len() != n_lights {
@@ -301,10 +344,26 @@ pub fn solve(
     let lighting = build_lighting(input, stack.channels())?;
     let sat = stack.saturation_level();
 
-    let mut normals = vec![[f32::NAN; 3]; pixels];
-    let mut albedo = vec![[f32::NAN; 3]; pixels];
-    let mut inliers = vec![0u16; pixels];
-    let mut residual = vec![f32::NAN; pixels];
+    if out.normals.len() != pixels
+        || out.albedo.len() != pixels
+        || out.inliers.len() != pixels
+        || out.residual.len() != pixels
+    {
+        return Err(PsError::OutputSize {
+            found: out.normals.len(),
+            expected: pixels,
+        });
+    }
+    let PsOutputs {
+        normals,
+        albedo,
+        inliers,
+        residual,
+    } = out;
+    normals.fill([f32::NAN; 3]);
+    albedo.fill([f32::NAN; 3]);
+    inliers.fill(0);
+    residual.fill(f32::NAN);
 
     let tiles = stack.tile_count();
     progress.start("solve", tiles);
@@ -336,10 +395,10 @@ pub fn solve(
                     inliers: i_out,
                     residual: r_out,
                 };
-                let sat_count = match stack.data() {
-                    StackData::U8(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
-                    StackData::U16(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
-                    StackData::F32(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
+                let sat_count = match stack.samples() {
+                    Samples::U8(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
+                    Samples::U16(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
+                    Samples::F32(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
                 };
                 progress.advance("solve", 1, tiles);
                 sat_count
@@ -349,24 +408,14 @@ pub fn solve(
     if progress.is_cancelled() {
         return Err(PsError::Cancelled);
     }
-    let stats = summarize(
-        &normals,
-        &inliers,
-        &residual,
+    Ok(summarize(
+        normals,
+        inliers,
+        residual,
         input.mask,
         n_lights,
         saturated_total,
-    );
-    Ok(PsResult {
-        width: w,
-        height: h,
-        solver: options.solver,
-        normals,
-        albedo,
-        inliers,
-        residual,
-        stats,
-    })
+    ))
 }
 
 fn build_lighting(input: &PsInput<'_>, channels: usize) -> Result<Lighting, PsError> {

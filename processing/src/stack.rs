@@ -66,6 +66,132 @@ pub enum StackData {
     F32(Vec<f32>),
 }
 
+/// Borrowed samples in tiled layout.
+#[derive(Debug, Clone, Copy)]
+pub enum Samples<'a> {
+    U8(&'a [u8]),
+    U16(&'a [u16]),
+    F32(&'a [f32]),
+}
+
+impl Samples<'_> {
+    #[must_use]
+    pub fn len(&self) -> usize {
+        match self {
+            Self::U8(v) => v.len(),
+            Self::U16(v) => v.len(),
+            Self::F32(v) => v.len(),
+        }
+    }
+
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    #[must_use]
+    pub fn depth(&self) -> SampleDepth {
+        match self {
+            Self::U8(_) => SampleDepth::U8,
+            Self::U16(_) => SampleDepth::U16,
+            Self::F32(_) => SampleDepth::F32,
+        }
+    }
+}
+
+/// A stack seen through borrowed samples: what the solvers work on, so a
+/// stack held elsewhere (across the plugin boundary) is solved without a copy.
+#[derive(Debug, Clone, Copy)]
+pub struct StackView<'a> {
+    width: usize,
+    height: usize,
+    channels: usize,
+    count: usize,
+    samples: Samples<'a>,
+    saturation_level: f32,
+}
+
+impl<'a> StackView<'a> {
+    /// A view of tiled samples ([`TILE_PIXELS`] pixels a tile,
+    /// `[pixel][light][channel]` inside). `None` if the sizes do not add up.
+    #[must_use]
+    pub fn new(
+        width: usize,
+        height: usize,
+        channels: usize,
+        count: usize,
+        samples: Samples<'a>,
+        saturation_level: f32,
+    ) -> Option<Self> {
+        let tiles = (width.checked_mul(height)?).div_ceil(TILE_PIXELS);
+        let expected = tiles
+            .checked_mul(TILE_PIXELS)?
+            .checked_mul(count)?
+            .checked_mul(channels)?;
+        (width > 0
+            && height > 0
+            && matches!(channels, 1 | 3)
+            && samples.len() == expected
+            && !saturation_level.is_nan())
+        .then_some(Self {
+            width,
+            height,
+            channels,
+            count,
+            samples,
+            saturation_level,
+        })
+    }
+
+    #[must_use]
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    #[must_use]
+    pub fn height(&self) -> usize {
+        self.height
+    }
+    #[must_use]
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+    /// Number of images, one per light.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.count
+    }
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+    #[must_use]
+    pub fn depth(&self) -> SampleDepth {
+        self.samples.depth()
+    }
+    #[must_use]
+    pub fn samples(&self) -> Samples<'a> {
+        self.samples
+    }
+    #[must_use]
+    pub fn pixel_count(&self) -> usize {
+        self.width * self.height
+    }
+    #[must_use]
+    pub fn tile_count(&self) -> usize {
+        self.pixel_count().div_ceil(TILE_PIXELS)
+    }
+    /// Samples per tile.
+    #[must_use]
+    pub fn tile_len(&self) -> usize {
+        TILE_PIXELS * self.count * self.channels
+    }
+    /// See [`ImageStack::saturation_level`].
+    #[must_use]
+    pub fn saturation_level(&self) -> f32 {
+        self.saturation_level
+    }
+}
+
 /// A stack of equally sized images, one per light.
 #[derive(Debug, Clone)]
 pub struct ImageStack {
@@ -301,6 +427,23 @@ impl ImageStack {
     #[must_use]
     pub fn data(&self) -> &StackData {
         &self.data
+    }
+
+    /// The stack as a borrowed view, for the solvers.
+    #[must_use]
+    pub fn view(&self) -> StackView<'_> {
+        StackView {
+            width: self.width,
+            height: self.height,
+            channels: self.channels,
+            count: self.count,
+            samples: match &self.data {
+                StackData::U8(v) => Samples::U8(v),
+                StackData::U16(v) => Samples::U16(v),
+                StackData::F32(v) => Samples::F32(v),
+            },
+            saturation_level: self.saturation_level(),
+        }
     }
     #[must_use]
     pub fn pixel_count(&self) -> usize {

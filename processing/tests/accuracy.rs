@@ -48,7 +48,7 @@ fn error(
     solver: SolverId,
 ) -> f64 {
     let input = PsInput {
-        stack,
+        stack: stack.view(),
         directions: dirs,
         calibration: cal,
         mask: None,
@@ -101,7 +101,7 @@ fn robust_beats_least_squares_with_shadows_highlights_and_noise() {
     assert!(robust <= l2 / 3.0, "robust {robust} vs l2 {l2}");
     // Iterating to a tight convergence buys a little more accuracy.
     let input = PsInput {
-        stack: &stack,
+        stack: stack.view(),
         directions: &dirs,
         calibration: None,
         mask: None,
@@ -223,7 +223,7 @@ fn float_input_with_nan_samples_drops_only_those_samples() {
         .collect();
     let stack = ImageStack::from_images(imgs, &[]).unwrap();
     let input = PsInput {
-        stack: &stack,
+        stack: stack.view(),
         directions: &dirs,
         calibration: None,
         mask: None,
@@ -247,7 +247,7 @@ fn a_vanishing_light_intensity_only_loses_that_light() {
     rgb[3] = [1e-39, 1.0, 1.0];
     let cal = LightCalibration::from_intensities(&rgb, &dirs, dome(), "test");
     let input = PsInput {
-        stack: &stack,
+        stack: stack.view(),
         directions: &dirs,
         calibration: Some(&cal),
         mask: None,

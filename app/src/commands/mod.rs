@@ -3,4 +3,5 @@
 pub mod bench;
 pub mod capture;
 pub mod demo;
+pub mod plugins;
 pub mod process;

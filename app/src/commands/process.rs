@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::Serialize;
+use wedgelight_plugin_api::Kind;
 use wedgelight_processing::calibration::{self, DomeIdentity, LightCalibration, WhiteSheetOptions};
 use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
 use wedgelight_processing::geometry::angle_deg;
@@ -53,6 +54,8 @@ pub struct ProcessArgs {
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
+    #[command(flatten)]
+    pub plugins: crate::plugins::PluginArgs,
 }
 
 /// What a finished run produced.
@@ -89,6 +92,8 @@ pub struct Report {
     pub created: String,
     pub input: String,
     pub solver: String,
+    /// The plugin library that solved; `None` when the built-in solver stood in.
+    pub solver_plugin: Option<String>,
     pub lights: usize,
     pub width: usize,
     pub height: usize,
@@ -275,14 +280,39 @@ fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Path) -> Resul
 /// Runs the whole pipeline; outputs appear only when all are complete.
 pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let t_start = Instant::now();
-    let solver = match args.solver.as_deref() {
-        None => SolverId::Robust,
-        Some(id) => SolverId::from_id(id).ok_or_else(|| {
-            CliError::usage(format!(
-                "solver {id:?} is not known; the solvers are ps-robust (default) and ps-l2"
-            ))
-        })?,
-    };
+    // The solver is a plugin; the built-in ones stand in when their plugin is missing.
+    let solver_id = args
+        .solver
+        .clone()
+        .unwrap_or_else(|| SolverId::Robust.id().to_owned());
+    let host = args.plugins.host();
+    let plugin = host.find(Kind::Solver, &solver_id);
+    let builtin = SolverId::from_id(&solver_id);
+    if plugin.is_none() && builtin.is_none() {
+        let refused: Vec<String> = host
+            .refused
+            .iter()
+            .map(|r| format!("{} ({})", r.path.display(), r.reason))
+            .collect();
+        return Err(CliError::usage(format!(
+            "solver {solver_id:?} is not known; the solvers are {}{}",
+            {
+                let mut ids = crate::plugins::solver_ids(&host);
+                for b in wedgelight_plugin_api::BUILTIN_SOLVERS {
+                    if !ids.contains(&b) {
+                        ids.push(b);
+                    }
+                }
+                ids.join(", ")
+            },
+            if refused.is_empty() {
+                String::new()
+            } else {
+                format!("; plugins refused: {}", refused.join("; "))
+            }
+        )));
+    }
+    let solver = builtin.unwrap_or(SolverId::Robust);
     let given = [&args.white, &args.calibration, &args.light_intensities]
         .iter()
         .filter(|o| o.is_some())
@@ -445,7 +475,7 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     // Solve.
     let t_solve = Instant::now();
     let input = PsInput {
-        stack: &stack,
+        stack: stack.view(),
         directions: &directions,
         calibration: calibration.as_ref(),
         mask: mask.as_deref(),
@@ -457,13 +487,36 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     if args.precise {
         options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
     }
-    let result = ps::solve(&input, &options, &progress).map_err(|e| match e {
-        ps::PsError::TooFewLights(n) => CliError::new(format!(
-            "light file {} lists only {n} lights, and photometric stereo needs at least 3",
-            lp_path.display()
-        )),
-        other => CliError::from(other),
-    })?;
+    if stack.len() < 3 {
+        return Err(CliError::new(format!(
+            "light file {} lists only {} lights, and photometric stereo needs at least 3",
+            lp_path.display(),
+            stack.len()
+        )));
+    }
+    let result = match plugin {
+        Some(p) => crate::plugins::solve(
+            p,
+            solver,
+            input.stack,
+            input.directions,
+            input.calibration,
+            input.mask,
+            &options.robust,
+            &progress,
+        )?,
+        None => {
+            warnings.push(format!(
+                "solver plugin {solver_id} was not found (searched {}); the built-in solver was used",
+                host.searched
+                    .iter()
+                    .map(|(d, _)| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+            ps::solve(&input, &options, &progress).map_err(CliError::from)?
+        }
+    };
     let solve_s = t_solve.elapsed().as_secs_f64();
     bar.finish();
     if result.stats.solved == 0 {
@@ -516,7 +569,8 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         wedgelight_version: env!("CARGO_PKG_VERSION"),
         created: wedgelight_processing::time::now_rfc3339(),
         input: lp_path.display().to_string(),
-        solver: solver.id().to_owned(),
+        solver: solver_id.clone(),
+        solver_plugin: plugin.map(|p| p.path.display().to_string()),
         lights: stack.len(),
         width: w,
         height: h,
