@@ -335,7 +335,7 @@ fn guarded(
                 .map(|s| (*s).to_owned())
                 .or_else(|| payload.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".to_owned());
-            ctx.error(&format!("the plugin panicked: {what}"));
+            ctx.error(&format!("the plugin crashed (a Rust panic: {what})"));
             Status::Panicked as i32
         }
     }
@@ -710,7 +710,7 @@ pub(crate) fn open_library(
     let decl: &'static LibraryDecl = unsafe { &*raw };
     let init = decl.init;
     call(None, None, |host| init(host)).map_err(|e| match e.status {
-        Status::Panicked => format!("its init panicked ({})", e.message),
+        Status::Panicked => format!("its init crashed: {}", e.message),
         _ => format!("its init failed: {}", e.message),
     })?;
     let decls: &'static [PluginDecl] = if decl.plugins.is_null() || decl.plugin_count == 0 {

@@ -1,0 +1,372 @@
+//! The plugin boundary: the workspace's plugins give the same answers as
+//! direct calls, and broken plugins are refused or reported while the host
+//! keeps working.
+
+use std::ffi::OsStr;
+use std::path::{Path, PathBuf};
+
+use wedgelight_plugin_api::{FilterRequest, Kind, Origin, PluginHost};
+use wedgelight_processing::ps::{self, PsInput, PsOptions, SolverId};
+use wedgelight_processing::stack::{ImageStack, SampleDepth};
+use wedgelight_processing::{Progress, Vec3};
+use wedgelight_tests::{assert_one_sentence_error, binary, Fixture};
+
+/// A library of this build, by its crate's lib name.
+fn built(lib: &str) -> PathBuf {
+    let dir = binary().parent().expect("target dir").to_path_buf();
+    let p = dir.join(format!(
+        "{}{lib}{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    ));
+    assert!(
+        p.is_file(),
+        "{} is missing: run `cargo build --workspace` first",
+        p.display()
+    );
+    p
+}
+
+/// Copies a built library into `dir` under a name the loader picks up.
+fn install(lib: &str, dir: &Path, as_name: &str) -> PathBuf {
+    let to = dir.join(format!(
+        "{}wedgelight_plugin_{as_name}{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    ));
+    std::fs::copy(built(lib), &to).expect("copy plugin");
+    to
+}
+
+fn run(args: &[&OsStr]) -> std::process::Output {
+    wedgelight_tests::wedgelight(args)
+}
+
+fn os(s: &str) -> &OsStr {
+    OsStr::new(s)
+}
+
+/// A folder with one of each broken plugin, plus the misbehaving solvers.
+fn broken_folder() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tmp");
+    install("wedgelight_testplugin_bad_abi", dir.path(), "bad_abi");
+    install("wedgelight_testplugin_no_entry", dir.path(), "no_entry");
+    install("wedgelight_testplugin_init_fails", dir.path(), "init_fails");
+    install(
+        "wedgelight_testplugin_init_panics",
+        dir.path(),
+        "init_panics",
+    );
+    install(
+        "wedgelight_testplugin_misbehaving",
+        dir.path(),
+        "misbehaving",
+    );
+    let fake = dir.path().join(format!(
+        "{}wedgelight_plugin_fake{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    ));
+    std::fs::write(&fake, b"this is a text file, not a library\n").expect("fake");
+    dir
+}
+
+#[test]
+fn broken_plugins_are_refused_with_their_reasons_and_the_rest_load() {
+    let dir = broken_folder();
+    let out = run(&[
+        os("plugins"),
+        os("--plugins"),
+        dir.path().as_os_str(),
+        os("--json"),
+    ]);
+    assert!(
+        out.status.success(),
+        "exit 0 even with refusals: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let refused = doc["refused"].as_array().expect("refused");
+    let reason = |name: &str| -> String {
+        refused
+            .iter()
+            .find(|r| r["path"].as_str().is_some_and(|p| p.contains(name)))
+            .map(|r| r["reason"].as_str().unwrap_or("").to_owned())
+            .unwrap_or_else(|| panic!("{name} not refused: {doc}"))
+    };
+    assert!(
+        reason("bad_abi").contains("ABI version 999"),
+        "{}",
+        reason("bad_abi")
+    );
+    assert!(
+        reason("no_entry").contains("wedgelight_plugin_entry"),
+        "{}",
+        reason("no_entry")
+    );
+    assert!(
+        reason("init_fails").contains("the licence file is missing"),
+        "{}",
+        reason("init_fails")
+    );
+    assert!(
+        reason("init_panics").contains("crashed (a Rust panic: deliberately, in init)"),
+        "{}",
+        reason("init_panics")
+    );
+    assert!(
+        reason("fake").contains("not a loadable library"),
+        "{}",
+        reason("fake")
+    );
+    let ids: Vec<&str> = doc["plugins"]
+        .as_array()
+        .expect("plugins")
+        .iter()
+        .filter_map(|p| p["id"].as_str())
+        .collect();
+    for id in ["test-panics", "test-fails", "ps-robust", "ps-l2"] {
+        assert!(ids.contains(&id), "{id} loads: {ids:?}");
+    }
+    // The human listing says the same, and nothing panics.
+    let out = run(&[os("plugins"), os("--plugins"), dir.path().as_os_str()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && text.contains("Refused:") && text.contains("ps-robust"),
+        "{text}"
+    );
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"));
+}
+
+#[test]
+fn a_panicking_or_failing_solver_is_one_sentence_and_the_host_keeps_working() {
+    let dir = broken_folder();
+    let fx = Fixture::new(32, 24, 12, SampleDepth::U8);
+    let res = fx.path("res");
+    for (solver, needle) in [
+        (
+            "test-panics",
+            "crashed (a Rust panic: deliberately, with 12 lights)",
+        ),
+        ("test-fails", "this solver always fails"),
+    ] {
+        let out = run(&[
+            os("process"),
+            fx.capture_lp.as_os_str(),
+            os("--out"),
+            res.as_os_str(),
+            os("--plugins"),
+            dir.path().as_os_str(),
+            os("--solver"),
+            os(solver),
+            os("-q"),
+        ]);
+        assert_one_sentence_error(&out, needle);
+        assert!(!res.join("report.json").exists(), "no partial output");
+    }
+    // In one process: the panic is contained, and the next call works.
+    let host = PluginHost::load(&[
+        (dir.path().to_path_buf(), Origin::Flag),
+        (
+            binary().parent().expect("dir").to_path_buf(),
+            Origin::BesideExecutable,
+        ),
+    ]);
+    let stack = ImageStack::load(
+        &wedgelight_processing::lp::LightFile::read(&fx.capture_lp)
+            .expect("lp")
+            .images(),
+        &Progress::none(),
+    )
+    .expect("stack");
+    let lights = wedgelight_processing::lp::LightFile::read(&fx.capture_lp)
+        .expect("lp")
+        .directions();
+    let panics = host.find(Kind::Solver, "test-panics").expect("loaded");
+    let robust = host.find(Kind::Solver, "ps-robust").expect("loaded");
+    for _ in 0..3 {
+        let e = solve_with(panics, &stack, &lights).expect_err("panics");
+        assert_eq!(e.status, wedgelight_plugin_api::Status::Panicked);
+        solve_with(robust, &stack, &lights).expect("the host keeps working");
+    }
+}
+
+fn solve_with(
+    plugin: &wedgelight_plugin_api::LoadedPlugin,
+    stack: &ImageStack,
+    lights: &[Vec3],
+) -> Result<Vec<[f32; 3]>, wedgelight_plugin_api::CallError> {
+    let view = stack.view();
+    let pixels = view.width() * view.height();
+    let samples = match view.samples() {
+        wedgelight_processing::stack::Samples::U8(v) => wedgelight_plugin_api::Samples::U8(v),
+        wedgelight_processing::stack::Samples::U16(v) => wedgelight_plugin_api::Samples::U16(v),
+        wedgelight_processing::stack::Samples::F32(v) => wedgelight_plugin_api::Samples::F32(v),
+    };
+    let dirs: Vec<f32> = lights.iter().flat_map(|d| d.to_array()).collect();
+    let req = wedgelight_plugin_api::SolveRequest {
+        stack: wedgelight_plugin_api::StackRef {
+            width: view.width(),
+            height: view.height(),
+            channels: view.channels(),
+            lights: view.len(),
+            tile_pixels: wedgelight_processing::stack::TILE_PIXELS,
+            samples,
+            saturation_level: view.saturation_level(),
+        },
+        directions: &dirs,
+        mask: None,
+        calibration_json: None,
+        options_json: "",
+    };
+    let mut normals = vec![[0f32; 3]; pixels];
+    let mut albedo = vec![[0f32; 3]; pixels];
+    let mut inliers = vec![0u16; pixels];
+    let mut residual = vec![0f32; pixels];
+    let mut out = wedgelight_plugin_api::SolveBuffers {
+        normals: normals.as_flattened_mut(),
+        albedo: albedo.as_flattened_mut(),
+        inliers: &mut inliers,
+        residual: &mut residual,
+    };
+    plugin.solve(&req, &mut out, None, None)?;
+    Ok(normals)
+}
+
+fn same_bits(a: &[[f32; 3]], b: &[[f32; 3]]) -> bool {
+    a.len() == b.len()
+        && a.iter()
+            .flatten()
+            .zip(b.iter().flatten())
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+#[test]
+fn process_through_the_plugins_is_bit_identical_to_direct_calls() {
+    let fx = Fixture::new(80, 60, 24, SampleDepth::U8);
+    let lights = wedgelight_processing::lp::LightFile::read(&fx.capture_lp).expect("lp");
+    let stack = ImageStack::load(&lights.images(), &Progress::none()).expect("stack");
+    let dirs = lights.directions();
+    for solver in ["ps-robust", "ps-l2"] {
+        let res = fx.path(solver);
+        let out = run(&[
+            os("process"),
+            fx.capture_lp.as_os_str(),
+            os("--out"),
+            res.as_os_str(),
+            os("--solver"),
+            os(solver),
+            os("-q"),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(res.join("report.json")).expect("report"),
+        )
+        .expect("json");
+        assert!(
+            report["solver_plugin"]
+                .as_str()
+                .is_some_and(|p| p.contains("wedgelight_plugin_ps")),
+            "solved through the plugin: {report}"
+        );
+        let direct = ps::solve(
+            &PsInput {
+                stack: stack.view(),
+                directions: &dirs,
+                calibration: None,
+                mask: None,
+            },
+            &PsOptions {
+                solver: SolverId::from_id(solver).expect("id"),
+                ..PsOptions::default()
+            },
+            &Progress::none(),
+        )
+        .expect("direct");
+        let (_, _, via_plugin) =
+            wedgelight_processing::maps::read_exr_rgb(&res.join("normals.exr")).expect("exr");
+        assert!(
+            same_bits(&via_plugin, &direct.normals),
+            "{solver}: normals differ"
+        );
+        let (_, _, albedo) =
+            wedgelight_processing::maps::read_exr_rgb(&res.join("albedo.exr")).expect("exr");
+        assert!(
+            same_bits(&albedo, &direct.albedo),
+            "{solver}: albedo differs"
+        );
+        assert_eq!(report["pixels"]["solved"], direct.stats.solved);
+        assert_eq!(report["pixels"]["inliers_mean"], direct.stats.inliers_mean);
+    }
+}
+
+#[test]
+fn duplicate_ids_first_wins_and_the_other_is_reported() {
+    let a = tempfile::tempdir().expect("tmp");
+    let b = tempfile::tempdir().expect("tmp");
+    install("wedgelight_plugin_ps", a.path(), "ps_copy_a");
+    install("wedgelight_plugin_ps", b.path(), "ps_copy_b");
+    let host = PluginHost::load(&[
+        (a.path().to_path_buf(), Origin::Flag),
+        (b.path().to_path_buf(), Origin::Flag),
+    ]);
+    let robust = host.find(Kind::Solver, "ps-robust").expect("loaded");
+    assert!(robust.path.starts_with(a.path()), "the first wins");
+    let dup: Vec<_> = host
+        .refused
+        .iter()
+        .filter(|r| r.reason.contains("already taken"))
+        .collect();
+    assert_eq!(
+        dup.len(),
+        2,
+        "both ids of the second copy: {:?}",
+        host.refused
+    );
+}
+
+#[test]
+fn the_example_plugin_shades_as_documented() {
+    let host = PluginHost::load(&[(
+        binary().parent().expect("dir").to_path_buf(),
+        Origin::BesideExecutable,
+    )]);
+    let shade = host
+        .find(Kind::Filter, "example-shade")
+        .expect("the example loads");
+    let normals = [0.0, 0.0, 1.0, 0.6, 0.0, 0.8, f32::NAN, f32::NAN, f32::NAN];
+    let albedo = [0.5, 0.25, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+    let mut rgb = [9.0f32; 9];
+    let req = FilterRequest {
+        width: 3,
+        height: 1,
+        normals: &normals,
+        albedo: &albedo,
+        params_json: r#"{"version":1,"light":[1,0,0]}"#,
+    };
+    shade.filter(&req, &mut rgb).expect("filter");
+    assert_eq!(rgb, [0.0, 0.0, 0.0, 0.6, 0.6, 0.6, 0.0, 0.0, 0.0]);
+    let mut rgb = [0.0f32; 6];
+    let short = FilterRequest { width: 3, ..req };
+    assert!(
+        shade.filter(&short, &mut rgb).is_err(),
+        "a wrong-size buffer is refused before the call"
+    );
+}
+
+#[test]
+fn plugins_lists_the_workspace_plugins_and_exits_0() {
+    let out = run(&[os("plugins")]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success());
+    for id in ["ps-robust", "ps-l2", "example-shade"] {
+        assert!(text.contains(id), "{text}");
+    }
+    let missing = run(&[os("plugins"), os("--plugins"), os("/nonexistent/plugins")]);
+    assert!(missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stdout).contains("does not exist"));
+}
