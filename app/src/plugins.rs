@@ -134,3 +134,51 @@ pub fn solve(
 pub fn solver_ids(host: &PluginHost) -> Vec<&str> {
     host.ids(Kind::Solver)
 }
+
+/// Fits a PTM through a fitter plugin; the same answer as `ptm::fit`.
+pub fn fit_ptm(
+    plugin: &LoadedPlugin,
+    view: StackView<'_>,
+    directions: &[Vec3],
+    format: wedgelight_processing::ptm::PtmFormat,
+    progress: &Progress<'_>,
+) -> Result<wedgelight_processing::ptm::PtmFit, CliError> {
+    use wedgelight_processing::ptm::PtmFormat;
+    let pixels = view.width() * view.height();
+    let dirs: Vec<f32> = directions.iter().flat_map(|d| d.to_array()).collect();
+    let options_json =
+        serde_json::json!({ "version": wedgelight_plugin_api::JSON_VERSION, "format": format })
+            .to_string();
+    let request = wedgelight_plugin_api::FitRequest {
+        stack: api_stack(&view),
+        directions: &dirs,
+        options_json: &options_json,
+    };
+    let per_pixel = if format == PtmFormat::Lrgb { 6 } else { 18 };
+    let mut coefficients = vec![0f32; per_pixel * pixels];
+    let mut rgb = vec![[0f32; 3]; if format == PtmFormat::Lrgb { pixels } else { 0 }];
+    let on_progress =
+        |stage: &str, done: u64, total: u64| progress.set(stage, done as usize, total as usize);
+    plugin
+        .fit(
+            &request,
+            &mut coefficients,
+            rgb.as_flattened_mut(),
+            Some(&on_progress),
+        )
+        .map_err(|e| {
+            CliError::new(format!(
+                "PTM fitter plugin {} ({}) failed: {}",
+                plugin.id,
+                plugin.path.display(),
+                e.message
+            ))
+        })?;
+    Ok(wedgelight_processing::ptm::PtmFit {
+        width: view.width(),
+        height: view.height(),
+        format,
+        coefficients,
+        rgb,
+    })
+}

@@ -15,6 +15,7 @@ pub mod lp;
 pub mod maps;
 pub mod progress;
 pub mod ps;
+pub mod ptm;
 pub mod sim;
 pub mod stack;
 pub mod time;

@@ -370,3 +370,38 @@ fn plugins_lists_the_workspace_plugins_and_exits_0() {
     assert!(missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stdout).contains("does not exist"));
 }
+
+#[test]
+fn the_ptm_plugin_fits_exactly_what_processing_fits() {
+    let fx = Fixture::new(40, 30, 16, SampleDepth::U8);
+    let lights = wedgelight_processing::lp::LightFile::read(&fx.capture_lp).expect("lp");
+    let stack = ImageStack::load(&lights.images(), &Progress::none()).expect("stack");
+    let host = PluginHost::load(&[(
+        binary().parent().expect("dir").to_path_buf(),
+        Origin::BesideExecutable,
+    )]);
+    let plugin = host
+        .find(Kind::PtmFitter, "ptm")
+        .expect("the ptm plugin loads");
+    for format in [
+        wedgelight_processing::ptm::PtmFormat::Lrgb,
+        wedgelight_processing::ptm::PtmFormat::Rgb,
+    ] {
+        let via = wedgelight::plugins::fit_ptm(
+            plugin,
+            stack.view(),
+            &lights.directions(),
+            format,
+            &Progress::none(),
+        )
+        .expect("plugin fit");
+        let direct = wedgelight_processing::ptm::fit(
+            stack.view(),
+            &lights.directions(),
+            format,
+            &Progress::none(),
+        )
+        .expect("direct fit");
+        assert_eq!(via, direct, "{format:?}");
+    }
+}
