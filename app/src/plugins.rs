@@ -182,3 +182,33 @@ pub fn fit_ptm(
         rgb,
     })
 }
+
+/// Runs a filter plugin on normal and albedo maps; linear RGB out.
+pub fn filter(
+    plugin: &LoadedPlugin,
+    normals: &[[f32; 3]],
+    albedo: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    params_json: &str,
+) -> Result<Vec<[f32; 3]>, CliError> {
+    let mut rgb = vec![[0f32; 3]; width * height];
+    let request = wedgelight_plugin_api::FilterRequest {
+        width,
+        height,
+        normals: normals.as_flattened(),
+        albedo: albedo.as_flattened(),
+        params_json,
+    };
+    plugin
+        .filter(&request, rgb.as_flattened_mut())
+        .map_err(|e| {
+            CliError::new(format!(
+                "filter plugin {} ({}) failed: {}",
+                plugin.id,
+                plugin.path.display(),
+                e.message
+            ))
+        })?;
+    Ok(rgb)
+}

@@ -405,3 +405,68 @@ fn the_ptm_plugin_fits_exactly_what_processing_fits() {
         assert_eq!(via, direct, "{format:?}");
     }
 }
+
+#[test]
+fn the_npr_plugin_renders_what_processing_renders() {
+    use wedgelight_processing::relight::{self, LightSetup, Style, StyleOptions};
+    let host = PluginHost::load(&[(
+        binary().parent().expect("dir").to_path_buf(),
+        Origin::BesideExecutable,
+    )]);
+    let (w, h) = (9usize, 7usize);
+    let normals: Vec<[f32; 3]> = (0..w * h)
+        .map(|p| {
+            let (x, y) = ((p % w) as f32 - 4.0, (p / w) as f32 - 3.0);
+            let n = [0.1 * x, -0.1 * y, 1.0];
+            let l = (n[0] * n[0] + n[1] * n[1] + 1.0f32).sqrt();
+            [n[0] / l, n[1] / l, n[2] / l]
+        })
+        .collect();
+    let albedo: Vec<[f32; 3]> = (0..w * h)
+        .map(|p| [0.3 + 0.01 * p as f32, 0.5, 0.2])
+        .collect();
+    for (id, style, params) in [
+        ("npr-relight", "wet", r#"{"version":1,"style":"wet"}"#),
+        ("npr-shaded", "shaded", ""),
+        (
+            "npr-exaggerated",
+            "exaggerated:3",
+            r#"{"version":1,"exaggeration":3}"#,
+        ),
+        ("npr-curvature", "curvature", ""),
+        ("npr-normals", "normals", ""),
+        (
+            "npr-relight",
+            "exaggerated:4+curvature",
+            r#"{"version":1,"style":"exaggerated:4+curvature"}"#,
+        ),
+    ] {
+        let plugin = host
+            .find(Kind::Filter, id)
+            .unwrap_or_else(|| panic!("{id} loads"));
+        let via =
+            wedgelight::plugins::filter(plugin, &normals, &albedo, w, h, params).expect("filter");
+        let direct = relight::render(
+            &normals,
+            &albedo,
+            w,
+            h,
+            &LightSetup::default(),
+            &Style::parse(style).expect("style"),
+            &StyleOptions::default(),
+        )
+        .expect("render");
+        assert!(same_bits(&via, &direct), "{id} {style}");
+    }
+    let plugin = host.find(Kind::Filter, "npr-relight").expect("loads");
+    let e = wedgelight::plugins::filter(
+        plugin,
+        &normals,
+        &albedo,
+        w,
+        h,
+        r#"{"version":1,"style":"glitter"}"#,
+    )
+    .expect_err("bad style");
+    assert!(e.to_string().contains("glitter"), "{e}");
+}

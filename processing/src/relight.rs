@@ -1,0 +1,711 @@
+//! The CPU reference renderer: a tablet relit from its normal and albedo
+//! maps under up to four lights, in the photorealistic and
+//! non-photorealistic styles of the Portable Light Dome's viewer.
+//!
+//! Output is linear RGB (1 = the brightness of a white Lambertian surface
+//! facing a light of intensity 1). Camera: orthographic, looking down -z, so
+//! the view direction is +z.
+//!
+//! Styles (combine with `+`, e.g. `exaggerated:4+curvature`):
+//! - `dry`: diffuse, Σ colour·intensity·albedo·max(0, n·l) + ambient·albedo;
+//! - `wet`: dry plus Torrance-Sparrow specular (Beckmann facets, Schlick
+//!   Fresnel, Cook-Torrance masking), `roughness` and `strength`;
+//! - `shaded`: uniform albedo ([`StyleOptions::shaded_albedo`]);
+//! - `exaggerated:S`: n* = normalize(nx, ny, nz / S), S >= 1, on shading
+//!   with uniform albedo;
+//! - `curvature`: mean curvature of the normal field on a diverging map
+//!   (blue concave, white flat, red convex); alone, or multiplying shading;
+//! - `normals`: (n + 1) / 2;
+//! - `specular-enhancement`: RTIViewer's kd·albedo·(n·l) + ks·(n·h)^exponent;
+//! - `unsharp`: unsharp masking of the normals before shading.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Most lights a setup may hold.
+pub const MAX_LIGHTS: usize = 4;
+
+/// One virtual light.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Light {
+    /// Toward the light, image frame; normalised on use.
+    pub direction: [f32; 3],
+    #[serde(default = "white")]
+    pub colour: [f32; 3],
+    #[serde(default = "one")]
+    pub intensity: f32,
+}
+
+fn white() -> [f32; 3] {
+    [1.0; 3]
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+/// Lights and ambient: what a view is lit by.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LightSetup {
+    pub lights: Vec<Light>,
+    #[serde(default)]
+    pub ambient: [f32; 3],
+}
+
+impl Default for LightSetup {
+    /// The classic: one white light from the upper left, 45° up.
+    fn default() -> Self {
+        Self {
+            lights: vec![Light {
+                direction: [-0.5, 0.5, std::f32::consts::FRAC_1_SQRT_2],
+                colour: [1.0; 3],
+                intensity: 1.0,
+            }],
+            ambient: [0.0; 3],
+        }
+    }
+}
+
+/// Tunables of the styles.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StyleOptions {
+    /// Beckmann RMS slope of `wet`.
+    pub roughness: f32,
+    /// Multiplies the specular term of `wet`.
+    pub strength: f32,
+    /// The albedo of `shaded` and `exaggerated`.
+    pub shaded_albedo: f32,
+    /// |mean curvature| (1/pixel) that reaches the ends of the colour map;
+    /// 0 = the 98th percentile of the image's own.
+    pub curvature_scale: f32,
+    pub enhancement_kd: f32,
+    pub enhancement_ks: f32,
+    pub enhancement_exponent: f32,
+    /// Box radius (pixels) of the unsharp mask, and its amount.
+    pub unsharp_radius: usize,
+    pub unsharp_amount: f32,
+}
+
+impl Default for StyleOptions {
+    fn default() -> Self {
+        Self {
+            roughness: 0.3,
+            strength: 1.0,
+            shaded_albedo: 0.8,
+            curvature_scale: 0.0,
+            enhancement_kd: 0.4,
+            enhancement_ks: 0.7,
+            enhancement_exponent: 60.0,
+            unsharp_radius: 4,
+            unsharp_amount: 2.0,
+        }
+    }
+}
+
+/// A parsed style.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Style {
+    pub uniform_albedo: bool,
+    /// 1 = none.
+    pub exaggeration: f32,
+    pub specular: bool,
+    pub curvature: bool,
+    pub normals: bool,
+    pub enhancement: bool,
+    pub unsharp: bool,
+    /// Whether anything is lit (curvature or normals alone are not).
+    pub shading: bool,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum RelightError {
+    #[error("style {0:?} is not known; the styles are dry, wet, shaded, exaggerated:S, curvature, normals, specular-enhancement, unsharp, and combinations with +")]
+    UnknownStyle(String),
+    #[error("exaggeration {0:?} is not a number of at least 1 (as in exaggerated:4)")]
+    BadExaggeration(String),
+    #[error("{0} lights were given; at most {MAX_LIGHTS} are allowed")]
+    TooManyLights(usize),
+    #[error("light {0} has no direction (a zero or non-finite vector)")]
+    BadLight(usize),
+    #[error("the normal map has {normals} pixels, the albedo {albedo}, and the image {expected}")]
+    SizeMismatch {
+        normals: usize,
+        albedo: usize,
+        expected: usize,
+    },
+}
+
+impl Style {
+    /// Parses `dry`, `wet`, ..., and `+` combinations.
+    pub fn parse(name: &str) -> Result<Self, RelightError> {
+        let mut s = Self {
+            uniform_albedo: false,
+            exaggeration: 1.0,
+            specular: false,
+            curvature: false,
+            normals: false,
+            enhancement: false,
+            unsharp: false,
+            shading: false,
+        };
+        let mut lit = false;
+        for part in name.split('+').map(str::trim) {
+            let (head, arg) = part
+                .split_once(':')
+                .map_or((part, None), |(h, a)| (h, Some(a)));
+            match (head.to_ascii_lowercase().as_str(), arg) {
+                ("dry", None) => lit = true,
+                ("wet", None) => {
+                    lit = true;
+                    s.specular = true;
+                }
+                ("shaded", None) => {
+                    lit = true;
+                    s.uniform_albedo = true;
+                }
+                ("exaggerated", a) => {
+                    let text = a.unwrap_or("4");
+                    let v: f32 = text
+                        .parse()
+                        .map_err(|_| RelightError::BadExaggeration(text.into()))?;
+                    if !(v >= 1.0) || !v.is_finite() {
+                        return Err(RelightError::BadExaggeration(text.into()));
+                    }
+                    lit = true;
+                    s.uniform_albedo = true;
+                    s.exaggeration = v;
+                }
+                ("curvature", None) => s.curvature = true,
+                ("normals", None) => s.normals = true,
+                ("specular-enhancement", None) => {
+                    lit = true;
+                    s.enhancement = true;
+                }
+                ("unsharp", None) => s.unsharp = true,
+                _ => return Err(RelightError::UnknownStyle(name.into())),
+            }
+        }
+        // `unsharp` alone sharpens a dry view.
+        s.shading = lit || (!s.curvature && !s.normals);
+        Ok(s)
+    }
+}
+
+fn normalize(v: [f32; 3]) -> Option<[f32; 3]> {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    (n > 0.0 && n.is_finite()).then(|| [v[0] / n, v[1] / n, v[2] / n])
+}
+
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Torrance-Sparrow reflected radiance per unit irradiance, view +z.
+#[must_use]
+pub fn torrance_sparrow(n: [f32; 3], l: [f32; 3], roughness: f32) -> f32 {
+    let v = [0.0, 0.0, 1.0];
+    let nl = dot(n, l);
+    let nv = n[2];
+    if nl <= 0.0 || nv <= 0.0 {
+        return 0.0;
+    }
+    let Some(h) = normalize([l[0], l[1], l[2] + 1.0]) else {
+        return 0.0;
+    };
+    let nh = dot(n, h).max(1e-6);
+    let vh = dot(v, h).max(1e-6);
+    let m2 = (roughness * roughness).max(1e-6);
+    let cos2 = nh * nh;
+    let tan2 = (1.0 - cos2) / cos2;
+    let d = (-tan2 / m2).exp() / (std::f32::consts::PI * m2 * cos2 * cos2);
+    let g = (2.0 * nh * nv / vh).min(2.0 * nh * nl / vh).min(1.0);
+    let f0 = 0.04;
+    let f = f0 + (1.0 - f0) * (1.0 - vh).powi(5);
+    // BRDF x cos(theta_l): F D G / (4 (n.l)(n.v)) x (n.l).
+    f * d * g / (4.0 * nv)
+}
+
+/// Mean curvature (1/pixel) of the surface whose normals these are: half
+/// the divergence of the normals' (x, y) components, y up. Positive convex.
+#[must_use]
+pub fn mean_curvature(normals: &[[f32; 3]], width: usize, height: usize) -> Vec<f32> {
+    let at = |x: usize, y: usize| normals[y * width + x];
+    (0..width * height)
+        .into_par_iter()
+        .map(|p| {
+            let (x, y) = (p % width, p / width);
+            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(width - 1));
+            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(height - 1));
+            let dx = (at(x1, y)[0] - at(x0, y)[0]) / (x1 - x0).max(1) as f32;
+            // Rows run down, y runs up.
+            let dy = (at(x, y0)[1] - at(x, y1)[1]) / (y1 - y0).max(1) as f32;
+            let h = 0.5 * (dx + dy);
+            if h.is_finite() {
+                h
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// Diverging colour map: -1 blue, 0 white, +1 red.
+#[must_use]
+pub fn diverging(t: f32) -> [f32; 3] {
+    let t = t.clamp(-1.0, 1.0);
+    if t >= 0.0 {
+        [1.0, 1.0 - 0.85 * t, 1.0 - 0.85 * t]
+    } else {
+        [1.0 + 0.85 * t, 1.0 + 0.55 * t, 1.0]
+    }
+}
+
+fn box_blur_normals(normals: &[[f32; 3]], width: usize, height: usize, r: usize) -> Vec<[f32; 3]> {
+    let r = r as isize;
+    (0..width * height)
+        .into_par_iter()
+        .map(|p| {
+            let (x, y) = ((p % width) as isize, (p / width) as isize);
+            let mut acc = [0.0f32; 3];
+            let mut k = 0.0f32;
+            for yy in (y - r).max(0)..=(y + r).min(height as isize - 1) {
+                for xx in (x - r).max(0)..=(x + r).min(width as isize - 1) {
+                    let n = normals[yy as usize * width + xx as usize];
+                    if n[0].is_finite() {
+                        acc = [acc[0] + n[0], acc[1] + n[1], acc[2] + n[2]];
+                        k += 1.0;
+                    }
+                }
+            }
+            if k > 0.0 {
+                acc.map(|c| c / k)
+            } else {
+                normals[p]
+            }
+        })
+        .collect()
+}
+
+/// Renders the view into `out` (`width * height`, linear RGB). Undefined
+/// pixels (NaN normals) come out black.
+pub fn render_into(
+    normals: &[[f32; 3]],
+    albedo: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    setup: &LightSetup,
+    style: &Style,
+    options: &StyleOptions,
+    out: &mut [[f32; 3]],
+) -> Result<(), RelightError> {
+    let pixels = width * height;
+    if normals.len() != pixels || albedo.len() != pixels || out.len() != pixels {
+        return Err(RelightError::SizeMismatch {
+            normals: normals.len(),
+            albedo: albedo.len(),
+            expected: pixels,
+        });
+    }
+    if setup.lights.len() > MAX_LIGHTS {
+        return Err(RelightError::TooManyLights(setup.lights.len()));
+    }
+    let lights: Vec<([f32; 3], [f32; 3])> = setup
+        .lights
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            let d = normalize(l.direction).ok_or(RelightError::BadLight(i))?;
+            Ok((d, l.colour.map(|c| c * l.intensity)))
+        })
+        .collect::<Result<_, RelightError>>()?;
+    let sharpened;
+    let normals = if style.unsharp && options.unsharp_radius > 0 {
+        let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
+        let k = options.unsharp_amount;
+        sharpened = normals
+            .par_iter()
+            .zip(&blurred)
+            .map(|(n, b)| {
+                normalize([
+                    n[0] + k * (n[0] - b[0]),
+                    n[1] + k * (n[1] - b[1]),
+                    n[2] + k * (n[2] - b[2]),
+                ])
+                .unwrap_or(*n)
+            })
+            .collect::<Vec<_>>();
+        &sharpened[..]
+    } else {
+        normals
+    };
+    let curvature = style.curvature.then(|| {
+        let h = mean_curvature(normals, width, height);
+        let scale = if options.curvature_scale > 0.0 {
+            options.curvature_scale
+        } else {
+            let mut mags: Vec<f32> = h.iter().map(|v| v.abs()).filter(|v| *v > 0.0).collect();
+            mags.sort_by(f32::total_cmp);
+            mags.get(mags.len() * 98 / 100)
+                .copied()
+                .unwrap_or(1.0)
+                .max(1e-6)
+        };
+        (h, scale)
+    });
+    let s = options.shaded_albedo;
+    out.par_iter_mut().enumerate().for_each(|(p, o)| {
+        let Some(n0) = normalize(normals[p]) else {
+            *o = [0.0; 3];
+            return;
+        };
+        let n = if style.exaggeration > 1.0 {
+            normalize([n0[0], n0[1], n0[2] / style.exaggeration]).unwrap_or(n0)
+        } else {
+            n0
+        };
+        let a = if style.uniform_albedo {
+            [s; 3]
+        } else {
+            albedo[p]
+        };
+        let mut c = if style.normals && !style.shading {
+            [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0]
+        } else if style.shading {
+            let mut acc = [
+                setup.ambient[0] * a[0],
+                setup.ambient[1] * a[1],
+                setup.ambient[2] * a[2],
+            ];
+            for (l, e) in &lights {
+                let nl = dot(n, *l).max(0.0);
+                if style.enhancement {
+                    let h = normalize([l[0], l[1], l[2] + 1.0]).unwrap_or(*l);
+                    let spec = options.enhancement_ks
+                        * dot(n, h).max(0.0).powf(options.enhancement_exponent);
+                    for k in 0..3 {
+                        acc[k] += e[k] * (options.enhancement_kd * a[k] * nl + spec);
+                    }
+                } else {
+                    let spec = if style.specular {
+                        options.strength * torrance_sparrow(n, *l, options.roughness)
+                    } else {
+                        0.0
+                    };
+                    for k in 0..3 {
+                        acc[k] += e[k] * (a[k] * nl + spec);
+                    }
+                }
+            }
+            acc
+        } else {
+            [1.0; 3]
+        };
+        if style.normals && style.shading {
+            // Normals combined with shading: tint the shading by the normal colour.
+            let t = [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0];
+            c = [c[0] * t[0], c[1] * t[1], c[2] * t[2]];
+        }
+        if let Some((h, scale)) = &curvature {
+            let m = diverging(h[p] / scale);
+            c = [c[0] * m[0], c[1] * m[1], c[2] * m[2]];
+        }
+        *o = c;
+    });
+    Ok(())
+}
+
+/// Renders the view (see [`render_into`]).
+pub fn render(
+    normals: &[[f32; 3]],
+    albedo: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    setup: &LightSetup,
+    style: &Style,
+    options: &StyleOptions,
+) -> Result<Vec<[f32; 3]>, RelightError> {
+    let mut out = vec![[0.0; 3]; width * height];
+    render_into(
+        normals, albedo, width, height, setup, style, options, &mut out,
+    )?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn one_light(d: [f32; 3]) -> LightSetup {
+        LightSetup {
+            lights: vec![Light {
+                direction: d,
+                colour: [1.0, 0.5, 0.25],
+                intensity: 2.0,
+            }],
+            ambient: [0.0; 3],
+        }
+    }
+
+    fn close(a: [f32; 3], b: [f32; 3]) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5)
+    }
+
+    const N: [[f32; 3]; 2] = [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]];
+    const A: [[f32; 3]; 2] = [[0.5, 0.5, 0.5], [0.2, 0.4, 0.8]];
+
+    #[test]
+    fn dry_is_colour_intensity_albedo_cosine_plus_ambient() {
+        let mut setup = one_light([0.6, 0.0, 0.8]);
+        setup.ambient = [0.1, 0.1, 0.1];
+        let out = render(
+            &N,
+            &A,
+            2,
+            1,
+            &setup,
+            &Style::parse("dry").expect("style"),
+            &StyleOptions::default(),
+        )
+        .expect("render");
+        // pixel 0: n.l = 0.8; pixel 1: n.l = 0.36 + 0.64 = 1.
+        assert!(
+            close(
+                out[0],
+                [
+                    2.0 * 0.5 * 0.8 + 0.05,
+                    1.0 * 0.5 * 0.8 + 0.05,
+                    0.5 * 0.5 * 0.8 + 0.05
+                ]
+            ),
+            "{:?}",
+            out[0]
+        );
+        assert!(
+            close(
+                out[1],
+                [2.0 * 0.2 + 0.02, 1.0 * 0.4 + 0.04, 0.5 * 0.8 + 0.08]
+            ),
+            "{:?}",
+            out[1]
+        );
+    }
+
+    #[test]
+    fn light_behind_the_surface_gives_only_ambient() {
+        let out = render(
+            &N,
+            &A,
+            2,
+            1,
+            &one_light([-0.6, 0.0, -0.8]),
+            &Style::parse("dry").expect("s"),
+            &StyleOptions::default(),
+        )
+        .expect("r");
+        assert_eq!(out, vec![[0.0; 3]; 2]);
+    }
+
+    #[test]
+    fn shaded_uses_uniform_albedo() {
+        let setup = LightSetup {
+            lights: vec![Light {
+                direction: [0.0, 0.0, 1.0],
+                colour: [1.0; 3],
+                intensity: 1.0,
+            }],
+            ambient: [0.0; 3],
+        };
+        let out = render(
+            &N,
+            &A,
+            2,
+            1,
+            &setup,
+            &Style::parse("shaded").expect("s"),
+            &StyleOptions::default(),
+        )
+        .expect("r");
+        assert!(
+            close(out[0], [0.8; 3]) && close(out[1], [0.8 * 0.8; 3]),
+            "{out:?}"
+        );
+    }
+
+    #[test]
+    fn exaggeration_divides_nz() {
+        let setup = LightSetup {
+            lights: vec![Light {
+                direction: [1.0, 0.0, 0.0],
+                colour: [1.0; 3],
+                intensity: 1.0,
+            }],
+            ambient: [0.0; 3],
+        };
+        let out = render(
+            &N,
+            &A,
+            2,
+            1,
+            &setup,
+            &Style::parse("exaggerated:4").expect("s"),
+            &StyleOptions::default(),
+        )
+        .expect("r");
+        // n* = normalize(0.6, 0, 0.2): x = 0.6 / sqrt(0.4) = 0.9487.
+        let x = 0.6 / (0.36f32 + 0.04).sqrt();
+        assert!(close(out[1], [0.8 * x; 3]), "{:?}", out[1]);
+        assert!(close(out[0], [0.0; 3]), "a flat pixel stays flat");
+        assert!(Style::parse("exaggerated:0.5").is_err());
+    }
+
+    #[test]
+    fn wet_adds_the_torrance_sparrow_term() {
+        let setup = LightSetup {
+            lights: vec![Light {
+                direction: [0.0, 0.0, 1.0],
+                colour: [1.0; 3],
+                intensity: 1.0,
+            }],
+            ambient: [0.0; 3],
+        };
+        let opts = StyleOptions {
+            roughness: 0.3,
+            strength: 1.0,
+            ..StyleOptions::default()
+        };
+        let out = render(
+            &N[..1],
+            &A[..1],
+            1,
+            1,
+            &setup,
+            &Style::parse("wet").expect("s"),
+            &opts,
+        )
+        .expect("r");
+        // Mirror geometry: h = n = v = l; D = 1/(pi m^2), G = 1, F = 0.04; / (4 n.v).
+        let spec = 0.04 / (std::f32::consts::PI * 0.09) / 4.0;
+        assert!(
+            close(out[0], [0.5 + spec; 3]),
+            "{:?} vs {}",
+            out[0],
+            0.5 + spec
+        );
+    }
+
+    #[test]
+    fn normals_style_maps_to_half_plus_half() {
+        let out = render(
+            &N,
+            &A,
+            2,
+            1,
+            &LightSetup::default(),
+            &Style::parse("normals").expect("s"),
+            &StyleOptions::default(),
+        )
+        .expect("r");
+        assert!(
+            close(out[0], [0.5, 0.5, 1.0]) && close(out[1], [0.8, 0.5, 0.9]),
+            "{out:?}"
+        );
+    }
+
+    #[test]
+    fn curvature_is_red_on_a_dome_and_blue_in_a_pit() {
+        let (w, h) = (21usize, 21usize);
+        let sphere = |sign: f32| -> Vec<[f32; 3]> {
+            (0..w * h)
+                .map(|p| {
+                    let (x, y) = ((p % w) as f32 - 10.0, 10.0 - (p / w) as f32);
+                    let r = 30.0f32;
+                    let z = (r * r - x * x - y * y).sqrt();
+                    [sign * x / r, sign * y / r, z / r]
+                })
+                .collect()
+        };
+        let albedo = vec![[1.0; 3]; w * h];
+        let style = Style::parse("curvature").expect("s");
+        let dome = render(
+            &sphere(1.0),
+            &albedo,
+            w,
+            h,
+            &LightSetup::default(),
+            &style,
+            &StyleOptions {
+                curvature_scale: 1.0 / 30.0,
+                ..StyleOptions::default()
+            },
+        )
+        .expect("r");
+        let pit = render(
+            &sphere(-1.0),
+            &albedo,
+            w,
+            h,
+            &LightSetup::default(),
+            &style,
+            &StyleOptions {
+                curvature_scale: 1.0 / 30.0,
+                ..StyleOptions::default()
+            },
+        )
+        .expect("r");
+        let c = 10 * w + 10;
+        // Mean curvature of a sphere of radius 30 is 1/30: the end of the map.
+        assert!(close(dome[c], diverging(1.0)), "{:?}", dome[c]);
+        assert!(close(pit[c], diverging(-1.0)), "{:?}", pit[c]);
+    }
+
+    #[test]
+    fn combinations_multiply() {
+        let style = Style::parse("exaggerated:2+curvature").expect("s");
+        assert!(style.curvature && style.shading && style.exaggeration == 2.0);
+        assert!(Style::parse("dry+glitter").is_err());
+        assert!(Style::parse("").is_err());
+    }
+
+    #[test]
+    fn undefined_pixels_are_black_and_sizes_are_checked() {
+        let n = [[f32::NAN; 3]];
+        let out = render(
+            &n,
+            &A[..1],
+            1,
+            1,
+            &LightSetup::default(),
+            &Style::parse("dry").expect("s"),
+            &StyleOptions::default(),
+        )
+        .expect("r");
+        assert_eq!(out[0], [0.0; 3]);
+        assert!(render(
+            &N,
+            &A[..1],
+            2,
+            1,
+            &LightSetup::default(),
+            &Style::parse("dry").expect("s"),
+            &StyleOptions::default()
+        )
+        .is_err());
+        let five = LightSetup {
+            lights: vec![LightSetup::default().lights[0]; 5],
+            ambient: [0.0; 3],
+        };
+        assert_eq!(
+            render(
+                &N,
+                &A,
+                2,
+                1,
+                &five,
+                &Style::parse("dry").expect("s"),
+                &StyleOptions::default()
+            ),
+            Err(RelightError::TooManyLights(5))
+        );
+    }
+}
