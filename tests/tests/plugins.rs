@@ -470,3 +470,109 @@ fn the_npr_plugin_renders_what_processing_renders() {
     .expect_err("bad style");
     assert!(e.to_string().contains("glitter"), "{e}");
 }
+
+#[test]
+fn the_annotation_store_keeps_records_history_and_unicode() {
+    let host = PluginHost::load(&[(
+        binary().parent().expect("dir").to_path_buf(),
+        Origin::BesideExecutable,
+    )]);
+    let store = host
+        .find(Kind::AnnotationStore, "annotations")
+        .expect("the annotations plugin loads");
+    let dir = tempfile::tempdir().expect("tmp");
+    let db = dir.path().join("tablets.sqlite");
+    let db_s = db.to_str().expect("utf-8").to_owned();
+    let ask = |req: serde_json::Value| -> Result<serde_json::Value, String> {
+        store
+            .request(&req.to_string())
+            .map(|a| serde_json::from_str(&a).expect("json answer"))
+            .map_err(|e| e.message)
+    };
+    let opened = ask(serde_json::json!({"version": 1, "db": db_s, "op": "open"})).expect("open");
+    assert_eq!(opened["schema_version"], 1);
+    let tablet = ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_tablet", "author": "kiosk",
+        "tablet": {"museum_number": "BM 92668", "p_number": "P123456", "period": "Old Babylonian", "genre": "letter", "dimensions_mm": [52.0, 38.5, 21.0]}}))
+        .expect("tablet")["id"]
+        .as_i64()
+        .expect("id");
+    let side = ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_side", "side": {"tablet_id": tablet, "side": "obverse", "capture_folder": "cap"}}))
+        .expect("side")["id"]
+        .as_i64()
+        .expect("id");
+    let text = "a-na ᵈUTU-ši-ḫa-ṣi-ir qí-bí-ma ša₂ ṭup-pí ₃";
+    let ann = ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_annotation", "author": "M. Šulgi",
+        "annotation": {"side_id": side, "region": {"polygon": [[10, 10], [40, 12], [30, 44]]}, "body": {"kind": "transliteration", "text": text, "language": "akk-Latn"}}}))
+        .expect("annotation")["id"]
+        .as_i64()
+        .expect("id");
+    let found = ask(
+        serde_json::json!({"version": 1, "db": db_s, "op": "list_annotations", "text": "ṭup-pí"}),
+    )
+    .expect("search");
+    assert_eq!(
+        found["records"][0]["body"]["text"], text,
+        "Unicode survives unchanged"
+    );
+    let by_p = ask(
+        serde_json::json!({"version": 1, "db": db_s, "op": "find_tablets", "p_number": "P123456"}),
+    )
+    .expect("find");
+    assert_eq!(by_p["records"][0]["museum_number"], "BM 92668");
+    // An edit keeps the old text in the history.
+    ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_annotation", "author": "editor",
+        "annotation": {"id": ann, "side_id": side, "region": {"box": [1, 2, 3, 4]}, "body": {"kind": "comment", "text": "erased"}}}))
+        .expect("update");
+    let hist = ask(serde_json::json!({"version": 1, "db": db_s, "op": "history", "table": "annotations", "id": ann})).expect("history");
+    let entries = hist["entries"].as_array().expect("entries");
+    assert_eq!(entries.len(), 2);
+    assert_eq!(entries[1]["old"]["body"]["text"], text);
+    assert_eq!(entries[1]["author"], "editor");
+    // Bad requests are one sentence, not a crash.
+    for (req, needle) in [
+        (
+            serde_json::json!({"version": 1, "db": db_s, "op": "put_annotation", "annotation": {"side_id": side, "region": {"box": [1, 2]}, "body": {"kind": "comment", "text": "x"}}}),
+            "region",
+        ),
+        (
+            serde_json::json!({"version": 1, "db": db_s, "op": "put_side", "side": {"tablet_id": 999, "side": "reverse"}}),
+            "tablet_id",
+        ),
+        (
+            serde_json::json!({"version": 1, "db": db_s, "op": "frobnicate"}),
+            "frobnicate",
+        ),
+        (
+            serde_json::json!({"version": 7, "db": db_s, "op": "open"}),
+            "version",
+        ),
+    ] {
+        let e = ask(req).expect_err(needle);
+        assert!(e.contains(needle), "{needle}: {e}");
+    }
+    // Concurrent writers lose nothing.
+    std::thread::scope(|s| {
+        for t in 0..4 {
+            let ask = &ask;
+            let db_s = db_s.clone();
+            s.spawn(move || {
+                for i in 0..25 {
+                    ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_annotation",
+                        "annotation": {"side_id": side, "region": {"box": [i, t, 5, 5]}, "body": {"kind": "reading", "text": format!("w{t}-{i}")}}}))
+                        .expect("concurrent put");
+                }
+            });
+        }
+    });
+    let all = ask(
+        serde_json::json!({"version": 1, "db": db_s, "op": "list_annotations", "side_id": side}),
+    )
+    .expect("list");
+    assert_eq!(all["records"].as_array().expect("records").len(), 101);
+    let not_db = dir.path().join("not.sqlite");
+    std::fs::write(&not_db, b"plain text, not a database").expect("write");
+    let e =
+        ask(serde_json::json!({"version": 1, "db": not_db.to_str().expect("utf-8"), "op": "open"}))
+            .expect_err("not a db");
+    assert!(e.contains("not.sqlite"), "{e}");
+}
