@@ -77,6 +77,9 @@ pub enum Command {
         /// Generate the data set again even if it exists.
         #[arg(long)]
         regenerate: bool,
+        /// Time the solve called directly and through its plugin, N rounds each.
+        #[arg(long = "plugin-overhead", value_name = "N")]
+        plugin_overhead: Option<usize>,
     },
 }
 
@@ -178,14 +181,20 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             size,
             solver,
             regenerate,
-        }) => bench::run(&bench::BenchArgs {
-            dir,
-            images,
-            width: size.0,
-            height: size.1,
-            solver,
-            regenerate,
-        })
-        .map(|_| ()),
+            plugin_overhead,
+        }) => {
+            let args = bench::BenchArgs {
+                dir,
+                images,
+                width: size.0,
+                height: size.1,
+                solver,
+                regenerate,
+            };
+            match plugin_overhead {
+                Some(rounds) => bench::plugin_overhead(&args, rounds),
+                None => bench::run(&args).map(|_| ()),
+            }
+        }
     }
 }
