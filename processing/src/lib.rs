@@ -16,6 +16,7 @@ pub mod maps;
 pub mod progress;
 pub mod ps;
 pub mod ptm;
+pub mod ptm_file;
 pub mod relight;
 pub mod sim;
 pub mod stack;

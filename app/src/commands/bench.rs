@@ -227,11 +227,15 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
     use wedgelight_processing::ps::{self, PsInput, PsOptions, SolverId};
     use wedgelight_processing::Progress;
 
-    let lp = wedgelight_processing::lp::LightFile::read(&args.dir.join("capture").join("capture.lp"))?;
+    let lp =
+        wedgelight_processing::lp::LightFile::read(&args.dir.join("capture").join("capture.lp"))?;
     let directions = lp.directions();
     eprintln!("Decoding {} images...", lp.entries.len());
     let stack = wedgelight_processing::stack::ImageStack::load(&lp.images(), &Progress::none())?;
-    let rgb = wedgelight_processing::calibration::read_intensities(&args.dir.join("light_intensities.txt"), directions.len())?;
+    let rgb = wedgelight_processing::calibration::read_intensities(
+        &args.dir.join("light_intensities.txt"),
+        directions.len(),
+    )?;
     let calibration = wedgelight_processing::calibration::LightCalibration::from_intensities(
         &rgb,
         &directions,
@@ -242,12 +246,19 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         },
         "bench",
     );
-    let solver = SolverId::from_id(&args.solver)
-        .ok_or_else(|| CliError::usage(format!("--solver {} is not ps-robust or ps-l2", args.solver)))?;
+    let solver = SolverId::from_id(&args.solver).ok_or_else(|| {
+        CliError::usage(format!(
+            "--solver {} is not ps-robust or ps-l2",
+            args.solver
+        ))
+    })?;
     let host = wedgelight_plugin_api::PluginHost::discover(&[]);
-    let plugin = host
-        .find(Kind::Solver, &args.solver)
-        .ok_or_else(|| CliError::new(format!("the solver plugin {} was not found beside the executable", args.solver)))?;
+    let plugin = host.find(Kind::Solver, &args.solver).ok_or_else(|| {
+        CliError::new(format!(
+            "the solver plugin {} was not found beside the executable",
+            args.solver
+        ))
+    })?;
     let options = PsOptions {
         solver,
         ..PsOptions::default()
@@ -268,7 +279,16 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         };
         let time_plugin = || -> Result<f64, CliError> {
             let t = Instant::now();
-            let r = crate::plugins::solve(plugin, solver, stack.view(), &directions, Some(&calibration), None, &options.robust, &Progress::none())?;
+            let r = crate::plugins::solve(
+                plugin,
+                solver,
+                stack.view(),
+                &directions,
+                Some(&calibration),
+                None,
+                &options.robust,
+                &Progress::none(),
+            )?;
             std::hint::black_box(&r);
             Ok(t.elapsed().as_secs_f64())
         };
@@ -279,21 +299,42 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
             via.push(time_plugin()?);
             direct.push(time_direct()?);
         }
-        eprintln!("  round {}: direct {:.3} s, plugin {:.3} s", round + 1, direct[round], via[round]);
+        eprintln!(
+            "  round {}: direct {:.3} s, plugin {:.3} s",
+            round + 1,
+            direct[round],
+            via[round]
+        );
     }
     let (d, p) = (median(&mut direct), median(&mut via));
     let overhead = 100.0 * (p - d) / d;
-    println!("Solve ({}) on {} RGB images of {}x{}, {rounds} rounds each, alternating:", args.solver, stack.len(), stack.width(), stack.height());
-    println!("  machine: {} ({} cores)", cpu_model(), std::thread::available_parallelism().map_or(1, usize::from));
+    println!(
+        "Solve ({}) on {} RGB images of {}x{}, {rounds} rounds each, alternating:",
+        args.solver,
+        stack.len(),
+        stack.width(),
+        stack.height()
+    );
+    println!(
+        "  machine: {} ({} cores)",
+        cpu_model(),
+        std::thread::available_parallelism().map_or(1, usize::from)
+    );
     println!("  direct call:        median {d:.3} s");
-    println!("  through the plugin: median {p:.3} s ({})", plugin.path.display());
+    println!(
+        "  through the plugin: median {p:.3} s ({})",
+        plugin.path.display()
+    );
     println!("  overhead:           {overhead:+.2} %   (bar: under 2 %)");
     let doc = serde_json::json!({
         "machine": cpu_model(), "solver": args.solver, "rounds": rounds,
         "direct_s": direct, "plugin_s": via, "direct_median_s": d, "plugin_median_s": p, "overhead_percent": overhead,
     });
     let path = args.dir.join("bench-plugin.json");
-    let _ = std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap_or_default());
+    let _ = std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&doc).unwrap_or_default(),
+    );
     println!("  written to {}", path.display());
     Ok(())
 }
