@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, capture, demo, plugins, process};
+use crate::commands::{bench, capture, demo, plugins, process, ptm};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -63,6 +63,9 @@ pub enum Command {
     },
     /// Images + lights to normal and albedo maps.
     Process(process::ProcessArgs),
+    /// PTM files: `ptm info FILE`, `ptm render FILE --light u,v --out IMAGE`.
+    #[command(subcommand)]
+    Ptm(ptm::PtmCommand),
     /// Time `process` on a realistic stack (256 RGB PNGs of 1600x1200 by default).
     Bench {
         /// Folder for the generated data set (reused between runs).
@@ -160,6 +163,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         Some(Command::Capture(args)) => capture::capture(&args).map(|_| ()),
         Some(Command::Devices { json }) => capture::devices(json),
         Some(Command::Plugins { plugins: p, json }) => plugins::run(&p, json),
+        Some(Command::Ptm(cmd)) => ptm::run(&cmd),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {

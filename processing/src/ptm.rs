@@ -264,7 +264,61 @@ pub fn fit(
     })
 }
 
+/// The surface normal a PTM implies at a pixel (Malzbender et al. 2001):
+/// the light direction (u0, v0) at which the luminance biquadratic peaks,
+/// u0 = (a2 a4 - 2 a1 a3) / (4 a0 a1 - a2²), v0 = (a2 a3 - 2 a0 a4) / (4 a0 a1 - a2²),
+/// lifted onto the unit hemisphere. `None` when the quadratic has no
+/// maximum (a flat or saddle-shaped response).
+#[must_use]
+pub fn normal_from_coefficients(a: &[f32]) -> Option<[f32; 3]> {
+    let (a0, a1, a2, a3, a4) = (
+        f64::from(a[0]),
+        f64::from(a[1]),
+        f64::from(a[2]),
+        f64::from(a[3]),
+        f64::from(a[4]),
+    );
+    let det = 4.0 * a0 * a1 - a2 * a2;
+    // A maximum needs a negative-definite quadratic part.
+    if !(det > 1e-12) || !(a0 < 0.0) {
+        return None;
+    }
+    let mut u = (a2 * a4 - 2.0 * a1 * a3) / det;
+    let mut v = (a2 * a3 - 2.0 * a0 * a4) / det;
+    let r2 = u * u + v * v;
+    if r2 > 1.0 {
+        let r = r2.sqrt();
+        u /= r;
+        v /= r;
+    }
+    let z = (1.0 - u * u - v * v).max(0.0).sqrt();
+    Some([u as f32, v as f32, z as f32])
+}
+
 impl PtmFit {
+    /// The luminance coefficients of pixel `p` (RGB fits: the channel mean).
+    #[must_use]
+    pub fn luminance(&self, p: usize) -> [f32; 6] {
+        match self.format {
+            PtmFormat::Lrgb => std::array::from_fn(|k| self.coefficients[6 * p + k]),
+            PtmFormat::Rgb => std::array::from_fn(|k| {
+                (0..3)
+                    .map(|c| self.coefficients[18 * p + 6 * c + k])
+                    .sum::<f32>()
+                    / 3.0
+            }),
+        }
+    }
+
+    /// PTM-derived normals, NaN where the fit has no maximum.
+    #[must_use]
+    pub fn normals(&self) -> Vec<[f32; 3]> {
+        (0..self.width * self.height)
+            .into_par_iter()
+            .map(|p| normal_from_coefficients(&self.luminance(p)).unwrap_or([f32::NAN; 3]))
+            .collect()
+    }
+
     /// The colour this PTM renders at pixel `p` under light (u, v), in 0..255.
     #[must_use]
     pub fn render_pixel(&self, p: usize, u: f32, v: f32) -> [f32; 3] {
@@ -362,6 +416,21 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn normals_from_a_ptm_peak_where_the_light_is_brightest() {
+        // L = -(u - 0.3)^2 - (v + 0.2)^2 + 1 peaks at (0.3, -0.2).
+        let a = [-1.0, -1.0, 0.0, 0.6, -0.4, 1.0 - 0.09 - 0.04];
+        let n = normal_from_coefficients(&a).expect("a maximum");
+        assert!((n[0] - 0.3).abs() < 1e-6 && (n[1] + 0.2).abs() < 1e-6);
+        assert!((n[0] * n[0] + n[1] * n[1] + n[2] * n[2] - 1.0).abs() < 1e-6);
+        assert_eq!(
+            normal_from_coefficients(&[1.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+            None,
+            "a minimum"
+        );
+        assert_eq!(normal_from_coefficients(&[0.0; 6]), None, "flat");
     }
 
     #[test]

@@ -5,3 +5,4 @@ pub mod capture;
 pub mod demo;
 pub mod plugins;
 pub mod process;
+pub mod ptm;

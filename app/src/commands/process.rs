@@ -51,11 +51,62 @@ pub struct ProcessArgs {
     /// Iterate ps-robust to a tight convergence: about 30 % slower, a little more accurate.
     #[arg(long)]
     pub precise: bool,
+    /// Also fit a Polynomial Texture Map: writes tablet.ptm and normals_ptm.exr.
+    #[arg(long)]
+    pub ptm: bool,
+    /// The PTM's layout: lrgb (default) or rgb.
+    #[arg(long = "ptm-format", value_parser = parse_ptm_format, default_value = "lrgb")]
+    pub ptm_format: wedgelight_processing::ptm::PtmFormat,
+    /// Write the PTM as JPEG_LRGB at this quality (1 to 100; the width must be a multiple of 8).
+    #[arg(long = "ptm-jpeg", value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub ptm_jpeg: Option<u8>,
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
     #[command(flatten)]
     pub plugins: crate::plugins::PluginArgs,
+}
+
+fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "lrgb" => Ok(wedgelight_processing::ptm::PtmFormat::Lrgb),
+        "rgb" => Ok(wedgelight_processing::ptm::PtmFormat::Rgb),
+        _ => Err(format!("{s:?} is not lrgb or rgb")),
+    }
+}
+
+/// The PTM part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PtmSummary {
+    pub file: String,
+    pub format: String,
+    pub fitter_plugin: Option<String>,
+    pub fit_s: f64,
+    /// Angle between the PTM-derived normals (Malzbender) and the
+    /// photometric-stereo normals, over pixels where both are defined.
+    pub normals_vs_ps_mean_deg: f64,
+    pub normals_vs_ps_median_deg: f64,
+    pub pixels_compared: usize,
+}
+
+/// Mean and median angle (degrees) between two normal maps where both are defined.
+#[must_use]
+pub fn compare_normals(a: &[[f32; 3]], b: &[[f32; 3]]) -> (f64, f64, usize) {
+    let mut angles: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x[0].is_finite() && y[0].is_finite())
+        .map(|(x, y)| {
+            let d = f64::from(x[0] * y[0] + x[1] * y[1] + x[2] * y[2]);
+            d.clamp(-1.0, 1.0).acos().to_degrees()
+        })
+        .collect();
+    if angles.is_empty() {
+        return (f64::NAN, f64::NAN, 0);
+    }
+    let mean = angles.iter().sum::<f64>() / angles.len() as f64;
+    angles.sort_by(f64::total_cmp);
+    (mean, angles[angles.len() / 2], angles.len())
 }
 
 /// What a finished run produced.
@@ -72,6 +123,8 @@ pub struct Timings {
     pub calibrate_s: f64,
     pub decode_s: f64,
     pub solve_s: f64,
+    /// With `--ptm`.
+    pub ptm_s: Option<f64>,
     pub write_s: f64,
     pub total_s: f64,
 }
@@ -116,6 +169,8 @@ pub struct Report {
     pub peak_memory_bytes: Option<u64>,
     /// LEDs of a capture folder left out, with the reason (dead or faulty LEDs).
     pub excluded_leds: Vec<ExcludedLed>,
+    /// With `--ptm`.
+    pub ptm: Option<PtmSummary>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
 }
@@ -280,6 +335,13 @@ fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Path) -> Resul
 /// Runs the whole pipeline; outputs appear only when all are complete.
 pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let t_start = Instant::now();
+    if args.ptm_jpeg.is_some()
+        && (!args.ptm || args.ptm_format == wedgelight_processing::ptm::PtmFormat::Rgb)
+    {
+        return Err(CliError::usage(
+            "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
+        ));
+    }
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
     let solver_id = args
         .solver
@@ -454,6 +516,12 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         other => other.into(),
     })?;
     let decode_s = t_decode.elapsed().as_secs_f64();
+    if args.ptm && args.ptm_jpeg.is_some() && stack.width() % 8 != 0 {
+        return Err(CliError::usage(format!(
+            "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
+            stack.width()
+        )));
+    }
     if let (Some(cal), Some([cw, ch])) = (
         &calibration,
         calibration.as_ref().and_then(|c| c.image_size),
@@ -527,6 +595,56 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     }
     warnings.extend(solution_warnings(&result.stats, stack.len()));
 
+    // PTM, through the fitter plugin.
+    let t_ptm = Instant::now();
+    let ptm = if args.ptm {
+        let fitter = host.find(Kind::PtmFitter, "ptm");
+        let fit = match fitter {
+            Some(p) => {
+                crate::plugins::fit_ptm(p, stack.view(), &directions, args.ptm_format, &progress)?
+            }
+            None => {
+                warnings.push(
+                    "the PTM fitter plugin was not found; the built-in fitter was used".to_owned(),
+                );
+                wedgelight_processing::ptm::fit(
+                    stack.view(),
+                    &directions,
+                    args.ptm_format,
+                    &progress,
+                )
+                .map_err(|e| {
+                    CliError::new(format!(
+                        "the PTM of {} cannot be fitted: {e}",
+                        lp_path.display()
+                    ))
+                })?
+            }
+        };
+        let bytes = wedgelight_processing::ptm_file::encode(&fit, args.ptm_jpeg)
+            .map_err(|m| CliError::new(format!("tablet.ptm cannot be written: {m}")))?;
+        let ptm_normals = fit.normals();
+        let (mean, median, n) = compare_normals(&ptm_normals, &result.normals);
+        let summary = PtmSummary {
+            file: "tablet.ptm".into(),
+            format: match (args.ptm_format, args.ptm_jpeg) {
+                (_, Some(_)) => "PTM_FORMAT_JPEG_LRGB",
+                (wedgelight_processing::ptm::PtmFormat::Lrgb, None) => "PTM_FORMAT_LRGB",
+                (wedgelight_processing::ptm::PtmFormat::Rgb, None) => "PTM_FORMAT_RGB",
+            }
+            .into(),
+            fitter_plugin: fitter.map(|p| p.path.display().to_string()),
+            fit_s: t_ptm.elapsed().as_secs_f64(),
+            normals_vs_ps_mean_deg: mean,
+            normals_vs_ps_median_deg: median,
+            pixels_compared: n,
+        };
+        Some((bytes, ptm_normals, summary))
+    } else {
+        None
+    };
+    let ptm_s = ptm.as_ref().map(|_| t_ptm.elapsed().as_secs_f64());
+
     // Write.
     let t_write = Instant::now();
     let (w, h) = (result.width, result.height);
@@ -550,6 +668,12 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     if let (Some(cal), true) = (&calibration, args.white.is_some()) {
         staged.stage_text("calibration.json", &cal.to_json())?;
     }
+    if let Some((bytes, ptm_normals, _)) = &ptm {
+        staged.stage("tablet.ptm", |p| std::fs::write(p, bytes))?;
+        staged.stage("normals_ptm.exr", |p| {
+            maps::write_exr_rgb(p, w, h, ptm_normals)
+        })?;
+    }
     let write_s = t_write.elapsed().as_secs_f64();
     let total_s = t_start.elapsed().as_secs_f64();
 
@@ -562,6 +686,9 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     ];
     if calibration.is_some() && args.white.is_some() {
         output_names.push("calibration.json");
+    }
+    if ptm.is_some() {
+        output_names.extend(["tablet.ptm", "normals_ptm.exr"]);
     }
     output_names.push("report.json");
     let stats = result.stats.clone();
@@ -588,6 +715,7 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             calibrate_s,
             decode_s,
             solve_s,
+            ptm_s,
             write_s,
             total_s,
         },
@@ -604,6 +732,7 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             .into_iter()
             .chain(excluded_extra)
             .collect(),
+        ptm: ptm.map(|(_, _, summary)| summary),
         warnings,
         outputs: output_names.iter().map(|s| (*s).to_owned()).collect(),
     };
