@@ -10,9 +10,11 @@
 
 pub mod calibration;
 pub mod capture;
+pub mod depth;
 pub mod geometry;
 pub mod lp;
 pub mod maps;
+pub mod mesh;
 pub mod progress;
 pub mod ps;
 pub mod ptm;
