@@ -83,6 +83,9 @@ pub enum Command {
         /// Time the solve called directly and through its plugin, N rounds each.
         #[arg(long = "plugin-overhead", value_name = "N")]
         plugin_overhead: Option<usize>,
+        /// Time the PTM fit and both normal integrations, N rounds each.
+        #[arg(long = "ptm-depth", value_name = "N")]
+        ptm_depth: Option<usize>,
     },
 }
 
@@ -186,6 +189,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             solver,
             regenerate,
             plugin_overhead,
+            ptm_depth,
         }) => {
             let args = bench::BenchArgs {
                 dir,
@@ -195,9 +199,10 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 solver,
                 regenerate,
             };
-            match plugin_overhead {
-                Some(rounds) => bench::plugin_overhead(&args, rounds),
-                None => bench::run(&args).map(|_| ()),
+            match (plugin_overhead, ptm_depth) {
+                (Some(rounds), _) => bench::plugin_overhead(&args, rounds),
+                (None, Some(rounds)) => bench::ptm_and_depth(&args, rounds),
+                (None, None) => bench::run(&args).map(|_| ()),
             }
         }
     }

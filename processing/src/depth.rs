@@ -201,7 +201,7 @@ pub struct MaskedOptions {
 impl Default for MaskedOptions {
     fn default() -> Self {
         Self {
-            tolerance: 1e-6,
+            tolerance: 1e-4,
             max_iterations: 3000,
         }
     }
@@ -229,7 +229,40 @@ pub fn integrate_masked(
     if !inside.iter().any(|&b| b) {
         return Err(DepthError::EmptyMask);
     }
-    let (right, down) = edge_targets(&s, w, h);
+    let z = cascade(&s, &inside, w, h, options);
+    // Mean zero over each connected region (the system fixes heights up to a constant each).
+    let labels = components(&inside, w, h);
+    let regions = labels.iter().copied().max().map_or(0, |m| m + 1);
+    let mut sums = vec![(0.0f64, 0usize); regions];
+    for p in 0..w * h {
+        if inside[p] {
+            let e = &mut sums[labels[p]];
+            e.0 += z[p];
+            e.1 += 1;
+        }
+    }
+    Ok((0..w * h)
+        .map(|p| {
+            if inside[p] {
+                let (sum, n) = sums[labels[p]];
+                (z[p] - sum / n as f64) as f32
+            } else {
+                f32::NAN
+            }
+        })
+        .collect())
+}
+
+/// Preconditioned (Jacobi) conjugate gradients on the masked Laplacian, from `init`.
+fn pcg(
+    s: &[Option<(f64, f64)>],
+    inside: &[bool],
+    w: usize,
+    h: usize,
+    init: Vec<f64>,
+    options: &MaskedOptions,
+) -> Vec<f64> {
+    let (right, down) = edge_targets(s, w, h);
     let is_in = |p: usize| inside[p];
     let b = divergence(&right, &down, w, h, is_in);
     let degree: Vec<f64> = (0..w * h)
@@ -274,11 +307,7 @@ pub fn integrate_masked(
         });
     };
     let dot = |a: &[f64], c: &[f64]| a.par_iter().zip(c).map(|(x, y)| x * y).sum::<f64>();
-    // Start from the rectangle's solution, restricted to the mask.
-    let start = poisson_f64(&s, w, h);
-    let mut z: Vec<f64> = (0..w * h)
-        .map(|p| if inside[p] { start[p] } else { 0.0 })
-        .collect();
+    let mut z = init;
     let mut az = vec![0.0; w * h];
     apply(&z, &mut az);
     let mut r: Vec<f64> = b.iter().zip(&az).map(|(b, a)| b - a).collect();
@@ -317,27 +346,90 @@ pub fn integrate_masked(
             .zip(&zr)
             .for_each(|(d, z)| *d = z + beta * *d);
     }
-    // Mean zero over each connected region (the system fixes heights up to a constant each).
-    let labels = components(&inside, w, h);
-    let regions = labels.iter().copied().max().map_or(0, |m| m + 1);
-    let mut sums = vec![(0.0f64, 0usize); regions];
-    for p in 0..w * h {
-        if inside[p] {
-            let e = &mut sums[labels[p]];
-            e.0 += z[p];
-            e.1 += 1;
-        }
-    }
-    Ok((0..w * h)
-        .map(|p| {
-            if inside[p] {
-                let (sum, n) = sums[labels[p]];
-                (z[p] - sum / n as f64) as f32
-            } else {
-                f32::NAN
+    z
+}
+
+/// Coarse-to-fine ("cascadic") solve: the half-size problem's answer,
+/// doubled and spread to the fine grid, starts the fine solve, so the
+/// conjugate gradients only refine detail.
+fn cascade(
+    s: &[Option<(f64, f64)>],
+    inside: &[bool],
+    w: usize,
+    h: usize,
+    options: &MaskedOptions,
+) -> Vec<f64> {
+    let init = if w >= 32 && h >= 32 {
+        let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
+        let mut cs = vec![None; cw * ch];
+        let mut cin = vec![false; cw * ch];
+        for cy in 0..ch {
+            for cx in 0..cw {
+                let mut acc = (0.0, 0.0, 0usize);
+                let mut all = true;
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    let (x, y) = ((2 * cx + dx).min(w - 1), (2 * cy + dy).min(h - 1));
+                    let p = y * w + x;
+                    all &= inside[p];
+                    if let Some((px, qy)) = s[p] {
+                        acc = (acc.0 + px, acc.1 + qy, acc.2 + 1);
+                    }
+                }
+                let c = cy * cw + cx;
+                cin[c] = all;
+                if acc.2 > 0 {
+                    cs[c] = Some((acc.0 / acc.2 as f64, acc.1 / acc.2 as f64));
+                }
             }
-        })
-        .collect())
+        }
+        let coarse = if cin.iter().any(|&b| b) {
+            cascade(&cs, &cin, cw, ch, options)
+        } else {
+            vec![0.0; cw * ch]
+        };
+        // Bilinear, from the coarse samples inside the mask (heights double:
+        // a coarse pixel is two fine ones).
+        (0..w * h)
+            .into_par_iter()
+            .map(|p| {
+                if !inside[p] {
+                    return 0.0;
+                }
+                let fx = ((p % w) as f64 + 0.5) / 2.0 - 0.5;
+                let fy = ((p / w) as f64 + 0.5) / 2.0 - 0.5;
+                let (x0, y0) = (fx.floor(), fy.floor());
+                let (tx, ty) = (fx - x0, fy - y0);
+                let (mut acc, mut wsum) = (0.0, 0.0);
+                for (dx, dy, wt) in [
+                    (0, 0, (1.0 - tx) * (1.0 - ty)),
+                    (1, 0, tx * (1.0 - ty)),
+                    (0, 1, (1.0 - tx) * ty),
+                    (1, 1, tx * ty),
+                ] {
+                    let (cx, cy) = (x0 as i64 + dx, y0 as i64 + dy);
+                    if cx < 0 || cy < 0 || cx >= cw as i64 || cy >= ch as i64 {
+                        continue;
+                    }
+                    let c = cy as usize * cw + cx as usize;
+                    if cin[c] && wt > 0.0 {
+                        acc += wt * coarse[c];
+                        wsum += wt;
+                    }
+                }
+                if wsum > 0.0 {
+                    2.0 * acc / wsum
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    } else {
+        let start = poisson_f64(s, w, h);
+        (0..w * h)
+            .map(|p| if inside[p] { start[p] } else { 0.0 })
+            .collect()
+    };
+    pcg(s, inside, w, h, init, options)
 }
 
 /// 4-connected component labels of `inside` (others get 0, unused).

@@ -60,6 +60,25 @@ pub struct ProcessArgs {
     /// Write the PTM as JPEG_LRGB at this quality (1 to 100; the width must be a multiple of 8).
     #[arg(long = "ptm-jpeg", value_parser = clap::value_parser!(u8).range(1..=100))]
     pub ptm_jpeg: Option<u8>,
+    /// Integrate the normals: writes depth.exr (height toward the camera).
+    #[arg(long)]
+    pub depth: bool,
+    /// auto (masked with --mask, else poisson), poisson (whole rectangle, DCT) or masked.
+    #[arg(long = "depth-solver", default_value = "auto", value_parser = ["auto", "poisson", "masked"])]
+    pub depth_solver: String,
+    /// Pixel size on the tablet: heights and meshes in millimetres (default: pixels;
+    /// a capture folder's `--set mm-per-pixel=X` is used when given).
+    #[arg(long = "mm-per-pixel")]
+    pub mm_per_pixel: Option<f64>,
+    /// Write the surface as a mesh: mesh.ply (binary, normals and albedo colours).
+    #[arg(long)]
+    pub mesh: bool,
+    /// Also write mesh.obj.
+    #[arg(long)]
+    pub obj: bool,
+    /// One mesh vertex every N pixels (default 1).
+    #[arg(long = "mesh-step", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub mesh_step: u32,
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
@@ -73,6 +92,19 @@ fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, St
         "rgb" => Ok(wedgelight_processing::ptm::PtmFormat::Rgb),
         _ => Err(format!("{s:?} is not lrgb or rgb")),
     }
+}
+
+/// The depth part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DepthSummary {
+    pub solver: String,
+    pub unit: String,
+    pub mm_per_pixel: Option<f64>,
+    pub integrate_s: f64,
+    /// Lowest and highest height, in `unit`.
+    pub range: [f32; 2],
+    pub mesh_vertices: Option<usize>,
+    pub mesh_triangles: Option<usize>,
 }
 
 /// The PTM part of `report.json`.
@@ -171,6 +203,8 @@ pub struct Report {
     pub excluded_leds: Vec<ExcludedLed>,
     /// With `--ptm`.
     pub ptm: Option<PtmSummary>,
+    /// With `--depth` or `--mesh`.
+    pub depth: Option<DepthSummary>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
 }
@@ -192,6 +226,8 @@ struct Input {
 
 struct CaptureInput {
     leds: Vec<usize>,
+    /// From the manifest's `mm-per-pixel` detail.
+    mm_per_pixel: Option<f64>,
     calibration: Option<PathBuf>,
     excluded: Vec<ExcludedLed>,
 }
@@ -247,6 +283,11 @@ fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
         lights: manifest.light_file(dir),
         capture: Some(CaptureInput {
             leds: manifest.usable_leds(),
+            mm_per_pixel: manifest
+                .metadata
+                .get("mm-per-pixel")
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .filter(|v| *v > 0.0 && v.is_finite()),
             calibration,
             excluded,
         }),
@@ -645,10 +686,82 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     };
     let ptm_s = ptm.as_ref().map(|_| t_ptm.elapsed().as_secs_f64());
 
+    // Depth and mesh, from the float normals.
+    let (w, h) = (result.width, result.height);
+    let t_depth = Instant::now();
+    let defined = result.defined_mask();
+    let mm = args
+        .mm_per_pixel
+        .or(capture.as_ref().and_then(|c| c.mm_per_pixel));
+    let depth = if args.depth || args.mesh {
+        let solver = match (args.depth_solver.as_str(), &mask) {
+            ("poisson", _) | ("auto", None) => "poisson",
+            _ => "masked",
+        };
+        let mut z = match solver {
+            "poisson" => wedgelight_processing::depth::integrate_poisson(&result.normals, w, h),
+            _ => {
+                let region: Vec<bool> = match &mask {
+                    Some(m) => m.iter().zip(&defined).map(|(a, b)| *a && *b).collect(),
+                    None => defined.clone(),
+                };
+                wedgelight_processing::depth::integrate_masked(
+                    &result.normals,
+                    &region,
+                    w,
+                    h,
+                    &Default::default(),
+                )
+            }
+        }
+        .map_err(|e| {
+            CliError::new(format!(
+                "the normals of {} cannot be integrated: {e}",
+                lp_path.display()
+            ))
+        })?;
+        let scale = mm.unwrap_or(1.0) as f32;
+        for (v, &d) in z.iter_mut().zip(&defined) {
+            *v = if d { *v * scale } else { f32::NAN };
+        }
+        let finite = z.iter().copied().filter(|v| v.is_finite());
+        let range = finite.fold([f32::INFINITY, f32::NEG_INFINITY], |r, v| {
+            [r[0].min(v), r[1].max(v)]
+        });
+        Some((z, solver, range))
+    } else {
+        None
+    };
+    let mesh = match (&depth, args.mesh) {
+        (Some((z, _, _)), true) => Some(wedgelight_processing::mesh::from_depth(
+            z,
+            &result.normals,
+            &result.albedo,
+            w,
+            h,
+            args.mesh_step as usize,
+            mm.unwrap_or(1.0) as f32,
+            maps::albedo_display_scale(&result.albedo),
+            if mm.is_some() { "mm" } else { "pixels" },
+        )),
+        _ => None,
+    };
+    let depth_summary = depth.as_ref().map(|(_, solver, range)| DepthSummary {
+        solver: (*solver).to_owned(),
+        unit: if mm.is_some() {
+            "mm".into()
+        } else {
+            "pixels".into()
+        },
+        mm_per_pixel: mm,
+        integrate_s: t_depth.elapsed().as_secs_f64(),
+        range: *range,
+        mesh_vertices: mesh.as_ref().map(|m| m.positions.len()),
+        mesh_triangles: mesh.as_ref().map(|m| m.triangles.len()),
+    });
+
     // Write.
     let t_write = Instant::now();
-    let (w, h) = (result.width, result.height);
-    let defined = result.defined_mask();
     let scale = maps::albedo_display_scale(&result.albedo);
     staged.stage("normals.exr", |p| {
         maps::write_exr_rgb(p, w, h, &result.normals)
@@ -668,6 +781,23 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     if let (Some(cal), true) = (&calibration, args.white.is_some()) {
         staged.stage_text("calibration.json", &cal.to_json())?;
     }
+    if let (Some((z, _, _)), true) = (&depth, args.depth) {
+        staged.stage("depth.exr", |p| maps::write_exr_grey(p, w, h, z))?;
+    }
+    if let Some(m) = &mesh {
+        staged.stage("mesh.ply", |p| {
+            let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
+            m.write_ply(&mut f)?;
+            std::io::Write::flush(&mut f)
+        })?;
+        if args.obj {
+            staged.stage("mesh.obj", |p| {
+                let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
+                m.write_obj(&mut f)?;
+                std::io::Write::flush(&mut f)
+            })?;
+        }
+    }
     if let Some((bytes, ptm_normals, _)) = &ptm {
         staged.stage("tablet.ptm", |p| std::fs::write(p, bytes))?;
         staged.stage("normals_ptm.exr", |p| {
@@ -686,6 +816,15 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     ];
     if calibration.is_some() && args.white.is_some() {
         output_names.push("calibration.json");
+    }
+    if depth.is_some() && args.depth {
+        output_names.push("depth.exr");
+    }
+    if mesh.is_some() {
+        output_names.push("mesh.ply");
+        if args.obj {
+            output_names.push("mesh.obj");
+        }
     }
     if ptm.is_some() {
         output_names.extend(["tablet.ptm", "normals_ptm.exr"]);
@@ -733,6 +872,7 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             .chain(excluded_extra)
             .collect(),
         ptm: ptm.map(|(_, _, summary)| summary),
+        depth: depth_summary,
         warnings,
         outputs: output_names.iter().map(|s| (*s).to_owned()).collect(),
     };
