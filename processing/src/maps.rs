@@ -68,6 +68,35 @@ pub fn write_exr_grey(
         .map_err(|e| write_err(path, e))
 }
 
+/// Reads a one-channel float32 OpenEXR file (a depth map) written by [`write_exr_grey`].
+pub fn read_exr_grey(path: &Path) -> Result<(usize, usize, Vec<f32>), MapError> {
+    use exr::prelude::*;
+    let read_err = |e: &dyn std::fmt::Display| MapError::Read {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    };
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_file(path)
+        .map_err(|e| read_err(&e))?;
+    let layer = image.layer_data;
+    let (w, h) = (layer.size.width(), layer.size.height());
+    let channel = layer
+        .channel_data
+        .list
+        .first()
+        .ok_or_else(|| read_err(&"it has no channel"))?;
+    let px: Vec<f32> = channel.sample_data.values_as_f32().collect();
+    if px.len() != w * h {
+        return Err(read_err(&"its channel does not fill the image"));
+    }
+    Ok((w, h, px))
+}
+
 /// Reads a float32 RGB OpenEXR file (normals or albedo) written by [`write_exr_rgb`] or another tool.
 pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), MapError> {
     let read_err = |e: &dyn std::fmt::Display| MapError::Read {
