@@ -17,17 +17,13 @@ fn os(s: &str) -> &OsStr {
     OsStr::new(s)
 }
 
+/// Renders 8-bit RGB at (x, y) under light (u, v).
+type PixelFn = Box<dyn Fn(usize, usize, f32, f32) -> [f32; 3]>;
+
 /// A PTM reader written from DESIGN.md section 5 alone (not from the
 /// writer's code): header lines, then coefficients, rows bottom-up.
 /// Returns (width, height, format name, a function giving 8-bit RGB at (x, y, u, v)).
-fn independent_read(
-    path: &Path,
-) -> (
-    usize,
-    usize,
-    String,
-    Box<dyn Fn(usize, usize, f32, f32) -> [f32; 3]>,
-) {
+fn independent_read(path: &Path) -> (usize, usize, String, PixelFn) {
     let data = std::fs::read(path).expect("read");
     let mut lines = Vec::new();
     let mut pos = 0;
@@ -58,7 +54,7 @@ fn independent_read(
         a[0] * u * u + a[1] * v * v + a[2] * u * v + a[3] * u + a[4] * v + a[5]
     };
     let coeff = move |bytes: &[u8], k: usize| (f32::from(bytes[k]) - biases[k]) * scales[k];
-    let f: Box<dyn Fn(usize, usize, f32, f32) -> [f32; 3]> = match format.as_str() {
+    let f: PixelFn = match format.as_str() {
         "PTM_FORMAT_LRGB" => Box::new(move |x, y, u, v| {
             let i = (h - 1 - y) * w + x; // bottom-up
             let a: [f32; 6] = std::array::from_fn(|k| coeff(&body[i * 6..i * 6 + 6], k).trunc()); // RTIViewer truncates
