@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, capture, demo, plugins, process, ptm};
+use crate::commands::{bench, capture, demo, plugins, process, ptm, relight};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -63,6 +63,8 @@ pub enum Command {
     },
     /// Images + lights to normal and albedo maps.
     Process(process::ProcessArgs),
+    /// A relit view of a result folder at full resolution, in any style.
+    Relight(relight::RelightArgs),
     /// PTM files: `ptm info FILE`, `ptm render FILE --light u,v --out IMAGE`.
     #[command(subcommand)]
     Ptm(ptm::PtmCommand),
@@ -167,6 +169,11 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         Some(Command::Devices { json }) => capture::devices(json),
         Some(Command::Plugins { plugins: p, json }) => plugins::run(&p, json),
         Some(Command::Ptm(cmd)) => ptm::run(&cmd),
+        Some(Command::Relight(args)) => {
+            let side = relight::run(&args)?;
+            println!("Wrote {} ({} style); light setup in {}.", args.out.display(), args.style, side.display());
+            Ok(())
+        }
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {

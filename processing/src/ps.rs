@@ -149,7 +149,9 @@ pub struct PsResult {
     pub solver: SolverId,
     /// Unit normals, image frame; NaN where undefined.
     pub normals: Vec<[f32; 3]>,
-    /// Linear albedo per channel (grey stacks repeat it); NaN where undefined.
+    /// Linear albedo per channel (grey stacks repeat it), relative to the
+    /// stack's full scale: 1 is a surface that reads full scale facing a
+    /// light of calibrated intensity 1. NaN where undefined.
     pub albedo: Vec<[f32; 3]>,
     /// Lights used in the final fit.
     pub inliers: Vec<u16>,
@@ -368,10 +370,16 @@ pub fn solve_into(
     let tiles = stack.tile_count();
     progress.start("solve", tiles);
     let tile_len = stack.tile_len();
+    let full = stack.depth().full_scale();
     let ctx = Ctx {
         lighting: &lighting,
         channels: stack.channels(),
         sat,
+        albedo_unit: if full.is_finite() && full > 0.0 {
+            1.0 / full
+        } else {
+            1.0
+        },
         options,
         width: w,
         height: h,
@@ -502,6 +510,8 @@ struct Ctx<'a> {
     lighting: &'a Lighting,
     channels: usize,
     sat: f32,
+    /// 1 / full scale: albedo comes out relative to full scale.
+    albedo_unit: f32,
     options: &'a PsOptions,
     width: usize,
     height: usize,
@@ -736,7 +746,7 @@ impl Ctx<'_> {
             }
             let px = self.pixel(tile, k, p, s);
             out.normals[k] = px.normal;
-            out.albedo[k] = px.albedo;
+            out.albedo[k] = px.albedo.map(|a| a * self.albedo_unit);
             out.inliers[k] = px.inliers;
             out.residual[k] = px.residual;
             sat_count += u64::from(px.saturated);

@@ -6,3 +6,4 @@ pub mod demo;
 pub mod plugins;
 pub mod process;
 pub mod ptm;
+pub mod relight;
