@@ -88,6 +88,9 @@ pub enum Command {
         /// Time the PTM fit and both normal integrations, N rounds each.
         #[arg(long = "ptm-depth", value_name = "N")]
         ptm_depth: Option<usize>,
+        /// Frames per second of the CPU relighting (four lights, wet), over N frames.
+        #[arg(long = "relight", value_name = "N")]
+        relight: Option<usize>,
     },
 }
 
@@ -197,6 +200,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             regenerate,
             plugin_overhead,
             ptm_depth,
+            relight: relight_frames,
         }) => {
             let args = bench::BenchArgs {
                 dir,
@@ -206,10 +210,11 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 solver,
                 regenerate,
             };
-            match (plugin_overhead, ptm_depth) {
-                (Some(rounds), _) => bench::plugin_overhead(&args, rounds),
-                (None, Some(rounds)) => bench::ptm_and_depth(&args, rounds),
-                (None, None) => bench::run(&args).map(|_| ()),
+            match (plugin_overhead, ptm_depth, relight_frames) {
+                (Some(rounds), _, _) => bench::plugin_overhead(&args, rounds),
+                (None, Some(rounds), _) => bench::ptm_and_depth(&args, rounds),
+                (None, None, Some(frames)) => bench::relight_fps(&args, frames),
+                (None, None, None) => bench::run(&args).map(|_| ()),
             }
         }
     }

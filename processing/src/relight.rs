@@ -222,6 +222,45 @@ pub fn torrance_sparrow(n: [f32; 3], l: [f32; 3], roughness: f32) -> f32 {
     f * d * g / (4.0 * nv)
 }
 
+/// [`torrance_sparrow`] with the per-light constants taken out of the pixel loop.
+#[derive(Debug, Clone, Copy)]
+struct SpecularLight {
+    h: [f32; 3],
+    vh: f32,
+    fresnel: f32,
+    m2: f32,
+}
+
+impl SpecularLight {
+    fn new(l: [f32; 3], roughness: f32) -> Option<Self> {
+        let h = normalize([l[0], l[1], l[2] + 1.0])?;
+        let vh = h[2].max(1e-6);
+        let f0 = 0.04;
+        Some(Self {
+            h,
+            vh,
+            fresnel: f0 + (1.0 - f0) * (1.0 - vh).powi(5),
+            m2: (roughness * roughness).max(1e-6),
+        })
+    }
+
+    /// Same value as `torrance_sparrow(n, l, roughness)`, given n.l.
+    fn eval(&self, n: [f32; 3], nl: f32) -> f32 {
+        let nv = n[2];
+        if nl <= 0.0 || nv <= 0.0 {
+            return 0.0;
+        }
+        let nh = dot(n, self.h).max(1e-6);
+        let cos2 = nh * nh;
+        let tan2 = (1.0 - cos2) / cos2;
+        let d = (-tan2 / self.m2).exp() / (std::f32::consts::PI * self.m2 * cos2 * cos2);
+        let g = (2.0 * nh * nv / self.vh)
+            .min(2.0 * nh * nl / self.vh)
+            .min(1.0);
+        self.fresnel * d * g / (4.0 * nv)
+    }
+}
+
 /// Mean curvature (1/pixel) of the surface whose normals these are: half
 /// the divergence of the normals' (x, y) components, y up. Positive convex.
 #[must_use]
@@ -315,6 +354,17 @@ pub fn render_into(
             Ok((d, l.colour.map(|c| c * l.intensity)))
         })
         .collect::<Result<_, RelightError>>()?;
+    // The view is fixed (+z) and the lights directional, so each light's
+    // half vector and Fresnel term are constants of the frame.
+    let specular: Vec<Option<SpecularLight>> = lights
+        .iter()
+        .map(|(l, _)| {
+            style
+                .specular
+                .then(|| SpecularLight::new(*l, options.roughness))
+                .flatten()
+        })
+        .collect();
     let sharpened;
     let normals = if style.unsharp && options.unsharp_radius > 0 {
         let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
@@ -373,7 +423,7 @@ pub fn render_into(
                 setup.ambient[1] * a[1],
                 setup.ambient[2] * a[2],
             ];
-            for (l, e) in &lights {
+            for (li, (l, e)) in lights.iter().enumerate() {
                 let nl = dot(n, *l).max(0.0);
                 if style.enhancement {
                     let h = normalize([l[0], l[1], l[2] + 1.0]).unwrap_or(*l);
@@ -383,10 +433,9 @@ pub fn render_into(
                         acc[k] += e[k] * (options.enhancement_kd * a[k] * nl + spec);
                     }
                 } else {
-                    let spec = if style.specular {
-                        options.strength * torrance_sparrow(n, *l, options.roughness)
-                    } else {
-                        0.0
+                    let spec = match &specular[li] {
+                        Some(sl) => options.strength * sl.eval(n, nl),
+                        None => 0.0,
                     };
                     for k in 0..3 {
                         acc[k] += e[k] * (a[k] * nl + spec);

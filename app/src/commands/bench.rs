@@ -433,3 +433,92 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
     );
     Ok(())
 }
+
+/// Frames per second of the CPU relighting path at the benchmark size:
+/// four lights, `wet` (the heaviest photorealistic style), 8-bit sRGB out.
+pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
+    use wedgelight_processing::relight::{self, Light, LightSetup, Style, StyleOptions};
+    let frames = frames.max(1);
+    let tablet = wedgelight_processing::sim::VirtualTablet::generate(
+        &wedgelight_processing::sim::TabletSpec {
+            width: args.width,
+            height: args.height,
+            seed: 3,
+            lines: 8,
+        },
+    );
+    let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
+    let albedo = tablet.albedo.clone();
+    let light = |d: [f32; 3], c: [f32; 3]| Light {
+        direction: d,
+        colour: c,
+        intensity: 0.6,
+    };
+    let setup = LightSetup {
+        lights: vec![
+            light([-0.6, 0.5, 0.62], [1.0, 0.95, 0.85]),
+            light([0.6, 0.5, 0.62], [0.8, 0.9, 1.0]),
+            light([0.6, -0.5, 0.62], [1.0, 0.8, 0.7]),
+            light([-0.6, -0.5, 0.62], [0.9, 1.0, 0.9]),
+        ],
+        ambient: [0.05; 3],
+    };
+    let style = Style::parse("wet").map_err(|e| CliError::new(e.to_string()))?;
+    let options = StyleOptions::default();
+    let mut out = vec![[0f32; 3]; args.width * args.height];
+    let mut bytes = vec![0u8; 3 * args.width * args.height];
+    let lut: Vec<u8> = (0..4096)
+        .map(|i| {
+            let v = i as f32 / 4095.0;
+            let s = if v <= 0.003_130_8 {
+                12.92 * v
+            } else {
+                1.055 * v.powf(1.0 / 2.4) - 0.055
+            };
+            (s * 255.0).round() as u8
+        })
+        .collect();
+    // One warm-up frame, then the timed ones; each frame moves the first light.
+    let mut times = Vec::new();
+    for f in 0..=frames {
+        let mut s = setup.clone();
+        let a = f as f32 * 0.05;
+        s.lights[0].direction = [-0.6 * a.cos(), 0.5 + 0.1 * a.sin(), 0.62];
+        let t = Instant::now();
+        relight::render_into(
+            &normals,
+            &albedo,
+            args.width,
+            args.height,
+            &s,
+            &style,
+            &options,
+            &mut out,
+        )
+        .map_err(|e| CliError::new(e.to_string()))?;
+        use rayon::prelude::*;
+        bytes.par_chunks_mut(3).zip(&out).for_each(|(b, c)| {
+            for k in 0..3 {
+                b[k] = lut[(c[k].clamp(0.0, 1.0) * 4095.0) as usize];
+            }
+        });
+        if f > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    std::hint::black_box(&bytes);
+    let med = median(&mut times);
+    println!(
+        "CPU relighting, {}x{}, four lights, wet, to 8-bit sRGB ({} cores, {}):",
+        args.width,
+        args.height,
+        std::thread::available_parallelism().map_or(1, usize::from),
+        cpu_model()
+    );
+    println!(
+        "  median frame {:.1} ms = {:.1} fps over {frames} frames   (bar: 30 fps)",
+        med * 1000.0,
+        1.0 / med
+    );
+    Ok(())
+}

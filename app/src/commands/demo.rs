@@ -310,6 +310,54 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         results_least_squares: l2_results.display().to_string(),
         ground_truth: truth_dir.display().to_string(),
     };
+    // A few relit views, the way `wedgelight relight` makes them.
+    let relit_dir = out.join("relit");
+    std::fs::create_dir_all(&relit_dir).map_err(|e| {
+        CliError::new(format!(
+            "folder {} cannot be created: {e}",
+            relit_dir.display()
+        ))
+    })?;
+    let views: [(&str, &str, Option<&str>, Vec<&str>); 3] = [
+        ("upper-left-dry.png", "dry", Some("upper-left"), vec![]),
+        (
+            "two-lights-wet.png",
+            "wet",
+            None,
+            vec![
+                "-0.6,0.5,0.62:1,0.95,0.85:1.1",
+                "0.7,-0.3,0.64:0.55,0.65,1:0.5",
+            ],
+        ),
+        (
+            "raking-exaggerated-curvature.png",
+            "exaggerated:2+curvature",
+            Some("raking-upper-left"),
+            vec![],
+        ),
+    ];
+    let mut relit = Vec::new();
+    for (name, style, preset, lights) in views {
+        let args = super::relight::RelightArgs {
+            results: results.clone(),
+            out: relit_dir.join(name),
+            lights: lights
+                .iter()
+                .map(|l| super::relight::parse_light(l).map_err(CliError::usage))
+                .collect::<Result<_, _>>()?,
+            ambient: None,
+            style: style.to_owned(),
+            preset: preset.map(str::to_owned),
+            save_preset: None,
+            roughness: 0.3,
+            strength: 1.0,
+            linear: false,
+            plugins: crate::plugins::PluginArgs::default(),
+        };
+        super::relight::run(&args)?;
+        relit.push(args.out);
+    }
+
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
     let acc_path = out.join("accuracy.json");
     std::fs::write(&acc_path, json)
@@ -344,6 +392,10 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         robust.report.timings.solve_s,
         robust.report.timings.total_s
     );
+    println!("  relit views (and their light setups, IMAGE.json):");
+    for r in &relit {
+        println!("    {}", r.display());
+    }
     println!("  accuracy report: {}", acc_path.display());
     Ok(report)
 }

@@ -62,7 +62,8 @@ fn parse_triple(s: &str) -> Result<[f32; 3], String> {
     }
 }
 
-fn parse_light(s: &str) -> Result<Light, String> {
+/// Parses `x,y,z[:r,g,b[:intensity]]`.
+pub fn parse_light(s: &str) -> Result<Light, String> {
     let mut parts = s.split(':');
     let direction = parse_triple(parts.next().unwrap_or(""))?;
     let n = direction.iter().map(|v| v * v).sum::<f32>().sqrt();
