@@ -263,69 +263,64 @@ fn pcg(
     options: &MaskedOptions,
 ) -> Vec<f64> {
     let (right, down) = edge_targets(s, w, h);
-    let is_in = |p: usize| inside[p];
-    let b = divergence(&right, &down, w, h, is_in);
-    let degree: Vec<f64> = (0..w * h)
-        .into_par_iter()
-        .map(|p| {
-            if !inside[p] {
-                return 0.0;
-            }
+    let b_full = divergence(&right, &down, w, h, |p| inside[p]);
+    // Work on the pixels inside only, with their neighbours precomputed:
+    // vectors shrink to the tablet and the operator is a plain gather.
+    const NONE: u32 = u32::MAX;
+    let pixels: Vec<usize> = (0..w * h).filter(|&p| inside[p]).collect();
+    let mut index = vec![NONE; w * h];
+    for (i, &p) in pixels.iter().enumerate() {
+        index[p] = i as u32;
+    }
+    let neighbours: Vec<[u32; 4]> = pixels
+        .par_iter()
+        .map(|&p| {
             let (x, y) = (p % w, p / w);
             [
-                x + 1 < w && inside[p + 1],
-                x > 0 && inside[p - 1],
-                y + 1 < h && inside[p + w],
-                y > 0 && inside[p - w],
+                if x + 1 < w { index[p + 1] } else { NONE },
+                if x > 0 { index[p - 1] } else { NONE },
+                if y + 1 < h { index[p + w] } else { NONE },
+                if y > 0 { index[p - w] } else { NONE },
             ]
-            .iter()
-            .filter(|&&e| e)
-            .count() as f64
         })
         .collect();
+    let degree: Vec<f64> = neighbours
+        .par_iter()
+        .map(|nb| nb.iter().filter(|&&j| j != NONE).count() as f64)
+        .collect();
+    let b: Vec<f64> = pixels.par_iter().map(|&p| b_full[p]).collect();
     let apply = |z: &[f64], out: &mut [f64]| {
-        out.par_iter_mut().enumerate().for_each(|(p, o)| {
-            if !inside[p] {
-                *o = 0.0;
-                return;
-            }
-            let (x, y) = (p % w, p / w);
-            let mut acc = degree[p] * z[p];
-            if x + 1 < w && inside[p + 1] {
-                acc -= z[p + 1];
-            }
-            if x > 0 && inside[p - 1] {
-                acc -= z[p - 1];
-            }
-            if y + 1 < h && inside[p + w] {
-                acc -= z[p + w];
-            }
-            if y > 0 && inside[p - w] {
-                acc -= z[p - w];
+        out.par_iter_mut().enumerate().for_each(|(i, o)| {
+            let mut acc = degree[i] * z[i];
+            for &j in &neighbours[i] {
+                if j != NONE {
+                    acc -= z[j as usize];
+                }
             }
             *o = acc;
         });
     };
     let dot = |a: &[f64], c: &[f64]| a.par_iter().zip(c).map(|(x, y)| x * y).sum::<f64>();
-    let mut z = init;
-    let mut az = vec![0.0; w * h];
-    apply(&z, &mut az);
-    let mut r: Vec<f64> = b.iter().zip(&az).map(|(b, a)| b - a).collect();
     let precond = |r: &[f64], out: &mut [f64]| {
-        out.par_iter_mut().enumerate().for_each(|(p, o)| {
-            *o = if degree[p] > 0.0 {
-                r[p] / degree[p]
+        out.par_iter_mut().enumerate().for_each(|(i, o)| {
+            *o = if degree[i] > 0.0 {
+                r[i] / degree[i]
             } else {
                 0.0
             };
         });
     };
-    let mut zr = vec![0.0; w * h];
+    let n = pixels.len();
+    let mut z: Vec<f64> = pixels.par_iter().map(|&p| init[p]).collect();
+    let mut az = vec![0.0; n];
+    apply(&z, &mut az);
+    let mut r: Vec<f64> = b.iter().zip(&az).map(|(b, a)| b - a).collect();
+    let mut zr = vec![0.0; n];
     precond(&r, &mut zr);
     let mut d = zr.clone();
     let mut rz = dot(&r, &zr);
     let b_norm = dot(&b, &b).sqrt().max(1e-30);
-    let mut ad = vec![0.0; w * h];
+    let mut ad = vec![0.0; n];
     for _ in 0..options.max_iterations {
         if dot(&r, &r).sqrt() <= options.tolerance * b_norm {
             break;
@@ -346,7 +341,11 @@ fn pcg(
             .zip(&zr)
             .for_each(|(d, z)| *d = z + beta * *d);
     }
-    z
+    let mut full = vec![0.0; w * h];
+    for (i, &p) in pixels.iter().enumerate() {
+        full[p] = z[i];
+    }
+    full
 }
 
 /// Coarse-to-fine ("cascadic") solve: the half-size problem's answer,
