@@ -212,3 +212,36 @@ pub fn filter(
         })?;
     Ok(rgb)
 }
+
+/// Fits the HSH RTI through its fitter plugin (`hsh`).
+pub fn fit_hsh(
+    plugin: &LoadedPlugin,
+    view: StackView<'_>,
+    directions: &[Vec3],
+) -> Result<wedgelight_processing::hsh::HshFit, CliError> {
+    let pixels = view.width() * view.height();
+    let dirs: Vec<f32> = directions.iter().flat_map(|d| d.to_array()).collect();
+    let options_json =
+        serde_json::json!({ "version": wedgelight_plugin_api::JSON_VERSION }).to_string();
+    let request = wedgelight_plugin_api::FitRequest {
+        stack: api_stack(&view),
+        directions: &dirs,
+        options_json: &options_json,
+    };
+    let mut coefficients = vec![0f32; pixels * 3 * wedgelight_processing::hsh::TERMS];
+    plugin
+        .fit(&request, &mut coefficients, &mut [], None)
+        .map_err(|e| {
+            CliError::new(format!(
+                "RTI fitter plugin {} ({}) failed: {}",
+                plugin.id,
+                plugin.path.display(),
+                e.message
+            ))
+        })?;
+    Ok(wedgelight_processing::hsh::HshFit {
+        width: view.width(),
+        height: view.height(),
+        coefficients,
+    })
+}

@@ -12,6 +12,7 @@ pub mod calibration;
 pub mod capture;
 pub mod depth;
 pub mod geometry;
+pub mod hsh;
 pub mod lp;
 pub mod maps;
 pub mod mesh;

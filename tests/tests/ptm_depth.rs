@@ -277,3 +277,94 @@ fn depth_and_mesh_from_process() {
     );
     assert!(out.join("mesh.obj").is_file());
 }
+
+/// HSH weights as published (Gautron et al.; RTIViewer), written out again here.
+fn hsh_weights(l: [f32; 3]) -> [f64; 9] {
+    use std::f64::consts::PI;
+    let theta = f64::from(l[2]).acos().min(PI / 2.0 - 1e-3);
+    let mut phi = f64::from(l[1]).atan2(f64::from(l[0]));
+    if phi < 0.0 {
+        phi += 2.0 * PI;
+    }
+    let (ct, cp, sp) = (theta.cos(), phi.cos(), phi.sin());
+    let ct2 = ct * ct;
+    let r = (ct - ct2).sqrt();
+    [
+        1.0 / (2.0 * PI).sqrt(),
+        (6.0 / PI).sqrt() * cp * r,
+        (3.0 / (2.0 * PI)).sqrt() * (-1.0 + 2.0 * ct),
+        (6.0 / PI).sqrt() * r * sp,
+        (30.0 / PI).sqrt() * (2.0 * phi).cos() * (-ct + ct2),
+        (30.0 / PI).sqrt() * cp * (-1.0 + 2.0 * ct) * r,
+        (5.0 / (2.0 * PI)).sqrt() * (1.0 - 6.0 * ct + 6.0 * ct2),
+        (30.0 / PI).sqrt() * (-1.0 + 2.0 * ct) * r * sp,
+        (30.0 / PI).sqrt() * (-ct + ct2) * (2.0 * phi).sin(),
+    ]
+}
+
+#[test]
+fn hsh_rti_written_by_process_reads_back_independently() {
+    let fx = Fixture::new(40, 30, 30, SampleDepth::U8);
+    let out = fx.path("res");
+    let r = run(&[
+        os("process"),
+        fx.capture_lp.as_os_str(),
+        os("--out"),
+        out.as_os_str(),
+        os("--rti"),
+        os("-q"),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let data = std::fs::read(out.join("tablet.rti")).expect("rti");
+    // Independent reader: three non-comment header lines, floats, bytes, rows top-down.
+    let mut pos = 0;
+    let mut lines = Vec::new();
+    while lines.len() < 3 {
+        let end = pos + data[pos..].iter().position(|&b| b == b'\n').expect("line");
+        let l = String::from_utf8(data[pos..end].to_vec()).expect("ascii");
+        if !l.starts_with('#') {
+            lines.push(l);
+        }
+        pos = end + 1;
+    }
+    assert_eq!(lines, ["3", "40 30 3", "9 2 1"]);
+    let f = |i: usize| {
+        f32::from_le_bytes(
+            data[pos + 4 * i..pos + 4 * i + 4]
+                .try_into()
+                .expect("4 bytes"),
+        )
+    };
+    let (scale, bias): (Vec<f32>, Vec<f32>) = ((0..9).map(f).collect(), (9..18).map(f).collect());
+    let body = &data[pos + 72..];
+    assert_eq!(body.len(), 40 * 30 * 3 * 9);
+    let lights = wedgelight_processing::lp::LightFile::read(&fx.capture_lp).expect("lp");
+    let stack = ImageStack::load(&lights.images(), &Progress::none()).expect("stack");
+    let exact = wedgelight_processing::hsh::fit(stack.view(), &lights.directions()).expect("fit");
+    let (mut se_file, mut se_float, mut n) = (0.0f64, 0.0f64, 0usize);
+    for (j, d) in lights.directions().iter().enumerate() {
+        let w = hsh_weights(d.to_array());
+        for p in 0..40 * 30 {
+            let float = exact.render_pixel(p, d.to_array());
+            for c in 0..3 {
+                let v: f64 = (0..9)
+                    .map(|k| {
+                        (f64::from(body[(p * 3 + c) * 9 + k]) / 255.0 * f64::from(scale[k])
+                            + f64::from(bias[k]))
+                            * w[k]
+                    })
+                    .sum();
+                let truth = f64::from(stack.sample(p, j, c)) / 255.0;
+                se_file += (v.clamp(0.0, 1.0) - truth).powi(2);
+                se_float += (f64::from(float[c]).clamp(0.0, 1.0) - truth).powi(2);
+                n += 1;
+            }
+        }
+    }
+    let (file, float) = (
+        (se_file / n as f64).sqrt() * 255.0,
+        (se_float / n as f64).sqrt() * 255.0,
+    );
+    println!("HSH RTI: RMSE at the capture's lights, 8-bit levels: float fit {float:.3}, file read independently {file:.3}");
+    assert!(file <= float + 1.5, "{file} vs {float}");
+}

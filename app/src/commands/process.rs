@@ -60,6 +60,9 @@ pub struct ProcessArgs {
     /// Write the PTM as JPEG_LRGB at this quality (1 to 100; the width must be a multiple of 8).
     #[arg(long = "ptm-jpeg", value_parser = clap::value_parser!(u8).range(1..=100))]
     pub ptm_jpeg: Option<u8>,
+    /// Also fit a hemispherical-harmonics RTI: writes tablet.rti (RTIBuilder's HSH format).
+    #[arg(long)]
+    pub rti: bool,
     /// Integrate the normals: writes depth.exr (height toward the camera).
     #[arg(long)]
     pub depth: bool,
@@ -685,6 +688,25 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
         None
     };
     let ptm_s = ptm.as_ref().map(|_| t_ptm.elapsed().as_secs_f64());
+    let rti = if args.rti {
+        let fit = match host.find(Kind::PtmFitter, "hsh") {
+            Some(p) => crate::plugins::fit_hsh(p, stack.view(), &directions)?,
+            None => {
+                warnings.push(
+                    "the HSH fitter plugin was not found; the built-in fitter was used".to_owned(),
+                );
+                wedgelight_processing::hsh::fit(stack.view(), &directions).map_err(|e| {
+                    CliError::new(format!(
+                        "the RTI of {} cannot be fitted: {e}",
+                        lp_path.display()
+                    ))
+                })?
+            }
+        };
+        Some(wedgelight_processing::hsh::encode(&fit))
+    } else {
+        None
+    };
 
     // Depth and mesh, from the float normals.
     let (w, h) = (result.width, result.height);
@@ -798,6 +820,9 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
             })?;
         }
     }
+    if let Some(bytes) = &rti {
+        staged.stage("tablet.rti", |p| std::fs::write(p, bytes))?;
+    }
     if let Some((bytes, ptm_normals, _)) = &ptm {
         staged.stage("tablet.ptm", |p| std::fs::write(p, bytes))?;
         staged.stage("normals_ptm.exr", |p| {
@@ -828,6 +853,9 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     }
     if ptm.is_some() {
         output_names.extend(["tablet.ptm", "normals_ptm.exr"]);
+    }
+    if rti.is_some() {
+        output_names.push("tablet.rti");
     }
     output_names.push("report.json");
     let stats = result.stats.clone();

@@ -49,26 +49,7 @@ impl PtmFitter for Fitter {
                 wedgelight_plugin_api::JSON_VERSION
             )));
         }
-        let s = req.stack;
-        if s.tile_pixels != stack::TILE_PIXELS {
-            return Err(PluginError::bad_input(
-                "the stack's tiles are not this plugin's size",
-            ));
-        }
-        let samples = match s.samples {
-            Samples::U8(v) => stack::Samples::U8(v),
-            Samples::U16(v) => stack::Samples::U16(v),
-            Samples::F32(v) => stack::Samples::F32(v),
-        };
-        let view = StackView::new(
-            s.width,
-            s.height,
-            s.channels,
-            s.lights,
-            samples,
-            s.saturation_level,
-        )
-        .ok_or_else(|| PluginError::bad_input("the stack's size and samples do not agree"))?;
+        let view = view_of(req)?;
         let directions: Vec<Vec3> = req
             .directions
             .chunks_exact(3)
@@ -93,6 +74,54 @@ impl PtmFitter for Fitter {
     }
 }
 
+/// The second-order hemispherical harmonics of RTIBuilder's `.rti` files:
+/// 27 coefficients per pixel (9 per channel), options `{"version": 1}`.
+struct Hsh;
+
+impl PtmFitter for Hsh {
+    fn fit(
+        &self,
+        req: &FitRequest<'_>,
+        _ctx: &Context<'_>,
+        coefficients: &mut [f32],
+        _rgb: &mut [f32],
+    ) -> Result<String, PluginError> {
+        let view = view_of(req)?;
+        let directions: Vec<Vec3> = req
+            .directions
+            .chunks_exact(3)
+            .map(|d| Vec3::new(d[0], d[1], d[2]))
+            .collect();
+        wedgelight_processing::hsh::fit_into(view, &directions, coefficients)
+            .map_err(|e| PluginError::failed(e.to_string()))?;
+        Ok(serde_json::json!({ "version": wedgelight_plugin_api::JSON_VERSION, "format": "hsh", "terms": wedgelight_processing::hsh::TERMS }).to_string())
+    }
+}
+
+fn view_of<'a>(req: &FitRequest<'a>) -> Result<StackView<'a>, PluginError> {
+    let s = req.stack;
+    if s.tile_pixels != stack::TILE_PIXELS {
+        return Err(PluginError::bad_input(
+            "the stack's tiles are not this plugin's size",
+        ));
+    }
+    let samples = match s.samples {
+        Samples::U8(v) => stack::Samples::U8(v),
+        Samples::U16(v) => stack::Samples::U16(v),
+        Samples::F32(v) => stack::Samples::F32(v),
+    };
+    StackView::new(
+        s.width,
+        s.height,
+        s.channels,
+        s.lights,
+        samples,
+        s.saturation_level,
+    )
+    .ok_or_else(|| PluginError::bad_input("the stack's size and samples do not agree"))
+}
+
 export_plugins! {
     ptm_fitter "ptm", "Polynomial Texture Map fitting (LRGB and RGB, per-pixel least squares)" => Fitter,
+    ptm_fitter "hsh", "Hemispherical-harmonics RTI fitting (second order, 9 terms per channel)" => Hsh,
 }
