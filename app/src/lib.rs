@@ -8,6 +8,7 @@ pub mod capture;
 pub mod cli;
 pub mod commands;
 pub mod error;
+pub mod gpu;
 pub mod outputs;
 pub mod plugins;
 pub mod term;

@@ -238,3 +238,28 @@ fn bad_relight_input_is_one_sentence() {
         assert_one_sentence_error(&run(&args), needle);
     }
 }
+
+#[test]
+fn relight_on_the_gpu_matches_the_cpu_where_an_adapter_exists() {
+    if let Err(why) = wedgelight::gpu::GpuRelighter::new() {
+        eprintln!("SKIPPED: no GPU adapter here ({why})");
+        return;
+    }
+    let dir = tempfile::tempdir().expect("tmp");
+    let res = dir.path().join("res");
+    results(&res);
+    for style in ["dry", "wet", "exaggerated:3+curvature"] {
+        let cpu = dir.path().join("cpu.png");
+        let gpu = dir.path().join("gpu.png");
+        let r = run(&["relight", s(&res), "--out", s(&cpu), "--style", style]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let r = run(&["relight", s(&res), "--out", s(&gpu), "--style", style, "--gpu"]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let (a, b) = (image::open(&cpu).expect("cpu").to_rgb8(), image::open(&gpu).expect("gpu").to_rgb8());
+        for (p, q) in a.pixels().zip(b.pixels()) {
+            for c in 0..3 {
+                assert!((i16::from(p[c]) - i16::from(q[c])).abs() <= 1, "{style}: {p:?} vs {q:?}");
+            }
+        }
+    }
+}

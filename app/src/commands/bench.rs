@@ -507,6 +507,38 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
         }
     }
     std::hint::black_box(&bytes);
+    // The GPU path, where an adapter exists (a software one counts, and says so).
+    let gpu_line = match crate::gpu::GpuRelighter::new() {
+        Ok(gpu) => {
+            let mut gt = Vec::new();
+            for f in 0..=frames.min(10) {
+                let t = Instant::now();
+                let r = gpu
+                    .render(
+                        &normals,
+                        &albedo,
+                        args.width,
+                        args.height,
+                        &setup,
+                        &style,
+                        &options,
+                    )
+                    .map_err(CliError::new)?;
+                std::hint::black_box(&r);
+                if f > 0 {
+                    gt.push(t.elapsed().as_secs_f64());
+                }
+            }
+            let g = median(&mut gt);
+            format!(
+                "  GPU ({}): median frame {:.1} ms = {:.1} fps, upload and readback included",
+                gpu.adapter,
+                g * 1000.0,
+                1.0 / g
+            )
+        }
+        Err(e) => format!("  GPU: not measured ({e})"),
+    };
     let med = median(&mut times);
     println!(
         "CPU relighting, {}x{}, four lights, wet, to 8-bit sRGB ({} cores, {}):",
@@ -516,9 +548,10 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
         cpu_model()
     );
     println!(
-        "  median frame {:.1} ms = {:.1} fps over {frames} frames   (bar: 30 fps)",
+        "  CPU: median frame {:.1} ms = {:.1} fps over {frames} frames   (bar: 30 fps)",
         med * 1000.0,
         1.0 / med
     );
+    println!("{gpu_line}");
     Ok(())
 }

@@ -352,6 +352,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
             roughness: 0.3,
             strength: 1.0,
             linear: false,
+            gpu: false,
             plugins: crate::plugins::PluginArgs::default(),
         };
         super::relight::run(&args)?;

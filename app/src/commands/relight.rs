@@ -46,6 +46,9 @@ pub struct RelightArgs {
     /// Write 16-bit linear values instead of 8-bit sRGB.
     #[arg(long)]
     pub linear: bool,
+    /// Render on the GPU (wgpu), as the kiosk's live view does.
+    #[arg(long)]
+    pub gpu: bool,
     #[command(flatten)]
     pub plugins: PluginArgs,
 }
@@ -195,25 +198,30 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
         ..StyleOptions::default()
     };
     let host = args.plugins.host();
-    let plugin = host.find(Kind::Filter, "npr-relight");
-    let rgb = match plugin {
-        Some(p) => {
-            let params = serde_json::json!({
-                "version": wedgelight_plugin_api::JSON_VERSION,
-                "style": args.style,
-                "setup": setup,
-                "options": options,
-            })
-            .to_string();
-            crate::plugins::filter(p, &normals, &albedo, w, h, &params)?
-        }
-        None => {
-            eprintln!(
-                "warning: the npr filter plugin was not found; the built-in renderer was used"
-            );
-            relight::render(&normals, &albedo, w, h, &setup, &style, &options)
-                .map_err(|e| CliError::new(e.to_string()))?
-        }
+    let plugin = if args.gpu {
+        None
+    } else {
+        host.find(Kind::Filter, "npr-relight")
+    };
+    let rgb = if args.gpu {
+        let gpu = crate::gpu::GpuRelighter::new().map_err(|e| {
+            CliError::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
+        })?;
+        gpu.render(&normals, &albedo, w, h, &setup, &style, &options)
+            .map_err(|e| CliError::new(format!("--gpu ({}): {e}", gpu.adapter)))?
+    } else if let Some(p) = plugin {
+        let params = serde_json::json!({
+            "version": wedgelight_plugin_api::JSON_VERSION,
+            "style": args.style,
+            "setup": setup,
+            "options": options,
+        })
+        .to_string();
+        crate::plugins::filter(p, &normals, &albedo, w, h, &params)?
+    } else {
+        eprintln!("warning: the npr filter plugin was not found; the built-in renderer was used");
+        relight::render(&normals, &albedo, w, h, &setup, &style, &options)
+            .map_err(|e| CliError::new(e.to_string()))?
     };
     let (w32, h32) = (w as u32, h as u32);
     let save = |r: Result<(), wedgelight_processing::maps::MapError>| {
