@@ -253,12 +253,26 @@ fn relight_on_the_gpu_matches_the_cpu_where_an_adapter_exists() {
         let gpu = dir.path().join("gpu.png");
         let r = run(&["relight", s(&res), "--out", s(&cpu), "--style", style]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-        let r = run(&["relight", s(&res), "--out", s(&gpu), "--style", style, "--gpu"]);
+        let r = run(&[
+            "relight",
+            s(&res),
+            "--out",
+            s(&gpu),
+            "--style",
+            style,
+            "--gpu",
+        ]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-        let (a, b) = (image::open(&cpu).expect("cpu").to_rgb8(), image::open(&gpu).expect("gpu").to_rgb8());
+        let (a, b) = (
+            image::open(&cpu).expect("cpu").to_rgb8(),
+            image::open(&gpu).expect("gpu").to_rgb8(),
+        );
         for (p, q) in a.pixels().zip(b.pixels()) {
             for c in 0..3 {
-                assert!((i16::from(p[c]) - i16::from(q[c])).abs() <= 1, "{style}: {p:?} vs {q:?}");
+                assert!(
+                    (i16::from(p[c]) - i16::from(q[c])).abs() <= 1,
+                    "{style}: {p:?} vs {q:?}"
+                );
             }
         }
     }
