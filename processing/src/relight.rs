@@ -253,28 +253,12 @@ impl SpecularLight {
         let nh = dot(n, self.h).max(1e-6);
         let cos2 = nh * nh;
         let tan2 = (1.0 - cos2) / cos2;
-        let d = exp_neg(-tan2 / self.m2) / (std::f32::consts::PI * self.m2 * cos2 * cos2);
+        let d = (-tan2 / self.m2).exp() / (std::f32::consts::PI * self.m2 * cos2 * cos2);
         let g = (2.0 * nh * nv / self.vh)
             .min(2.0 * nh * nl / self.vh)
             .min(1.0);
         self.fresnel * d * g / (4.0 * nv)
     }
-}
-
-/// e^x for x <= 0, to 1e-5 relative or better: `exp` dominated the frame time
-/// (four lights a pixel), and this is several times faster. 2^(x log2 e)
-/// split into an integer power (exponent bits) and a fraction (polynomial).
-#[inline]
-fn exp_neg(x: f32) -> f32 {
-    let t = x.max(-87.0) * std::f32::consts::LOG2_E;
-    let i = t.round();
-    let y = (t - i) * std::f32::consts::LN_2;
-    // e^y for |y| <= ln 2 / 2: degree-6 Taylor polynomial, error below 2e-7.
-    let p = 1.0
-        + y * (1.0
-            + y * (0.5
-                + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0))))));
-    p * f32::from_bits(((i as i32 + 127) as u32) << 23)
 }
 
 /// Mean curvature (1/pixel) of the surface whose normals these are: half
@@ -718,16 +702,6 @@ mod tests {
         // Mean curvature of a sphere of radius 30 is 1/30: the end of the map.
         assert!(close(dome[c], diverging(1.0)), "{:?}", dome[c]);
         assert!(close(pit[c], diverging(-1.0)), "{:?}", pit[c]);
-    }
-
-    #[test]
-    fn the_fast_exponential_is_accurate() {
-        for k in 0..2000 {
-            let x = -(k as f32) * 0.04;
-            let (a, b) = (exp_neg(x), x.exp());
-            assert!((a - b).abs() <= 1e-5 * b + 1e-38, "{x}: {a} vs {b}");
-        }
-        assert!(exp_neg(-200.0) < 1e-37);
     }
 
     #[test]
