@@ -133,6 +133,13 @@ impl GpuRelighter {
         }))
         .map_err(|e| format!("no GPU adapter is available ({e})"))?;
         let info = adapter.get_info();
+        if !adapter
+            .get_downlevel_capabilities()
+            .flags
+            .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+        {
+            return Err(format!("the GPU {} has no compute shaders", info.name));
+        }
         let limits = adapter.limits();
         let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("wedgelight relight"),
@@ -140,6 +147,9 @@ impl GpuRelighter {
             ..Default::default()
         }))
         .map_err(|e| format!("the GPU {} refused a device ({e})", info.name))?;
+        // Errors come back as values, never as a panic of wgpu's default handler.
+        device.on_uncaptured_error(Arc::new(|e| eprintln!("wedgelight: GPU error: {e}")));
+        let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("relight.wgsl"),
             source: wgpu::ShaderSource::Wgsl(SHADER.into()),
@@ -152,6 +162,12 @@ impl GpuRelighter {
             compilation_options: Default::default(),
             cache: None,
         });
+        if let Some(e) = block_on(scope.pop()) {
+            return Err(format!(
+                "the GPU {} cannot build the relighting shader ({e})",
+                info.name
+            ));
+        }
         Ok(Self {
             device,
             queue,
@@ -295,6 +311,7 @@ impl GpuRelighter {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let layout = self.pipeline.get_bind_group_layout(0);
         let bind = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("relight"),
@@ -338,6 +355,9 @@ impl GpuRelighter {
         }
         encoder.copy_buffer_to_buffer(&out, 0, &readback, 0, size);
         self.queue.submit([encoder.finish()]);
+        if let Some(e) = block_on(scope.pop()) {
+            return Err(format!("the GPU refused the frame ({e})"));
+        }
         let slice = readback.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
