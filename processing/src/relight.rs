@@ -226,9 +226,12 @@ pub fn torrance_sparrow(n: [f32; 3], l: [f32; 3], roughness: f32) -> f32 {
 #[derive(Debug, Clone, Copy)]
 struct SpecularLight {
     h: [f32; 3],
-    vh: f32,
-    fresnel: f32,
-    m2: f32,
+    /// 2 / (v.h), for the masking term.
+    two_over_vh: f32,
+    /// 1 / m².
+    inv_m2: f32,
+    /// F / (4 pi m²): every per-light constant of the term.
+    k: f32,
 }
 
 impl SpecularLight {
@@ -236,15 +239,18 @@ impl SpecularLight {
         let h = normalize([l[0], l[1], l[2] + 1.0])?;
         let vh = h[2].max(1e-6);
         let f0 = 0.04;
+        let fresnel = f0 + (1.0 - f0) * (1.0 - vh).powi(5);
+        let m2 = (roughness * roughness).max(1e-6);
         Some(Self {
             h,
-            vh,
-            fresnel: f0 + (1.0 - f0) * (1.0 - vh).powi(5),
-            m2: (roughness * roughness).max(1e-6),
+            two_over_vh: 2.0 / vh,
+            inv_m2: 1.0 / m2,
+            k: fresnel / (4.0 * std::f32::consts::PI * m2),
         })
     }
 
-    /// Same value as `torrance_sparrow(n, l, roughness)`, given n.l.
+    /// Same value as `torrance_sparrow(n, l, roughness)`, given n.l, with
+    /// two divisions instead of five.
     fn eval(&self, n: [f32; 3], nl: f32) -> f32 {
         let nv = n[2];
         if nl <= 0.0 || nv <= 0.0 {
@@ -252,12 +258,13 @@ impl SpecularLight {
         }
         let nh = dot(n, self.h).max(1e-6);
         let cos2 = nh * nh;
-        let tan2 = (1.0 - cos2) / cos2;
-        let d = (-tan2 / self.m2).exp() / (std::f32::consts::PI * self.m2 * cos2 * cos2);
-        let g = (2.0 * nh * nv / self.vh)
-            .min(2.0 * nh * nl / self.vh)
+        let r = 1.0 / cos2;
+        // D = exp(-tan²/m²) / (pi m² cos⁴), tan² = (1 - cos²) / cos².
+        let e = (-(1.0 - cos2) * r * self.inv_m2).exp();
+        let g = (self.two_over_vh * nh * nv)
+            .min(self.two_over_vh * nh * nl)
             .min(1.0);
-        self.fresnel * d * g / (4.0 * nv)
+        self.k * e * g * r * r / nv
     }
 }
 
