@@ -7,55 +7,32 @@
 //! `unsharp` is not on the GPU (the CPU renderer does it).
 
 use std::future::Future;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::task::{Context, Poll, Wake, Waker};
 
-use wedgelight_processing::relight::{mean_curvature, LightSetup, Style, StyleOptions, MAX_LIGHTS};
+use wedgelight_processing::relight::{curvature_map, LightSetup, Style, StyleOptions, MAX_LIGHTS};
 use wgpu::util::DeviceExt;
 
 const SHADER: &str = include_str!("relight.wgsl");
 
 /// Runs a future to completion on this thread (wgpu's requests resolve
-/// promptly on native backends).
+/// promptly on native backends): poll, park until woken, poll again.
 fn block_on<F: Future>(fut: F) -> F::Output {
-    struct Flag(Mutex<bool>, std::sync::Condvar);
-    impl Wake for Flag {
+    struct Unpark(std::thread::Thread);
+    impl Wake for Unpark {
         fn wake(self: Arc<Self>) {
-            if let Ok(mut woken) = self.0.lock() {
-                *woken = true;
-            }
-            self.1.notify_one();
+            self.0.unpark();
         }
     }
-    let flag = Arc::new(Flag(Mutex::new(false), std::sync::Condvar::new()));
-    let waker = Waker::from(Arc::clone(&flag));
+    let waker = Waker::from(Arc::new(Unpark(std::thread::current())));
     let mut cx = Context::from_waker(&waker);
     let mut fut = std::pin::pin!(fut);
     loop {
         if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
             return v;
         }
-        let Ok(mut woken) = flag.0.lock() else {
-            continue;
-        };
-        while !*woken {
-            match flag.1.wait(woken) {
-                Ok(g) => woken = g,
-                Err(_) => return block_on_spin(fut),
-            }
-        }
-        *woken = false;
-    }
-}
-
-fn block_on_spin<F: Future>(mut fut: std::pin::Pin<&mut F>) -> F::Output {
-    let waker = Waker::noop();
-    let mut cx = Context::from_waker(waker);
-    loop {
-        if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
-            return v;
-        }
-        std::thread::yield_now();
+        // A spurious wake-up only costs another poll.
+        std::thread::park();
     }
 }
 
@@ -251,17 +228,7 @@ impl GpuRelighter {
         }
         let curvature = if style.curvature {
             flags |= FLAG_CURVATURE;
-            let h = mean_curvature(normals, width, height);
-            let scale = if options.curvature_scale > 0.0 {
-                options.curvature_scale
-            } else {
-                let mut mags: Vec<f32> = h.iter().map(|v| v.abs()).filter(|v| *v > 0.0).collect();
-                mags.sort_by(f32::total_cmp);
-                mags.get(mags.len() * 98 / 100)
-                    .copied()
-                    .unwrap_or(1.0)
-                    .max(1e-6)
-            };
+            let (h, scale) = curvature_map(normals, width, height, options);
             p.b[0] = scale;
             h
         } else {

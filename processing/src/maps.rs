@@ -137,6 +137,13 @@ pub fn normal_from_png16(px: [u16; 3]) -> Option<[f32; 3]> {
     (px != [0, 0, 0]).then(|| px.map(|c| f32::from(c) / 65535.0 * 2.0 - 1.0))
 }
 
+/// Linear to 8-bit sRGB; NaN (an undefined pixel) encodes as 0.
+#[must_use]
+pub fn srgb8(c: f32) -> u8 {
+    // `as u8` saturates, and maps NaN to 0.
+    (linear_to_srgb(c) * 255.0).round() as u8
+}
+
 /// Linear to sRGB transfer, for values in [0, 1].
 #[must_use]
 pub fn linear_to_srgb(c: f32) -> f32 {

@@ -50,15 +50,7 @@ pub fn from_depth(
         triangles: Vec::new(),
         unit: unit.to_owned(),
     };
-    let srgb = |v: f32| -> u8 {
-        let v = (v * albedo_scale).clamp(0.0, 1.0);
-        let s = if v <= 0.003_130_8 {
-            12.92 * v
-        } else {
-            1.055 * v.powf(1.0 / 2.4) - 0.055
-        };
-        (s * 255.0).round() as u8
-    };
+    let srgb = |v: f32| crate::maps::srgb8(v * albedo_scale);
     for gy in 0..gh {
         for gx in 0..gw {
             let p = at(gx, gy);

@@ -292,6 +292,29 @@ pub fn mean_curvature(normals: &[[f32; 3]], width: usize, height: usize) -> Vec<
         .collect()
 }
 
+/// The mean curvature and the magnitude that reaches the colour map's ends
+/// ([`StyleOptions::curvature_scale`], or the 98th percentile of |H|).
+#[must_use]
+pub fn curvature_map(
+    normals: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    options: &StyleOptions,
+) -> (Vec<f32>, f32) {
+    let h = mean_curvature(normals, width, height);
+    let scale = if options.curvature_scale > 0.0 {
+        options.curvature_scale
+    } else {
+        let mut mags: Vec<f32> = h.iter().map(|v| v.abs()).filter(|v| *v > 0.0).collect();
+        mags.sort_by(f32::total_cmp);
+        mags.get(mags.len() * 98 / 100)
+            .copied()
+            .unwrap_or(1.0)
+            .max(1e-6)
+    };
+    (h, scale)
+}
+
 /// Diverging colour map: -1 blue, 0 white, +1 red.
 #[must_use]
 pub fn diverging(t: f32) -> [f32; 3] {
@@ -392,20 +415,9 @@ pub fn render_into(
     } else {
         normals
     };
-    let curvature = style.curvature.then(|| {
-        let h = mean_curvature(normals, width, height);
-        let scale = if options.curvature_scale > 0.0 {
-            options.curvature_scale
-        } else {
-            let mut mags: Vec<f32> = h.iter().map(|v| v.abs()).filter(|v| *v > 0.0).collect();
-            mags.sort_by(f32::total_cmp);
-            mags.get(mags.len() * 98 / 100)
-                .copied()
-                .unwrap_or(1.0)
-                .max(1e-6)
-        };
-        (h, scale)
-    });
+    let curvature = style
+        .curvature
+        .then(|| curvature_map(normals, width, height, options));
     let s = options.shaded_albedo;
     out.par_iter_mut().enumerate().for_each(|(p, o)| {
         let Some(n0) = normalize(normals[p]) else {

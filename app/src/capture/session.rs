@@ -193,6 +193,8 @@ enum Job {
     Frame {
         led: usize,
         frame: Frame,
+        /// Mean sample as a fraction of full scale, measured once by the capture loop.
+        mean_level: f64,
         state: FrameState,
         note: Option<String>,
     },
@@ -245,6 +247,7 @@ fn writer(
                 Job::Frame {
                     led,
                     frame,
+                    mean_level,
                     state,
                     note,
                 } => {
@@ -259,7 +262,7 @@ fn writer(
                     rec.captured = Some(rfc3339(frame.meta.timestamp));
                     rec.exposure_ms = frame.meta.exposure_ms;
                     rec.sequence = Some(frame.meta.sequence);
-                    rec.mean_level = Some(frame.mean_fraction());
+                    rec.mean_level = Some(mean_level);
                     rec.note = note;
                     manifest
                         .write(dir)
@@ -709,7 +712,8 @@ where
             )));
             break;
         };
-        let signal = frame.mean_fraction() - dark_mean;
+        let mean_level = frame.mean_fraction();
+        let signal = mean_level - dark_mean;
         let typical = median(&lit_signals);
         let is_dark = match typical {
             Some(t) if lit_signals.len() >= 3 => signal < DARK_SHARE * t,
@@ -732,6 +736,7 @@ where
             .send(Job::Frame {
                 led,
                 frame,
+                mean_level,
                 state,
                 note,
             })
@@ -773,7 +778,7 @@ where
             })
         }
     }
-    let (ok, dark, faulty, left) = manifest.counts();
+    let (ok, _, _, left) = manifest.counts();
     if left > 0 {
         return Err(folder_err(format!(
             "{left} frames are still missing in {}; run the same command with --resume",
@@ -792,7 +797,6 @@ where
             "only {ok} LEDs gave usable frames; photometric stereo needs at least 3"
         ));
     }
-    let _ = (dark, faulty);
     Ok(Summary {
         folder: out.clone(),
         total,

@@ -468,15 +468,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     let mut out = vec![[0f32; 3]; args.width * args.height];
     let mut bytes = vec![0u8; 3 * args.width * args.height];
     let lut: Vec<u8> = (0..4096)
-        .map(|i| {
-            let v = i as f32 / 4095.0;
-            let s = if v <= 0.003_130_8 {
-                12.92 * v
-            } else {
-                1.055 * v.powf(1.0 / 2.4) - 0.055
-            };
-            (s * 255.0).round() as u8
-        })
+        .map(|i| wedgelight_processing::maps::srgb8(i as f32 / 4095.0))
         .collect();
     // One warm-up frame, then the timed ones; each frame moves the first light.
     let mut times = Vec::new();

@@ -25,7 +25,7 @@ use wedgelight_processing::capture::{Manifest, Subject};
 use super::process::{self, ProcessArgs};
 use crate::capture::bench::TabletScene;
 use crate::capture::session::{self, Control, Event, SessionOptions};
-use crate::capture::{hal_subject, open_devices, Devices};
+use crate::capture::{hal_subject, open_devices};
 use crate::term::Bar;
 use crate::CliError;
 
@@ -219,7 +219,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         ..SessionOptions::default()
     };
     let bar = Bar::new(args.quiet);
-    let run_session = |opts: &SessionOptions, stage: &str| -> Result<Devices, CliError> {
+    let run_session = |opts: &SessionOptions, stage: &str| -> Result<(), CliError> {
         let mut devices = open_devices(&dome_spec, &camera_spec, hal_subject(opts.subject))?;
         let mut events = |e: Event| match e {
             Event::Started { total, done } | Event::Saved { done, total, .. } => {
@@ -236,7 +236,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
             &mut events,
         )?;
         bar.finish();
-        Ok(devices)
+        Ok(())
     };
 
     say("1. White-sheet calibration: the sheet under every LED...".to_owned());

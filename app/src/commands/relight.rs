@@ -133,21 +133,6 @@ fn load_preset(name: &str) -> Result<Preset, CliError> {
         .map_err(|e| CliError::new(format!("preset file {}: {e}", path.display())))
 }
 
-/// Linear to 8-bit sRGB.
-fn srgb8(v: f32) -> u8 {
-    let v = if v.is_finite() {
-        v.clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let s = if v <= 0.003_130_8 {
-        12.92 * v
-    } else {
-        1.055 * v.powf(1.0 / 2.4) - 0.055
-    };
-    (s * 255.0).round() as u8
-}
-
 pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
     let style = Style::parse(&args.style).map_err(|e| CliError::usage(e.to_string()))?;
     let mut setup = match &args.preset {
@@ -241,8 +226,9 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
         });
         save(wedgelight_processing::maps::save_image(&args.out, &img))?;
     } else {
-        let img: ImageBuffer<Rgb<u8>, Vec<u8>> =
-            ImageBuffer::from_fn(w32, h32, |x, y| Rgb(rgb[(y * w32 + x) as usize].map(srgb8)));
+        let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_fn(w32, h32, |x, y| {
+            Rgb(rgb[(y * w32 + x) as usize].map(wedgelight_processing::maps::srgb8))
+        });
         save(wedgelight_processing::maps::save_image(&args.out, &img))?;
     }
     let sidecar = Sidecar {
