@@ -19,6 +19,8 @@
 //! - `specular-enhancement`: RTIViewer's kd·albedo·(n·l) + ks·(n·h)^exponent;
 //! - `unsharp`: unsharp masking of the normals before shading.
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -352,6 +354,178 @@ fn box_blur_normals(normals: &[[f32; 3]], width: usize, height: usize, r: usize)
         .collect()
 }
 
+/// A frame's inputs with everything that is constant over its pixels
+/// worked out once: normalised lights, specular constants, the sharpened
+/// normals and the curvature map.
+struct Frame<'a> {
+    normals: Cow<'a, [[f32; 3]]>,
+    albedo: &'a [[f32; 3]],
+    setup: &'a LightSetup,
+    style: &'a Style,
+    options: &'a StyleOptions,
+    lights: Vec<([f32; 3], [f32; 3])>,
+    specular: Vec<Option<SpecularLight>>,
+    curvature: Option<(Vec<f32>, f32)>,
+}
+
+impl<'a> Frame<'a> {
+    fn new(
+        normals: &'a [[f32; 3]],
+        albedo: &'a [[f32; 3]],
+        width: usize,
+        height: usize,
+        setup: &'a LightSetup,
+        style: &'a Style,
+        options: &'a StyleOptions,
+        out_pixels: usize,
+    ) -> Result<Self, RelightError> {
+        let pixels = width * height;
+        if normals.len() != pixels || albedo.len() != pixels || out_pixels != pixels {
+            return Err(RelightError::SizeMismatch {
+                normals: normals.len(),
+                albedo: albedo.len(),
+                expected: pixels,
+            });
+        }
+        if setup.lights.len() > MAX_LIGHTS {
+            return Err(RelightError::TooManyLights(setup.lights.len()));
+        }
+        let lights: Vec<([f32; 3], [f32; 3])> = setup
+            .lights
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                let d = normalize(l.direction).ok_or(RelightError::BadLight(i))?;
+                Ok((d, l.colour.map(|c| c * l.intensity)))
+            })
+            .collect::<Result<_, RelightError>>()?;
+        // The view is fixed (+z) and the lights directional, so each light's
+        // half vector and Fresnel term are constants of the frame.
+        let specular: Vec<Option<SpecularLight>> = lights
+            .iter()
+            .map(|(l, _)| {
+                style
+                    .specular
+                    .then(|| SpecularLight::new(*l, options.roughness))
+                    .flatten()
+            })
+            .collect();
+        let normals: Cow<'a, [[f32; 3]]> = if style.unsharp && options.unsharp_radius > 0 {
+            let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
+            let k = options.unsharp_amount;
+            Cow::Owned(
+                normals
+                    .par_iter()
+                    .zip(&blurred)
+                    .map(|(n, b)| {
+                        normalize([
+                            n[0] + k * (n[0] - b[0]),
+                            n[1] + k * (n[1] - b[1]),
+                            n[2] + k * (n[2] - b[2]),
+                        ])
+                        .unwrap_or(*n)
+                    })
+                    .collect::<Vec<_>>(),
+            )
+        } else {
+            Cow::Borrowed(normals)
+        };
+        let curvature = style
+            .curvature
+            .then(|| curvature_map(&normals, width, height, options));
+        Ok(Self {
+            normals,
+            albedo,
+            setup,
+            style,
+            options,
+            lights,
+            specular,
+            curvature,
+        })
+    }
+
+    /// Shades pixels `p0 .. p0 + out.len()`, at most [`BLOCK`] of them.
+    fn shade_block(&self, p0: usize, out: &mut [[f32; 3]]) {
+        let style = self.style;
+        if style.shading && !style.enhancement && !style.normals {
+            // dry, wet, shaded, exaggerated (and times curvature): the live
+            // view's styles, in the vectorised block kernel.
+            Kernel {
+                lights: &self.lights,
+                specular: &self.specular,
+                strength: self.options.strength,
+                ambient: self.setup.ambient,
+                inv_exaggeration: 1.0 / style.exaggeration.max(1.0),
+                uniform_albedo: style.uniform_albedo.then_some(self.options.shaded_albedo),
+                curvature: self.curvature.as_ref().map(|(h, scale)| (&h[..], *scale)),
+            }
+            .shade(&self.normals, self.albedo, p0, out);
+        } else {
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = self.shade_pixel(p0 + i);
+            }
+        }
+    }
+
+    fn shade_pixel(&self, p: usize) -> [f32; 3] {
+        let Some(n0) = normalize(self.normals[p]) else {
+            return [0.0; 3];
+        };
+        let n = if self.style.exaggeration > 1.0 {
+            normalize([n0[0], n0[1], n0[2] / self.style.exaggeration]).unwrap_or(n0)
+        } else {
+            n0
+        };
+        let a = if self.style.uniform_albedo {
+            [self.options.shaded_albedo; 3]
+        } else {
+            self.albedo[p]
+        };
+        let mut c = if self.style.normals && !self.style.shading {
+            [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0]
+        } else if self.style.shading {
+            let mut acc = [
+                self.setup.ambient[0] * a[0],
+                self.setup.ambient[1] * a[1],
+                self.setup.ambient[2] * a[2],
+            ];
+            for (li, (l, e)) in self.lights.iter().enumerate() {
+                let nl = dot(n, *l).max(0.0);
+                if self.style.enhancement {
+                    let h = normalize([l[0], l[1], l[2] + 1.0]).unwrap_or(*l);
+                    let spec = self.options.enhancement_ks
+                        * dot(n, h).max(0.0).powf(self.options.enhancement_exponent);
+                    for k in 0..3 {
+                        acc[k] += e[k] * (self.options.enhancement_kd * a[k] * nl + spec);
+                    }
+                } else {
+                    let spec = match &self.specular[li] {
+                        Some(sl) => self.options.strength * sl.eval(n, nl),
+                        None => 0.0,
+                    };
+                    for k in 0..3 {
+                        acc[k] += e[k] * (a[k] * nl + spec);
+                    }
+                }
+            }
+            acc
+        } else {
+            [1.0; 3]
+        };
+        if self.style.normals && self.style.shading {
+            // Normals combined with shading: tint the shading by the normal colour.
+            let t = [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0];
+            c = [c[0] * t[0], c[1] * t[1], c[2] * t[2]];
+        }
+        if let Some((h, scale)) = &self.curvature {
+            let m = diverging(h[p] / scale);
+            c = [c[0] * m[0], c[1] * m[1], c[2] * m[2]];
+        }
+        c
+    }
+}
+
 /// Renders the view into `out` (`width * height`, linear RGB). Undefined
 /// pixels (NaN normals) come out black.
 pub fn render_into(
@@ -364,119 +538,231 @@ pub fn render_into(
     options: &StyleOptions,
     out: &mut [[f32; 3]],
 ) -> Result<(), RelightError> {
-    let pixels = width * height;
-    if normals.len() != pixels || albedo.len() != pixels || out.len() != pixels {
+    let frame = Frame::new(
+        normals,
+        albedo,
+        width,
+        height,
+        setup,
+        style,
+        options,
+        out.len(),
+    )?;
+    out.par_chunks_mut(BLOCK * BLOCKS_PER_TASK)
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            for (b, block) in chunk.chunks_mut(BLOCK).enumerate() {
+                frame.shade_block((c * BLOCKS_PER_TASK + b) * BLOCK, block);
+            }
+        });
+    Ok(())
+}
+
+/// Renders the view straight to 8-bit sRGB RGBA (alpha 255), `4 * width *
+/// height` bytes: what a screen texture or a PNG wants, in one pass and
+/// without a linear frame in memory. The encoding is a table of
+/// [`SRGB_TABLE_SIZE`] entries, within one level of [`crate::maps::srgb8`].
+pub fn render_rgba8_into(
+    normals: &[[f32; 3]],
+    albedo: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    setup: &LightSetup,
+    style: &Style,
+    options: &StyleOptions,
+    out: &mut [u8],
+) -> Result<(), RelightError> {
+    if !out.len().is_multiple_of(4) {
         return Err(RelightError::SizeMismatch {
             normals: normals.len(),
             albedo: albedo.len(),
-            expected: pixels,
+            expected: width * height,
         });
     }
-    if setup.lights.len() > MAX_LIGHTS {
-        return Err(RelightError::TooManyLights(setup.lights.len()));
-    }
-    let lights: Vec<([f32; 3], [f32; 3])> = setup
-        .lights
-        .iter()
+    let frame = Frame::new(
+        normals,
+        albedo,
+        width,
+        height,
+        setup,
+        style,
+        options,
+        out.len() / 4,
+    )?;
+    let table = srgb_table();
+    out.par_chunks_mut(4 * BLOCK * BLOCKS_PER_TASK)
         .enumerate()
-        .map(|(i, l)| {
-            let d = normalize(l.direction).ok_or(RelightError::BadLight(i))?;
-            Ok((d, l.colour.map(|c| c * l.intensity)))
-        })
-        .collect::<Result<_, RelightError>>()?;
-    // The view is fixed (+z) and the lights directional, so each light's
-    // half vector and Fresnel term are constants of the frame.
-    let specular: Vec<Option<SpecularLight>> = lights
-        .iter()
-        .map(|(l, _)| {
-            style
-                .specular
-                .then(|| SpecularLight::new(*l, options.roughness))
-                .flatten()
-        })
-        .collect();
-    let sharpened;
-    let normals = if style.unsharp && options.unsharp_radius > 0 {
-        let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
-        let k = options.unsharp_amount;
-        sharpened = normals
-            .par_iter()
-            .zip(&blurred)
-            .map(|(n, b)| {
-                normalize([
-                    n[0] + k * (n[0] - b[0]),
-                    n[1] + k * (n[1] - b[1]),
-                    n[2] + k * (n[2] - b[2]),
-                ])
-                .unwrap_or(*n)
-            })
-            .collect::<Vec<_>>();
-        &sharpened[..]
-    } else {
-        normals
-    };
-    let curvature = style
-        .curvature
-        .then(|| curvature_map(normals, width, height, options));
-    let s = options.shaded_albedo;
-    out.par_iter_mut().enumerate().for_each(|(p, o)| {
-        let Some(n0) = normalize(normals[p]) else {
-            *o = [0.0; 3];
-            return;
-        };
-        let n = if style.exaggeration > 1.0 {
-            normalize([n0[0], n0[1], n0[2] / style.exaggeration]).unwrap_or(n0)
-        } else {
-            n0
-        };
-        let a = if style.uniform_albedo {
-            [s; 3]
-        } else {
-            albedo[p]
-        };
-        let mut c = if style.normals && !style.shading {
-            [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0]
-        } else if style.shading {
-            let mut acc = [
-                setup.ambient[0] * a[0],
-                setup.ambient[1] * a[1],
-                setup.ambient[2] * a[2],
-            ];
-            for (li, (l, e)) in lights.iter().enumerate() {
-                let nl = dot(n, *l).max(0.0);
-                if style.enhancement {
-                    let h = normalize([l[0], l[1], l[2] + 1.0]).unwrap_or(*l);
-                    let spec = options.enhancement_ks
-                        * dot(n, h).max(0.0).powf(options.enhancement_exponent);
+        .for_each(|(c, chunk)| {
+            let mut linear = [[0f32; 3]; BLOCK];
+            for (b, bytes) in chunk.chunks_mut(4 * BLOCK).enumerate() {
+                let block = &mut linear[..bytes.len() / 4];
+                frame.shade_block((c * BLOCKS_PER_TASK + b) * BLOCK, block);
+                for (px, rgb) in bytes.chunks_exact_mut(4).zip(block.iter()) {
                     for k in 0..3 {
-                        acc[k] += e[k] * (options.enhancement_kd * a[k] * nl + spec);
+                        // `as usize` saturates and maps NaN to 0.
+                        let i =
+                            (rgb[k].clamp(0.0, 1.0) * (SRGB_TABLE_SIZE - 1) as f32 + 0.5) as usize;
+                        px[k] = table[i.min(SRGB_TABLE_SIZE - 1)];
                     }
-                } else {
-                    let spec = match &specular[li] {
-                        Some(sl) => options.strength * sl.eval(n, nl),
-                        None => 0.0,
-                    };
-                    for k in 0..3 {
-                        acc[k] += e[k] * (a[k] * nl + spec);
+                    px[3] = 255;
+                }
+            }
+        });
+    Ok(())
+}
+
+/// Entries of the linear-to-sRGB table of [`render_rgba8_into`]: fine
+/// enough that the darkest steps (slope 12.92) are well under a level.
+pub const SRGB_TABLE_SIZE: usize = 1 << 14;
+
+fn srgb_table() -> &'static [u8; SRGB_TABLE_SIZE] {
+    static TABLE: std::sync::OnceLock<Box<[u8; SRGB_TABLE_SIZE]>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut t = Box::new([0u8; SRGB_TABLE_SIZE]);
+        for (i, v) in t.iter_mut().enumerate() {
+            *v = crate::maps::srgb8(i as f32 / (SRGB_TABLE_SIZE - 1) as f32);
+        }
+        t
+    })
+}
+
+/// Blocks per rayon task: big enough that scheduling costs nothing.
+const BLOCKS_PER_TASK: usize = 16;
+
+/// Pixels per block of the kernel: small enough for the block's
+/// structure-of-arrays scratch to stay in L1.
+const BLOCK: usize = 64;
+
+/// The per-frame constants of the lit styles without enhancement or normal
+/// tinting, applied a block of pixels at a time in structure-of-arrays form
+/// so that the compiler vectorises the per-light loops (the exponential of
+/// the Beckmann term included, see [`exp_nonpositive`]).
+struct Kernel<'a> {
+    lights: &'a [([f32; 3], [f32; 3])],
+    specular: &'a [Option<SpecularLight>],
+    strength: f32,
+    ambient: [f32; 3],
+    inv_exaggeration: f32,
+    uniform_albedo: Option<f32>,
+    curvature: Option<(&'a [f32], f32)>,
+}
+
+impl Kernel<'_> {
+    /// Shades pixels `p0 .. p0 + out.len()` (at most [`BLOCK`]). The
+    /// per-light loops always run over the whole block (the tail is zeros)
+    /// so that they have a constant trip count and no bounds checks.
+    fn shade(&self, normals: &[[f32; 3]], albedo: &[[f32; 3]], p0: usize, out: &mut [[f32; 3]]) {
+        let m = out.len().min(BLOCK);
+        let normals = &normals[p0..p0 + m];
+        let albedo = &albedo[p0..p0 + m];
+        let (mut nx, mut ny, mut nz) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
+        let mut valid = [false; BLOCK];
+        for (i, n) in normals.iter().enumerate() {
+            let [x, y, z] = *n;
+            // normalize(nx, ny, nz / S) of the normalised normal is the same
+            // as of the raw one, so one normalisation does both.
+            let z = z * self.inv_exaggeration;
+            let len2 = x * x + y * y + z * z;
+            let ok = len2 > 0.0 && len2.is_finite();
+            let inv = if ok { 1.0 / len2.sqrt() } else { 0.0 };
+            nx[i] = if ok { x * inv } else { 0.0 };
+            ny[i] = if ok { y * inv } else { 0.0 };
+            nz[i] = if ok { z * inv } else { 0.0 };
+            valid[i] = ok;
+        }
+        let mut inv_nz = [0f32; BLOCK];
+        for i in 0..BLOCK {
+            inv_nz[i] = 1.0 / nz[i].max(1e-6);
+        }
+        let (mut ar, mut ag, mut ab) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
+        for (i, a) in albedo.iter().enumerate() {
+            let a = match self.uniform_albedo {
+                Some(s) => [s; 3],
+                None => *a,
+            };
+            ar[i] = a[0];
+            ag[i] = a[1];
+            ab[i] = a[2];
+        }
+        let mut r = [0f32; BLOCK];
+        let mut g = [0f32; BLOCK];
+        let mut b = [0f32; BLOCK];
+        for i in 0..BLOCK {
+            r[i] = self.ambient[0] * ar[i];
+            g[i] = self.ambient[1] * ag[i];
+            b[i] = self.ambient[2] * ab[i];
+        }
+        for (li, (l, e)) in self.lights.iter().enumerate() {
+            match &self.specular[li] {
+                Some(sl) => {
+                    let k = self.strength * sl.k;
+                    for i in 0..BLOCK {
+                        let nl = (nx[i] * l[0] + ny[i] * l[1] + nz[i] * l[2]).max(0.0);
+                        let nh = (nx[i] * sl.h[0] + ny[i] * sl.h[1] + nz[i] * sl.h[2]).max(1e-6);
+                        let cos2 = nh * nh;
+                        let rc = 1.0 / cos2;
+                        let d = exp_nonpositive(-(1.0 - cos2) * rc * sl.inv_m2);
+                        let masking = (sl.two_over_vh * nh * nz[i].min(nl)).min(1.0);
+                        let spec = k * d * masking * rc * rc * inv_nz[i];
+                        // Non-short-circuit `&`: a select, not a branch.
+                        let spec = if (nl > 0.0) & (nz[i] > 0.0) {
+                            spec
+                        } else {
+                            0.0
+                        };
+                        r[i] += e[0] * (ar[i] * nl + spec);
+                        g[i] += e[1] * (ag[i] * nl + spec);
+                        b[i] += e[2] * (ab[i] * nl + spec);
+                    }
+                }
+                None => {
+                    for i in 0..BLOCK {
+                        let nl = (nx[i] * l[0] + ny[i] * l[1] + nz[i] * l[2]).max(0.0);
+                        r[i] += e[0] * ar[i] * nl;
+                        g[i] += e[1] * ag[i] * nl;
+                        b[i] += e[2] * ab[i] * nl;
                     }
                 }
             }
-            acc
-        } else {
-            [1.0; 3]
-        };
-        if style.normals && style.shading {
-            // Normals combined with shading: tint the shading by the normal colour.
-            let t = [(n[0] + 1.0) / 2.0, (n[1] + 1.0) / 2.0, (n[2] + 1.0) / 2.0];
-            c = [c[0] * t[0], c[1] * t[1], c[2] * t[2]];
         }
-        if let Some((h, scale)) = &curvature {
-            let m = diverging(h[p] / scale);
-            c = [c[0] * m[0], c[1] * m[1], c[2] * m[2]];
+        for (i, o) in out.iter_mut().enumerate().take(m) {
+            let mut c = if valid[i] {
+                [r[i], g[i], b[i]]
+            } else {
+                [0.0; 3]
+            };
+            if let Some((h, scale)) = self.curvature {
+                let t = diverging(h[p0 + i] / scale);
+                c = [c[0] * t[0], c[1] * t[1], c[2] * t[2]];
+            }
+            *o = c;
         }
-        *o = c;
-    });
-    Ok(())
+    }
+}
+
+/// e^x for x <= 0, to 1e-6 relative for x > -10 (a few 1e-6 below), in plain arithmetic that the
+/// compiler vectorises (`f32::exp` is a libm call per lane): 2^t =
+/// 2^round(t) · 2^frac, the fraction by its Taylor series to the 7th term.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    // Below 2^-126 the answer is 0 for our purposes (no subnormals).
+    let t = (x * std::f32::consts::LOG2_E).clamp(-126.0, 0.0);
+    // Round to nearest by the 1.5·2^23 trick (no SSE4.1 `round` needed).
+    const MAGIC: f32 = 12_582_912.0;
+    let n = (t + MAGIC) - MAGIC;
+    let f = t - n;
+    const LN2: f32 = std::f32::consts::LN_2;
+    const C2: f32 = LN2 * LN2 / 2.0;
+    const C3: f32 = C2 * LN2 / 3.0;
+    const C4: f32 = C3 * LN2 / 4.0;
+    const C5: f32 = C4 * LN2 / 5.0;
+    const C6: f32 = C5 * LN2 / 6.0;
+    let p = 1.0 + f * (LN2 + f * (C2 + f * (C3 + f * (C4 + f * (C5 + f * C6)))));
+    // 2^n from the bits of n + MAGIC, whose low mantissa bits hold n + 2^22
+    // (integer arithmetic on bits vectorises; a float-to-int cast does not).
+    let n_bits = (n + MAGIC).to_bits().wrapping_sub(MAGIC.to_bits());
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+    p * scale
 }
 
 /// Renders the view (see [`render_into`]).
@@ -621,6 +907,177 @@ mod tests {
         assert!(close(out[1], [0.8 * x; 3]), "{:?}", out[1]);
         assert!(close(out[0], [0.0; 3]), "a flat pixel stays flat");
         assert!(Style::parse("exaggerated:0.5").is_err());
+    }
+
+    #[test]
+    fn the_fast_exponential_matches_the_library_one() {
+        // Near 0, where the Beckmann term matters, to 1e-6; further out the
+        // rounding of x·log2(e) itself costs a few 1e-6.
+        let (mut near, mut far) = (0f32, 0f32);
+        for k in 0..=200_000 {
+            let x = -90.0 * k as f32 / 200_000.0;
+            let (fast, exact) = (exp_nonpositive(x), x.exp());
+            if exact > 1e-30 {
+                let e = (fast - exact).abs() / exact;
+                if x > -10.0 {
+                    near = near.max(e);
+                } else {
+                    far = far.max(e);
+                }
+            } else {
+                assert!(fast < 1e-29, "{x}: {fast}");
+            }
+        }
+        assert!(near < 1e-6 && far < 1e-5, "worst relative errors {near}, {far}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+    }
+
+    /// The block kernel against the per-pixel formula written out with
+    /// [`torrance_sparrow`], on an image whose size is not a multiple of
+    /// the block, with undefined pixels and normals facing away.
+    #[test]
+    fn the_block_kernel_matches_the_formula_on_every_pixel() {
+        let (w, h) = (67, 3);
+        let mut normals = Vec::new();
+        let mut albedo = Vec::new();
+        for p in 0..w * h {
+            let t = p as f32 * 0.37;
+            let n = [
+                0.9 * t.sin(),
+                0.9 * (1.3 * t).cos(),
+                0.2 + (0.7 * t).cos().abs(),
+            ];
+            normals.push(match p % 29 {
+                5 => [f32::NAN; 3],
+                11 => [0.0; 3],
+                17 => [0.3, 0.2, -0.5],
+                _ => n,
+            });
+            albedo.push([
+                0.2 + 0.5 * (p % 7) as f32 / 7.0,
+                0.6,
+                0.3 + 0.1 * (p % 3) as f32,
+            ]);
+        }
+        let setup = LightSetup {
+            lights: vec![
+                Light {
+                    direction: [-0.6, 0.5, 0.62],
+                    colour: [1.0, 0.9, 0.8],
+                    intensity: 0.7,
+                },
+                Light {
+                    direction: [0.6, 0.5, 0.62],
+                    colour: [0.8, 0.9, 1.0],
+                    intensity: 0.5,
+                },
+                Light {
+                    direction: [0.1, -0.9, 0.2],
+                    colour: [1.0, 0.8, 0.7],
+                    intensity: 1.5,
+                },
+                Light {
+                    direction: [0.0, 0.0, 1.0],
+                    colour: [1.0; 3],
+                    intensity: 0.3,
+                },
+            ],
+            ambient: [0.05, 0.04, 0.03],
+        };
+        let opts = StyleOptions {
+            roughness: 0.25,
+            strength: 1.7,
+            ..StyleOptions::default()
+        };
+        for name in ["wet", "dry", "exaggerated:3", "shaded+wet"] {
+            let style = Style::parse(name).expect("style");
+            let out = render(&normals, &albedo, w, h, &setup, &style, &opts).expect("render");
+            for p in 0..w * h {
+                let expected = match normalize(normals[p]) {
+                    None => [0.0; 3],
+                    Some(n) => {
+                        let n = normalize([n[0], n[1], n[2] / style.exaggeration]).expect("n");
+                        let a = if style.uniform_albedo {
+                            [opts.shaded_albedo; 3]
+                        } else {
+                            albedo[p]
+                        };
+                        let mut c = [0.0; 3];
+                        for k in 0..3 {
+                            c[k] = setup.ambient[k] * a[k];
+                        }
+                        for l in &setup.lights {
+                            let d = normalize(l.direction).expect("l");
+                            let nl = dot(n, d).max(0.0);
+                            let spec = if style.specular {
+                                opts.strength * torrance_sparrow(n, d, opts.roughness)
+                            } else {
+                                0.0
+                            };
+                            for k in 0..3 {
+                                c[k] += l.colour[k] * l.intensity * (a[k] * nl + spec);
+                            }
+                        }
+                        c
+                    }
+                };
+                for k in 0..3 {
+                    let tol = 1e-5 * (1.0 + expected[k].abs());
+                    assert!(
+                        (out[p][k] - expected[k]).abs() <= tol,
+                        "{name}, pixel {p}, channel {k}: {} vs {}",
+                        out[p][k],
+                        expected[k]
+                    );
+                }
+            }
+            // The 8-bit path is the same frame, encoded within one level.
+            let mut rgba = vec![0u8; 4 * w * h];
+            render_rgba8_into(&normals, &albedo, w, h, &setup, &style, &opts, &mut rgba)
+                .expect("rgba");
+            for p in 0..w * h {
+                for k in 0..3 {
+                    let exact = crate::maps::srgb8(out[p][k]);
+                    assert!(
+                        rgba[4 * p + k].abs_diff(exact) <= 1,
+                        "{name}, pixel {p}: {} vs {exact}",
+                        rgba[4 * p + k]
+                    );
+                }
+                assert_eq!(rgba[4 * p + 3], 255);
+            }
+        }
+    }
+
+    #[test]
+    fn the_8_bit_path_checks_its_buffer() {
+        let style = Style::parse("normals").expect("style");
+        let mut short = vec![0u8; 7];
+        assert!(render_rgba8_into(
+            &N,
+            &A,
+            2,
+            1,
+            &LightSetup::default(),
+            &style,
+            &StyleOptions::default(),
+            &mut short
+        )
+        .is_err());
+        let mut rgba = vec![0u8; 8];
+        render_rgba8_into(
+            &N,
+            &A,
+            2,
+            1,
+            &LightSetup::default(),
+            &style,
+            &StyleOptions::default(),
+            &mut rgba,
+        )
+        .expect("normals");
+        // (n + 1) / 2 of +z is (0.5, 0.5, 1): sRGB 188, 188, 255.
+        assert_eq!(&rgba[..4], &[188, 188, 255, 255]);
     }
 
     #[test]

@@ -465,11 +465,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     };
     let style = Style::parse("wet").map_err(|e| CliError::new(e.to_string()))?;
     let options = StyleOptions::default();
-    let mut out = vec![[0f32; 3]; args.width * args.height];
-    let mut bytes = vec![0u8; 3 * args.width * args.height];
-    let lut: Vec<u8> = (0..4096)
-        .map(|i| wedgelight_processing::maps::srgb8(i as f32 / 4095.0))
-        .collect();
+    let mut rgba = vec![0u8; 4 * args.width * args.height];
     // One warm-up frame, then the timed ones; each frame moves the first light.
     let mut times = Vec::new();
     for f in 0..=frames {
@@ -477,7 +473,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
         let a = f as f32 * 0.05;
         s.lights[0].direction = [-0.6 * a.cos(), 0.5 + 0.1 * a.sin(), 0.62];
         let t = Instant::now();
-        relight::render_into(
+        relight::render_rgba8_into(
             &normals,
             &albedo,
             args.width,
@@ -485,20 +481,14 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
             &s,
             &style,
             &options,
-            &mut out,
+            &mut rgba,
         )
         .map_err(|e| CliError::new(e.to_string()))?;
-        use rayon::prelude::*;
-        bytes.par_chunks_mut(3).zip(&out).for_each(|(b, c)| {
-            for k in 0..3 {
-                b[k] = lut[(c[k].clamp(0.0, 1.0) * 4095.0) as usize];
-            }
-        });
         if f > 0 {
             times.push(t.elapsed().as_secs_f64());
         }
     }
-    std::hint::black_box(&bytes);
+    std::hint::black_box(&rgba);
     // The GPU path, where an adapter exists (a software one counts, and says so).
     let gpu_line = match crate::gpu::GpuRelighter::new() {
         Ok(gpu) => {
