@@ -21,10 +21,48 @@ pub struct Cli {
     pub command: Option<Command>,
 }
 
+/// `wedgelight kiosk` options; with none, simulated hardware unless the
+/// kiosk remembers other devices.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct KioskArgs {
+    /// The kiosk's folder: state, calibrations, captures, results
+    /// (default: $WEDGELIGHT_HOME, else ~/wedgelight).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// Use this dome (mock, serial:PATH, usb:VID:PID).
+    #[arg(long)]
+    pub dome: Option<String>,
+    /// Use this camera (mock[:WxH], uvc:N).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// A window rather than full screen.
+    #[arg(long)]
+    pub windowed: bool,
+    /// Walk through every screen on simulated hardware, saving a screenshot of each into DIR.
+    #[arg(long, value_name = "DIR")]
+    pub tour: Option<PathBuf>,
+}
+
+impl KioskArgs {
+    #[must_use]
+    pub fn options(&self) -> crate::kiosk::KioskOptions {
+        crate::kiosk::KioskOptions {
+            dir: self
+                .dir
+                .clone()
+                .unwrap_or_else(crate::kiosk::KioskOptions::default_dir),
+            dome: self.dome.clone(),
+            camera: self.camera.clone(),
+            windowed: self.windowed,
+            tour: self.tour.clone(),
+        }
+    }
+}
+
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// The touch kiosk (arrives with its own issue; see README).
-    Kiosk,
+    /// The touch kiosk (the default): guided calibration, capture and relighting.
+    Kiosk(KioskArgs),
     /// The whole workflow headless on a simulated dome and tablet.
     Demo {
         /// Folder for the simulated capture and the results.
@@ -148,9 +186,8 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         }
     };
     match cli.command {
-        None | Some(Command::Kiosk) => Err(CliError::usage(
-            "the kiosk is not part of this build yet; run `wedgelight demo --out DIR` for the whole workflow on simulated hardware, or `wedgelight --help`",
-        )),
+        None => crate::kiosk::run(KioskArgs::default().options()),
+        Some(Command::Kiosk(k)) => crate::kiosk::run(k.options()),
         Some(Command::Demo {
             out,
             size,
@@ -162,7 +199,11 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             width: size.0,
             height: size.1,
             lights,
-            depth: if bits == 16 { SampleDepth::U16 } else { SampleDepth::U8 },
+            depth: if bits == 16 {
+                SampleDepth::U16
+            } else {
+                SampleDepth::U8
+            },
             seed,
             quiet: false,
         })
@@ -174,7 +215,12 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         Some(Command::Ptm(cmd)) => ptm::run(&cmd),
         Some(Command::Relight(args)) => {
             let side = relight::run(&args)?;
-            println!("Wrote {} ({} style); light setup in {}.", args.out.display(), args.style, side.display());
+            println!(
+                "Wrote {} ({} style); light setup in {}.",
+                args.out.display(),
+                args.style,
+                side.display()
+            );
             Ok(())
         }
         Some(Command::Process(args)) => {
@@ -185,7 +231,11 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             let s = &outcome.result.stats;
             println!(
                 "Solved {} of {} pixels with {} in {:.2} s (total {:.2} s); wrote:",
-                s.solved, s.pixels, outcome.report.solver, outcome.report.timings.solve_s, outcome.report.timings.total_s
+                s.solved,
+                s.pixels,
+                outcome.report.solver,
+                outcome.report.timings.solve_s,
+                outcome.report.timings.total_s
             );
             for f in &outcome.outputs {
                 println!("  {}", f.display());

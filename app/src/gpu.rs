@@ -43,6 +43,8 @@ pub struct GpuRelighter {
     pipeline: wgpu::ComputePipeline,
     /// The adapter's name and backend, for messages.
     pub adapter: String,
+    /// A software adapter (lavapipe, llvmpipe, WARP): slower than the CPU path.
+    pub software: bool,
 }
 
 impl std::fmt::Debug for GpuRelighter {
@@ -150,6 +152,7 @@ impl GpuRelighter {
             queue,
             pipeline,
             adapter: format!("{} ({:?})", info.name, info.backend),
+            software: info.device_type == wgpu::DeviceType::Cpu,
         })
     }
 

@@ -9,6 +9,7 @@ pub mod cli;
 pub mod commands;
 pub mod error;
 pub mod gpu;
+pub mod kiosk;
 pub mod outputs;
 pub mod plugins;
 pub mod term;

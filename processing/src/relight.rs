@@ -928,7 +928,10 @@ mod tests {
                 assert!(fast < 1e-29, "{x}: {fast}");
             }
         }
-        assert!(near < 1e-6 && far < 1e-5, "worst relative errors {near}, {far}");
+        assert!(
+            near < 1e-6 && far < 1e-5,
+            "worst relative errors {near}, {far}"
+        );
         assert_eq!(exp_nonpositive(0.0), 1.0);
     }
 

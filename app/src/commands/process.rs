@@ -87,6 +87,23 @@ pub struct ProcessArgs {
     pub quiet: bool,
     #[command(flatten)]
     pub plugins: crate::plugins::PluginArgs,
+    /// Progress for a caller other than the terminal (the kiosk's bar).
+    #[arg(skip)]
+    pub progress_hook: ProgressHook,
+}
+
+/// `(stage, done, total)` updates, shared with a thread that shows them.
+#[derive(Clone, Default)]
+pub struct ProgressHook(pub Option<std::sync::Arc<dyn Fn(&str, usize, usize) + Send + Sync>>);
+
+impl std::fmt::Debug for ProgressHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "ProgressHook(set)"
+        } else {
+            "ProgressHook(none)"
+        })
+    }
 }
 
 fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, String> {
@@ -441,7 +458,12 @@ pub fn run(args: &ProcessArgs) -> Result<ProcessOutcome, CliError> {
     let read_lights_s = t_start.elapsed().as_secs_f64();
 
     let bar = Bar::new(args.quiet);
-    let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
+    let callback = |stage: &str, done: usize, total: usize| {
+        bar.update(stage, done, total);
+        if let Some(hook) = &args.progress_hook.0 {
+            hook(stage, done, total);
+        }
+    };
     let progress = Progress::new(&callback);
     let mut warnings = Vec::new();
     let mut excluded_extra: Vec<ExcludedLed> = Vec::new();

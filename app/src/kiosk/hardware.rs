@@ -1,0 +1,107 @@
+//! Screen 1: which dome and camera. Simulated hardware is the default; the
+//! devices found on this machine are listed beside it.
+
+use egui::RichText;
+
+use super::jobs::JobEvent;
+use super::theme;
+use super::{KioskApp, Screen};
+
+/// The simulated choices: (label, dome spec, camera spec).
+pub const SIMULATED: [(&str, &str, &str); 2] = [
+    ("Simulated dome and camera (quick, 640x480)", "mock", "mock"),
+    (
+        "Simulated dome and camera (full size, 1600x1200)",
+        "mock",
+        "mock:1600x1200",
+    ),
+];
+
+impl KioskApp {
+    pub(super) fn hardware_screen(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Which dome and camera?");
+        ui.label("Choose the light dome and the camera on top of it. Without hardware, the simulated ones let you try everything.");
+        ui.add_space(10.0);
+        if self.discovered.is_none() && self.side_job.is_none() {
+            self.side_job = self.spawn("discover", |tx, _| {
+                let _ = tx.send(JobEvent::Devices(wedgelight_hal::spec::discover()));
+            });
+        }
+        let hw = self.saved.hardware.clone();
+        egui::ScrollArea::vertical()
+            .max_height(ui.available_height() - 100.0)
+            .show(ui, |ui| {
+                for (label, dome, camera) in SIMULATED {
+                    let selected = hw.dome == dome && hw.camera == camera;
+                    if theme::choice(ui, selected, label).clicked() {
+                        self.saved.hardware.dome = dome.into();
+                        self.saved.hardware.camera = camera.into();
+                        self.save();
+                    }
+                }
+                ui.add_space(10.0);
+                match &self.discovered {
+                    None => {
+                        ui.label("Looking for devices…");
+                    }
+                    Some(found) => {
+                        let found = found.clone();
+                        if found.cameras.is_empty()
+                            && found.serial_ports.is_empty()
+                            && found.usb_domes.is_empty()
+                        {
+                            ui.label(
+                                RichText::new("No dome or camera is connected to this machine.")
+                                    .color(theme::MUTED),
+                            );
+                        }
+                        for d in &found.usb_domes {
+                            let label = format!("Dome: {} (USB)", d.name);
+                            if theme::choice(ui, hw.dome == d.spec, &label).clicked() {
+                                self.saved.hardware.dome.clone_from(&d.spec);
+                                self.save();
+                            }
+                        }
+                        for p in &found.serial_ports {
+                            let spec = format!("serial:{}", p.path);
+                            let label = format!(
+                                "Dome on {}{}",
+                                p.path,
+                                p.usb
+                                    .as_ref()
+                                    .map(|u| format!(" ({u})"))
+                                    .unwrap_or_default()
+                            );
+                            if theme::choice(ui, hw.dome == spec, &label).clicked() {
+                                self.saved.hardware.dome = spec;
+                                self.save();
+                            }
+                        }
+                        for c in &found.cameras {
+                            let label = format!("Camera: {}", c.name);
+                            if theme::choice(ui, hw.camera == c.spec, &label).clicked() {
+                                self.saved.hardware.camera.clone_from(&c.spec);
+                                self.save();
+                            }
+                        }
+                        if theme::button(ui, "Look for devices again", self.side_job.is_none())
+                            .clicked()
+                        {
+                            self.discovered = None;
+                        }
+                    }
+                }
+            });
+        ui.add_space(10.0);
+        ui.label(
+            RichText::new(format!(
+                "Dome: {}    Camera: {}",
+                self.saved.hardware.dome, self.saved.hardware.camera
+            ))
+            .color(theme::MUTED),
+        );
+        if theme::primary(ui, "Next: calibration", true).clicked() {
+            self.go(Screen::Calibration);
+        }
+    }
+}

@@ -1,0 +1,501 @@
+//! The kiosk's work off the UI thread: each job runs on a named thread and
+//! reports over a channel that `ui` drains without waiting.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::sync::Arc;
+use std::time::Instant;
+
+use wedgelight_hal::{CameraSettings, CaptureRequest, ErrorKind, FrameData};
+use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::capture::{self as folder, FrameState, Manifest, Subject};
+
+use super::live::{LiveStack, Maps};
+use crate::capture::session::{self, Control, Event, SessionOptions, Summary};
+use crate::capture::{hal_subject, open_devices};
+
+/// What a job tells the UI.
+#[derive(Debug)]
+pub enum JobEvent {
+    /// `(stage, done, total)` of a long step, with an ETA where known.
+    Progress {
+        stage: String,
+        done: usize,
+        total: usize,
+        eta_s: Option<f64>,
+    },
+    /// The dome's LED directions (the capture's dome diagram).
+    Dome(Vec<[f64; 3]>),
+    /// The LED lit now.
+    Lit(usize),
+    /// A frame is saved.
+    Saved {
+        led: usize,
+        state: FrameState,
+    },
+    Warning(String),
+    Exposure(ExposureReport),
+    Calibrated(PathBuf),
+    Captured(Summary),
+    /// The quick preview, and the seconds from the last frame to it.
+    Preview {
+        maps: Arc<Maps>,
+        after_last_frame_s: f64,
+    },
+    /// Full-resolution maps from `process`, in this result folder.
+    Processed {
+        maps: Arc<Maps>,
+        results: PathBuf,
+    },
+    Exported(PathBuf),
+    /// The devices found on this machine.
+    Devices(wedgelight_hal::spec::Discovered),
+    /// Maps of another side, for the side-by-side view.
+    SideMaps {
+        index: usize,
+        maps: Arc<Maps>,
+    },
+    /// The job failed; `kind` is the device error's, when a device failed.
+    Failed {
+        message: String,
+        kind: Option<ErrorKind>,
+        aborted: bool,
+    },
+}
+
+/// A running job.
+#[derive(Debug)]
+pub struct Job {
+    pub name: &'static str,
+    pub control: Arc<Control>,
+    rx: Receiver<JobEvent>,
+    finished: bool,
+}
+
+impl Job {
+    /// Starts `work` on a thread named `wedgelight-NAME`.
+    pub fn spawn(
+        name: &'static str,
+        work: impl FnOnce(&Sender<JobEvent>, &Control) + Send + 'static,
+    ) -> Result<Self, String> {
+        let (tx, rx) = mpsc::channel();
+        let control = Control::new();
+        let c = Arc::clone(&control);
+        std::thread::Builder::new()
+            .name(format!("wedgelight-{name}"))
+            .spawn(move || work(&tx, &c))
+            .map_err(|e| format!("the {name} thread cannot start: {e}"))?;
+        Ok(Self {
+            name,
+            control,
+            rx,
+            finished: false,
+        })
+    }
+
+    /// Everything the job has said since the last call; never waits.
+    pub fn drain(&mut self) -> Vec<JobEvent> {
+        let mut out = Vec::new();
+        loop {
+            match self.rx.try_recv() {
+                Ok(e) => out.push(e),
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    self.finished = true;
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    /// The thread has ended and everything it sent has been drained.
+    #[must_use]
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+}
+
+/// The devices and camera settings the kiosk uses.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Hardware {
+    pub dome: String,
+    pub camera: String,
+    /// 0 = the camera's automatic exposure.
+    pub exposure_ms: f64,
+}
+
+impl Hardware {
+    fn session(&self, out: &Path, subject: Subject) -> SessionOptions {
+        SessionOptions {
+            out: out.to_path_buf(),
+            subject,
+            exposure_ms: (self.exposure_ms > 0.0).then_some(self.exposure_ms),
+            settle_ms: if self.dome.starts_with("mock") { 0 } else { 50 },
+            dome_spec: self.dome.clone(),
+            camera_spec: self.camera.clone(),
+            ..SessionOptions::default()
+        }
+    }
+}
+
+/// One white-sheet frame under the LED nearest the zenith.
+#[derive(Debug, Clone)]
+pub struct ExposureReport {
+    pub exposure_ms: Option<f64>,
+    /// Mean sample, fraction of full scale.
+    pub mean: f64,
+    /// Fraction of samples at full scale.
+    pub clipped: f64,
+    pub verdict: Verdict,
+    /// A small grey picture of the frame, RGBA.
+    pub thumbnail: (usize, usize, Vec<u8>),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    TooDark,
+    Good,
+    TooBright,
+}
+
+impl Verdict {
+    #[must_use]
+    pub fn advice(self) -> &'static str {
+        match self {
+            Self::TooDark => "Too dark: lengthen the exposure, then check again.",
+            Self::Good => "Good: the sheet is bright and nothing is clipped.",
+            Self::TooBright => {
+                "Too bright: parts are clipped; shorten the exposure, then check again."
+            }
+        }
+    }
+}
+
+fn failed(tx: &Sender<JobEvent>, message: String, kind: Option<ErrorKind>) {
+    let _ = tx.send(JobEvent::Failed {
+        message,
+        kind,
+        aborted: false,
+    });
+}
+
+/// The exposure check of the calibration screen.
+pub fn check_exposure(hw: &Hardware, tx: &Sender<JobEvent>) {
+    let run = || -> Result<ExposureReport, (String, Option<ErrorKind>)> {
+        let mut d = open_devices(&hw.dome, &hw.camera, hal_subject(Subject::WhiteSheet))
+            .map_err(|e| (e.to_string(), None))?;
+        let dev =
+            |e: wedgelight_hal::DeviceError| (format!("{e}; {}", e.kind.advice()), Some(e.kind));
+        let dirs = d.dome.directions().map_err(dev)?;
+        let top = (0..dirs.len())
+            .max_by(|&a, &b| dirs[a][2].total_cmp(&dirs[b][2]))
+            .unwrap_or(0);
+        let applied = d
+            .camera
+            .configure(&CameraSettings {
+                exposure_ms: (hw.exposure_ms > 0.0).then_some(hw.exposure_ms),
+                gain: 1.0,
+                pixel_format: None,
+            })
+            .map_err(dev)?;
+        d.dome.light(top, 255).map_err(dev)?;
+        let frame = d.camera.capture(&CaptureRequest {
+            led: Some(top),
+            level: 255,
+        });
+        let off = d.dome.all_off();
+        let frame = frame.map_err(dev)?;
+        off.map_err(dev)?;
+        let full = f64::from((1u32 << frame.bits) - 1);
+        let shift = match &frame.data {
+            FrameData::U16(_) => 16 - u32::from(frame.bits),
+            FrameData::U8(_) => 0,
+        };
+        let samples: Vec<f64> = match &frame.data {
+            FrameData::U8(v) => v.iter().map(|&s| f64::from(s)).collect(),
+            FrameData::U16(v) => v.iter().map(|&s| f64::from(s >> shift)).collect(),
+        };
+        if samples.is_empty() {
+            return Err((format!("camera {} sent an empty frame", hw.camera), None));
+        }
+        let mean = samples.iter().sum::<f64>() / samples.len() as f64 / full;
+        let clipped = samples.iter().filter(|&&s| s >= full).count() as f64 / samples.len() as f64;
+        let verdict = if clipped > 0.001 {
+            Verdict::TooBright
+        } else if mean < 0.2 {
+            Verdict::TooDark
+        } else {
+            Verdict::Good
+        };
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let channels = samples.len() / (w * h).max(1);
+        let step = (w / 240).max(1);
+        let (tw, th) = (w / step, h / step);
+        let mut rgba = Vec::with_capacity(tw * th * 4);
+        for y in 0..th {
+            for x in 0..tw {
+                let i = ((y * step) * w + x * step) * channels;
+                let v = samples.get(i).copied().unwrap_or(0.0) / full;
+                let g = wedgelight_processing::maps::srgb8(v as f32);
+                rgba.extend_from_slice(&[g, g, g, 255]);
+            }
+        }
+        Ok(ExposureReport {
+            exposure_ms: applied.exposure_ms,
+            mean,
+            clipped,
+            verdict,
+            thumbnail: (tw, th, rgba),
+        })
+    };
+    match run() {
+        Ok(r) => {
+            let _ = tx.send(JobEvent::Exposure(r));
+        }
+        Err((m, k)) => failed(tx, m, k),
+    }
+}
+
+fn forward<'a>(tx: &'a Sender<JobEvent>, stage: &str) -> impl FnMut(Event) + 'a {
+    let stage = stage.to_owned();
+    move |e| {
+        let msg = match e {
+            Event::Started { total, done } => JobEvent::Progress {
+                stage: stage.clone(),
+                done,
+                total,
+                eta_s: None,
+            },
+            Event::Lit { led } => JobEvent::Lit(led),
+            Event::Saved {
+                led,
+                state,
+                done,
+                total,
+                eta_s,
+            } => {
+                let _ = tx.send(JobEvent::Saved { led, state });
+                JobEvent::Progress {
+                    stage: stage.clone(),
+                    done,
+                    total,
+                    eta_s,
+                }
+            }
+            Event::Warning(w) => JobEvent::Warning(w),
+            Event::Paused | Event::Resumed => return,
+        };
+        let _ = tx.send(msg);
+    }
+}
+
+fn session_failed(tx: &Sender<JobEvent>, e: session::SessionError) {
+    let _ = tx.send(JobEvent::Failed {
+        message: e.message,
+        kind: e.kind,
+        aborted: e.aborted,
+    });
+}
+
+/// White-sheet capture into `frames`, then the calibration file `out`.
+pub fn calibrate(
+    hw: &Hardware,
+    frames: &Path,
+    out: &Path,
+    resume: bool,
+    tx: &Sender<JobEvent>,
+    control: &Control,
+) {
+    let mut devices = match open_devices(&hw.dome, &hw.camera, hal_subject(Subject::WhiteSheet)) {
+        Ok(d) => d,
+        Err(e) => return failed(tx, e.to_string(), None),
+    };
+    if let Ok(d) = devices.dome.directions() {
+        let _ = tx.send(JobEvent::Dome(d));
+    }
+    let mut opts = hw.session(frames, Subject::WhiteSheet);
+    opts.resume = resume;
+    let mut events = forward(tx, "White sheet");
+    if let Err(e) = session::run(
+        &mut devices.camera,
+        &mut devices.dome,
+        &opts,
+        control,
+        &mut events,
+    ) {
+        return session_failed(tx, e);
+    }
+    let _ = tx.send(JobEvent::Progress {
+        stage: "Calibrating".into(),
+        done: 0,
+        total: 1,
+        eta_s: None,
+    });
+    let cal = match crate::commands::capture::calibration_from_folder(frames, true, true) {
+        Ok(c) => c,
+        Err(e) => return failed(tx, e.to_string(), None),
+    };
+    for w in &cal.warnings {
+        let _ = tx.send(JobEvent::Warning(w.clone()));
+    }
+    if let Err(e) = folder::write_atomic(out, cal.to_json().as_bytes()) {
+        return failed(tx, format!("cannot write {}: {e}", out.display()), None);
+    }
+    let _ = tx.send(JobEvent::Calibrated(out.to_path_buf()));
+}
+
+/// The tablet capture, decoding frames as they are saved, then the quick
+/// preview from them.
+pub fn capture(
+    hw: &Hardware,
+    out: &Path,
+    calibration: Option<&Path>,
+    metadata: std::collections::BTreeMap<String, String>,
+    resume: bool,
+    tx: &Sender<JobEvent>,
+    control: &Control,
+) {
+    let mut devices = match open_devices(&hw.dome, &hw.camera, hal_subject(Subject::Tablet)) {
+        Ok(d) => d,
+        Err(e) => return failed(tx, e.to_string(), None),
+    };
+    if let Ok(d) = devices.dome.directions() {
+        let _ = tx.send(JobEvent::Dome(d));
+    }
+    let mut opts = hw.session(out, Subject::Tablet);
+    opts.resume = resume;
+    opts.calibration = calibration.map(Path::to_path_buf);
+    opts.metadata = metadata;
+
+    // The decoder thread: frames are read back from disk as they are
+    // saved (which also proves each file readable), shrunk and kept.
+    let (frame_tx, frame_rx) = mpsc::channel::<(usize, PathBuf)>();
+    let decoder = std::thread::Builder::new()
+        .name("wedgelight-decode".into())
+        .spawn(move || {
+            let mut live = LiveStack::new();
+            let mut errors = Vec::new();
+            for (led, path) in frame_rx {
+                if let Err(e) = live.add_file(led, &path) {
+                    errors.push(e);
+                }
+            }
+            (live, errors)
+        });
+    let decoder = match decoder {
+        Ok(d) => d,
+        Err(e) => return failed(tx, format!("the decoder thread cannot start: {e}"), None),
+    };
+    let mut led_count = 0usize;
+    let mut last_frame = Instant::now();
+    let folder_dir = out.to_path_buf();
+    {
+        let mut fwd = forward(tx, "Capture");
+        let mut events = |e: Event| {
+            match &e {
+                Event::Started { total, .. } => led_count = *total,
+                Event::Saved { led, state, .. } if *state == FrameState::Ok => {
+                    last_frame = Instant::now();
+                    let name = folder::frame_file_name(*led, led_count.max(led + 1));
+                    let _ = frame_tx.send((*led, folder_dir.join(name)));
+                }
+                _ => {}
+            }
+            fwd(e);
+        };
+        let result = session::run(
+            &mut devices.camera,
+            &mut devices.dome,
+            &opts,
+            control,
+            &mut events,
+        );
+        drop(frame_tx);
+        match result {
+            Ok(summary) => {
+                let _ = tx.send(JobEvent::Captured(summary));
+            }
+            Err(e) => return session_failed(tx, e),
+        }
+    }
+    let Ok((mut live, errors)) = decoder.join() else {
+        return failed(tx, "the frame decoder stopped unexpectedly".into(), None);
+    };
+    for e in errors {
+        let _ = tx.send(JobEvent::Warning(format!(
+            "a frame could not be read back: {e}"
+        )));
+    }
+    // On a resume the frames saved before the interruption were never
+    // seen by this run's decoder: read them now.
+    let manifest = match Manifest::read(out) {
+        Ok(m) => m,
+        Err(e) => return failed(tx, e.to_string(), None),
+    };
+    for f in &manifest.frames {
+        if f.state == FrameState::Ok && !live.has(f.led) {
+            if let Err(e) = live.add_file(f.led, &out.join(&f.file)) {
+                let _ = tx.send(JobEvent::Warning(e));
+            }
+        }
+    }
+    let cal = manifest
+        .calibration
+        .as_ref()
+        .and_then(|c| LightCalibration::load(&out.join(&c.file)).ok());
+    match live.solve(&manifest, cal.as_ref()) {
+        Ok(maps) => {
+            let _ = tx.send(JobEvent::Preview {
+                maps: Arc::new(maps),
+                after_last_frame_s: last_frame.elapsed().as_secs_f64(),
+            });
+        }
+        Err(e) => failed(tx, e, None),
+    }
+}
+
+/// Full resolution: `process` on the capture folder, into `results`.
+pub fn process(capture: &Path, results: &Path, tx: &Sender<JobEvent>) {
+    let progress_tx = tx.clone();
+    let t0 = Instant::now();
+    let hook = move |stage: &str, done: usize, total: usize| {
+        let elapsed = t0.elapsed().as_secs_f64();
+        let _ = progress_tx.send(JobEvent::Progress {
+            stage: stage.to_owned(),
+            done,
+            total,
+            eta_s: (done > 0 && total > done)
+                .then(|| elapsed / done as f64 * (total - done) as f64),
+        });
+    };
+    let args = crate::commands::process::ProcessArgs {
+        input: capture.to_path_buf(),
+        out: results.to_path_buf(),
+        quiet: true,
+        progress_hook: crate::commands::process::ProgressHook(Some(Arc::new(hook))),
+        ..Default::default()
+    };
+    if let Err(e) = crate::commands::process::run(&args) {
+        return failed(tx, e.to_string(), None);
+    }
+    match Maps::load(results) {
+        Ok(m) => {
+            let _ = tx.send(JobEvent::Processed {
+                maps: Arc::new(m),
+                results: results.to_path_buf(),
+            });
+        }
+        Err(e) => failed(tx, e, None),
+    }
+}
+
+/// A view at full resolution, as `wedgelight relight` renders it.
+pub fn export(args: &crate::commands::relight::RelightArgs, tx: &Sender<JobEvent>) {
+    match crate::commands::relight::run(args) {
+        Ok(_) => {
+            let _ = tx.send(JobEvent::Exported(args.out.clone()));
+        }
+        Err(e) => failed(tx, e.to_string(), None),
+    }
+}

@@ -1,0 +1,598 @@
+//! The touch kiosk (eframe): a guided flow from hardware and white-sheet
+//! calibration through capture and processing to a relit tablet, for a
+//! scholar with no manual. Shaped like egui's demo app: the app lives here
+//! so tests can build it; one screen per file; `ui` never blocks (devices
+//! and processing run on named worker threads, see [`jobs`]); every change
+//! of state is saved at once (see [`state`]), so a restart reopens where
+//! the kiosk was and offers to resume a half-done capture.
+
+pub mod jobs;
+pub mod live;
+pub mod render;
+pub mod state;
+mod theme;
+
+mod calibration;
+mod capture;
+mod hardware;
+mod preview;
+mod processing;
+mod sides;
+mod tablet;
+mod tour;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use egui::RichText;
+use wedgelight_hal::ErrorKind;
+use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
+
+use crate::CliError;
+use jobs::{ExposureReport, Job, JobEvent};
+use live::Maps;
+pub use state::{Saved, Screen};
+
+/// How the kiosk is started.
+#[derive(Debug, Clone)]
+pub struct KioskOptions {
+    /// Where the kiosk keeps its state, calibrations, captures and results.
+    pub dir: PathBuf,
+    /// Devices to use instead of the remembered ones (default: simulated).
+    pub dome: Option<String>,
+    pub camera: Option<String>,
+    /// A window instead of full screen.
+    pub windowed: bool,
+    /// Walk through every screen on simulated hardware and save a
+    /// screenshot of each into this folder, then quit.
+    pub tour: Option<PathBuf>,
+}
+
+impl KioskOptions {
+    /// The default folder: `$WEDGELIGHT_HOME`, else `~/wedgelight`.
+    #[must_use]
+    pub fn default_dir() -> PathBuf {
+        if let Some(d) = std::env::var_os("WEDGELIGHT_HOME") {
+            return PathBuf::from(d);
+        }
+        std::env::var_os("HOME").map_or_else(
+            || PathBuf::from("wedgelight"),
+            |h| PathBuf::from(h).join("wedgelight"),
+        )
+    }
+}
+
+/// An error for a person: what happened and what to do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UserError {
+    pub message: String,
+    pub fix: String,
+    /// The device error's kind, when a device failed.
+    pub kind: Option<ErrorKind>,
+}
+
+impl UserError {
+    #[must_use]
+    pub fn new(message: String, kind: Option<ErrorKind>) -> Self {
+        let fix = match kind {
+            Some(ErrorKind::Disconnected) => {
+                "Reconnect the dome and the camera (check both cables), then press Resume capture. Nothing already saved is lost."
+            }
+            Some(ErrorKind::Timeout) => {
+                "The device did not answer in time. Press Retry; if it happens again, switch the dome off and on."
+            }
+            Some(ErrorKind::Busy) => "Another program is using the device. Close it, then press Retry.",
+            Some(ErrorKind::InvalidConfiguration) => {
+                "The settings do not suit this device. Go back to Hardware or Calibration and change them."
+            }
+            Some(ErrorKind::Io) | Some(ErrorKind::Other) | None => {
+                "Press Retry. If it happens again, restart the kiosk: it reopens where it was."
+            }
+        }
+        .to_owned();
+        Self { message, fix, kind }
+    }
+
+    /// Whether the fix is to reconnect rather than to retry.
+    #[must_use]
+    pub fn needs_reconnect(&self) -> bool {
+        self.kind == Some(ErrorKind::Disconnected)
+    }
+}
+
+/// The capture in progress, for the dome diagram.
+#[derive(Debug, Clone, Default)]
+pub struct CaptureView {
+    pub directions: Vec<[f64; 3]>,
+    pub states: Vec<Option<FrameState>>,
+    pub lit: Option<usize>,
+    pub paused: bool,
+}
+
+/// The kiosk.
+pub struct KioskApp {
+    pub dir: PathBuf,
+    pub saved: Saved,
+    /// The job the current screen waits on (calibration, capture...).
+    pub job: Option<Job>,
+    /// Full-resolution processing, which runs while the preview is shown.
+    pub background: Option<Job>,
+    /// Exports and loading of other sides.
+    pub side_job: Option<Job>,
+    pub progress: Option<(String, usize, usize, Option<f64>)>,
+    pub background_progress: Option<(String, usize, usize, Option<f64>)>,
+    pub error: Option<UserError>,
+    pub notice: Option<String>,
+    pub warnings: Vec<String>,
+    pub exposure: Option<ExposureReport>,
+    exposure_texture: Option<egui::TextureHandle>,
+    pub capture: CaptureView,
+    pub maps: Option<Arc<Maps>>,
+    /// Seconds from the last frame saved to the quick preview.
+    pub preview_after_last_frame_s: Option<f64>,
+    pub preview: preview::PreviewUi,
+    pub sides: sides::SidesUi,
+    pub tour: Option<tour::Tour>,
+    pub discovered: Option<wedgelight_hal::spec::Discovered>,
+    pending_calibration: Option<state::CalibrationEntry>,
+    themed: bool,
+}
+
+impl std::fmt::Debug for KioskApp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("KioskApp")
+            .field("dir", &self.dir)
+            .field("screen", &self.saved.screen)
+            .finish_non_exhaustive()
+    }
+}
+
+impl KioskApp {
+    /// The kiosk over `options.dir`, reopened where it was.
+    #[must_use]
+    pub fn new(options: &KioskOptions) -> Self {
+        let (mut saved, note) = Saved::load(&options.dir);
+        if let Some(d) = &options.dome {
+            saved.hardware.dome.clone_from(d);
+        }
+        if let Some(c) = &options.camera {
+            saved.hardware.camera.clone_from(c);
+        }
+        let mut app = Self {
+            dir: options.dir.clone(),
+            saved,
+            job: None,
+            background: None,
+            side_job: None,
+            progress: None,
+            background_progress: None,
+            error: None,
+            notice: note,
+            warnings: Vec::new(),
+            exposure: None,
+            exposure_texture: None,
+            capture: CaptureView::default(),
+            maps: None,
+            preview_after_last_frame_s: None,
+            preview: preview::PreviewUi::default(),
+            sides: sides::SidesUi::default(),
+            tour: options.tour.clone().map(tour::Tour::new),
+            discovered: None,
+            pending_calibration: None,
+            themed: false,
+        };
+        app.reopen();
+        app
+    }
+
+    /// After a restart: a capture left half-done is offered for resuming,
+    /// results are reloaded, a finished capture without results is processed.
+    fn reopen(&mut self) {
+        match self.saved.screen {
+            Screen::Capture | Screen::Processing => {
+                let Some(folder) = self.saved.capture.clone() else {
+                    self.saved.screen = Screen::Tablet;
+                    return;
+                };
+                match Manifest::read(&folder) {
+                    Ok(m) if m.state == CaptureState::InProgress => {
+                        let (ok, dark, faulty, _) = m.counts();
+                        self.saved.screen = Screen::Capture;
+                        self.capture.directions = m.frames.iter().map(|f| f.direction).collect();
+                        self.capture.states = m
+                            .frames
+                            .iter()
+                            .map(|f| (f.state != FrameState::Pending).then_some(f.state))
+                            .collect();
+                        self.error = Some(UserError {
+                            message: format!(
+                                "The capture of {} {} was interrupted with {} of {} frames saved.",
+                                self.saved.museum_number,
+                                self.saved.side,
+                                ok + dark + faulty,
+                                m.frames.len()
+                            ),
+                            fix: "Leave the tablet where it is and press Resume capture: only the missing frames are taken.".into(),
+                            kind: Some(ErrorKind::Disconnected),
+                        });
+                    }
+                    Ok(_) => {
+                        self.saved.capture_complete = true;
+                        self.saved.screen = Screen::Processing;
+                        self.start_processing();
+                    }
+                    Err(_) => {
+                        // Nothing was saved yet: start the side again.
+                        self.saved.capture = None;
+                        self.saved.screen = Screen::Tablet;
+                    }
+                }
+            }
+            Screen::Preview | Screen::Sides | Screen::Annotate => {
+                match self.saved.results.clone() {
+                    Some(r) => match Maps::load(&r) {
+                        Ok(m) => self.maps = Some(Arc::new(m)),
+                        Err(e) => {
+                            self.notice = Some(format!("The results of this side could not be reopened ({e}); they are processed again."));
+                            self.saved.screen = Screen::Processing;
+                            self.start_processing();
+                        }
+                    },
+                    None if self.saved.capture_complete => {
+                        self.saved.screen = Screen::Processing;
+                        self.start_processing();
+                    }
+                    None => self.saved.screen = Screen::Tablet,
+                }
+            }
+            _ => {}
+        }
+        self.save();
+    }
+
+    /// Saves the state; a failure is shown, never fatal.
+    pub fn save(&mut self) {
+        if let Err(e) = self.saved.store(&self.dir) {
+            self.notice = Some(format!(
+                "The kiosk's state cannot be saved ({e}); check the disk."
+            ));
+        }
+    }
+
+    pub fn go(&mut self, screen: Screen) {
+        self.saved.screen = screen;
+        self.error = None;
+        self.save();
+    }
+
+    /// Whether a job that the current screen waits on is running.
+    #[must_use]
+    pub fn busy(&self) -> bool {
+        self.job.is_some()
+    }
+
+    fn spawn(
+        &mut self,
+        name: &'static str,
+        work: impl FnOnce(&std::sync::mpsc::Sender<JobEvent>, &crate::capture::session::Control)
+            + Send
+            + 'static,
+    ) -> Option<Job> {
+        match Job::spawn(name, work) {
+            Ok(j) => Some(j),
+            Err(e) => {
+                self.error = Some(UserError::new(e, None));
+                None
+            }
+        }
+    }
+
+    /// Full resolution from the capture folder (in the background).
+    pub fn start_processing(&mut self) {
+        let Some(capture) = self.saved.capture.clone() else {
+            return;
+        };
+        let results = capture.with_file_name(format!(
+            "results-{}",
+            capture
+                .file_name()
+                .map(|n| n
+                    .to_string_lossy()
+                    .trim_start_matches("capture-")
+                    .to_owned())
+                .unwrap_or_default()
+        ));
+        self.background_progress = None;
+        self.background = self.spawn("process", move |tx, _| {
+            jobs::process(&capture, &results, tx)
+        });
+    }
+
+    /// Drains every job's events; never waits.
+    fn poll_jobs(&mut self) {
+        let mut events = Vec::new();
+        for (which, job) in [
+            (0, &mut self.job),
+            (1, &mut self.background),
+            (2, &mut self.side_job),
+        ] {
+            if let Some(j) = job {
+                events.extend(j.drain().into_iter().map(|e| (which, e)));
+                if j.is_finished() {
+                    *job = None;
+                }
+            }
+        }
+        for (which, e) in events {
+            self.handle(which, e);
+        }
+    }
+
+    fn handle(&mut self, which: usize, e: JobEvent) {
+        match e {
+            JobEvent::Progress {
+                stage,
+                done,
+                total,
+                eta_s,
+            } => {
+                let p = Some((stage, done, total, eta_s));
+                if which == 1 {
+                    self.background_progress = p;
+                } else {
+                    self.progress = p;
+                }
+            }
+            JobEvent::Dome(directions) => {
+                let n = directions.len();
+                self.capture.directions = directions;
+                if self.capture.states.len() != n {
+                    self.capture.states = vec![None; n];
+                }
+            }
+            JobEvent::Lit(led) => self.capture.lit = Some(led),
+            JobEvent::Saved { led, state } => {
+                if let Some(s) = self.capture.states.get_mut(led) {
+                    *s = Some(state);
+                }
+            }
+            JobEvent::Warning(w) => self.warnings.push(w),
+            JobEvent::Exposure(r) => {
+                self.exposure_texture = None;
+                self.exposure = Some(r);
+            }
+            JobEvent::Calibrated(path) => {
+                if let Some(entry) = self.pending_calibration.take() {
+                    self.saved.calibrations.push(entry);
+                }
+                self.saved.calibration = Some(path);
+                self.notice = Some(
+                    "Calibration saved. It can be reused for later tablets on this dome.".into(),
+                );
+                self.go(Screen::Tablet);
+            }
+            JobEvent::Captured(summary) => {
+                self.saved.capture_complete = true;
+                self.capture.lit = None;
+                if !summary.dark_leds.is_empty() || !summary.faulty_leds.is_empty() {
+                    self.warnings.push(format!(
+                        "LEDs left out: {} dark, {} reported faulty; the result uses the other {}.",
+                        summary.dark_leds.len(),
+                        summary.faulty_leds.len(),
+                        summary.kept
+                    ));
+                }
+                self.progress = None;
+                self.go(Screen::Processing);
+            }
+            JobEvent::Preview {
+                maps,
+                after_last_frame_s,
+            } => {
+                self.preview_after_last_frame_s = Some(after_last_frame_s);
+                self.maps = Some(maps);
+                self.preview.invalidate();
+                self.progress = None;
+                self.start_processing();
+                self.go(Screen::Preview);
+            }
+            JobEvent::Processed { maps, results } => {
+                self.maps = Some(maps);
+                self.preview.invalidate();
+                self.background_progress = None;
+                self.saved.results = Some(results.clone());
+                if let Some(capture) = self.saved.capture.clone() {
+                    let rec = state::SideRecord {
+                        museum_number: self.saved.museum_number.clone(),
+                        side: self.saved.side.clone(),
+                        capture,
+                        results,
+                    };
+                    self.saved
+                        .sides
+                        .retain(|s| !(s.museum_number == rec.museum_number && s.side == rec.side));
+                    self.saved.sides.push(rec);
+                }
+                if self.saved.screen == Screen::Processing {
+                    self.saved.screen = Screen::Preview;
+                }
+                self.save();
+            }
+            JobEvent::SideMaps { index, maps } => self.sides.loaded(index, maps),
+            JobEvent::Devices(d) => self.discovered = Some(d),
+            JobEvent::Exported(path) => {
+                self.notice = Some(format!(
+                    "Saved the view at full resolution to {}.",
+                    path.display()
+                ));
+                self.preview.exported = Some(path);
+            }
+            JobEvent::Failed {
+                message,
+                kind,
+                aborted,
+            } => {
+                if which == 1 {
+                    self.background_progress = None;
+                }
+                if aborted {
+                    self.notice = Some(message);
+                } else {
+                    self.error = Some(UserError::new(message, kind));
+                }
+                self.capture.lit = None;
+            }
+        }
+    }
+
+    /// The whole kiosk, inside `ui` (the eframe app and the tests call this).
+    pub fn show(&mut self, ui: &mut egui::Ui) {
+        if !self.themed {
+            theme::apply(ui.ctx());
+            self.themed = true;
+        }
+        self.poll_jobs();
+        if self.tour.is_some() {
+            tour::step(self, ui.ctx());
+        }
+        egui::Panel::top("steps").show(ui, |ui| self.steps_bar(ui));
+        egui::Panel::bottom("messages").show(ui, |ui| self.messages(ui));
+        egui::CentralPanel::default_margins().show(ui, |ui| match self.saved.screen {
+            Screen::Hardware => self.hardware_screen(ui),
+            Screen::Calibration => self.calibration_screen(ui),
+            Screen::Tablet => self.tablet_screen(ui),
+            Screen::Capture => self.capture_screen(ui),
+            Screen::Processing => self.processing_screen(ui),
+            Screen::Preview => self.preview_screen(ui),
+            Screen::Sides => self.sides_screen(ui),
+            Screen::Annotate => self.preview_screen(ui),
+        });
+        // Keep polling while anything runs in the background.
+        if self.job.is_some()
+            || self.background.is_some()
+            || self.side_job.is_some()
+            || self.preview.waiting()
+        {
+            ui.ctx()
+                .request_repaint_after(std::time::Duration::from_millis(30));
+        }
+    }
+
+    fn steps_bar(&mut self, ui: &mut egui::Ui) {
+        ui.add_space(6.0);
+        ui.horizontal(|ui| {
+            ui.label(
+                RichText::new("Wedgelight")
+                    .size(28.0)
+                    .strong()
+                    .color(theme::ACCENT),
+            );
+            ui.add_space(20.0);
+            let current = Screen::FLOW
+                .iter()
+                .position(|s| *s == self.saved.screen)
+                .unwrap_or(Screen::FLOW.len() - 1);
+            for (i, s) in Screen::FLOW.iter().enumerate() {
+                let text = format!("{}. {}", i + 1, s.title());
+                let t = if i == current {
+                    RichText::new(text).strong().color(theme::ACCENT)
+                } else if i < current {
+                    RichText::new(text).color(theme::GOOD)
+                } else {
+                    RichText::new(text).color(theme::MUTED)
+                };
+                ui.label(t);
+            }
+            if !self.saved.museum_number.is_empty() {
+                ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
+                    ui.label(
+                        RichText::new(format!(
+                            "{} · {}",
+                            self.saved.museum_number, self.saved.side
+                        ))
+                        .size(22.0),
+                    );
+                });
+            }
+        });
+        ui.add_space(6.0);
+    }
+
+    fn messages(&mut self, ui: &mut egui::Ui) {
+        ui.add_space(4.0);
+        if let Some(err) = self.error.clone() {
+            egui::Frame::new()
+                .fill(egui::Color32::from_rgb(90, 20, 20))
+                .inner_margin(12.0)
+                .corner_radius(6.0)
+                .show(ui, |ui| {
+                    ui.label(RichText::new(&err.message).size(24.0).strong());
+                    ui.label(RichText::new(format!("What to do: {}", err.fix)).size(22.0));
+                    if theme::button(ui, "Dismiss", true).clicked() {
+                        self.error = None;
+                    }
+                });
+        }
+        if let Some(n) = self.notice.clone() {
+            ui.horizontal_wrapped(|ui| {
+                ui.label(RichText::new(n).size(20.0));
+                if theme::button(ui, "OK", true).clicked() {
+                    self.notice = None;
+                }
+            });
+        }
+        if !self.warnings.is_empty() {
+            ui.horizontal_wrapped(|ui| {
+                ui.label(
+                    RichText::new(format!("Note: {}", self.warnings.join(" ")))
+                        .size(18.0)
+                        .color(theme::ACCENT),
+                );
+                if theme::button(ui, "Clear notes", true).clicked() {
+                    self.warnings.clear();
+                }
+            });
+        }
+        ui.add_space(4.0);
+    }
+}
+
+impl eframe::App for KioskApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.show(ui);
+    }
+}
+
+/// `wedgelight` with no arguments, or `wedgelight kiosk`.
+pub fn run(options: KioskOptions) -> Result<(), CliError> {
+    let has_display =
+        std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
+    if !has_display {
+        return Err(CliError::usage(
+            "the kiosk needs a display and there is none (DISPLAY is not set); run `wedgelight demo --out DIR` for the whole workflow headless",
+        ));
+    }
+    std::fs::create_dir_all(&options.dir).map_err(|e| {
+        CliError::new(format!(
+            "the kiosk's folder {} cannot be made: {e}",
+            options.dir.display()
+        ))
+    })?;
+    let mut viewport = egui::ViewportBuilder::default()
+        .with_title("Wedgelight")
+        .with_inner_size([1280.0, 800.0])
+        .with_min_inner_size([1024.0, 700.0]);
+    if !options.windowed && options.tour.is_none() {
+        viewport = viewport.with_fullscreen(true);
+    }
+    let native = eframe::NativeOptions {
+        viewport,
+        ..Default::default()
+    };
+    eframe::run_native(
+        "Wedgelight",
+        native,
+        Box::new(move |_cc| Ok(Box::new(KioskApp::new(&options)))),
+    )
+    .map_err(|e| CliError::new(format!("the kiosk cannot open its window: {e}")))
+}

@@ -1,0 +1,43 @@
+//! Screen 5: processing. The quick preview is solved from the frames
+//! decoded during the capture; the full resolution follows in the
+//! background once the preview is up.
+
+use egui::RichText;
+
+use super::theme;
+use super::{KioskApp, Screen};
+
+impl KioskApp {
+    pub(super) fn processing_screen(&mut self, ui: &mut egui::Ui) {
+        ui.heading("Making the virtual tablet");
+        ui.add_space(10.0);
+        if self.job.is_some() {
+            ui.label(
+                RichText::new("Solving a quick preview from the frames already decoded…")
+                    .size(24.0),
+            );
+            ui.add(egui::Spinner::new().size(48.0));
+        }
+        match &self.background_progress {
+            Some((stage, done, total, eta)) => {
+                ui.label("Full resolution:");
+                theme::progress(ui, stage, *done, *total, *eta);
+            }
+            None if self.background.is_some() => {
+                ui.label("Full resolution: starting…");
+                ui.add(egui::ProgressBar::new(0.0).desired_height(36.0));
+            }
+            None => {}
+        }
+        if self.job.is_none() && self.background.is_none() && self.maps.is_none() {
+            ui.label("Nothing is being processed.");
+            if theme::primary(ui, "Process the capture", self.saved.capture.is_some()).clicked() {
+                self.error = None;
+                self.start_processing();
+            }
+        }
+        if self.maps.is_some() && theme::primary(ui, "Show the relit tablet", true).clicked() {
+            self.go(Screen::Preview);
+        }
+    }
+}

@@ -1,0 +1,170 @@
+//! `wedgelight kiosk --tour DIR`: the kiosk walks itself through every
+//! screen on simulated hardware and saves a screenshot of each, for the
+//! README (`scripts/screenshots.sh` runs it under Xvfb).
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use super::{KioskApp, Screen};
+
+#[derive(Debug)]
+pub struct Tour {
+    dir: PathBuf,
+    step: usize,
+    since: Instant,
+    /// A screenshot asked for and not yet written.
+    pending: Arc<Mutex<Option<String>>>,
+    pub done: bool,
+}
+
+impl Tour {
+    #[must_use]
+    pub fn new(dir: PathBuf) -> Self {
+        Self {
+            dir,
+            step: 0,
+            since: Instant::now(),
+            pending: Arc::new(Mutex::new(None)),
+            done: false,
+        }
+    }
+}
+
+fn shoot(app: &mut KioskApp, ctx: &egui::Context, name: &str) {
+    let Some(t) = &mut app.tour else {
+        return;
+    };
+    let path = t.dir.join(format!("{name}.png"));
+    *t.pending.lock().unwrap_or_else(PoisonError::into_inner) = Some(name.to_owned());
+    let pending = Arc::clone(&t.pending);
+    let ctx2 = ctx.clone();
+    ctx.send_viewport_cmd(egui::ViewportCommand::Screenshot(
+        egui::ScreenshotCallback::new(move |img| {
+            let (w, h) = (img.size[0] as u32, img.size[1] as u32);
+            let bytes: Vec<u8> = img.pixels.iter().flat_map(|c| c.to_array()).collect();
+            if let Some(buf) = image::RgbaImage::from_raw(w, h, bytes) {
+                if let Err(e) = buf.save(&path) {
+                    eprintln!(
+                        "wedgelight: the screenshot {} cannot be written: {e}",
+                        path.display()
+                    );
+                }
+            }
+            *pending.lock().unwrap_or_else(PoisonError::into_inner) = None;
+            ctx2.request_repaint();
+        }),
+    ));
+}
+
+/// One tick of the tour: wait for the screen to settle, shoot, act.
+pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
+    ctx.request_repaint_after(Duration::from_millis(100));
+    let Some(t) = &app.tour else {
+        return;
+    };
+    if t.pending
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .is_some()
+        || t.done
+    {
+        return;
+    }
+    let settled = t.since.elapsed() > Duration::from_millis(1200);
+    let step = t.step;
+    let mut next = false;
+    match step {
+        0 if settled => {
+            let _ = std::fs::create_dir_all(&t.dir);
+            shoot(app, ctx, "1-hardware");
+            next = true;
+        }
+        1 if settled => {
+            app.go(Screen::Calibration);
+            app.saved.hardware.exposure_ms = 0.0;
+            app.job = app.spawn("exposure", {
+                let hw = app.saved.hardware.clone();
+                move |tx, _| super::jobs::check_exposure(&hw, tx)
+            });
+            next = true;
+        }
+        2 if settled && app.job.is_none() && app.exposure.is_some() => {
+            shoot(app, ctx, "2-calibration");
+            next = true;
+        }
+        3 if settled => {
+            app.go(Screen::Tablet);
+            app.saved.museum_number = "BM 92670".into();
+            next = true;
+        }
+        4 if settled => {
+            shoot(app, ctx, "3-tablet");
+            app.start_capture(false);
+            next = true;
+        }
+        5 if app
+            .progress
+            .as_ref()
+            .is_some_and(|p| p.1 * 2 >= p.2 && p.2 > 0) =>
+        {
+            shoot(app, ctx, "4-capture");
+            next = true;
+        }
+        6 if app.saved.screen == Screen::Processing || app.saved.screen == Screen::Preview => {
+            if app.saved.screen == Screen::Processing {
+                shoot(app, ctx, "5-processing");
+            }
+            next = true;
+        }
+        7 if app.saved.screen == Screen::Preview
+            && app.preview.has_picture()
+            && app.saved.results.is_some() =>
+        {
+            app.saved.setup = wedgelight_processing::relight::LightSetup {
+                lights: vec![
+                    wedgelight_processing::relight::Light {
+                        direction: [-0.75, 0.45, 0.48],
+                        colour: [1.0, 0.8, 0.55],
+                        intensity: 1.0,
+                    },
+                    wedgelight_processing::relight::Light {
+                        direction: [0.7, -0.3, 0.65],
+                        colour: [0.65, 0.8, 1.0],
+                        intensity: 0.4,
+                    },
+                ],
+                ambient: [0.03; 3],
+            };
+            app.saved.style = "wet".into();
+            app.preview.invalidate();
+            next = true;
+        }
+        8 if settled && !app.preview.waiting() => {
+            shoot(app, ctx, "6-relight");
+            next = true;
+        }
+        9 if settled => {
+            app.sides.reset();
+            app.go(Screen::Sides);
+            next = true;
+        }
+        10 if settled && app.sides.shown() > 0 => {
+            shoot(app, ctx, "7-sides");
+            next = true;
+        }
+        11 if settled => {
+            if let Some(t) = &mut app.tour {
+                t.done = true;
+            }
+            ctx.send_viewport_cmd(egui::ViewportCommand::Close);
+        }
+        _ => {}
+    }
+    if next {
+        if let Some(t) = &mut app.tour {
+            t.step += 1;
+            t.since = Instant::now();
+        }
+    }
+}
