@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, capture, demo, plugins, process, ptm, relight};
+use crate::commands::{bench, capture, db, demo, plugins, process, ptm, relight};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -68,6 +68,8 @@ pub enum Command {
     /// PTM files: `ptm info FILE`, `ptm render FILE --light u,v --out IMAGE`.
     #[command(subcommand)]
     Ptm(ptm::PtmCommand),
+    /// The annotation database: `db --db FILE import|export|tablets|list|show`.
+    Db(db::DbArgs),
     /// Time `process` on a realistic stack (256 RGB PNGs of 1600x1200 by default).
     Bench {
         /// Folder for the generated data set (reused between runs).
@@ -172,6 +174,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         Some(Command::Devices { json }) => capture::devices(json),
         Some(Command::Plugins { plugins: p, json }) => plugins::run(&p, json),
         Some(Command::Ptm(cmd)) => ptm::run(&cmd),
+        Some(Command::Db(args)) => db::run(&args),
         Some(Command::Relight(args)) => {
             let side = relight::run(&args)?;
             println!("Wrote {} ({} style); light setup in {}.", args.out.display(), args.style, side.display());

@@ -7,11 +7,13 @@
 pub mod capture;
 pub mod cli;
 pub mod commands;
+pub mod csv;
 pub mod error;
 pub mod gpu;
 pub mod outputs;
 pub mod plugins;
 pub mod term;
+pub mod w3c;
 
 use std::process::ExitCode;
 

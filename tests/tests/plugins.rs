@@ -490,7 +490,7 @@ fn the_annotation_store_keeps_records_history_and_unicode() {
             .map_err(|e| e.message)
     };
     let opened = ask(serde_json::json!({"version": 1, "db": db_s, "op": "open"})).expect("open");
-    assert_eq!(opened["schema_version"], 1);
+    assert_eq!(opened["schema_version"], 2);
     let tablet = ask(serde_json::json!({"version": 1, "db": db_s, "op": "put_tablet", "author": "kiosk",
         "tablet": {"museum_number": "BM 92668", "p_number": "P123456", "period": "Old Babylonian", "genre": "letter", "dimensions_mm": [52.0, 38.5, 21.0]}}))
         .expect("tablet")["id"]

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod capture;
+pub mod db;
 pub mod demo;
 pub mod plugins;
 pub mod process;
