@@ -377,6 +377,8 @@ fn cell(v: Option<&Value>) -> String {
     match v {
         None | Some(Value::Null) => String::new(),
         Some(Value::String(s)) => s.clone(),
+        // `52`, not `52.0`: lengths read back as they were written.
+        Some(Value::Number(n)) => n.as_f64().map_or_else(|| n.to_string(), |x| format!("{x}")),
         Some(other) => other.to_string(),
     }
 }
