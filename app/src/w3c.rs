@@ -227,7 +227,7 @@ fn tag<'a>(svg: &'a str, name: &str) -> Option<&'a str> {
 }
 
 fn polygon(points: &[f64], what: &str) -> Result<Value, String> {
-    if points.len() % 2 != 0 || points.len() < 6 {
+    if !points.len().is_multiple_of(2) || points.len() < 6 {
         return Err(format!(
             "its SvgSelector {what} does not hold at least three x,y points"
         ));

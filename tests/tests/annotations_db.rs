@@ -712,7 +712,7 @@ fn concurrent_writers_in_separate_processes_lose_nothing() {
                 ])
                 .env(WRITER_DB, &file)
                 .env("WEDGELIGHT_TEST_WRITER", format!("writer{w}"))
-                .stdout(std::process::Stdio::null())
+                .stdout(std::process::Stdio::piped())
                 .stderr(std::process::Stdio::piped())
                 .spawn()
                 .expect("start a writer")
@@ -739,7 +739,8 @@ fn concurrent_writers_in_separate_processes_lose_nothing() {
         let out = child.wait_with_output().expect("wait");
         assert!(
             out.status.success(),
-            "a writer failed: {}",
+            "a writer failed: {} {}",
+            String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
         );
     }
