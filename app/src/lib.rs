@@ -7,12 +7,14 @@
 pub mod capture;
 pub mod cli;
 pub mod commands;
+pub mod csv;
 pub mod error;
 pub mod gpu;
 pub mod kiosk;
 pub mod outputs;
 pub mod plugins;
 pub mod term;
+pub mod w3c;
 
 use std::process::ExitCode;
 
