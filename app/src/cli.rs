@@ -131,6 +131,10 @@ pub enum Command {
         /// Frames per second of the CPU relighting (four lights, wet), over N frames.
         #[arg(long = "relight", value_name = "N")]
         relight: Option<usize>,
+        /// Time the kiosk's preview: a simulated capture of IMAGES frames of
+        /// SIZE, from its last frame to the first relit picture.
+        #[arg(long)]
+        preview: bool,
     },
 }
 
@@ -254,6 +258,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             plugin_overhead,
             ptm_depth,
             relight: relight_frames,
+            preview,
         }) => {
             let args = bench::BenchArgs {
                 dir,
@@ -263,6 +268,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 solver,
                 regenerate,
             };
+            if preview {
+                return bench::preview_latency(&args);
+            }
             match (plugin_overhead, ptm_depth, relight_frames) {
                 (Some(rounds), _, _) => bench::plugin_overhead(&args, rounds),
                 (None, Some(rounds), _) => bench::ptm_and_depth(&args, rounds),

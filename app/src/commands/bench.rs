@@ -537,3 +537,114 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     println!("{gpu_line}");
     Ok(())
 }
+
+/// The kiosk's "preview within 2 s of the last frame": the real capture job
+/// (simulated dome and camera, frames decoded and shrunk as they are saved)
+/// timed from its last saved frame to the quick preview's maps, then the
+/// first relit picture of them (four lights, wet) as the kiosk renders it.
+pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
+    use crate::kiosk::jobs::{self, Hardware, JobEvent};
+    use crate::kiosk::render::{render_view, ViewRequest};
+    use wedgelight_processing::relight::{Light, LightSetup, StyleOptions};
+    let out = args.dir.join("preview-capture");
+    if out.exists() {
+        std::fs::remove_dir_all(&out)
+            .map_err(|e| CliError::new(format!("{} cannot be cleared: {e}", out.display())))?;
+    }
+    std::fs::create_dir_all(&args.dir)
+        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", args.dir.display())))?;
+    let hw = Hardware {
+        dome: format!("mock,leds={}", args.images),
+        camera: format!("mock:{}x{}", args.width, args.height),
+        exposure_ms: 0.0,
+    };
+    println!(
+        "Simulated capture of {} frames of {}x{} into {} ...",
+        args.images,
+        args.width,
+        args.height,
+        out.display()
+    );
+    let t0 = Instant::now();
+    let mut job = jobs::Job::spawn("capture", move |tx, control| {
+        jobs::capture(
+            &hw,
+            &out,
+            None,
+            std::collections::BTreeMap::new(),
+            false,
+            tx,
+            control,
+        );
+    })
+    .map_err(CliError::new)?;
+    let mut capture_s = None;
+    let (maps, after) = loop {
+        let mut got = None;
+        for e in job.drain() {
+            match e {
+                JobEvent::Captured(_) => capture_s = Some(t0.elapsed().as_secs_f64()),
+                JobEvent::Preview {
+                    maps,
+                    after_last_frame_s,
+                } => got = Some((maps, after_last_frame_s)),
+                JobEvent::Failed { message, .. } => return Err(CliError::new(message)),
+                _ => {}
+            }
+        }
+        if let Some(g) = got {
+            break g;
+        }
+        if job.is_finished() {
+            return Err(CliError::new("the capture ended without a preview"));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    };
+    let light = |d: [f32; 3]| Light {
+        direction: d,
+        colour: [1.0; 3],
+        intensity: 0.6,
+    };
+    let request = ViewRequest {
+        maps: maps.clone(),
+        setup: LightSetup {
+            lights: vec![
+                light([-0.6, 0.5, 0.62]),
+                light([0.6, 0.5, 0.62]),
+                light([0.6, -0.5, 0.62]),
+                light([-0.6, -0.5, 0.62]),
+            ],
+            ambient: [0.05; 3],
+        },
+        style: "wet".into(),
+        options: StyleOptions::default(),
+    };
+    let t = Instant::now();
+    let picture = render_view(&request).map_err(CliError::new)?;
+    let render_s = t.elapsed().as_secs_f64();
+    std::hint::black_box(&picture);
+    println!(
+        "Kiosk preview, {} frames of {}x{} ({} cores, {}):",
+        args.images,
+        args.width,
+        args.height,
+        std::thread::available_parallelism().map_or(1, usize::from),
+        cpu_model()
+    );
+    if let Some(c) = capture_s {
+        println!("  capture (simulated, frames decoded meanwhile): {c:.1} s");
+    }
+    println!(
+        "  last frame saved -> quick preview maps ({}x{}): {:.2} s",
+        maps.width, maps.height, after
+    );
+    println!(
+        "  first relit picture (four lights, wet): {:.1} ms",
+        render_s * 1000.0
+    );
+    println!(
+        "  last frame -> first relit preview: {:.2} s   (bar: 2 s)",
+        after + render_s
+    );
+    Ok(())
+}

@@ -99,7 +99,7 @@ impl KioskApp {
             .cloned()
     }
 
-    fn start_calibration(&mut self) {
+    pub(super) fn start_calibration(&mut self) {
         let stamp = wedgelight_processing::time::now_rfc3339().replace([':', '-'], "");
         let dir = self.dir.join("calibrations");
         let out = dir.join(format!("calibration-{stamp}.json"));
@@ -129,9 +129,9 @@ impl KioskApp {
 
 /// The instructions' picture: the dome, the camera on top, the sheet below.
 fn sheet_picture(ui: &mut egui::Ui) {
-    let (rect, _) = ui.allocate_exact_size(vec2(360.0, 220.0), egui::Sense::hover());
+    let (rect, _) = ui.allocate_exact_size(vec2(360.0, 240.0), egui::Sense::hover());
     let p = ui.painter_at(rect);
-    let c = pos2(rect.center().x, rect.bottom() - 30.0);
+    let c = pos2(rect.center().x, rect.bottom() - 44.0);
     let r = 150.0;
     // Dome: a half circle of LEDs.
     let arc: Vec<egui::Pos2> = (0..=40)

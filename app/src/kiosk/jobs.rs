@@ -444,7 +444,17 @@ pub fn capture(
         .calibration
         .as_ref()
         .and_then(|c| LightCalibration::load(&out.join(&c.file)).ok());
-    match live.solve(&manifest, cal.as_ref()) {
+    let progress_tx = tx.clone();
+    let report = move |_stage: &str, done: usize, total: usize| {
+        let _ = progress_tx.send(JobEvent::Progress {
+            stage: "Quick preview".into(),
+            done,
+            total,
+            eta_s: None,
+        });
+    };
+    let progress = wedgelight_processing::Progress::new(&report);
+    match live.solve(&manifest, cal.as_ref(), &progress) {
         Ok(maps) => {
             let _ = tx.send(JobEvent::Preview {
                 maps: Arc::new(maps),

@@ -134,6 +134,7 @@ impl LiveStack {
         &self,
         manifest: &Manifest,
         calibration: Option<&LightCalibration>,
+        progress: &Progress<'_>,
     ) -> Result<Maps, String> {
         let mut frames: Vec<&(usize, DynamicImage)> = self.frames.iter().collect();
         frames.sort_by_key(|(led, _)| *led);
@@ -169,7 +170,7 @@ impl LiveStack {
             calibration: cal.as_ref(),
             mask: None,
         };
-        let result = ps::solve(&input, &PsOptions::default(), &Progress::none())
+        let result = ps::solve(&input, &PsOptions::default(), progress)
             .map_err(|e| format!("the quick preview cannot be solved: {e}"))?;
         Ok(Maps {
             width: result.width,

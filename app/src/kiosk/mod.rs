@@ -12,6 +12,7 @@ pub mod render;
 pub mod state;
 mod theme;
 
+mod annotate;
 mod calibration;
 mod capture;
 mod hardware;
@@ -135,6 +136,7 @@ pub struct KioskApp {
     pub tour: Option<tour::Tour>,
     pub discovered: Option<wedgelight_hal::spec::Discovered>,
     pending_calibration: Option<state::CalibrationEntry>,
+    pub annotate: annotate::AnnotateUi,
     themed: bool,
 }
 
@@ -179,6 +181,7 @@ impl KioskApp {
             tour: options.tour.clone().map(tour::Tour::new),
             discovered: None,
             pending_calibration: None,
+            annotate: annotate::AnnotateUi::default(),
             themed: false,
         };
         app.reopen();
@@ -452,6 +455,7 @@ impl KioskApp {
             self.themed = true;
         }
         self.poll_jobs();
+        self.poll_annotations();
         if self.tour.is_some() {
             tour::step(self, ui.ctx());
         }
@@ -465,7 +469,13 @@ impl KioskApp {
             Screen::Processing => self.processing_screen(ui),
             Screen::Preview => self.preview_screen(ui),
             Screen::Sides => self.sides_screen(ui),
-            Screen::Annotate => self.preview_screen(ui),
+            Screen::Annotate => {
+                self.collect_view(ui.ctx());
+                if self.preview.dirty {
+                    self.request_view();
+                }
+                self.annotate_screen(ui);
+            }
         });
         // Keep polling while anything runs in the background.
         if self.job.is_some()

@@ -46,7 +46,7 @@ pub struct PreviewUi {
     texture: Option<egui::TextureHandle>,
     requested: u64,
     shown: u64,
-    dirty: bool,
+    pub(super) dirty: bool,
     pub selected: usize,
     pub zoom: f32,
     pub pan: Vec2,
@@ -151,7 +151,7 @@ impl KioskApp {
         }
     }
 
-    fn request_view(&mut self) {
+    pub(super) fn request_view(&mut self) {
         let Some(maps) = self.maps.clone() else {
             return;
         };
@@ -179,7 +179,7 @@ impl KioskApp {
         self.preview.dirty = false;
     }
 
-    fn collect_view(&mut self, ctx: &egui::Context) {
+    pub(super) fn collect_view(&mut self, ctx: &egui::Context) {
         let Some(r) = &self.preview.renderer else {
             return;
         };
@@ -266,39 +266,50 @@ impl KioskApp {
         });
     }
 
-    fn picture(&mut self, ui: &mut egui::Ui, rect: Rect, resp: &egui::Response) {
+    /// Draws the relit picture into `rect` with the view's zoom and pan
+    /// (pinch or ctrl + wheel zooms, two-finger scroll pans); returns where
+    /// the picture lies on screen.
+    pub(super) fn draw_relit(&mut self, ui: &mut egui::Ui, rect: Rect) -> Option<Rect> {
         let painter = ui.painter_at(rect);
         painter.rect_filled(rect, 0.0, Color32::from_gray(12));
-        let centre = rect.center();
-        let radius = rect.width().min(rect.height()) / 2.0 * 0.95;
-        // Pinch (or ctrl + wheel) zooms; two-finger scroll pans.
-        let (zoom_delta, scroll) = ui.input(|i| (i.zoom_delta(), i.smooth_scroll_delta));
-        if resp.contains_pointer() {
+        let (zoom_delta, scroll, hover) =
+            ui.input(|i| (i.zoom_delta(), i.smooth_scroll_delta, i.pointer.hover_pos()));
+        if hover.is_some_and(|p| rect.contains(p)) {
             if zoom_delta != 1.0 {
                 self.preview.zoom = (self.preview.zoom * zoom_delta).clamp(0.5, 16.0);
             }
             self.preview.pan += scroll;
         }
-        if let Some(t) = &self.preview.texture {
-            let size = t.size_vec2();
-            let fit = (rect.width() / size.x).min(rect.height() / size.y);
-            let shown =
-                Rect::from_center_size(centre + self.preview.pan, size * fit * self.preview.zoom);
-            painter.image(
-                t.id(),
-                shown,
-                Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)),
-                Color32::WHITE,
-            );
-        } else {
+        let Some(t) = &self.preview.texture else {
             painter.text(
-                centre,
+                rect.center(),
                 egui::Align2::CENTER_CENTER,
                 "Relighting…",
                 egui::FontId::proportional(28.0),
                 Color32::WHITE,
             );
-        }
+            return None;
+        };
+        let size = t.size_vec2();
+        let fit = (rect.width() / size.x).min(rect.height() / size.y);
+        let shown = Rect::from_center_size(
+            rect.center() + self.preview.pan,
+            size * fit * self.preview.zoom,
+        );
+        painter.image(
+            t.id(),
+            shown,
+            Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)),
+            Color32::WHITE,
+        );
+        Some(shown)
+    }
+
+    fn picture(&mut self, ui: &mut egui::Ui, rect: Rect, resp: &egui::Response) {
+        self.draw_relit(ui, rect);
+        let painter = ui.painter_at(rect);
+        let centre = rect.center();
+        let radius = rect.width().min(rect.height()) / 2.0 * 0.95;
         // The light handles.
         if resp.drag_started() {
             let p = resp.interact_pointer_pos().unwrap_or(centre);
@@ -515,6 +526,9 @@ impl KioskApp {
         ui.separator();
         ui.label(RichText::new("Then").strong());
         ui.horizontal_wrapped(|ui| {
+            if theme::button(ui, "Annotate", true).clicked() {
+                self.go(Screen::Annotate);
+            }
             if theme::button(ui, "All sides", true).clicked() {
                 self.sides.reset();
                 self.go(Screen::Sides);

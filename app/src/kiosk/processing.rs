@@ -20,7 +20,7 @@ impl KioskApp {
         }
         match &self.background_progress {
             Some((stage, done, total, eta)) => {
-                ui.label("Full resolution:");
+                ui.label(RichText::new("Step 2 of 2: full resolution.").size(24.0));
                 theme::progress(ui, stage, *done, *total, *eta);
             }
             None if self.background.is_some() => {

@@ -63,6 +63,7 @@ impl KioskApp {
             .collect();
         if !self.sides.loading && self.side_job.is_none() {
             self.sides.loading = true;
+            self.load_all_sides_annotations();
             let list: Vec<(usize, std::path::PathBuf)> = records
                 .iter()
                 .enumerate()

@@ -94,16 +94,22 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             next = true;
         }
         3 if settled => {
-            app.go(Screen::Tablet);
+            app.start_calibration();
+            next = true;
+        }
+        4 if app.saved.screen == Screen::Tablet && app.job.is_none() => {
             app.saved.museum_number = "BM 92670".into();
             next = true;
         }
-        4 if settled => {
+        5 if settled => {
             shoot(app, ctx, "3-tablet");
+            next = true;
+        }
+        6 if settled => {
             app.start_capture(false);
             next = true;
         }
-        5 if app
+        7 if app
             .progress
             .as_ref()
             .is_some_and(|p| p.1 * 2 >= p.2 && p.2 > 0) =>
@@ -111,13 +117,13 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             shoot(app, ctx, "4-capture");
             next = true;
         }
-        6 if app.saved.screen == Screen::Processing || app.saved.screen == Screen::Preview => {
+        8 if app.saved.screen == Screen::Processing || app.saved.screen == Screen::Preview => {
             if app.saved.screen == Screen::Processing {
                 shoot(app, ctx, "5-processing");
             }
             next = true;
         }
-        7 if app.saved.screen == Screen::Preview
+        9 if app.saved.screen == Screen::Preview
             && app.preview.has_picture()
             && app.saved.results.is_some() =>
         {
@@ -140,20 +146,26 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             app.preview.invalidate();
             next = true;
         }
-        8 if settled && !app.preview.waiting() => {
+        10 if settled && !app.preview.waiting() => {
             shoot(app, ctx, "6-relight");
             next = true;
         }
-        9 if settled => {
+        // The reverse too, so that the sides can be seen side by side.
+        11 if settled => {
+            app.next_side();
+            app.start_capture(false);
+            next = true;
+        }
+        12 if app.saved.screen == Screen::Preview && app.saved.results.is_some() => {
             app.sides.reset();
             app.go(Screen::Sides);
             next = true;
         }
-        10 if settled && app.sides.shown() > 0 => {
+        13 if settled && app.sides.shown() > 1 => {
             shoot(app, ctx, "7-sides");
             next = true;
         }
-        11 if settled => {
+        14 if settled => {
             if let Some(t) = &mut app.tour {
                 t.done = true;
             }

@@ -1,0 +1,685 @@
+//! Annotation on the relit view: draw a box or a polygon, type a reading,
+//! a transliteration line or a comment, and it is stored (with the light
+//! setup it was made under) in the annotation database through the
+//! `annotations` plugin. The list jumps to any annotation; the sides screen
+//! shows every side's. Database calls run on the `wedgelight-annotations`
+//! thread, so a database busy with another writer never stalls the UI.
+
+use std::path::PathBuf;
+use std::sync::mpsc::{self, Receiver, Sender};
+
+use egui::{pos2, vec2, Color32, Rect, RichText, Sense, Stroke};
+use serde_json::{json, Value};
+use wedgelight_plugin_api::Kind;
+
+use super::theme;
+use super::{KioskApp, Screen};
+
+/// What the UI asks of the database thread.
+#[derive(Debug, Clone)]
+pub enum DbRequest {
+    /// Find or make the tablet and side, and list the side's annotations.
+    OpenSide {
+        museum_number: String,
+        side: String,
+        source: String,
+        results: String,
+    },
+    /// Store an annotation on a side, then list the side's again.
+    Put {
+        side_id: i64,
+        annotation: Value,
+        author: String,
+    },
+    /// Every annotation of every side of a tablet, by side name.
+    AllSides { museum_number: String },
+}
+
+/// What it answers.
+#[derive(Debug, Clone)]
+pub enum DbAnswer {
+    Side {
+        side_id: i64,
+        annotations: Vec<Value>,
+    },
+    AllSides(Vec<(String, Vec<Value>)>),
+    Failed(String),
+}
+
+/// The database thread's handle.
+#[derive(Debug)]
+pub struct Db {
+    tx: Sender<DbRequest>,
+    rx: Receiver<DbAnswer>,
+    pub pending: usize,
+}
+
+impl Db {
+    /// Starts the thread over the database file `path`.
+    pub fn start(path: PathBuf) -> Result<Self, String> {
+        let (tx, req_rx) = mpsc::channel::<DbRequest>();
+        let (ans_tx, rx) = mpsc::channel();
+        std::thread::Builder::new()
+            .name("wedgelight-annotations".into())
+            .spawn(move || serve(&path, &req_rx, &ans_tx))
+            .map_err(|e| format!("the annotation thread cannot start: {e}"))?;
+        Ok(Self { tx, rx, pending: 0 })
+    }
+
+    pub fn send(&mut self, r: DbRequest) {
+        if self.tx.send(r).is_ok() {
+            self.pending += 1;
+        }
+    }
+
+    pub fn poll(&mut self) -> Vec<DbAnswer> {
+        let out: Vec<DbAnswer> = self.rx.try_iter().collect();
+        self.pending = self.pending.saturating_sub(out.len());
+        out
+    }
+}
+
+fn serve(path: &std::path::Path, rx: &Receiver<DbRequest>, tx: &Sender<DbAnswer>) {
+    let host = crate::plugins::PluginArgs::default().host();
+    let Some(plugin) = host.find(Kind::AnnotationStore, "annotations") else {
+        let _ = tx.send(DbAnswer::Failed(
+            "the annotation store plugin `annotations` was not found beside the kiosk; annotations cannot be saved".into(),
+        ));
+        return;
+    };
+    let db = path.display().to_string();
+    let ask = |op: &str, mut fields: Value| -> Result<Value, String> {
+        fields["version"] = Value::from(wedgelight_plugin_api::JSON_VERSION);
+        fields["db"] = Value::from(db.as_str());
+        fields["op"] = Value::from(op);
+        let answer = plugin.request(&fields.to_string()).map_err(|e| e.message)?;
+        serde_json::from_str(&answer)
+            .map_err(|e| format!("the annotation store answered with invalid JSON: {e}"))
+    };
+    let records = |v: &Value| {
+        v.get("records")
+            .and_then(Value::as_array)
+            .cloned()
+            .unwrap_or_default()
+    };
+    let tablet_id = |museum: &str, create: bool| -> Result<Option<i64>, String> {
+        let found = ask("find_tablets", json!({ "museum_number": museum }))?;
+        if let Some(id) = records(&found)
+            .first()
+            .and_then(|t| t.get("id"))
+            .and_then(Value::as_i64)
+        {
+            return Ok(Some(id));
+        }
+        if !create {
+            return Ok(None);
+        }
+        let made = ask(
+            "put_tablet",
+            json!({ "tablet": { "museum_number": museum }, "author": "kiosk" }),
+        )?;
+        Ok(made.get("id").and_then(Value::as_i64))
+    };
+    let side_annotations = |side_id: i64| -> Result<Vec<Value>, String> {
+        Ok(records(&ask(
+            "list_annotations",
+            json!({ "side_id": side_id }),
+        )?))
+    };
+    for req in rx {
+        let answer = (|| -> Result<DbAnswer, String> {
+            match req {
+                DbRequest::OpenSide {
+                    museum_number,
+                    side,
+                    source,
+                    results,
+                } => {
+                    let tid =
+                        tablet_id(&museum_number, true)?.ok_or("the tablet could not be stored")?;
+                    let sides = records(&ask("list_sides", json!({ "tablet_id": tid }))?);
+                    let existing = sides
+                        .iter()
+                        .find(|s| s.get("side").and_then(Value::as_str) == Some(side.as_str()))
+                        .and_then(|s| s.get("id"))
+                        .and_then(Value::as_i64);
+                    let side_id = match existing {
+                        Some(id) => id,
+                        None => ask(
+                            "put_side",
+                            json!({ "side": { "tablet_id": tid, "side": side, "source": source, "results": results }, "author": "kiosk" }),
+                        )?
+                        .get("id")
+                        .and_then(Value::as_i64)
+                        .ok_or("the side could not be stored")?,
+                    };
+                    Ok(DbAnswer::Side {
+                        side_id,
+                        annotations: side_annotations(side_id)?,
+                    })
+                }
+                DbRequest::Put {
+                    side_id,
+                    annotation,
+                    author,
+                } => {
+                    ask(
+                        "put_annotation",
+                        json!({ "annotation": annotation, "author": author }),
+                    )?;
+                    Ok(DbAnswer::Side {
+                        side_id,
+                        annotations: side_annotations(side_id)?,
+                    })
+                }
+                DbRequest::AllSides { museum_number } => {
+                    let mut all = Vec::new();
+                    if let Some(tid) = tablet_id(&museum_number, false)? {
+                        for s in records(&ask("list_sides", json!({ "tablet_id": tid }))?) {
+                            let name = s
+                                .get("side")
+                                .and_then(Value::as_str)
+                                .unwrap_or("?")
+                                .to_owned();
+                            if let Some(id) = s.get("id").and_then(Value::as_i64) {
+                                all.push((name, side_annotations(id)?));
+                            }
+                        }
+                    }
+                    Ok(DbAnswer::AllSides(all))
+                }
+            }
+        })();
+        let sent = tx.send(answer.unwrap_or_else(DbAnswer::Failed));
+        if sent.is_err() {
+            break;
+        }
+    }
+    let _ = ask("close", json!({}));
+}
+
+/// The kinds of text, as (button, record kind).
+pub const KINDS: [(&str, &str); 3] = [
+    ("Sign reading", "reading"),
+    ("Transliteration", "transliteration"),
+    ("Comment", "comment"),
+];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Tool {
+    #[default]
+    Box,
+    Polygon,
+}
+
+/// The annotation screen's state.
+#[derive(Debug, Default)]
+pub struct AnnotateUi {
+    pub db: Option<Db>,
+    pub tool: Tool,
+    /// The region being drawn, in image pixels.
+    pub points: Vec<[f32; 2]>,
+    drag_from: Option<[f32; 2]>,
+    pub text: String,
+    pub kind: usize,
+    pub author: String,
+    pub side_id: Option<i64>,
+    pub annotations: Vec<Value>,
+    /// Annotations of every side of the tablet (the sides screen).
+    pub all_sides: Vec<(String, Vec<Value>)>,
+    pub selected: Option<i64>,
+    opened_for: Option<(String, String)>,
+}
+
+impl AnnotateUi {
+    fn db(&mut self, dir: &std::path::Path) -> Result<&mut Db, String> {
+        if self.db.is_none() {
+            self.db = Some(Db::start(dir.join("annotations.sqlite"))?);
+        }
+        self.db.as_mut().ok_or_else(|| "no database".to_owned())
+    }
+
+    /// The region being drawn, as a record region.
+    #[must_use]
+    pub fn region(&self) -> Option<Value> {
+        match self.tool {
+            Tool::Box if self.points.len() == 2 => {
+                let [a, b] = [self.points[0], self.points[1]];
+                let (x, y) = (a[0].min(b[0]), a[1].min(b[1]));
+                let (w, h) = ((a[0] - b[0]).abs(), (a[1] - b[1]).abs());
+                (w >= 1.0 && h >= 1.0)
+                    .then(|| json!({ "box": [x.round(), y.round(), w.round(), h.round()] }))
+            }
+            Tool::Polygon if self.points.len() >= 3 => Some(json!({
+                "polygon": self.points.iter().map(|p| [p[0].round(), p[1].round()]).collect::<Vec<_>>()
+            })),
+            _ => None,
+        }
+    }
+}
+
+/// A record region's outline, in image pixels.
+#[must_use]
+pub fn outline(region: &Value) -> Vec<[f32; 2]> {
+    let num = |v: &Value| v.as_f64().unwrap_or(0.0) as f32;
+    if let Some(b) = region.get("box").and_then(Value::as_array) {
+        if b.len() == 4 {
+            let (x, y, w, h) = (num(&b[0]), num(&b[1]), num(&b[2]), num(&b[3]));
+            return vec![[x, y], [x + w, y], [x + w, y + h], [x, y + h]];
+        }
+    }
+    region
+        .get("polygon")
+        .and_then(Value::as_array)
+        .map(|pts| {
+            pts.iter()
+                .filter_map(Value::as_array)
+                .filter(|p| p.len() == 2)
+                .map(|p| [num(&p[0]), num(&p[1])])
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Draws annotation outlines over a picture of `image_size` shown in `shown`.
+pub fn draw_outlines(
+    painter: &egui::Painter,
+    shown: Rect,
+    image_size: [usize; 2],
+    annotations: &[Value],
+    selected: Option<i64>,
+) {
+    let to_screen = |p: [f32; 2]| {
+        pos2(
+            shown.min.x + p[0] / image_size[0].max(1) as f32 * shown.width(),
+            shown.min.y + p[1] / image_size[1].max(1) as f32 * shown.height(),
+        )
+    };
+    for a in annotations {
+        let pts: Vec<egui::Pos2> = a
+            .get("region")
+            .map(outline)
+            .unwrap_or_default()
+            .into_iter()
+            .map(to_screen)
+            .collect();
+        if pts.len() < 2 {
+            continue;
+        }
+        let is_sel = a
+            .get("id")
+            .and_then(Value::as_i64)
+            .is_some_and(|id| Some(id) == selected);
+        let colour = if is_sel {
+            theme::ACCENT
+        } else {
+            Color32::from_rgb(80, 220, 255)
+        };
+        let mut closed = pts.clone();
+        closed.push(pts[0]);
+        painter.add(egui::Shape::line(
+            closed,
+            Stroke::new(if is_sel { 4.0 } else { 2.5 }, colour),
+        ));
+    }
+}
+
+fn summary(a: &Value) -> String {
+    let kind = a
+        .pointer("/body/kind")
+        .and_then(Value::as_str)
+        .unwrap_or("note");
+    let text = a
+        .pointer("/body/text")
+        .and_then(Value::as_str)
+        .unwrap_or("");
+    let short: String = text.chars().take(40).collect();
+    format!(
+        "{kind}: {short}{}",
+        if text.chars().count() > 40 { "…" } else { "" }
+    )
+}
+
+impl KioskApp {
+    /// Collects the database thread's answers.
+    pub(super) fn poll_annotations(&mut self) {
+        let Some(db) = &mut self.annotate.db else {
+            return;
+        };
+        for a in db.poll() {
+            match a {
+                DbAnswer::Side {
+                    side_id,
+                    annotations,
+                } => {
+                    self.annotate.side_id = Some(side_id);
+                    self.annotate.annotations = annotations;
+                }
+                DbAnswer::AllSides(all) => self.annotate.all_sides = all,
+                DbAnswer::Failed(e) => self.error = Some(super::UserError::new(e, None)),
+            }
+        }
+    }
+
+    fn open_side_in_db(&mut self) {
+        let key = (self.saved.museum_number.clone(), self.saved.side.clone());
+        if self.annotate.opened_for.as_ref() == Some(&key) {
+            return;
+        }
+        self.annotate.opened_for = Some(key);
+        self.annotate.side_id = None;
+        self.annotate.annotations.clear();
+        let source = self
+            .saved
+            .capture
+            .as_ref()
+            .map(|c| c.display().to_string())
+            .unwrap_or_default();
+        let results = self
+            .saved
+            .results
+            .as_ref()
+            .map(|c| c.display().to_string())
+            .unwrap_or_default();
+        let req = DbRequest::OpenSide {
+            museum_number: self.saved.museum_number.clone(),
+            side: self.saved.side.clone(),
+            source,
+            results,
+        };
+        match self.annotate.db(&self.dir) {
+            Ok(db) => db.send(req),
+            Err(e) => self.error = Some(super::UserError::new(e, None)),
+        }
+    }
+
+    /// Asks for every side's annotations (the sides screen).
+    pub(super) fn load_all_sides_annotations(&mut self) {
+        let req = DbRequest::AllSides {
+            museum_number: self.saved.museum_number.clone(),
+        };
+        match self.annotate.db(&self.dir) {
+            Ok(db) => db.send(req),
+            Err(e) => self.error = Some(super::UserError::new(e, None)),
+        }
+    }
+
+    /// Stores the region drawn and the note typed.
+    pub fn save_annotation(&mut self) {
+        let (Some(region), Some(side_id)) = (self.annotate.region(), self.annotate.side_id) else {
+            return;
+        };
+        let text = self.annotate.text.trim().to_owned();
+        if text.is_empty() {
+            return;
+        }
+        let kind = KINDS[self.annotate.kind.min(KINDS.len() - 1)].1;
+        let author = if self.annotate.author.trim().is_empty() {
+            "kiosk".to_owned()
+        } else {
+            self.annotate.author.trim().to_owned()
+        };
+        let annotation = json!({
+            "side_id": side_id,
+            "region": region,
+            "body": { "kind": kind, "text": text, "language": if kind == "comment" { "en" } else { "akk-Latn" } },
+            "author": author,
+            "created": wedgelight_processing::time::now_rfc3339(),
+            // What the annotator saw: the lights and the style.
+            "light_setup": self.saved.setup,
+            "style": self.style_name(),
+        });
+        let req = DbRequest::Put {
+            side_id,
+            annotation,
+            author,
+        };
+        match self.annotate.db(&self.dir) {
+            Ok(db) => db.send(req),
+            Err(e) => self.error = Some(super::UserError::new(e, None)),
+        }
+        self.annotate.points.clear();
+        self.annotate.text.clear();
+        self.notice = Some("Annotation saved.".into());
+    }
+
+    pub(super) fn annotate_screen(&mut self, ui: &mut egui::Ui) {
+        self.open_side_in_db();
+        let Some(maps) = self.maps.clone() else {
+            ui.heading("No result to annotate yet");
+            return;
+        };
+        ui.heading(format!(
+            "Annotate {} · {}",
+            self.saved.museum_number, self.saved.side
+        ));
+        if !maps.full_resolution {
+            ui.label(RichText::new("Annotation opens once the full resolution is ready (regions are in its pixels).").color(theme::ACCENT));
+            if let Some((stage, done, total, eta)) = &self.background_progress {
+                theme::progress(ui, stage, *done, *total, *eta);
+            }
+            if theme::primary(ui, "Back to relighting", true).clicked() {
+                self.go(Screen::Preview);
+            }
+            return;
+        }
+        let avail = ui.available_size();
+        let controls_w = 400.0_f32.min(avail.x * 0.4);
+        ui.horizontal_top(|ui| {
+            let (rect, resp) = ui.allocate_exact_size(
+                vec2(avail.x - controls_w - 16.0, avail.y),
+                Sense::click_and_drag(),
+            );
+            let shown = self.draw_relit(ui, rect);
+            if let Some(shown) = shown {
+                self.draw_region_input(ui, rect, shown, &resp, [maps.width, maps.height]);
+            }
+            ui.vertical(|ui| {
+                egui::ScrollArea::vertical()
+                    .id_salt("annotate-controls")
+                    .show(ui, |ui| {
+                        ui.set_width(controls_w);
+                        self.annotate_controls(ui, [maps.width, maps.height], rect);
+                    });
+            });
+        });
+    }
+
+    fn draw_region_input(
+        &mut self,
+        ui: &egui::Ui,
+        rect: Rect,
+        shown: Rect,
+        resp: &egui::Response,
+        size: [usize; 2],
+    ) {
+        let to_image = |p: egui::Pos2| {
+            [
+                ((p.x - shown.min.x) / shown.width() * size[0] as f32).clamp(0.0, size[0] as f32),
+                ((p.y - shown.min.y) / shown.height() * size[1] as f32).clamp(0.0, size[1] as f32),
+            ]
+        };
+        match self.annotate.tool {
+            Tool::Box => {
+                if resp.drag_started() {
+                    if let Some(p) = resp.interact_pointer_pos() {
+                        self.annotate.drag_from = Some(to_image(p));
+                    }
+                }
+                if let (Some(from), Some(p)) =
+                    (self.annotate.drag_from, resp.interact_pointer_pos())
+                {
+                    if resp.dragged() || resp.drag_stopped() {
+                        self.annotate.points = vec![from, to_image(p)];
+                    }
+                }
+                if resp.drag_stopped() {
+                    self.annotate.drag_from = None;
+                }
+            }
+            Tool::Polygon => {
+                if resp.clicked() {
+                    if let Some(p) = resp.interact_pointer_pos() {
+                        self.annotate.points.push(to_image(p));
+                    }
+                }
+            }
+        }
+        let painter = ui.painter_at(rect);
+        draw_outlines(
+            &painter,
+            shown,
+            size,
+            &self.annotate.annotations,
+            self.annotate.selected,
+        );
+        // The region being drawn.
+        let pts: Vec<egui::Pos2> = match (self.annotate.tool, self.annotate.points.len()) {
+            (Tool::Box, 2) => outline(&{
+                let [a, b] = [self.annotate.points[0], self.annotate.points[1]];
+                let corners = [
+                    a[0].min(b[0]),
+                    a[1].min(b[1]),
+                    (a[0] - b[0]).abs(),
+                    (a[1] - b[1]).abs(),
+                ];
+                json!({ "box": corners })
+            })
+            .into_iter()
+            .map(|p| {
+                pos2(
+                    shown.min.x + p[0] / size[0] as f32 * shown.width(),
+                    shown.min.y + p[1] / size[1] as f32 * shown.height(),
+                )
+            })
+            .collect(),
+            _ => self
+                .annotate
+                .points
+                .iter()
+                .map(|p| {
+                    pos2(
+                        shown.min.x + p[0] / size[0] as f32 * shown.width(),
+                        shown.min.y + p[1] / size[1] as f32 * shown.height(),
+                    )
+                })
+                .collect(),
+        };
+        for p in &pts {
+            painter.circle_filled(*p, 6.0, theme::ACCENT);
+        }
+        if pts.len() >= 2 {
+            let mut line = pts.clone();
+            if self.annotate.tool == Tool::Box || pts.len() >= 3 {
+                line.push(pts[0]);
+            }
+            painter.add(egui::Shape::line(line, Stroke::new(3.0, theme::ACCENT)));
+        }
+    }
+
+    fn annotate_controls(&mut self, ui: &mut egui::Ui, size: [usize; 2], rect: Rect) {
+        ui.label(RichText::new("Draw").strong());
+        ui.horizontal_wrapped(|ui| {
+            if theme::choice(ui, self.annotate.tool == Tool::Box, "Box").clicked() {
+                self.annotate.tool = Tool::Box;
+                self.annotate.points.clear();
+            }
+            if theme::choice(ui, self.annotate.tool == Tool::Polygon, "Polygon").clicked() {
+                self.annotate.tool = Tool::Polygon;
+                self.annotate.points.clear();
+            }
+            if theme::button(ui, "Clear region", !self.annotate.points.is_empty()).clicked() {
+                self.annotate.points.clear();
+            }
+        });
+        ui.label(
+            RichText::new(match self.annotate.tool {
+                Tool::Box => "Drag across the signs to draw a box.",
+                Tool::Polygon => "Tap the corners one by one (three or more).",
+            })
+            .size(18.0)
+            .color(theme::MUTED),
+        );
+        ui.horizontal_wrapped(|ui| {
+            for (i, (label, _)) in KINDS.iter().enumerate() {
+                if theme::choice(ui, self.annotate.kind == i, label).clicked() {
+                    self.annotate.kind = i;
+                }
+            }
+        });
+        let label = ui.label("Note");
+        ui.add(
+            egui::TextEdit::multiline(&mut self.annotate.text)
+                .hint_text("e.g. {d}UTU ša₂-ṭu-ur")
+                .desired_rows(2)
+                .desired_width(f32::INFINITY),
+        )
+        .labelled_by(label.id);
+        ui.horizontal(|ui| {
+            let label = ui.label("Your name");
+            ui.add(
+                egui::TextEdit::singleline(&mut self.annotate.author)
+                    .desired_width(180.0)
+                    .min_size(vec2(180.0, theme::TOUCH_PX)),
+            )
+            .labelled_by(label.id);
+        });
+        let ready = self.annotate.region().is_some()
+            && !self.annotate.text.trim().is_empty()
+            && self.annotate.side_id.is_some();
+        if theme::primary(ui, "Save annotation", ready).clicked() {
+            self.save_annotation();
+        }
+        ui.separator();
+        ui.label(
+            RichText::new(format!(
+                "Annotations on this side ({})",
+                self.annotate.annotations.len()
+            ))
+            .strong(),
+        );
+        let list = self.annotate.annotations.clone();
+        for a in &list {
+            let id = a.get("id").and_then(Value::as_i64);
+            if theme::choice(
+                ui,
+                id.is_some() && id == self.annotate.selected,
+                &summary(a),
+            )
+            .clicked()
+            {
+                self.annotate.selected = id;
+                // Jump: centre the region and zoom in on it.
+                let pts = a.get("region").map(outline).unwrap_or_default();
+                if !pts.is_empty() {
+                    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
+                    for p in &pts {
+                        for k in 0..2 {
+                            lo[k] = lo[k].min(p[k]);
+                            hi[k] = hi[k].max(p[k]);
+                        }
+                    }
+                    let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+                    let extent = ((hi[0] - lo[0]) / size[0] as f32)
+                        .max((hi[1] - lo[1]) / size[1] as f32)
+                        .max(0.02);
+                    self.preview.zoom = (0.4 / extent).clamp(1.0, 16.0);
+                    let fit = (rect.width() / size[0] as f32).min(rect.height() / size[1] as f32)
+                        * self.preview.zoom;
+                    self.preview.pan = vec2(
+                        (size[0] as f32 / 2.0 - centre[0]) * fit,
+                        (size[1] as f32 / 2.0 - centre[1]) * fit,
+                    );
+                }
+            }
+        }
+        ui.separator();
+        if theme::button(ui, "Fit view", true).clicked() {
+            self.preview.zoom = 1.0;
+            self.preview.pan = egui::Vec2::ZERO;
+        }
+        if theme::button(ui, "Back to relighting", true).clicked() {
+            self.go(Screen::Preview);
+        }
+    }
+}
