@@ -615,6 +615,12 @@ impl KioskApp {
                 .desired_width(f32::INFINITY),
         )
         .labelled_by(label.id);
+        let ready = self.annotate.region().is_some()
+            && !self.annotate.text.trim().is_empty()
+            && self.annotate.side_id.is_some();
+        if theme::primary(ui, "Save annotation", ready).clicked() {
+            self.save_annotation();
+        }
         ui.horizontal(|ui| {
             let label = ui.label("Your name");
             ui.add(
@@ -624,12 +630,6 @@ impl KioskApp {
             )
             .labelled_by(label.id);
         });
-        let ready = self.annotate.region().is_some()
-            && !self.annotate.text.trim().is_empty()
-            && self.annotate.side_id.is_some();
-        if theme::primary(ui, "Save annotation", ready).clicked() {
-            self.save_annotation();
-        }
         ui.separator();
         ui.label(
             RichText::new(format!(
@@ -681,5 +681,80 @@ impl KioskApp {
         if theme::button(ui, "Back to relighting", true).clicked() {
             self.go(Screen::Preview);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wait(db: &mut Db) -> DbAnswer {
+        for _ in 0..2000 {
+            if let Some(a) = db.poll().into_iter().next() {
+                return a;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        panic!("the annotation thread did not answer");
+    }
+
+    /// The kiosk's database thread against the real plugin (built by
+    /// `cargo build --workspace`, found beside the test binaries' folder).
+    #[test]
+    fn annotations_are_stored_per_side_and_listed_for_every_side() {
+        let plugins = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/debug");
+        if !plugins.join("libwedgelight_plugin_annotations.so").exists() {
+            eprintln!("SKIPPED: the annotations plugin is not built (cargo build --workspace)");
+            return;
+        }
+        std::env::set_var("WEDGELIGHT_PLUGINS", &plugins);
+        let dir = tempfile::tempdir().expect("tmp");
+        let mut db = Db::start(dir.path().join("a.sqlite")).expect("start");
+        let open = |side: &str| DbRequest::OpenSide {
+            museum_number: "BM 92670".into(),
+            side: side.into(),
+            source: format!("/captures/{side}"),
+            results: String::new(),
+        };
+        db.send(open("obverse"));
+        let DbAnswer::Side { side_id, annotations } = wait(&mut db) else {
+            panic!("no side");
+        };
+        assert!(annotations.is_empty());
+        let text = "ᵈUTU ša₂ ṭup-pí ḫa-am-mu-ra-pí₃";
+        db.send(DbRequest::Put {
+            side_id,
+            annotation: json!({"side_id": side_id, "region": {"box": [1, 2, 30, 40]},
+                "body": {"kind": "transliteration", "text": text}, "light_setup": {"lights": []}}),
+            author: "M. Šulgi".into(),
+        });
+        let DbAnswer::Side { annotations, .. } = wait(&mut db) else {
+            panic!("no list");
+        };
+        assert_eq!(annotations.len(), 1);
+        assert_eq!(annotations[0].pointer("/body/text").and_then(Value::as_str), Some(text));
+        // Opening the same side again finds it; the reverse is a new side of the same tablet.
+        db.send(open("obverse"));
+        let DbAnswer::Side { side_id: again, annotations } = wait(&mut db) else {
+            panic!("no side");
+        };
+        assert_eq!((again, annotations.len()), (side_id, 1));
+        db.send(open("reverse"));
+        let DbAnswer::Side { side_id: rev, .. } = wait(&mut db) else {
+            panic!("no side");
+        };
+        assert_ne!(rev, side_id);
+        db.send(DbRequest::AllSides { museum_number: "BM 92670".into() });
+        let DbAnswer::AllSides(all) = wait(&mut db) else {
+            panic!("no sides");
+        };
+        let names: Vec<(&str, usize)> = all.iter().map(|(n, a)| (n.as_str(), a.len())).collect();
+        assert_eq!(names, vec![("obverse", 1), ("reverse", 0)]);
+        let region = outline(&annotations_of(&all, "obverse")[0]["region"]);
+        assert_eq!(region, vec![[1.0, 2.0], [31.0, 2.0], [31.0, 42.0], [1.0, 42.0]]);
+    }
+
+    fn annotations_of<'a>(all: &'a [(String, Vec<Value>)], side: &str) -> &'a [Value] {
+        all.iter().find(|(n, _)| n == side).map(|(_, a)| &a[..]).unwrap_or(&[])
     }
 }

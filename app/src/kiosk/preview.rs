@@ -260,6 +260,8 @@ impl KioskApp {
                     .id_salt("preview-controls")
                     .show(ui, |ui| {
                         ui.set_width(controls_w);
+                        // A slider, its value box and its label on one line.
+                        ui.spacing_mut().slider_width = (controls_w - 230.0).max(100.0);
                         self.preview_controls(ui, maps.full_resolution);
                     });
             });

@@ -147,7 +147,24 @@ impl KioskApp {
                             Some(t) => {
                                 let s = t.size_vec2();
                                 let k = (cell.x / s.x).min(cell.y / s.y);
-                                ui.image((t.id(), s * k));
+                                let shown = ui.image((t.id(), s * k)).rect;
+                                // This side's annotations, where they were drawn.
+                                let notes = self
+                                    .annotate
+                                    .all_sides
+                                    .iter()
+                                    .find(|(name, _)| *name == rec.side)
+                                    .map(|(_, n)| n.clone())
+                                    .unwrap_or_default();
+                                let size = self
+                                    .sides
+                                    .maps
+                                    .get(&i)
+                                    .map_or([1, 1], |m| [m.width, m.height]);
+                                super::annotate::draw_outlines(ui.painter(), shown, size, &notes, None);
+                                if !notes.is_empty() {
+                                    ui.label(RichText::new(format!("{} annotations", notes.len())).size(17.0));
+                                }
                             }
                             None => {
                                 let (r, _) = ui.allocate_exact_size(cell, egui::Sense::hover());

@@ -150,22 +150,54 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             shoot(app, ctx, "6-relight");
             next = true;
         }
-        // The reverse too, so that the sides can be seen side by side.
         11 if settled => {
+            app.go(Screen::Annotate);
+            next = true;
+        }
+        12 if settled && app.annotate.side_id.is_some() => {
+            if let Some(m) = &app.maps {
+                let (w, h) = (m.width as f32, m.height as f32);
+                app.annotate.points = vec![[0.18 * w, 0.28 * h], [0.52 * w, 0.42 * h]];
+            }
+            app.annotate.kind = 1;
+            app.annotate.text = "ᵈUTU ša₂ ṭup-pí ḫa-am-mu-ra-pí".into();
+            app.annotate.author = "M. Šulgi".into();
+            app.save_annotation();
+            // A second one, drawn and not yet saved, to show the tools.
+            next = true;
+        }
+        13 if settled && !app.annotate.annotations.is_empty() => {
+            if let Some(m) = &app.maps {
+                let (w, h) = (m.width as f32, m.height as f32);
+                app.annotate.tool = super::annotate::Tool::Polygon;
+                app.annotate.points = vec![[0.55 * w, 0.55 * h], [0.75 * w, 0.52 * h], [0.78 * w, 0.68 * h], [0.58 * w, 0.7 * h]];
+            }
+            app.annotate.kind = 2;
+            app.annotate.text = "erased sign, collate".into();
+            next = true;
+        }
+        14 if settled => {
+            shoot(app, ctx, "7-annotate");
+            next = true;
+        }
+        // The reverse too, so that the sides can be seen side by side.
+        15 if settled => {
+            app.annotate.points.clear();
+            app.annotate.text.clear();
             app.next_side();
             app.start_capture(false);
             next = true;
         }
-        12 if app.saved.screen == Screen::Preview && app.saved.results.is_some() => {
+        16 if app.saved.screen == Screen::Preview && app.saved.results.is_some() => {
             app.sides.reset();
             app.go(Screen::Sides);
             next = true;
         }
-        13 if settled && app.sides.shown() > 1 => {
-            shoot(app, ctx, "7-sides");
+        17 if settled && app.sides.shown() > 1 => {
+            shoot(app, ctx, "8-sides");
             next = true;
         }
-        14 if settled => {
+        18 if settled => {
             if let Some(t) = &mut app.tour {
                 t.done = true;
             }
