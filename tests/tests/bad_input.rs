@@ -257,3 +257,17 @@ fn a_failed_run_keeps_earlier_results() {
         "earlier results must survive"
     );
 }
+
+#[test]
+fn the_kiosk_without_a_display_says_so_and_points_to_the_demo() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = std::process::Command::new(wedgelight_tests::binary())
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .env("WEDGELIGHT_HOME", dir.path())
+        .output()
+        .unwrap();
+    assert_one_sentence_error(&r, "DISPLAY");
+    assert!(String::from_utf8_lossy(&r.stderr).contains("wedgelight demo"));
+    assert_eq!(r.status.code(), Some(2));
+}
