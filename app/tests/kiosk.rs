@@ -1,0 +1,529 @@
+//! The kiosk driven like a person drives it: egui_kittest clicks labelled
+//! widgets, types and drags, on simulated hardware (few LEDs, a small
+//! camera) so that the whole flow runs in seconds. Workers run on threads,
+//! so every wait steps the UI until a condition on the app holds.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant, SystemTime};
+
+use egui::accesskit::{Action, Role};
+use egui_kittest::kittest::{NodeT, Queryable};
+use egui_kittest::Harness;
+use wedgelight::kiosk::{KioskApp, KioskOptions, Saved, Screen};
+use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
+
+/// Generous: CI machines are slow and shared.
+const WAIT: Duration = Duration::from_secs(120);
+const DOME: &str = "mock,leds=24";
+const CAMERA: &str = "mock:160x120";
+
+type Kiosk = Harness<'static, KioskApp>;
+
+fn options(dir: &Path, camera: &str) -> KioskOptions {
+    KioskOptions {
+        dir: dir.to_path_buf(),
+        dome: Some(DOME.into()),
+        camera: Some(camera.into()),
+        windowed: true,
+        tour: None,
+    }
+}
+
+fn kiosk(app: KioskApp) -> Kiosk {
+    // The default fonts have no glyph for the determinative ᵈ of a
+    // transliterated museum number: egui draws a box for it (the kiosk
+    // ships no font with the transliteration signs yet), which kittest
+    // would otherwise turn into a panic.
+    Harness::builder()
+        .with_size([1400.0, 900.0])
+        .allow_missing_glyphs()
+        .build_ui_state(|ui, app: &mut KioskApp| app.show(ui), app)
+}
+
+/// What the kiosk shows, for failure messages.
+fn describe(app: &KioskApp) -> String {
+    format!(
+        "screen {:?}, error {:?}, notice {:?}, warnings {:?}, progress {:?}, background {:?}, jobs: {:?} {:?} {:?}",
+        app.saved.screen,
+        app.error,
+        app.notice,
+        app.warnings,
+        app.progress,
+        app.background_progress,
+        app.job.as_ref().map(|j| j.name),
+        app.background.as_ref().map(|j| j.name),
+        app.side_job.as_ref().map(|j| j.name),
+    )
+}
+
+/// Steps the UI until `done` holds; fails naming `what` after `timeout`.
+fn wait_until(h: &mut Kiosk, what: &str, timeout: Duration, done: impl Fn(&KioskApp) -> bool) {
+    let t0 = Instant::now();
+    loop {
+        h.step();
+        if done(h.state()) {
+            return;
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "waited {timeout:?} for {what}; {}",
+            describe(h.state())
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Clicks the widget labelled `label` as a finger would (at its centre),
+/// after scrolling it into view; fails if it is missing or disabled.
+fn click(h: &mut Kiosk, label: &str) {
+    h.get_by_label(label).scroll_to_me();
+    h.run_steps(10);
+    let node = h.get_by_label(label);
+    assert!(
+        !node.accesskit_node().is_disabled(),
+        "`{label}` is disabled; {}",
+        describe(h.state())
+    );
+    let r = node.rect();
+    assert!(
+        r.min.y >= 0.0 && r.max.y <= 900.0,
+        "`{label}` is off screen at {r:?}"
+    );
+    node.click();
+    h.step();
+    h.step();
+}
+
+/// Whether some label on screen contains `text`.
+fn shows(h: &Kiosk, text: &str) -> bool {
+    h.query_all_by_label_contains(text).next().is_some()
+}
+
+/// Every control on screen is at least 48 px each way (the kiosk's touch rule).
+fn check_touch_sizes(h: &Kiosk, screen: &str) {
+    let mut checked = 0;
+    let mut small = Vec::new();
+    for node in h.root().children_recursive() {
+        let n = node.accesskit_node();
+        // Text is selectable (and so clickable) without being a control.
+        let control = (n.data().supports_action(Action::Click) && n.role() != Role::Label)
+            || n.is_text_input()
+            || matches!(
+                n.role(),
+                Role::Button | Role::CheckBox | Role::Slider | Role::SpinButton | Role::ComboBox
+            );
+        // Scroll bars are thin; a finger scrolls by dragging the content.
+        if !control || n.role() == Role::ScrollBar || n.is_hidden() || n.bounding_box().is_none() {
+            continue;
+        }
+        checked += 1;
+        let r = node.rect();
+        if r.height() < 47.5 || r.width() < 47.5 {
+            small.push(format!(
+                "{:?} {:?} is {:.0}x{:.0}",
+                n.role(),
+                n.label().or_else(|| n.value()).unwrap_or_default(),
+                r.width(),
+                r.height()
+            ));
+        }
+    }
+    assert!(checked > 0, "no controls found on the {screen} screen");
+    assert!(
+        small.is_empty(),
+        "controls under 48 px on the {screen} screen: {small:#?}"
+    );
+}
+
+fn files_with_extension(dir: &Path, ext: &str) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == ext))
+                .collect()
+        })
+        .unwrap_or_default();
+    out.sort();
+    out
+}
+
+/// The frame files saved so far, with their content hash and modification time.
+fn saved_frames(folder: &Path) -> Vec<(String, String, SystemTime)> {
+    let m = Manifest::read(folder).expect("manifest");
+    m.frames
+        .iter()
+        .filter(|f| f.state == FrameState::Ok)
+        .map(|f| {
+            let path = folder.join(&f.file);
+            let bytes = std::fs::read(&path).expect("frame file");
+            let mtime = std::fs::metadata(&path)
+                .and_then(|m| m.modified())
+                .expect("mtime");
+            (
+                f.file.clone(),
+                wedgelight_processing::capture::sha256_hex(&bytes),
+                mtime,
+            )
+        })
+        .collect()
+}
+
+fn assert_capture_complete(folder: &Path, leds: usize) {
+    let m = Manifest::read(folder).expect("manifest");
+    assert_eq!(m.state, CaptureState::Complete, "{}", folder.display());
+    assert_eq!(m.frames.len(), leds);
+    let bad: Vec<_> = m
+        .frames
+        .iter()
+        .filter(|f| f.state != FrameState::Ok)
+        .map(|f| (f.led, f.state))
+        .collect();
+    assert!(bad.is_empty(), "frames not ok: {bad:?}");
+    for f in &m.frames {
+        assert!(folder.join(&f.file).is_file(), "{} missing", f.file);
+    }
+}
+
+/// From the Tablet screen: a museum number and a side, typed and chosen.
+fn fill_tablet(h: &mut Kiosk, number: &str, side: &str) {
+    click(h, "Museum number");
+    h.get_by_label("Museum number").type_text(number);
+    h.step();
+    h.step();
+    assert_eq!(h.state().saved.museum_number, number);
+    click(h, side);
+    assert_eq!(h.state().saved.side, side.to_lowercase());
+}
+
+#[test]
+fn whole_flow_from_hardware_to_export_and_all_sides() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    h.step();
+    assert_eq!(h.state().saved.screen, Screen::Hardware);
+    check_touch_sizes(&h, "Hardware");
+
+    // The simulated choice a person takes; then back to the small devices
+    // the test was started with, for speed.
+    click(&mut h, "Simulated dome and camera (quick, 640x480)");
+    assert_eq!(
+        (
+            h.state().saved.hardware.dome.as_str(),
+            h.state().saved.hardware.camera.as_str()
+        ),
+        ("mock", "mock")
+    );
+    h.state_mut().saved.hardware.dome = DOME.into();
+    h.state_mut().saved.hardware.camera = CAMERA.into();
+
+    click(&mut h, "Next: calibration");
+    assert_eq!(h.state().saved.screen, Screen::Calibration);
+    check_touch_sizes(&h, "Calibration");
+    click(&mut h, "Check exposure");
+    wait_until(&mut h, "the exposure verdict", WAIT, |a| {
+        a.exposure.is_some() && a.job.is_none()
+    });
+    h.step();
+    assert!(
+        shows(&h, "Good:") || shows(&h, "Too dark:") || shows(&h, "Too bright:"),
+        "no exposure verdict on screen"
+    );
+    assert!(shows(&h, "Mean level"));
+
+    click(&mut h, "Calibrate");
+    wait_until(&mut h, "calibration, then the Tablet screen", WAIT, |a| {
+        a.saved.screen == Screen::Tablet
+    });
+    let calibration = h
+        .state()
+        .saved
+        .calibration
+        .clone()
+        .expect("calibration set");
+    assert!(calibration.is_file(), "{}", calibration.display());
+    assert!(calibration.starts_with(dir.path().join("calibrations")));
+    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    h.step();
+    check_touch_sizes(&h, "Tablet");
+
+    let number = "BM 92670 ᵈUTU";
+    fill_tablet(&mut h, number, "Reverse");
+    click(&mut h, "Start capture");
+    assert_eq!(h.state().saved.screen, Screen::Capture);
+    // The dome diagram follows the frames as they are saved.
+    wait_until(&mut h, "the dome diagram of 24 LEDs", WAIT, |a| {
+        a.capture.directions.len() == 24
+    });
+    wait_until(&mut h, "the quick preview", WAIT, |a| a.maps.is_some());
+    {
+        let a = h.state();
+        assert_eq!(a.saved.screen, Screen::Preview, "{}", describe(a));
+        assert!(
+            a.capture.states.iter().all(|s| *s == Some(FrameState::Ok)),
+            "dome diagram: {:?}",
+            a.capture.states
+        );
+        assert!(a.saved.capture_complete);
+        let maps = a.maps.as_ref().expect("maps");
+        assert!(!maps.full_resolution, "the first picture is the quick one");
+        let after = a.preview_after_last_frame_s.expect("time to preview");
+        assert!((0.0..120.0).contains(&after), "{after}");
+    }
+    wait_until(&mut h, "a relit picture", WAIT, |a| {
+        a.preview.has_picture() && !a.preview.waiting()
+    });
+    assert!(shows(&h, "quick preview") || shows(&h, "full resolution"));
+    wait_until(&mut h, "full resolution", WAIT, |a| {
+        a.saved.results.is_some() && a.maps.as_ref().is_some_and(|m| m.full_resolution)
+    });
+    let results = h.state().saved.results.clone().expect("results");
+    assert!(results.join("normals.exr").is_file());
+    let capture = h.state().saved.capture.clone().expect("capture folder");
+    assert_capture_complete(&capture, 24);
+    assert_eq!(
+        Manifest::read(&capture)
+            .expect("manifest")
+            .metadata
+            .get("museum-number")
+            .map(String::as_str),
+        Some(number)
+    );
+    assert!(capture.starts_with(
+        dir.path()
+            .join("tablets")
+            .join("BM_92670_ᵈUTU")
+            .join("reverse")
+    ));
+    h.step();
+    assert!(shows(&h, "full resolution, 160x120"));
+    check_touch_sizes(&h, "Preview");
+
+    // A second light, warm, dragged to the left of the tablet.
+    click(&mut h, "Add light");
+    assert_eq!(h.state().saved.setup.lights.len(), 2);
+    assert_eq!(h.state().preview.selected, 1);
+    click(&mut h, "Warm");
+    assert_eq!(h.state().saved.setup.lights[1].colour, [1.0, 0.8, 0.55]);
+    wait_until(&mut h, "the picture with two lights", WAIT, |a| {
+        !a.preview.waiting()
+    });
+    let before = h.state().saved.setup.lights[1].direction;
+    let first_light = h.state().saved.setup.lights[0].direction;
+    // The picture fills the screen left of the controls.
+    let controls_left = h.get_by_label("Add light").rect().left();
+    let y = h.get_by_label("Add light").rect().center().y + 150.0;
+    let start = egui::pos2(controls_left * 0.5, y);
+    let end = egui::pos2(controls_left * 0.08, y);
+    h.hover_at(start);
+    h.step();
+    h.drag_at(start);
+    h.step();
+    let mut requested = false;
+    for i in 1..=10 {
+        h.hover_at(start.lerp(end, i as f32 / 10.0));
+        h.step();
+        requested |= h.state().preview.waiting();
+    }
+    h.drop_at(end);
+    h.step();
+    h.step();
+    requested |= h.state().preview.waiting();
+    let after = h.state().saved.setup.lights[1].direction;
+    assert_ne!(after, before, "the drag did not move light 2");
+    assert!(after[0] < -0.3, "light 2 should be to the left: {after:?}");
+    assert_eq!(
+        h.state().saved.setup.lights[0].direction,
+        first_light,
+        "light 1 moved"
+    );
+    assert!(requested, "the drag asked for no new picture");
+    wait_until(&mut h, "the picture with the moved light", WAIT, |a| {
+        !a.preview.waiting()
+    });
+    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    // Saved when the drag ends, so a restart keeps the lights.
+    let (stored, _) = Saved::load(dir.path());
+    assert_eq!(stored.setup.lights, h.state().saved.setup.lights);
+
+    click(&mut h, "Wet");
+    assert_eq!(h.state().saved.style, "wet");
+    assert_eq!(Saved::load(dir.path()).0.style, "wet");
+    wait_until(&mut h, "the wet picture", WAIT, |a| !a.preview.waiting());
+
+    click(&mut h, "Name");
+    h.get_by_label("Name").type_text("Raking ᵈUTU");
+    h.step();
+    h.step();
+    click(&mut h, "Save preset");
+    let preset = dir.path().join("presets").join("Raking_ᵈUTU.json");
+    assert!(
+        preset.is_file(),
+        "{} missing; {}",
+        preset.display(),
+        describe(h.state())
+    );
+    let text = std::fs::read_to_string(&preset).expect("preset");
+    assert!(text.contains("Raking ᵈUTU"), "{text}");
+    h.step();
+    assert!(
+        h.query_by_label("Raking ᵈUTU").is_some(),
+        "the saved preset is not offered"
+    );
+
+    click(&mut h, "Export full resolution");
+    wait_until(&mut h, "the export", WAIT, |a| {
+        a.preview.exported.is_some() && a.side_job.is_none()
+    });
+    let exports = results.join("exports");
+    let pngs = files_with_extension(&exports, "png");
+    assert_eq!(pngs.len(), 1, "{pngs:?}");
+    assert_eq!(h.state().preview.exported.as_ref(), Some(&pngs[0]));
+    let img = image::open(&pngs[0]).expect("exported PNG");
+    assert_eq!((img.width(), img.height()), (160, 120));
+    let sidecar = wedgelight::commands::relight::sidecar_path(&pngs[0]);
+    let side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&sidecar).expect("sidecar")).expect("json");
+    assert_eq!(side["style"], "wet");
+    assert_eq!(side["setup"]["lights"].as_array().map(Vec::len), Some(2));
+
+    click(&mut h, "All sides");
+    assert_eq!(h.state().saved.screen, Screen::Sides);
+    wait_until(&mut h, "the side's picture", WAIT, |a| a.sides.shown() == 1);
+    assert!(h.query_by_label("reverse").is_some());
+    check_touch_sizes(&h, "Sides");
+}
+
+#[test]
+fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut h = kiosk(KioskApp::new(&options(
+        dir.path(),
+        "mock:160x120,disconnect-after=10",
+    )));
+    h.step();
+    // No calibration: straight to the tablet (calibration with this camera
+    // would fail the same way).
+    h.state_mut().go(Screen::Tablet);
+    h.step();
+    fill_tablet(&mut h, "K 3375", "Obverse");
+    click(&mut h, "Start capture");
+    wait_until(&mut h, "the camera error", WAIT, |a| {
+        a.error.is_some() && a.job.is_none()
+    });
+    h.step();
+    let err = h.state().error.clone().expect("error");
+    assert!(err.needs_reconnect(), "{err:?}");
+    assert!(
+        shows(&h, "unplugged"),
+        "the device's own words are not shown"
+    );
+    assert!(shows(&h, "What to do: Reconnect"), "{err:?}");
+    assert!(h.query_by_label("Resume capture").is_some());
+    check_touch_sizes(&h, "Capture (interrupted)");
+    let folder = h.state().saved.capture.clone().expect("capture folder");
+    let before = saved_frames(&folder);
+    // Frame 0 is the dark frame, so nine LEDs were saved.
+    assert_eq!(before.len(), 9, "{before:?}");
+    assert_eq!(
+        Manifest::read(&folder).expect("manifest").state,
+        CaptureState::InProgress
+    );
+    // So that a rewritten file would show a later time.
+    std::thread::sleep(Duration::from_millis(50));
+
+    // The person plugs the camera back in.
+    h.state_mut().saved.hardware.camera = CAMERA.into();
+    click(&mut h, "Resume capture");
+    assert!(h.state().error.is_none());
+    wait_until(&mut h, "the resumed capture's preview", WAIT, |a| {
+        a.maps.is_some()
+    });
+    assert_eq!(h.state().saved.screen, Screen::Preview);
+    assert_eq!(h.state().saved.capture.as_ref(), Some(&folder));
+    assert_capture_complete(&folder, 24);
+    let after = saved_frames(&folder);
+    for frame in &before {
+        let now = after.iter().find(|f| f.0 == frame.0).expect("frame kept");
+        assert_eq!(now, frame, "{} was taken again", frame.0);
+    }
+    wait_until(&mut h, "full resolution", WAIT, |a| {
+        a.saved.results.is_some()
+    });
+}
+
+#[test]
+fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
+    let dir = tempfile::tempdir().expect("tmp");
+    // A camera that takes its exposure's time, so the capture can be
+    // paused midway.
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), "mock:160x120,realtime")));
+    h.step();
+    h.state_mut().saved.hardware.exposure_ms = 100.0;
+    h.state_mut().go(Screen::Tablet);
+    h.step();
+    fill_tablet(&mut h, "VAT 10000", "Obverse");
+    click(&mut h, "Start capture");
+    wait_until(&mut h, "a few frames", WAIT, |a| {
+        a.capture
+            .states
+            .iter()
+            .filter(|s| **s == Some(FrameState::Ok))
+            .count()
+            >= 3
+    });
+    check_touch_sizes(&h, "Capture (running)");
+    click(&mut h, "Pause");
+    assert!(h.state().capture.paused);
+    assert!(shows(&h, "Paused"));
+    click(&mut h, "Abort");
+    wait_until(&mut h, "the capture to stop", WAIT, |a| a.job.is_none());
+    h.step();
+    assert!(h.query_by_label("Resume capture").is_some());
+    let folder = h.state().saved.capture.clone().expect("capture folder");
+    let saved = saved_frames(&folder);
+    assert!(
+        (3..24).contains(&saved.len()),
+        "{} frames saved",
+        saved.len()
+    );
+    drop(h);
+
+    // The kiosk is started again on the same folder.
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    h.step();
+    assert_eq!(h.state().saved.screen, Screen::Capture);
+    assert!(
+        shows(&h, &format!("with {} of 24 frames saved", saved.len())),
+        "{}",
+        describe(h.state())
+    );
+    assert_eq!(
+        h.state()
+            .capture
+            .states
+            .iter()
+            .filter(|s| s.is_some())
+            .count(),
+        saved.len(),
+        "the dome diagram shows what was saved"
+    );
+    click(&mut h, "Resume capture");
+    wait_until(&mut h, "the resumed capture's preview", WAIT, |a| {
+        a.maps.is_some()
+    });
+    assert_capture_complete(&folder, 24);
+    let after = saved_frames(&folder);
+    for frame in &saved {
+        assert!(after.contains(frame), "{} was taken again", frame.0);
+    }
+    wait_until(&mut h, "full resolution", WAIT, |a| {
+        a.saved.results.is_some()
+    });
+    // And a third start reopens the results.
+    drop(h);
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    h.step();
+    assert_eq!(h.state().saved.screen, Screen::Preview);
+    assert!(h.state().maps.as_ref().is_some_and(|m| m.full_resolution));
+}
