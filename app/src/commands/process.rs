@@ -92,9 +92,12 @@ pub struct ProcessArgs {
     pub progress_hook: ProgressHook,
 }
 
+/// A function given `(stage, done, total)`.
+pub type ProgressFn = dyn Fn(&str, usize, usize) + Send + Sync;
+
 /// `(stage, done, total)` updates, shared with a thread that shows them.
 #[derive(Clone, Default)]
-pub struct ProgressHook(pub Option<std::sync::Arc<dyn Fn(&str, usize, usize) + Send + Sync>>);
+pub struct ProgressHook(pub Option<std::sync::Arc<ProgressFn>>);
 
 impl std::fmt::Debug for ProgressHook {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {

@@ -187,9 +187,11 @@ mod tests {
     #[test]
     fn state_round_trips_and_a_broken_file_is_kept_aside() {
         let dir = tempfile::tempdir().expect("tmp");
-        let mut s = Saved::default();
-        s.museum_number = "BM 92670 / ᵈUTU".into();
-        s.screen = Screen::Capture;
+        let s = Saved {
+            museum_number: "BM 92670 / ᵈUTU".into(),
+            screen: Screen::Capture,
+            ..Saved::default()
+        };
         s.store(dir.path()).expect("store");
         assert_eq!(Saved::load(dir.path()), (s.clone(), None));
         std::fs::write(Saved::path(dir.path()), "{ not json").expect("write");
