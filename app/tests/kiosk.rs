@@ -30,13 +30,11 @@ fn options(dir: &Path, camera: &str) -> KioskOptions {
 }
 
 fn kiosk(app: KioskApp) -> Kiosk {
-    // The default fonts have no glyph for the determinative ᵈ of a
-    // transliterated museum number: egui draws a box for it (the kiosk
-    // ships no font with the transliteration signs yet), which kittest
-    // would otherwise turn into a panic.
+    // No `allow_missing_glyphs`: kittest fails on a glyph the fonts lack,
+    // so the museum numbers and notes typed below (ᵈ, ₂, š, ḫ) prove the
+    // kiosk's fallback font covers transliterations.
     Harness::builder()
         .with_size([1400.0, 900.0])
-        .allow_missing_glyphs()
         .build_ui_state(|ui, app: &mut KioskApp| app.show(ui), app)
 }
 
@@ -402,10 +400,9 @@ fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
         "mock:160x120,disconnect-after=10",
     )));
     h.step();
-    // No calibration: straight to the tablet (calibration with this camera
-    // would fail the same way).
-    h.state_mut().go(Screen::Tablet);
-    h.step();
+    // No calibration (with this camera it would fail the same way).
+    click(&mut h, "Next: calibration");
+    click(&mut h, "Continue without calibration");
     fill_tablet(&mut h, "K 3375", "Obverse");
     click(&mut h, "Start capture");
     wait_until(&mut h, "the camera error", WAIT, |a| {
@@ -460,8 +457,8 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     let mut h = kiosk(KioskApp::new(&options(dir.path(), "mock:160x120,realtime")));
     h.step();
     h.state_mut().saved.hardware.exposure_ms = 100.0;
-    h.state_mut().go(Screen::Tablet);
-    h.step();
+    click(&mut h, "Next: calibration");
+    click(&mut h, "Continue without calibration");
     fill_tablet(&mut h, "VAT 10000", "Obverse");
     click(&mut h, "Start capture");
     wait_until(&mut h, "a few frames", WAIT, |a| {

@@ -717,7 +717,11 @@ mod tests {
             results: String::new(),
         };
         db.send(open("obverse"));
-        let DbAnswer::Side { side_id, annotations } = wait(&mut db) else {
+        let DbAnswer::Side {
+            side_id,
+            annotations,
+        } = wait(&mut db)
+        else {
             panic!("no side");
         };
         assert!(annotations.is_empty());
@@ -732,10 +736,17 @@ mod tests {
             panic!("no list");
         };
         assert_eq!(annotations.len(), 1);
-        assert_eq!(annotations[0].pointer("/body/text").and_then(Value::as_str), Some(text));
+        assert_eq!(
+            annotations[0].pointer("/body/text").and_then(Value::as_str),
+            Some(text)
+        );
         // Opening the same side again finds it; the reverse is a new side of the same tablet.
         db.send(open("obverse"));
-        let DbAnswer::Side { side_id: again, annotations } = wait(&mut db) else {
+        let DbAnswer::Side {
+            side_id: again,
+            annotations,
+        } = wait(&mut db)
+        else {
             panic!("no side");
         };
         assert_eq!((again, annotations.len()), (side_id, 1));
@@ -744,17 +755,25 @@ mod tests {
             panic!("no side");
         };
         assert_ne!(rev, side_id);
-        db.send(DbRequest::AllSides { museum_number: "BM 92670".into() });
+        db.send(DbRequest::AllSides {
+            museum_number: "BM 92670".into(),
+        });
         let DbAnswer::AllSides(all) = wait(&mut db) else {
             panic!("no sides");
         };
         let names: Vec<(&str, usize)> = all.iter().map(|(n, a)| (n.as_str(), a.len())).collect();
         assert_eq!(names, vec![("obverse", 1), ("reverse", 0)]);
         let region = outline(&annotations_of(&all, "obverse")[0]["region"]);
-        assert_eq!(region, vec![[1.0, 2.0], [31.0, 2.0], [31.0, 42.0], [1.0, 42.0]]);
+        assert_eq!(
+            region,
+            vec![[1.0, 2.0], [31.0, 2.0], [31.0, 42.0], [1.0, 42.0]]
+        );
     }
 
     fn annotations_of<'a>(all: &'a [(String, Vec<Value>)], side: &str) -> &'a [Value] {
-        all.iter().find(|(n, _)| n == side).map(|(_, a)| &a[..]).unwrap_or(&[])
+        all.iter()
+            .find(|(n, _)| n == side)
+            .map(|(_, a)| &a[..])
+            .unwrap_or(&[])
     }
 }

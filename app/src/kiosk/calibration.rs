@@ -82,6 +82,9 @@ impl KioskApp {
             if theme::primary(ui, "Calibrate", !self.busy()).clicked() {
                 self.start_calibration();
             }
+            if theme::button(ui, "Continue without calibration", !self.busy()).clicked() {
+                self.go(Screen::Tablet);
+            }
         });
     }
 

@@ -13,21 +13,29 @@ impl KioskApp {
         ui.add_space(10.0);
         if self.job.is_some() {
             ui.label(
-                RichText::new("Step 1 of 2: a quick preview from the frames decoded during the capture.")
-                    .size(24.0),
+                RichText::new(
+                    "Step 1 of 2: a quick preview from the frames decoded during the capture.",
+                )
+                .size(24.0),
             );
             match &self.progress {
                 Some((stage, done, total, eta)) if stage == "Quick preview" => {
                     theme::progress(ui, stage, *done, *total, *eta);
                 }
                 _ => {
-                    ui.add(egui::ProgressBar::new(0.0).desired_height(36.0).animate(true));
+                    ui.add(
+                        egui::ProgressBar::new(0.0)
+                            .desired_height(36.0)
+                            .animate(true),
+                    );
                 }
             }
             ui.add_space(16.0);
             ui.label(
-                RichText::new("Step 2 of 2, the full resolution, follows while you relight the preview.")
-                    .color(theme::MUTED),
+                RichText::new(
+                    "Step 2 of 2, the full resolution, follows while you relight the preview.",
+                )
+                .color(theme::MUTED),
             );
         }
         match &self.background_progress {

@@ -161,9 +161,18 @@ impl KioskApp {
                                     .maps
                                     .get(&i)
                                     .map_or([1, 1], |m| [m.width, m.height]);
-                                super::annotate::draw_outlines(ui.painter(), shown, size, &notes, None);
+                                super::annotate::draw_outlines(
+                                    ui.painter(),
+                                    shown,
+                                    size,
+                                    &notes,
+                                    None,
+                                );
                                 if !notes.is_empty() {
-                                    ui.label(RichText::new(format!("{} annotations", notes.len())).size(17.0));
+                                    ui.label(
+                                        RichText::new(format!("{} annotations", notes.len()))
+                                            .size(17.0),
+                                    );
                                 }
                             }
                             None => {

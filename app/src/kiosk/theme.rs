@@ -11,7 +11,27 @@ pub const GOOD: Color32 = Color32::from_rgb(90, 200, 110);
 pub const BAD: Color32 = Color32::from_rgb(240, 90, 80);
 pub const MUTED: Color32 = Color32::from_rgb(150, 150, 150);
 
+/// DejaVu Sans (its licence beside it in `app/assets/`): the fallback for
+/// what egui's default fonts lack and transliterations need, such as the
+/// determinative ᵈ, subscript numerals ₂ ₃ and ḫ ṣ ṭ.
+const FALLBACK_FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+
 pub fn apply(ctx: &egui::Context) {
+    use egui::epaint::text::{FontInsert, FontPriority, InsertFontFamily};
+    ctx.add_font(FontInsert::new(
+        "DejaVuSans",
+        egui::FontData::from_static(FALLBACK_FONT),
+        vec![
+            InsertFontFamily {
+                family: egui::FontFamily::Proportional,
+                priority: FontPriority::Lowest,
+            },
+            InsertFontFamily {
+                family: egui::FontFamily::Monospace,
+                priority: FontPriority::Lowest,
+            },
+        ],
+    ));
     ctx.set_theme(egui::Theme::Dark);
     let mut style = (*ctx.global_style()).clone();
     use egui::{FontFamily::Proportional, FontId, TextStyle};

@@ -170,7 +170,12 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             if let Some(m) = &app.maps {
                 let (w, h) = (m.width as f32, m.height as f32);
                 app.annotate.tool = super::annotate::Tool::Polygon;
-                app.annotate.points = vec![[0.55 * w, 0.55 * h], [0.75 * w, 0.52 * h], [0.78 * w, 0.68 * h], [0.58 * w, 0.7 * h]];
+                app.annotate.points = vec![
+                    [0.55 * w, 0.55 * h],
+                    [0.75 * w, 0.52 * h],
+                    [0.78 * w, 0.68 * h],
+                    [0.58 * w, 0.7 * h],
+                ];
             }
             app.annotate.kind = 2;
             app.annotate.text = "erased sign, collate".into();
