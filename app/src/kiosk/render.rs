@@ -98,6 +98,9 @@ impl Drop for Renderer {
 
 fn worker(shared: &(Mutex<Pending>, Condvar), tx: &Sender<Rendered>) {
     let (lock, cv) = shared;
+    // A real GPU renders the live view; a software adapter (lavapipe) is
+    // slower than the CPU renderer, so then the CPU does.
+    let gpu = crate::gpu::GpuRelighter::new().ok().filter(|g| !g.software);
     loop {
         let batch: Vec<(usize, (u64, ViewRequest))> = {
             let mut p = lock.lock().unwrap_or_else(PoisonError::into_inner);
@@ -111,7 +114,10 @@ fn worker(shared: &(Mutex<Pending>, Condvar), tx: &Sender<Rendered>) {
         };
         for (slot, (generation, req)) in batch {
             let t = std::time::Instant::now();
-            let image = render_view(&req);
+            let image = match &gpu {
+                Some(g) => render_view_gpu(g, &req),
+                None => render_view(&req),
+            };
             let sent = tx.send(Rendered {
                 slot,
                 generation,
@@ -141,6 +147,35 @@ pub fn render_view(req: &ViewRequest) -> Result<egui::ColorImage, String> {
         &mut rgba,
     )
     .map_err(|e| e.to_string())?;
+    Ok(egui::ColorImage::from_rgba_unmultiplied(
+        [m.width, m.height],
+        &rgba,
+    ))
+}
+
+/// [`render_view`] on the GPU (the same model; `processing`'s encoding).
+pub fn render_view_gpu(
+    gpu: &crate::gpu::GpuRelighter,
+    req: &ViewRequest,
+) -> Result<egui::ColorImage, String> {
+    let style = Style::parse(&req.style).map_err(|e| e.to_string())?;
+    let m = &req.maps;
+    let linear = gpu.render(
+        &m.normals,
+        &m.albedo,
+        m.width,
+        m.height,
+        &req.setup,
+        &style,
+        &req.options,
+    )?;
+    let rgba: Vec<u8> = linear
+        .iter()
+        .flat_map(|c| {
+            let [r, g, b] = c.map(wedgelight_processing::maps::srgb8);
+            [r, g, b, 255]
+        })
+        .collect();
     Ok(egui::ColorImage::from_rgba_unmultiplied(
         [m.width, m.height],
         &rgba,

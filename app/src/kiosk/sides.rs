@@ -135,7 +135,7 @@ impl KioskApp {
         let avail = ui.available_size();
         let cell = egui::vec2(
             avail.x / cols as f32 - 16.0,
-            (avail.y - 90.0) / records.len().div_ceil(cols).max(1) as f32 - 40.0,
+            (avail.y - 150.0) / records.len().div_ceil(cols).max(1) as f32 - 40.0,
         );
         egui::Grid::new("sides")
             .spacing([12.0, 12.0])
