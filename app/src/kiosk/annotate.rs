@@ -281,6 +281,15 @@ pub fn outline(region: &Value) -> Vec<[f32; 2]> {
         .unwrap_or_default()
 }
 
+/// Where image pixel `p` of a picture of `image_size` shown in `shown` is on screen.
+#[must_use]
+pub fn image_to_screen(shown: Rect, image_size: [usize; 2], p: [f32; 2]) -> egui::Pos2 {
+    pos2(
+        shown.min.x + p[0] / image_size[0].max(1) as f32 * shown.width(),
+        shown.min.y + p[1] / image_size[1].max(1) as f32 * shown.height(),
+    )
+}
+
 /// Draws annotation outlines over a picture of `image_size` shown in `shown`.
 pub fn draw_outlines(
     painter: &egui::Painter,
@@ -289,12 +298,7 @@ pub fn draw_outlines(
     annotations: &[Value],
     selected: Option<i64>,
 ) {
-    let to_screen = |p: [f32; 2]| {
-        pos2(
-            shown.min.x + p[0] / image_size[0].max(1) as f32 * shown.width(),
-            shown.min.y + p[1] / image_size[1].max(1) as f32 * shown.height(),
-        )
-    };
+    let to_screen = |p| image_to_screen(shown, image_size, p);
     for a in annotations {
         let pts: Vec<egui::Pos2> = a
             .get("region")
@@ -534,6 +538,7 @@ impl KioskApp {
             self.annotate.selected,
         );
         // The region being drawn.
+        let to_screen = |p| image_to_screen(shown, size, p);
         let pts: Vec<egui::Pos2> = match (self.annotate.tool, self.annotate.points.len()) {
             (Tool::Box, 2) => outline(&{
                 let [a, b] = [self.annotate.points[0], self.annotate.points[1]];
@@ -546,23 +551,14 @@ impl KioskApp {
                 json!({ "box": corners })
             })
             .into_iter()
-            .map(|p| {
-                pos2(
-                    shown.min.x + p[0] / size[0] as f32 * shown.width(),
-                    shown.min.y + p[1] / size[1] as f32 * shown.height(),
-                )
-            })
+            .map(to_screen)
             .collect(),
             _ => self
                 .annotate
                 .points
                 .iter()
-                .map(|p| {
-                    pos2(
-                        shown.min.x + p[0] / size[0] as f32 * shown.width(),
-                        shown.min.y + p[1] / size[1] as f32 * shown.height(),
-                    )
-                })
+                .copied()
+                .map(to_screen)
                 .collect(),
         };
         for p in &pts {

@@ -658,15 +658,20 @@ impl KioskApp {
         });
     }
 
-    /// The next side of the same tablet.
-    pub fn next_side(&mut self) {
-        let done: Vec<String> = self
-            .saved
+    /// The sides of the current tablet that have results.
+    #[must_use]
+    pub fn sides_done(&self) -> Vec<String> {
+        self.saved
             .sides
             .iter()
             .filter(|s| s.museum_number == self.saved.museum_number)
             .map(|s| s.side.clone())
-            .collect();
+            .collect()
+    }
+
+    /// The next side of the same tablet.
+    pub fn next_side(&mut self) {
+        let done = self.sides_done();
         if let Some(next) = SIDES.iter().find(|s| !done.iter().any(|d| d == *s)) {
             self.saved.side = (*next).to_owned();
         }

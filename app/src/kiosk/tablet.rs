@@ -37,13 +37,7 @@ impl KioskApp {
                 }
             }
         });
-        let done: Vec<String> = self
-            .saved
-            .sides
-            .iter()
-            .filter(|s| s.museum_number == self.saved.museum_number)
-            .map(|s| s.side.clone())
-            .collect();
+        let done = self.sides_done();
         if !done.is_empty() {
             ui.label(format!(
                 "Already captured for this tablet: {}.",
