@@ -579,7 +579,7 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
     })
     .map_err(CliError::new)?;
     let mut capture_s = None;
-    let (maps, after) = loop {
+    let (maps, after, tail, solve) = loop {
         let mut got = None;
         for e in job.drain() {
             match e {
@@ -587,7 +587,9 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
                 JobEvent::Preview {
                     maps,
                     after_last_frame_s,
-                } => got = Some((maps, after_last_frame_s)),
+                    decode_tail_s,
+                    solve_s,
+                } => got = Some((maps, after_last_frame_s, decode_tail_s, solve_s)),
                 JobEvent::Failed { message, .. } => return Err(CliError::new(message)),
                 _ => {}
             }
@@ -637,6 +639,10 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
     println!(
         "  last frame saved -> quick preview maps ({}x{}): {:.2} s",
         maps.width, maps.height, after
+    );
+    println!(
+        "    of which: the decoder's last frames and the capture's tail {tail:.2} s, the manifest and stacking {:.2} s, the solve {solve:.2} s",
+        (after - tail - solve).max(0.0)
     );
     println!(
         "  first relit picture (four lights, wet): {:.1} ms",

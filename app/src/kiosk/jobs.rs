@@ -37,10 +37,13 @@ pub enum JobEvent {
     Exposure(ExposureReport),
     Calibrated(PathBuf),
     Captured(Summary),
-    /// The quick preview, and the seconds from the last frame to it.
+    /// The quick preview, and the seconds from the last frame to it: the
+    /// decoder catching up after the last frame, then the solve.
     Preview {
         maps: Arc<Maps>,
         after_last_frame_s: f64,
+        decode_tail_s: f64,
+        solve_s: f64,
     },
     /// Full-resolution maps from `process`, in this result folder.
     Processed {
@@ -419,7 +422,9 @@ pub fn capture(
             Err(e) => return session_failed(tx, e),
         }
     }
-    let Ok((mut live, errors)) = decoder.join() else {
+    let joined = decoder.join();
+    let decode_tail_s = last_frame.elapsed().as_secs_f64();
+    let Ok((mut live, errors)) = joined else {
         return failed(tx, "the frame decoder stopped unexpectedly".into(), None);
     };
     for e in errors {
@@ -454,11 +459,14 @@ pub fn capture(
         });
     };
     let progress = wedgelight_processing::Progress::new(&report);
+    let t_solve = Instant::now();
     match live.solve(&manifest, cal.as_ref(), &progress) {
         Ok(maps) => {
             let _ = tx.send(JobEvent::Preview {
                 maps: Arc::new(maps),
                 after_last_frame_s: last_frame.elapsed().as_secs_f64(),
+                decode_tail_s,
+                solve_s: t_solve.elapsed().as_secs_f64(),
             });
         }
         Err(e) => failed(tx, e, None),

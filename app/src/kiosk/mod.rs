@@ -391,6 +391,7 @@ impl KioskApp {
             JobEvent::Preview {
                 maps,
                 after_last_frame_s,
+                ..
             } => {
                 self.preview_after_last_frame_s = Some(after_last_frame_s);
                 self.maps = Some(maps);
