@@ -521,6 +521,14 @@ impl KioskApp {
                     .size(17.0)
                     .color(theme::MUTED),
             );
+            // The background processing failed or was interrupted: retry it.
+            if self.background.is_none()
+                && self.saved.capture_complete
+                && theme::button(ui, "Retry full resolution", true).clicked()
+            {
+                self.error = None;
+                self.start_processing();
+            }
         }
         if let Some(p) = &self.preview.exported {
             ui.label(RichText::new(format!("Saved: {}", p.display())).size(17.0));
