@@ -385,10 +385,80 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     assert_eq!(side["style"], "wet");
     assert_eq!(side["setup"]["lights"].as_array().map(Vec::len), Some(2));
 
+    // Annotation: a box dragged over the relit view, a transliteration typed.
+    click(&mut h, "Annotate");
+    assert_eq!(h.state().saved.screen, Screen::Annotate);
+    wait_until(&mut h, "the side in the annotation database", WAIT, |a| {
+        a.annotate.side_id.is_some()
+    });
+    check_touch_sizes(&h, "Annotate");
+    click(&mut h, "Transliteration");
+    let controls_left = h.get_by_label("Box").rect().left();
+    let y0 = h.get_by_label("Box").rect().center().y + 120.0;
+    let (from, to) = (
+        egui::pos2(controls_left * 0.3, y0),
+        egui::pos2(controls_left * 0.6, y0 + 80.0),
+    );
+    h.hover_at(from);
+    h.step();
+    h.drag_at(from);
+    h.step();
+    for i in 1..=8 {
+        h.hover_at(from.lerp(to, i as f32 / 8.0));
+        h.step();
+    }
+    h.drop_at(to);
+    h.step();
+    let region = h.state().annotate.region().expect("a box was drawn");
+    let b = region["box"].as_array().expect("box").clone();
+    assert!(
+        b[2].as_f64().unwrap_or(0.0) > 5.0 && b[3].as_f64().unwrap_or(0.0) > 5.0,
+        "{region}"
+    );
+    let text = "ᵈUTU ša₂ ṭup-pí ḫa-am-mu-ra-pí₃";
+    click(&mut h, "Note");
+    h.get_by_label("Note").type_text(text);
+    h.step();
+    h.step();
+    click(&mut h, "Save annotation");
+    wait_until(&mut h, "the stored annotation", WAIT, |a| {
+        a.annotate.annotations.len() == 1
+    });
+    let stored = h.state().annotate.annotations[0].clone();
+    assert_eq!(stored["body"]["text"], text);
+    assert_eq!(stored["body"]["kind"], "transliteration");
+    assert_eq!(stored["region"], region);
+    // What the annotator saw: the two lights and the wet style.
+    assert_eq!(
+        stored["light_setup"]["lights"].as_array().map(Vec::len),
+        Some(2)
+    );
+    assert_eq!(stored["style"], "wet");
+    assert!(dir.path().join("annotations.sqlite").is_file());
+    // The list jumps to it: the view zooms in.
+    h.step();
+    let zoom_before = h.state().preview.zoom;
+    click(&mut h, &format!("transliteration: {text}"));
+    assert!(
+        h.state().preview.zoom > zoom_before,
+        "the list did not jump to the annotation"
+    );
+    assert_eq!(h.state().annotate.selected, stored["id"].as_i64());
+    click(&mut h, "Back to relighting");
+    assert_eq!(h.state().saved.screen, Screen::Preview);
+
     click(&mut h, "All sides");
     assert_eq!(h.state().saved.screen, Screen::Sides);
     wait_until(&mut h, "the side's picture", WAIT, |a| a.sides.shown() == 1);
     assert!(h.query_by_label("reverse").is_some());
+    wait_until(&mut h, "the side's annotations", WAIT, |a| {
+        a.annotate
+            .all_sides
+            .iter()
+            .any(|(side, notes)| side == "reverse" && notes.len() == 1)
+    });
+    h.step();
+    assert!(shows(&h, "1 annotation"), "{}", describe(h.state()));
     check_touch_sizes(&h, "Sides");
 }
 
