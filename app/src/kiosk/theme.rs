@@ -51,7 +51,10 @@ pub fn apply(ctx: &egui::Context) {
     style.spacing.item_spacing = Vec2::new(14.0, 14.0);
     style.spacing.slider_width = 260.0;
     style.spacing.icon_width = 32.0;
-    style.spacing.scroll.bar_width = 16.0;
+    // Solid, wide scroll bars: always shown and big enough for a finger.
+    style.spacing.scroll = egui::style::ScrollStyle::solid();
+    style.spacing.scroll.bar_width = 28.0;
+    style.spacing.scroll.handle_min_length = TOUCH_PX;
     style.visuals.override_text_color = Some(Color32::from_rgb(240, 240, 235));
     style.visuals.widgets.inactive.bg_stroke = Stroke::new(1.5, Color32::from_gray(110));
     style.visuals.selection.bg_fill = Color32::from_rgb(150, 100, 20);
