@@ -184,3 +184,35 @@ impl LiveStack {
 
 /// Shared maps of one side.
 pub type SharedMaps = Arc<Maps>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_are_shrunk_by_averaging_within_the_preview_size() {
+        assert_eq!(preview_factor(400, 300), 1);
+        assert_eq!(preview_factor(1600, 1200), 4);
+        let f = preview_factor(6000, 4000);
+        assert!((6000 / f) * (4000 / f) <= PREVIEW_PIXELS);
+        let mut live = LiveStack::new();
+        // 8-bit grey in, 16-bit RGB out, each output pixel the mean of its block.
+        let img = image::GrayImage::from_fn(800, 600, |x, _| {
+            image::Luma([if x % 2 == 0 { 0 } else { 255 }])
+        });
+        live.add(3, &DynamicImage::ImageLuma8(img));
+        assert_eq!((live.len(), live.has(3), live.has(4)), (1, true, false));
+        let DynamicImage::ImageRgb16(small) = &live.frames[0].1 else {
+            panic!("not 16-bit RGB");
+        };
+        assert_eq!(small.dimensions(), (400, 300));
+        // Half 0, half 65535 (255 widened): the mean, rounded.
+        assert_eq!(small.get_pixel(10, 10).0, [32768; 3]);
+        // A retake replaces the frame of the same LED.
+        live.add(
+            3,
+            &DynamicImage::ImageLuma8(image::GrayImage::new(800, 600)),
+        );
+        assert_eq!(live.len(), 1);
+    }
+}

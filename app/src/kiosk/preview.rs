@@ -705,3 +705,28 @@ impl KioskApp {
         self.go(Screen::Tablet);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_light_handle_and_its_direction_agree() {
+        let (c, r) = (pos2(400.0, 300.0), 200.0);
+        // Straight overhead at the centre; upper left is -x, +y (y up).
+        assert_eq!(direction_at(c, c, r), [0.0, 0.0, 1.0]);
+        let d = direction_at(pos2(300.0, 200.0), c, r);
+        assert!(d[0] < 0.0 && d[1] > 0.0 && d[2] > 0.0, "{d:?}");
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        assert!((n - 1.0).abs() < 1e-5);
+        let h = handle_at(d, c, r);
+        assert!(
+            (h.x - 300.0).abs() < 1e-3 && (h.y - 200.0).abs() < 1e-3,
+            "{h:?}"
+        );
+        // Beyond the rim the light stays 12° or more above the tablet.
+        let low = direction_at(pos2(400.0 + 5.0 * r, 300.0), c, r);
+        assert!(low[2] >= (12f32).to_radians().sin() - 1e-4, "{low:?}");
+        assert!(low[0] > 0.97 && low[1].abs() < 1e-6);
+    }
+}
