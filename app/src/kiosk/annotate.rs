@@ -482,7 +482,8 @@ impl KioskApp {
                 egui::ScrollArea::vertical()
                     .id_salt("annotate-controls")
                     .show(ui, |ui| {
-                        ui.set_width(controls_w);
+                        // Room for the scroll bar at the screen's edge.
+                        ui.set_width(controls_w - 36.0);
                         self.annotate_controls(ui, [maps.width, maps.height], rect);
                     });
             });

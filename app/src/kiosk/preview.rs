@@ -259,9 +259,10 @@ impl KioskApp {
                 egui::ScrollArea::vertical()
                     .id_salt("preview-controls")
                     .show(ui, |ui| {
-                        ui.set_width(controls_w);
+                        // Room for the scroll bar at the screen's edge.
+                        ui.set_width(controls_w - 36.0);
                         // A slider, its value box and its label on one line.
-                        ui.spacing_mut().slider_width = (controls_w - 230.0).max(100.0);
+                        ui.spacing_mut().slider_width = (controls_w - 266.0).max(100.0);
                         self.preview_controls(ui, maps.full_resolution);
                     });
             });
