@@ -344,11 +344,15 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     let (stored, _) = Saved::load(dir.path());
     assert_eq!(stored.setup.lights, h.state().saved.setup.lights);
 
+    click(&mut h, "Style");
+    check_touch_sizes(&h, "Preview, style");
     click(&mut h, "Wet");
     assert_eq!(h.state().saved.style, "wet");
     assert_eq!(Saved::load(dir.path()).0.style, "wet");
     wait_until(&mut h, "the wet picture", WAIT, |a| !a.preview.waiting());
 
+    click(&mut h, "Presets");
+    check_touch_sizes(&h, "Preview, presets");
     click(&mut h, "Name");
     h.get_by_label("Name").type_text("Raking ᵈUTU");
     h.step();
@@ -369,6 +373,8 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
         "the saved preset is not offered"
     );
 
+    click(&mut h, "Save & next");
+    check_touch_sizes(&h, "Preview, save and next");
     click(&mut h, "Export full resolution");
     wait_until(&mut h, "the export", WAIT, |a| {
         a.preview.exported.is_some() && a.side_job.is_none()

@@ -481,6 +481,8 @@ impl KioskApp {
             ui.vertical(|ui| {
                 egui::ScrollArea::vertical()
                     .id_salt("annotate-controls")
+                    .max_height(avail.y)
+                    .scroll_bar_visibility(egui::scroll_area::ScrollBarVisibility::AlwaysVisible)
                     .show(ui, |ui| {
                         // Room for the scroll bar at the screen's edge.
                         ui.set_width(controls_w - 36.0);
