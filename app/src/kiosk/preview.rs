@@ -254,7 +254,7 @@ impl KioskApp {
             );
         }
         let avail = ui.available_size();
-        let controls_w = 400.0_f32.min(avail.x * 0.4);
+        let controls_w = 440.0_f32.min(avail.x * 0.42);
         ui.horizontal_top(|ui| {
             let (rect, resp) = ui.allocate_exact_size(
                 vec2(avail.x - controls_w - 16.0, avail.y),
@@ -392,8 +392,9 @@ impl KioskApp {
         // One section at a time: everything fits a 1280x800 screen, with
         // no scrolling and no small targets.
         ui.horizontal_wrapped(|ui| {
+            ui.spacing_mut().item_spacing.x = 8.0;
             for (i, name) in SECTIONS.iter().enumerate() {
-                if theme::choice(ui, self.preview.section == i, name).clicked() {
+                if theme::tab(ui, self.preview.section == i, name).clicked() {
                     self.preview.section = i;
                 }
             }

@@ -90,6 +90,11 @@ pub fn choice(ui: &mut egui::Ui, selected: bool, label: &str) -> egui::Response 
     ui.add(egui::Button::selectable(selected, label).min_size(Vec2::new(120.0, TOUCH_PX + 8.0)))
 }
 
+/// A section tab: as tall as any target, only as wide as its label.
+pub fn tab(ui: &mut egui::Ui, selected: bool, label: &str) -> egui::Response {
+    ui.add(egui::Button::selectable(selected, label).min_size(Vec2::new(TOUCH_PX, TOUCH_PX + 4.0)))
+}
+
 /// A labelled progress bar with an ETA.
 pub fn progress(ui: &mut egui::Ui, stage: &str, done: usize, total: usize, eta_s: Option<f64>) {
     let frac = if total > 0 {
