@@ -434,10 +434,30 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
     Ok(())
 }
 
+/// The benchmarks' light setup: four tinted lights, one per quadrant, 38°
+/// up, and a little ambient.
+fn four_lights() -> wedgelight_processing::relight::LightSetup {
+    use wedgelight_processing::relight::{Light, LightSetup};
+    let light = |d: [f32; 3], c: [f32; 3]| Light {
+        direction: d,
+        colour: c,
+        intensity: 0.6,
+    };
+    LightSetup {
+        lights: vec![
+            light([-0.6, 0.5, 0.62], [1.0, 0.95, 0.85]),
+            light([0.6, 0.5, 0.62], [0.8, 0.9, 1.0]),
+            light([0.6, -0.5, 0.62], [1.0, 0.8, 0.7]),
+            light([-0.6, -0.5, 0.62], [0.9, 1.0, 0.9]),
+        ],
+        ambient: [0.05; 3],
+    }
+}
+
 /// Frames per second of the CPU relighting path at the benchmark size:
 /// four lights, `wet` (the heaviest photorealistic style), 8-bit sRGB out.
 pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
-    use wedgelight_processing::relight::{self, Light, LightSetup, Style, StyleOptions};
+    use wedgelight_processing::relight::{self, Style, StyleOptions};
     let frames = frames.max(1);
     let tablet = wedgelight_processing::sim::VirtualTablet::generate(
         &wedgelight_processing::sim::TabletSpec {
@@ -449,20 +469,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     );
     let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
     let albedo = tablet.albedo.clone();
-    let light = |d: [f32; 3], c: [f32; 3]| Light {
-        direction: d,
-        colour: c,
-        intensity: 0.6,
-    };
-    let setup = LightSetup {
-        lights: vec![
-            light([-0.6, 0.5, 0.62], [1.0, 0.95, 0.85]),
-            light([0.6, 0.5, 0.62], [0.8, 0.9, 1.0]),
-            light([0.6, -0.5, 0.62], [1.0, 0.8, 0.7]),
-            light([-0.6, -0.5, 0.62], [0.9, 1.0, 0.9]),
-        ],
-        ambient: [0.05; 3],
-    };
+    let setup = four_lights();
     let style = Style::parse("wet").map_err(|e| CliError::new(e.to_string()))?;
     let options = StyleOptions::default();
     let mut rgba = vec![0u8; 4 * args.width * args.height];
@@ -545,7 +552,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
 pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
     use crate::kiosk::jobs::{self, Hardware, JobEvent};
     use crate::kiosk::render::{render_view, ViewRequest};
-    use wedgelight_processing::relight::{Light, LightSetup, StyleOptions};
+    use wedgelight_processing::relight::StyleOptions;
     let out = args.dir.join("preview-capture");
     if out.exists() {
         std::fs::remove_dir_all(&out)
@@ -602,22 +609,9 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
         }
         std::thread::sleep(std::time::Duration::from_millis(2));
     };
-    let light = |d: [f32; 3]| Light {
-        direction: d,
-        colour: [1.0; 3],
-        intensity: 0.6,
-    };
     let request = ViewRequest {
         maps: maps.clone(),
-        setup: LightSetup {
-            lights: vec![
-                light([-0.6, 0.5, 0.62]),
-                light([0.6, 0.5, 0.62]),
-                light([0.6, -0.5, 0.62]),
-                light([-0.6, -0.5, 0.62]),
-            ],
-            ambient: [0.05; 3],
-        },
+        setup: four_lights(),
         style: "wet".into(),
         options: StyleOptions::default(),
     };

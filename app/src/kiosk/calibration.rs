@@ -36,9 +36,7 @@ impl KioskApp {
                 }
             }
             if theme::button(ui, "Check exposure", !self.busy()).clicked() {
-                let hw = self.saved.hardware.clone();
-                self.exposure = None;
-                self.job = self.spawn("exposure", move |tx, _| jobs::check_exposure(&hw, tx));
+                self.start_exposure_check();
             }
             if let Some(r) = &self.exposure {
                 let tex = self.exposure_texture.get_or_insert_with(|| {
@@ -88,6 +86,13 @@ impl KioskApp {
         });
     }
 
+    /// One white-sheet frame with the current exposure, on a worker.
+    pub(super) fn start_exposure_check(&mut self) {
+        let hw = self.saved.hardware.clone();
+        self.exposure = None;
+        self.job = self.spawn("exposure", move |tx, _| jobs::check_exposure(&hw, tx));
+    }
+
     /// The newest calibration made with the same dome and camera.
     fn recent_calibration(&self) -> Option<CalibrationEntry> {
         self.saved
@@ -116,15 +121,8 @@ impl KioskApp {
             camera: hw.camera.clone(),
             created: wedgelight_processing::time::now_rfc3339(),
         });
+        // The session makes the frames folder, and with it `dir`.
         self.job = self.spawn("calibrate", move |tx, control| {
-            if let Err(e) = std::fs::create_dir_all(&dir) {
-                let _ = tx.send(jobs::JobEvent::Failed {
-                    message: format!("{}: {e}", dir.display()),
-                    kind: None,
-                    aborted: false,
-                });
-                return;
-            }
             jobs::calibrate(&hw, &frames, &out, false, tx, control);
         });
     }

@@ -36,17 +36,8 @@ impl KioskApp {
         let mut metadata = std::collections::BTreeMap::new();
         metadata.insert("museum-number".to_owned(), self.saved.museum_number.clone());
         metadata.insert("side".to_owned(), self.saved.side.clone());
+        // The session makes the capture folder and its parents.
         self.job = self.spawn("capture", move |tx, control| {
-            if let Some(parent) = folder.parent() {
-                if let Err(e) = std::fs::create_dir_all(parent) {
-                    let _ = tx.send(jobs::JobEvent::Failed {
-                        message: format!("{}: {e}", parent.display()),
-                        kind: None,
-                        aborted: false,
-                    });
-                    return;
-                }
-            }
             jobs::capture(
                 &hw,
                 &folder,

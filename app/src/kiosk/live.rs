@@ -130,13 +130,14 @@ impl LiveStack {
 
     /// Solves the shrunk stack with the robust solver, lights from the
     /// manifest and intensities from its calibration (when it has one).
+    /// Consumes the stack: its frames move into the solver's, uncopied.
     pub fn solve(
-        &self,
+        self,
         manifest: &Manifest,
         calibration: Option<&LightCalibration>,
         progress: &Progress<'_>,
     ) -> Result<Maps, String> {
-        let mut frames: Vec<&(usize, DynamicImage)> = self.frames.iter().collect();
+        let mut frames = self.frames;
         frames.sort_by_key(|(led, _)| *led);
         let mut directions: Vec<Vec3> = Vec::new();
         let mut images = Vec::new();
@@ -145,13 +146,13 @@ impl LiveStack {
             let Some(d) = manifest
                 .frames
                 .iter()
-                .find(|f| f.led == *led)
+                .find(|f| f.led == led)
                 .map(|f| f.direction)
             else {
                 continue;
             };
             directions.push(Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32));
-            images.push(img.clone());
+            images.push(img);
             names.push(format!("LED {led}"));
         }
         // Pair the calibration with the LEDs by direction, as `process` does.

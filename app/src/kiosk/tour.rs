@@ -83,10 +83,7 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
         1 if settled => {
             app.go(Screen::Calibration);
             app.saved.hardware.exposure_ms = 0.0;
-            app.job = app.spawn("exposure", {
-                let hw = app.saved.hardware.clone();
-                move |tx, _| super::jobs::check_exposure(&hw, tx)
-            });
+            app.start_exposure_check();
             next = true;
         }
         2 if settled && app.job.is_none() && app.exposure.is_some() => {
