@@ -12,6 +12,7 @@ pub mod error;
 pub mod gpu;
 pub mod kiosk;
 pub mod outputs;
+pub mod pipeline;
 pub mod plugins;
 pub mod term;
 pub mod w3c;

@@ -225,6 +225,38 @@ impl LightCalibration {
         }
     }
 
+    /// The calibration as seen by rows `rows` of an image `height` rows
+    /// tall, processed as an image of their own (a band): each fall-off
+    /// polynomial is re-expressed in the band's own coordinates, so it takes
+    /// the same values there (to float rounding).
+    #[must_use]
+    pub fn for_rows(&self, rows: std::ops::Range<usize>, height: usize) -> Self {
+        if rows.start == 0 && rows.end == height {
+            return self.clone();
+        }
+        // Whole-image v = a * band v + b (both run 1 at the top edge to -1 at the bottom).
+        let h = height.max(1) as f64;
+        let hb = rows.len() as f64;
+        let a = hb / h;
+        let b = 1.0 - (2.0 * rows.start as f64 + hb) / h;
+        let mut out = self.clone();
+        for l in &mut out.lights {
+            if let Some(c) = &mut l.falloff {
+                let [c0, c1, c2, c3, c4, c5] = c.map(f64::from);
+                *c = [
+                    c0 + c2 * b + c5 * b * b,
+                    c1 + c4 * b,
+                    c2 * a + 2.0 * c5 * a * b,
+                    c3,
+                    c4 * a,
+                    c5 * a * a,
+                ]
+                .map(|x| x as f32);
+            }
+        }
+        out
+    }
+
     /// The calibration of a subset of its lights, in the order given (for a
     /// capture that leaves out LEDs that failed). `None` if an index is out of range.
     #[must_use]
@@ -632,6 +664,36 @@ mod tests {
             model: "test".into(),
             firmware: "0".into(),
             led_count: 2,
+        }
+    }
+
+    proptest! {
+        // A band's fall-off field equals the whole image's at every pixel of the band.
+        #[test]
+        fn a_band_sees_the_same_falloff_field(
+            c in proptest::array::uniform6(-1.0f32..1.0),
+            height in 1usize..300,
+            start_frac in 0.0f64..1.0,
+            len_frac in 0.0f64..1.0,
+        ) {
+            let start = ((height - 1) as f64 * start_frac) as usize;
+            let len = (((height - start) as f64 * len_frac) as usize).max(1);
+            let rows = start..start + len;
+            let mut cal = LightCalibration::from_intensities(&[[1.0; 3]], &[Vec3::new(0.0, 0.0, 1.0)], dome(), "x");
+            cal.lights[0].falloff = Some(c);
+            let band = cal.for_rows(rows.clone(), height);
+            let bc = band.lights[0].falloff.unwrap();
+            let width = 5;
+            for (k, y) in rows.enumerate() {
+                for x in 0..width {
+                    let (u, v) = crate::ps::falloff_coords(y * width + x, width, height);
+                    let (ub, vb) = crate::ps::falloff_coords(k * width + x, width, len);
+                    prop_assert!((u - ub).abs() < 1e-6);
+                    let whole = falloff_eval(&c, u, v);
+                    let there = falloff_eval(&bc, ub, vb);
+                    prop_assert!((whole - there).abs() < 1e-5, "{} vs {}", whole, there);
+                }
+            }
         }
     }
 

@@ -8,6 +8,7 @@
 //! Frames follow DESIGN.md section 3: +x right, +y up (toward the image's top
 //! row), +z toward the camera; row 0 of an image is its top row.
 
+pub mod bands;
 pub mod calibration;
 pub mod capture;
 pub mod depth;

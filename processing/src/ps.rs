@@ -1132,7 +1132,9 @@ impl Ctx<'_> {
     }
 }
 
-fn summarize(
+/// The statistics of a solved image (all bands together), from its outputs.
+#[must_use]
+pub fn summarize(
     normals: &[[f32; 3]],
     inliers: &[u16],
     residual: &[f32],

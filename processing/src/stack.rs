@@ -205,6 +205,8 @@ pub struct ImageStack {
     /// solver find the clipping level of cameras that clip below full scale.
     max_sample: f32,
     samples_at_max: u64,
+    /// A band of a larger stack takes the whole stack's level (see [`crate::bands`]).
+    fixed_saturation: Option<f32>,
 }
 
 /// Why a stack cannot be built. Every variant names the file.
@@ -236,8 +238,86 @@ pub enum StackError {
     Cancelled,
 }
 
+/// The saturation rule of [`ImageStack::saturation_level`], from the
+/// largest sample of a whole stack, how many samples had it, and how many
+/// samples there are: shared by in-memory stacks and banded ones.
+#[must_use]
+pub fn saturation_level(depth: SampleDepth, max_sample: f32, samples_at_max: u64, total_samples: u64) -> f32 {
+    let full = depth.full_scale();
+    if !full.is_finite() {
+        return f32::INFINITY;
+    }
+    let total = total_samples.max(1) as f64;
+    let plateau = samples_at_max >= PLATEAU_MIN_SAMPLES && samples_at_max as f64 / total > 1e-5;
+    let top = if plateau && max_sample > 0.0 && max_sample < full {
+        max_sample
+    } else {
+        full
+    };
+    top - (0.005 * top).max(1.0)
+}
+
+/// Size and sample format of an image, read from its header alone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageInfo {
+    pub width: usize,
+    pub height: usize,
+    /// 1 (grey) or 3 (RGB): alpha is dropped.
+    pub channels: usize,
+    pub depth: SampleDepth,
+}
+
+impl ImageInfo {
+    /// Bytes of one decoded image as the stack stores it.
+    #[must_use]
+    pub fn image_bytes(&self) -> u64 {
+        (self.width * self.height * self.channels * self.depth.bytes()) as u64
+    }
+
+    pub(crate) fn describe(&self) -> String {
+        let ch = if self.channels == 1 { "grey" } else { "RGB" };
+        format!("{ch} {}-bit", self.depth.bits())
+    }
+}
+
+fn channels_and_depth(color: image::ColorType) -> Option<(usize, SampleDepth)> {
+    use image::ColorType as C;
+    Some(match color {
+        C::L8 | C::La8 => (1, SampleDepth::U8),
+        C::Rgb8 | C::Rgba8 => (3, SampleDepth::U8),
+        C::L16 | C::La16 => (1, SampleDepth::U16),
+        C::Rgb16 | C::Rgba16 => (3, SampleDepth::U16),
+        C::Rgb32F | C::Rgba32F => (3, SampleDepth::F32),
+        _ => return None,
+    })
+}
+
+/// Reads an image's size and format without decoding its pixels.
+pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
+    use image::ImageDecoder;
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?;
+    let decoder = reader.into_decoder().map_err(|e| match e {
+        image::ImageError::Unsupported(u) => StackError::Unsupported(path.to_path_buf(), u.to_string()),
+        other => StackError::Decode(path.to_path_buf(), other.to_string()),
+    })?;
+    let (w, h) = decoder.dimensions();
+    let color = decoder.color_type();
+    let (channels, depth) = channels_and_depth(color)
+        .ok_or_else(|| StackError::Unsupported(path.to_path_buf(), format!("{color:?}")))?;
+    Ok(ImageInfo {
+        width: w as usize,
+        height: h as usize,
+        channels,
+        depth,
+    })
+}
+
 /// Physical memory of this machine in bytes (Linux), if known.
-fn total_memory() -> Option<u64> {
+#[must_use]
+pub fn total_memory() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
@@ -245,21 +325,30 @@ fn total_memory() -> Option<u64> {
 }
 
 /// One decoded image, reduced to what the stack stores.
-enum Planar {
+pub(crate) enum Planar {
     U8(Vec<u8>),
     U16(Vec<u16>),
     F32(Vec<f32>),
 }
 
-struct Decoded {
-    width: usize,
-    height: usize,
-    channels: usize,
-    pixels: Planar,
+pub(crate) struct Decoded {
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) channels: usize,
+    pub(crate) pixels: Planar,
 }
 
 impl Decoded {
-    fn depth(&self) -> SampleDepth {
+    pub(crate) fn info(&self) -> ImageInfo {
+        ImageInfo {
+            width: self.width,
+            height: self.height,
+            channels: self.channels,
+            depth: self.depth(),
+        }
+    }
+
+    pub(crate) fn depth(&self) -> SampleDepth {
         match self.pixels {
             Planar::U8(_) => SampleDepth::U8,
             Planar::U16(_) => SampleDepth::U16,
@@ -272,7 +361,7 @@ impl Decoded {
         format!("{ch} {}-bit", self.depth().bits())
     }
 
-    fn max_and_count(&self) -> (f32, u64) {
+    pub(crate) fn max_and_count(&self) -> (f32, u64) {
         fn scan<T: Copy + PartialOrd + Into<f64>>(v: &[T]) -> (f32, u64) {
             let mut max = None::<T>;
             let mut count = 0u64;
@@ -329,7 +418,7 @@ fn from_dynamic(img: DynamicImage, path: &Path) -> Result<Decoded, StackError> {
     })
 }
 
-fn decode_file(path: &Path) -> Result<Decoded, StackError> {
+pub(crate) fn decode_file(path: &Path) -> Result<Decoded, StackError> {
     let reader = image::ImageReader::open(path)
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
         .with_guessed_format()
@@ -477,20 +566,12 @@ impl ImageStack {
     /// non-finite samples are refused.
     #[must_use]
     pub fn saturation_level(&self) -> f32 {
-        let full = self.depth.full_scale();
-        if !full.is_finite() {
-            return f32::INFINITY;
+        if let Some(level) = self.fixed_saturation {
+            return level;
         }
         // Real samples only, not the zero padding of the last tile.
-        let total = (self.pixel_count() * self.count * self.channels).max(1) as f64;
-        let plateau =
-            self.samples_at_max >= PLATEAU_MIN_SAMPLES && self.samples_at_max as f64 / total > 1e-5;
-        let top = if plateau && self.max_sample > 0.0 && self.max_sample < full {
-            self.max_sample
-        } else {
-            full
-        };
-        top - (0.005 * top).max(1.0)
+        let total = (self.pixel_count() * self.count * self.channels) as u64;
+        saturation_level(self.depth, self.max_sample, self.samples_at_max, total)
     }
 
     /// Sample `(pixel, light, channel)` as f32; for tests and small tools,
@@ -524,7 +605,7 @@ impl ImageStack {
 }
 
 /// Fills a tiled stack image by image.
-struct Builder {
+pub(crate) struct Builder {
     width: usize,
     height: usize,
     channels: usize,
@@ -537,10 +618,15 @@ struct Builder {
 
 impl Builder {
     fn new(head: &Decoded, count: usize) -> Result<Self, StackError> {
-        let pixels = head.width * head.height;
+        Self::with_shape(&head.info(), count)
+    }
+
+    /// An empty stack of `count` images shaped like `info`.
+    pub(crate) fn with_shape(info: &ImageInfo, count: usize) -> Result<Self, StackError> {
+        let pixels = info.width * info.height;
         let tiles = pixels.div_ceil(TILE_PIXELS);
-        let len_u128 = tiles as u128 * TILE_PIXELS as u128 * count as u128 * head.channels as u128;
-        let bytes = len_u128 * head.depth().bytes() as u128;
+        let len_u128 = tiles as u128 * TILE_PIXELS as u128 * count as u128 * info.channels as u128;
+        let bytes = len_u128 * info.depth.bytes() as u128;
         let len =
             usize::try_from(len_u128).map_err(|_| StackError::TooLarge(bytes, total_memory()))?;
         // Allocation failure aborts the process; refuse what cannot fit first.
@@ -549,24 +635,24 @@ impl Builder {
                 return Err(StackError::TooLarge(bytes, Some(total)));
             }
         }
-        let data = match head.depth() {
+        let data = match info.depth {
             SampleDepth::U8 => StackData::U8(vec![0; len]),
             SampleDepth::U16 => StackData::U16(vec![0; len]),
             SampleDepth::F32 => StackData::F32(vec![0.0; len]),
         };
         Ok(Self {
-            width: head.width,
-            height: head.height,
-            channels: head.channels,
+            width: info.width,
+            height: info.height,
+            channels: info.channels,
             count,
-            depth: head.depth(),
+            depth: info.depth,
             data,
             max_sample: f32::NEG_INFINITY,
             samples_at_max: 0,
         })
     }
 
-    fn check(&self, path: &Path, d: &Decoded) -> Result<(), StackError> {
+    pub(crate) fn check(&self, path: &Path, d: &Decoded) -> Result<(), StackError> {
         if d.width != self.width || d.height != self.height {
             return Err(StackError::SizeMismatch {
                 path: path.to_path_buf(),
@@ -586,7 +672,7 @@ impl Builder {
     }
 
     /// Scatters images `first..first + batch.len()` into the tiles.
-    fn insert_batch(
+    pub(crate) fn insert_batch(
         &mut self,
         first: usize,
         batch: Vec<(PathBuf, Decoded)>,
@@ -649,7 +735,14 @@ impl Builder {
         Ok(())
     }
 
-    fn finish(self) -> ImageStack {
+    /// The stack, saturating at `level` (a band of a larger stack).
+    pub(crate) fn finish_with_saturation(self, level: f32) -> ImageStack {
+        let mut stack = self.finish();
+        stack.fixed_saturation = Some(level);
+        stack
+    }
+
+    pub(crate) fn finish(self) -> ImageStack {
         ImageStack {
             width: self.width,
             height: self.height,
@@ -659,6 +752,7 @@ impl Builder {
             data: self.data,
             max_sample: self.max_sample,
             samples_at_max: self.samples_at_max,
+            fixed_saturation: None,
         }
     }
 }

@@ -22,7 +22,7 @@ use wedgelight_processing::stack::SampleDepth;
 use wedgelight_hal::PixelFormat;
 use wedgelight_processing::capture::{Manifest, Subject};
 
-use super::process::{self, ProcessArgs};
+use crate::pipeline::{self, Options};
 use crate::capture::bench::TabletScene;
 use crate::capture::session::{self, Control, Event, SessionOptions};
 use crate::capture::{hal_subject, open_devices};
@@ -274,12 +274,12 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let results = out.join("results");
     let l2_results = out.join("results-ps-l2");
     let run_one = |dir: &Path, solver: &str| {
-        process::run(&ProcessArgs {
+        pipeline::run(&Options {
             input: capture_dir.clone(),
             out: dir.to_path_buf(),
             solver: Some(solver.to_owned()),
             quiet: args.quiet,
-            ..ProcessArgs::default()
+            ..Options::default()
         })
     };
     say("3. Processing the capture folder (ps-robust)...".to_owned());
@@ -288,7 +288,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let l2 = run_one(&l2_results, "ps-l2")?;
 
     let tablet = &scene.tablet;
-    let acc = |r: &process::ProcessOutcome| {
+    let acc = |r: &pipeline::Outcome| {
         let (mean_deg, max_deg, pixels) = angular_error_deg(
             &r.result.normals,
             &tablet.normals,

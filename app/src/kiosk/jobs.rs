@@ -487,14 +487,14 @@ pub fn process(capture: &Path, results: &Path, tx: &Sender<JobEvent>) {
                 .then(|| elapsed / done as f64 * (total - done) as f64),
         });
     };
-    let args = crate::commands::process::ProcessArgs {
+    let options = crate::pipeline::Options {
         input: capture.to_path_buf(),
         out: results.to_path_buf(),
         quiet: true,
-        progress_hook: crate::commands::process::ProgressHook(Some(Arc::new(hook))),
+        progress: Some(Arc::new(hook)),
         ..Default::default()
     };
-    if let Err(e) = crate::commands::process::run(&args) {
+    if let Err(e) = crate::pipeline::run(&options) {
         return failed(tx, e.to_string(), None);
     }
     match Maps::load(results) {

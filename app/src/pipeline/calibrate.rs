@@ -1,0 +1,142 @@
+//! The calibration stage: a white sheet, a saved calibration, an intensities file, or none.
+
+use std::path::PathBuf;
+
+use wedgelight_processing::calibration::{
+    self, DomeIdentity, LightCalibration, WhiteSheetOptions,
+};
+use wedgelight_processing::lp::LightFile;
+use wedgelight_processing::stack::ImageStack;
+use wedgelight_processing::{Progress, Vec3};
+
+use super::input::{check_same_lights, resolve_lp, CaptureInput};
+use super::report::ExcludedLed;
+use super::Options;
+use crate::CliError;
+
+/// What calibration gave the rest of the pipeline.
+pub(crate) struct Calibrated {
+    pub(crate) calibration: Option<LightCalibration>,
+    /// Extra LEDs left out because the calibration lacks them.
+    pub(crate) excluded: Vec<ExcludedLed>,
+}
+
+/// Calibrates the lights; may drop lights (and their images) from `lights`
+/// when a capture's calibration lacks some of its LEDs.
+pub(crate) fn run(
+    opts: &Options,
+    lights: &mut LightFile,
+    capture: Option<&CaptureInput>,
+    warnings: &mut Vec<String>,
+    progress: &Progress<'_>,
+) -> Result<Calibrated, CliError> {
+    let directions = lights.directions();
+    let mut excluded = Vec::new();
+    let dome = DomeIdentity {
+        model: opts
+            .dome_model
+            .clone()
+            .unwrap_or_else(|| "unknown".to_owned()),
+        firmware: String::new(),
+        led_count: directions.len(),
+    };
+    let calibration: Option<LightCalibration> = if let Some(white) = &opts.white {
+        Some(white_sheet(opts, white, &directions, dome, progress)?)
+    } else if let Some(path) = opts
+        .calibration
+        .as_ref()
+        .or(capture.and_then(|c| c.calibration.as_ref()))
+    {
+        let cal = LightCalibration::load(path)?;
+        match capture {
+            None => {
+                cal.check_lights(&directions, path)?;
+                Some(cal)
+            }
+            // A capture and its calibration may each lack LEDs that failed:
+            // pair them by direction and use the LEDs both have.
+            Some(c) => {
+                let matched = cal.match_lights(&directions);
+                let keep: Vec<usize> = (0..directions.len())
+                    .filter(|&i| matched[i].is_some())
+                    .collect();
+                if keep.len() < directions.len() {
+                    let missing: Vec<usize> = (0..directions.len())
+                        .filter(|&i| matched[i].is_none())
+                        .map(|i| c.leds[i])
+                        .collect();
+                    if keep.is_empty() {
+                        return Err(CliError::new(format!(
+                            "calibration {} matches none of the capture's LEDs; it belongs to another dome",
+                            path.display()
+                        )));
+                    }
+                    warnings.push(format!(
+                        "calibration {} has no entry for LEDs {missing:?}; they are left out",
+                        path.display()
+                    ));
+                    lights.entries = keep.iter().map(|&i| lights.entries[i].clone()).collect();
+                    excluded.extend(missing.into_iter().map(|led| ExcludedLed {
+                        led,
+                        reason: "no entry in the light calibration".to_owned(),
+                    }));
+                }
+                let picked: Vec<usize> = keep.iter().filter_map(|&i| matched[i]).collect();
+                cal.subset(&picked)
+            }
+        }
+    } else if let Some(path) = &opts.light_intensities {
+        let rgb = calibration::read_intensities(path, directions.len())?;
+        Some(LightCalibration::from_intensities(
+            &rgb,
+            &directions,
+            dome,
+            &path.display().to_string(),
+        ))
+    } else {
+        warnings.push("no light calibration was given (--white, --calibration or --light-intensities): all lights are assumed equally bright".to_owned());
+        None
+    };
+    if let Some(cal) = &calibration {
+        warnings.extend(cal.warnings.iter().cloned());
+    }
+    Ok(Calibrated {
+        calibration,
+        excluded,
+    })
+}
+
+fn white_sheet(
+    opts: &Options,
+    white: &PathBuf,
+    directions: &[Vec3],
+    dome: DomeIdentity,
+    progress: &Progress<'_>,
+) -> Result<LightCalibration, CliError> {
+    let white_lp = resolve_lp(white, "white-sheet folder")?;
+    let white_lights = LightFile::read(&white_lp)?;
+    check_same_lights(&white_lights.directions(), directions, &white_lp)?;
+    let sheet = ImageStack::load(&white_lights.images(), progress)?;
+    let options = WhiteSheetOptions {
+        falloff: !opts.no_falloff,
+        ..WhiteSheetOptions::default()
+    };
+    LightCalibration::from_white_sheet(
+        &sheet,
+        &white_lights.directions(),
+        dome,
+        &white.display().to_string(),
+        &options,
+    )
+    .map_err(|e| match e {
+        calibration::CalibrationError::DarkLight(j)
+        | calibration::CalibrationError::OverExposed(j) => {
+            let image = white_lights
+                .entries
+                .get(j)
+                .map_or_else(String::new, |e| e.image.display().to_string());
+            CliError::new(format!("{image}: {e}"))
+        }
+        other => CliError::new(format!("white-sheet folder {}: {other}", white.display())),
+    })
+}

@@ -1,0 +1,104 @@
+//! The depth and mesh stage: normal integration, then a mesh decimated to a vertex budget.
+
+use wedgelight_processing::maps;
+use wedgelight_processing::mesh::Mesh;
+use wedgelight_processing::ps::PsResult;
+
+use super::report::DepthSummary;
+use super::{Options, MESH_VERTEX_BUDGET};
+use crate::CliError;
+
+pub(crate) struct Surface {
+    pub(crate) heights: Vec<f32>,
+    pub(crate) mesh: Option<Mesh>,
+    pub(crate) summary: DepthSummary,
+}
+
+/// The mesh step: the one given, else the smallest that keeps the mesh
+/// within [`MESH_VERTEX_BUDGET`] vertices.
+#[must_use]
+pub fn mesh_step(given: Option<u32>, width: usize, height: usize) -> usize {
+    if let Some(s) = given {
+        return s.max(1) as usize;
+    }
+    let mut step = 1;
+    while width.div_ceil(step) * height.div_ceil(step) > MESH_VERTEX_BUDGET {
+        step += 1;
+    }
+    step
+}
+
+pub(crate) fn run(
+    opts: &Options,
+    result: &PsResult,
+    mask: Option<&[bool]>,
+    mm: Option<f64>,
+    lp_name: &str,
+) -> Result<Option<Surface>, CliError> {
+    if !(opts.depth || opts.mesh) {
+        return Ok(None);
+    }
+    let t_depth = std::time::Instant::now();
+    let (w, h) = (result.width, result.height);
+    let defined = result.defined_mask();
+    let solver = match (opts.depth_solver.as_str(), mask) {
+        ("poisson", _) | ("auto" | "", None) => "poisson",
+        _ => "masked",
+    };
+    let mut z = match solver {
+        "poisson" => wedgelight_processing::depth::integrate_poisson(&result.normals, w, h),
+        _ => {
+            let region: Vec<bool> = match mask {
+                Some(m) => m.iter().zip(&defined).map(|(a, b)| *a && *b).collect(),
+                None => defined.clone(),
+            };
+            wedgelight_processing::depth::integrate_masked(
+                &result.normals,
+                &region,
+                w,
+                h,
+                &Default::default(),
+            )
+        }
+    }
+    .map_err(|e| CliError::new(format!("the normals of {lp_name} cannot be integrated: {e}")))?;
+    let scale = mm.unwrap_or(1.0) as f32;
+    for (v, &d) in z.iter_mut().zip(&defined) {
+        *v = if d { *v * scale } else { f32::NAN };
+    }
+    let range = z
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold([f32::INFINITY, f32::NEG_INFINITY], |r, v| [r[0].min(v), r[1].max(v)]);
+    let unit = if mm.is_some() { "mm" } else { "pixels" };
+    let step = mesh_step(opts.mesh_step, w, h);
+    let mesh = opts.mesh.then(|| {
+        wedgelight_processing::mesh::from_depth(
+            &z,
+            &result.normals,
+            &result.albedo,
+            w,
+            h,
+            step,
+            scale,
+            maps::albedo_display_scale(&result.albedo),
+            unit,
+        )
+    });
+    let summary = DepthSummary {
+        solver: solver.to_owned(),
+        unit: unit.into(),
+        mm_per_pixel: mm,
+        integrate_s: t_depth.elapsed().as_secs_f64(),
+        range,
+        mesh_vertices: mesh.as_ref().map(|m| m.positions.len()),
+        mesh_triangles: mesh.as_ref().map(|m| m.triangles.len()),
+        mesh_step: mesh.as_ref().map(|_| step),
+    };
+    Ok(Some(Surface {
+        heights: z,
+        mesh,
+        summary,
+    }))
+}

@@ -1,0 +1,162 @@
+//! The lights stage: what INPUT is (a capture folder or a `.lp`), its lights and images.
+
+use std::path::{Path, PathBuf};
+
+use wedgelight_processing::calibration;
+use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
+use wedgelight_processing::geometry::angle_deg;
+use wedgelight_processing::lp::LightFile;
+use wedgelight_processing::Vec3;
+
+use super::report::ExcludedLed;
+use crate::CliError;
+
+/// What INPUT resolved to.
+pub(crate) struct Input {
+    /// Names the input in messages and the report.
+    pub(crate) path: PathBuf,
+    pub(crate) lights: LightFile,
+    /// For a capture folder: the LEDs used, in order, and the folder's own calibration.
+    pub(crate) capture: Option<CaptureInput>,
+}
+
+pub(crate) struct CaptureInput {
+    pub(crate) leds: Vec<usize>,
+    /// From the manifest's `mm-per-pixel` detail.
+    pub(crate) mm_per_pixel: Option<f64>,
+    pub(crate) calibration: Option<PathBuf>,
+    pub(crate) excluded: Vec<ExcludedLed>,
+}
+
+/// A capture folder through its manifest: complete, each usable frame
+/// present at its recorded size (the PNG decoder checks the rest).
+fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
+    let manifest = Manifest::read(dir)?;
+    let (ok, dark, faulty, pending) = manifest.counts();
+    if manifest.state != CaptureState::Complete || pending > 0 {
+        return Err(CliError::new(format!(
+            "capture folder {} is incomplete ({} of {} frames); finish it with `wedgelight capture ... --out {} --resume`",
+            dir.display(),
+            ok + dark + faulty,
+            manifest.frames.len(),
+            dir.display()
+        )));
+    }
+    for f in manifest.frames.iter().filter(|f| f.state == FrameState::Ok) {
+        let path = dir.join(&f.file);
+        let len = std::fs::metadata(&path).map(|m| m.len()).map_err(|e| {
+            CliError::new(format!(
+                "capture folder {}: frame {} is missing ({e})",
+                dir.display(),
+                path.display()
+            ))
+        })?;
+        if Some(len) != f.bytes {
+            return Err(CliError::new(format!(
+                "capture folder {}: frame {} has {len} bytes but the manifest recorded {:?}; it was changed or damaged after capture",
+                dir.display(),
+                path.display(),
+                f.bytes.unwrap_or(0)
+            )));
+        }
+    }
+    let excluded = manifest
+        .frames
+        .iter()
+        .filter(|f| f.state != FrameState::Ok)
+        .map(|f| ExcludedLed {
+            led: f.led,
+            reason: match f.state {
+                FrameState::Dark => "the LED gave no light during capture".to_owned(),
+                FrameState::Faulty => "the dome reported the LED faulty".to_owned(),
+                _ => "not captured".to_owned(),
+            },
+        })
+        .collect();
+    let calibration = manifest.calibration.as_ref().map(|c| dir.join(&c.file));
+    Ok(Input {
+        path: dir.join(wedgelight_processing::capture::MANIFEST_NAME),
+        lights: manifest.light_file(dir),
+        capture: Some(CaptureInput {
+            leds: manifest.usable_leds(),
+            mm_per_pixel: manifest
+                .metadata
+                .get("mm-per-pixel")
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .filter(|v| *v > 0.0 && v.is_finite()),
+            calibration,
+            excluded,
+        }),
+    })
+}
+
+pub(crate) fn resolve_input(input: &Path) -> Result<Input, CliError> {
+    if input.is_dir() && Manifest::exists_in(input) {
+        return read_capture_folder(input);
+    }
+    let lp_path = resolve_lp(input, "input")?;
+    let lights = LightFile::read(&lp_path)?;
+    Ok(Input {
+        path: lp_path,
+        lights,
+        capture: None,
+    })
+}
+
+/// Finds the `.lp` file for INPUT: the file itself or the only one in a folder.
+pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
+    if input.is_file() {
+        return Ok(input.to_path_buf());
+    }
+    if !input.exists() {
+        return Err(CliError::new(format!(
+            "{what} {} does not exist",
+            input.display()
+        )));
+    }
+    let entries = std::fs::read_dir(input)
+        .map_err(|e| CliError::new(format!("{what} {} cannot be read: {e}", input.display())))?;
+    let mut lps: Vec<PathBuf> = entries
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x.eq_ignore_ascii_case("lp")))
+        .collect();
+    lps.sort();
+    match lps.len() {
+        1 => Ok(lps.remove(0)),
+        0 => Err(CliError::new(format!(
+            "{what} {} holds no .lp light file",
+            input.display()
+        ))),
+        n => Err(CliError::new(format!(
+            "{what} {} holds {n} .lp light files ({}); name the one to use",
+            input.display(),
+            lps.iter()
+                .filter_map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))),
+    }
+}
+
+pub(crate) fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Path) -> Result<(), CliError> {
+    if white.len() != capture.len() {
+        return Err(CliError::new(format!(
+            "white-sheet light file {} has {} lights but the capture has {}",
+            white_lp.display(),
+            white.len(),
+            capture.len()
+        )));
+    }
+    for (j, (a, b)) in white.iter().zip(capture).enumerate() {
+        let angle = angle_deg(*a, *b);
+        if angle > calibration::DIRECTION_TOLERANCE_DEG {
+            return Err(CliError::new(format!(
+                "white-sheet light file {} differs from the capture's at light {j} by {angle:.1} degrees; use a white sheet taken with the same dome",
+                white_lp.display()
+            )));
+        }
+    }
+    Ok(())
+}
+

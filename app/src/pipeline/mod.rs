@@ -1,0 +1,434 @@
+//! The processing pipeline, in typed stages, shared by every front end
+//! (`process`, `demo`, `bench`, the kiosk): lights → calibration → decode
+//! (in memory or in bands) → solve with PTM/HSH fits → depth and mesh →
+//! the staged write. Outputs appear only when all are complete.
+
+mod calibrate;
+mod depth;
+mod input;
+pub mod report;
+mod solve;
+mod write;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use wedgelight_plugin_api::Kind;
+use wedgelight_processing::bands::{self, Budget, Layout};
+use wedgelight_processing::maps;
+use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
+use wedgelight_processing::ptm::PtmFormat;
+use wedgelight_processing::stack::{self, StackError};
+use wedgelight_processing::Progress;
+
+pub use input::resolve_lp;
+pub use report::{compare_normals, peak_memory_bytes, Report};
+use report::{CalibrationSummary, MemorySummary, Timings};
+
+use crate::outputs::Staged;
+use crate::CliError;
+
+/// A function given `(stage, done, total)`.
+pub type ProgressFn = dyn Fn(&str, usize, usize) + Send + Sync;
+
+/// Above this many vertices a mesh is decimated unless a step is given:
+/// a 24 MP mesh at one vertex a pixel is a 1.3 GB PLY that few tools open.
+pub const MESH_VERTEX_BUDGET: usize = 4_000_000;
+
+/// Everything a run of the pipeline takes.
+#[derive(Clone, Default)]
+pub struct Options {
+    /// A capture folder (its manifest.json), a .lp light file, or a folder holding exactly one.
+    pub input: PathBuf,
+    pub out: PathBuf,
+    pub white: Option<PathBuf>,
+    pub calibration: Option<PathBuf>,
+    pub light_intensities: Option<PathBuf>,
+    pub mask: Option<PathBuf>,
+    pub solver: Option<String>,
+    pub dome_model: Option<String>,
+    pub no_falloff: bool,
+    pub precise: bool,
+    pub ptm: bool,
+    pub ptm_format: PtmFormat,
+    pub ptm_jpeg: Option<u8>,
+    pub rti: bool,
+    pub depth: bool,
+    /// `auto`, `poisson` or `masked`.
+    pub depth_solver: String,
+    pub mm_per_pixel: Option<f64>,
+    pub mesh: bool,
+    pub obj: bool,
+    /// One mesh vertex every N pixels; `None` picks 1, or more above [`MESH_VERTEX_BUDGET`].
+    pub mesh_step: Option<u32>,
+    /// The most memory to plan for; `None`: [`default_memory_limit`].
+    pub memory_limit_bytes: Option<u64>,
+    /// Where the band store goes; `None`: the output folder.
+    pub scratch_dir: Option<PathBuf>,
+    pub plugins: crate::plugins::PluginArgs,
+    /// No progress bar on the terminal.
+    pub quiet: bool,
+    /// `(stage, done, total)` for a caller that shows progress.
+    pub progress: Option<Arc<ProgressFn>>,
+}
+
+impl std::fmt::Debug for Options {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Options")
+            .field("input", &self.input)
+            .field("out", &self.out)
+            .field("solver", &self.solver)
+            .field("memory_limit_bytes", &self.memory_limit_bytes)
+            .finish_non_exhaustive()
+    }
+}
+
+/// What a finished run produced.
+#[derive(Debug)]
+pub struct Outcome {
+    pub result: PsResult,
+    pub report: Report,
+    pub outputs: Vec<PathBuf>,
+}
+
+/// Half the machine's memory, at most 3 GiB (2 GiB when it is unknown):
+/// a kiosk PC also runs the viewer, and larger bands are no faster.
+#[must_use]
+pub fn default_memory_limit() -> u64 {
+    stack::total_memory().map_or(2 << 30, |m| (m / 2).min(3 << 30))
+}
+
+/// Bytes per pixel held for the whole image besides the stack: the solver's
+/// outputs, the maps being written, and the fits and depth asked for.
+fn per_pixel_bytes(opts: &Options) -> u64 {
+    // normals, albedo (f32 x 3 each), inliers, residual, defined mask, and
+    // the 16-bit normals PNG and EXR buffers while writing.
+    let mut b = 12 + 12 + 2 + 4 + 1 + 6 + 12;
+    if opts.ptm {
+        b += match opts.ptm_format {
+            PtmFormat::Lrgb => 9 * 4 + 9 + 12,
+            PtmFormat::Rgb => 18 * 4 + 18 + 12,
+        };
+    }
+    if opts.rti {
+        b += 27 * 4 + 27;
+    }
+    if opts.depth || opts.mesh {
+        // Heights, and the Poisson solver's f64 work arrays.
+        b += 4 + 3 * 8;
+    }
+    b
+}
+
+/// Runs the whole pipeline; outputs appear only when all are complete.
+pub fn run(opts: &Options) -> Result<Outcome, CliError> {
+    let t_start = Instant::now();
+    if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
+        return Err(CliError::usage(
+            "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
+        ));
+    }
+    // The solver is a plugin; the built-in ones stand in when their plugin is missing.
+    let solver_id = opts
+        .solver
+        .clone()
+        .unwrap_or_else(|| SolverId::Robust.id().to_owned());
+    let host = opts.plugins.host();
+    let plugin = host.find(Kind::Solver, &solver_id);
+    let builtin = SolverId::from_id(&solver_id);
+    if plugin.is_none() && builtin.is_none() {
+        return Err(unknown_solver(&host, &solver_id));
+    }
+    let solver = builtin.unwrap_or(SolverId::Robust);
+    let given = [&opts.white, &opts.calibration, &opts.light_intensities]
+        .iter()
+        .filter(|o| o.is_some())
+        .count();
+    if given > 1 {
+        return Err(CliError::usage(
+            "--white, --calibration and --light-intensities each give the light calibration; use only one",
+        ));
+    }
+
+    // Lights.
+    let input::Input {
+        path: lp_path,
+        lights,
+        capture,
+    } = input::resolve_input(&opts.input)?;
+    let mut lights = lights;
+    // Check the destination before the long part, not after it.
+    let mut staged = Staged::new(&opts.out)?;
+    let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
+    // A killed earlier run may have left its band store behind.
+    bands::remove_stale(&scratch_dir);
+    let read_lights_s = t_start.elapsed().as_secs_f64();
+
+    let bar = crate::term::Bar::new(opts.quiet());
+    let callback = |stage: &str, done: usize, total: usize| {
+        bar.update(stage, done, total);
+        if let Some(hook) = &opts.progress {
+            hook(stage, done, total);
+        }
+    };
+    let progress = Progress::new(&callback);
+    let mut warnings = Vec::new();
+    if let Some(c) = &capture {
+        for e in &c.excluded {
+            warnings.push(format!("LED {} is left out: {}", e.led, e.reason));
+        }
+    }
+
+    // Calibration.
+    let t_cal = Instant::now();
+    let calibrated = calibrate::run(opts, &mut lights, capture.as_ref(), &mut warnings, &progress)?;
+    let calibration = calibrated.calibration;
+    let directions = lights.directions();
+    let calibrate_s = t_cal.elapsed().as_secs_f64();
+
+    // Decode: in memory, or into bands within the budget.
+    let t_decode = Instant::now();
+    let paths = lights.images();
+    let first = paths.first().ok_or(StackError::Empty)?;
+    let info = stack::probe(first)?;
+    if directions.len() < 3 {
+        return Err(CliError::new(format!(
+            "light file {} lists only {} lights, and photometric stereo needs at least 3",
+            lp_path.display(),
+            directions.len()
+        )));
+    }
+    if opts.ptm && opts.ptm_jpeg.is_some() && info.width % 8 != 0 {
+        return Err(CliError::usage(format!(
+            "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
+            info.width
+        )));
+    }
+    let limit = opts.memory_limit_bytes.unwrap_or_else(default_memory_limit);
+    let budget = Budget {
+        limit_bytes: limit,
+        per_pixel_bytes: per_pixel_bytes(opts),
+        force_bands: false,
+    };
+    let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
+    let source = bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
+        bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
+            "the images of light file {}: {e}",
+            lp_path.display()
+        )),
+        other => other.into(),
+    })?;
+    let decode_s = t_decode.elapsed().as_secs_f64();
+    let (w, h) = (info.width, info.height);
+    if let Some([cw, ch]) = calibration.as_ref().and_then(|c| c.image_size) {
+        if cw * h != ch * w {
+            warnings.push(format!(
+                "the calibration was made on {cw}x{ch} images but these are {w}x{h}: its fall-off field is stretched to fit"
+            ));
+        }
+    }
+    let mask = match &opts.mask {
+        Some(path) => Some(maps::read_mask(path, w, h)?),
+        None => None,
+    };
+
+    // Solve, and fit the PTM and HSH in the same pass over the bands.
+    let t_solve = Instant::now();
+    let mut options = PsOptions {
+        solver,
+        ..PsOptions::default()
+    };
+    if opts.precise {
+        options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
+    }
+    let choice = match plugin {
+        Some(p) => solve::SolverChoice::Plugin(p),
+        None => {
+            warnings.push(format!(
+                "solver plugin {solver_id} was not found (searched {}); the built-in solver was used",
+                host.searched
+                    .iter()
+                    .map(|(d, _)| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+            solve::SolverChoice::Builtin
+        }
+    };
+    let ptm_plugin = host.find(Kind::PtmFitter, "ptm");
+    let hsh_plugin = host.find(Kind::PtmFitter, "hsh");
+    if opts.ptm && ptm_plugin.is_none() {
+        warnings.push("the PTM fitter plugin was not found; the built-in fitter was used".to_owned());
+    }
+    if opts.rti && hsh_plugin.is_none() {
+        warnings.push("the HSH fitter plugin was not found; the built-in fitter was used".to_owned());
+    }
+    let fit_request = solve::FitRequest {
+        ptm: opts.ptm.then_some((opts.ptm_format, ptm_plugin)),
+        hsh: opts.rti.then_some(hsh_plugin),
+    };
+    let lp_name = lp_path.display().to_string();
+    let (result, fits) = solve::run(
+        &source,
+        &directions,
+        calibration.as_ref(),
+        mask.as_deref(),
+        choice,
+        &options,
+        &fit_request,
+        &lp_name,
+        &progress,
+    )?;
+    let solve_s = t_solve.elapsed().as_secs_f64();
+    let memory = MemorySummary {
+        limit_bytes: limit,
+        layout: match layout {
+            Layout::InMemory => "in-memory",
+            Layout::Banded(_) => "banded",
+        }
+        .to_owned(),
+        bands: source.band_count(),
+        rows_per_band: match layout {
+            Layout::InMemory => h,
+            Layout::Banded(p) => p.rows_per_band,
+        },
+        band_bytes: match layout {
+            Layout::InMemory => source.stack_bytes(),
+            Layout::Banded(p) => p.band_bytes(0),
+        },
+        scratch_bytes: match &source {
+            bands::Source::Banded(s) => s.scratch_bytes(),
+            bands::Source::Memory(_) => 0,
+        },
+        scratch_dir: matches!(layout, Layout::Banded(_)).then(|| scratch_dir.display().to_string()),
+    };
+    let stack_bytes = source.stack_bytes();
+    let light_count = source.len();
+    // The band store is done with: remove it before the long writes.
+    drop(source);
+    bar.finish();
+    if result.stats.solved == 0 {
+        return Err(CliError::new(format!(
+            "no pixel of the capture in {} could be solved: every pixel had fewer than three usable lights (over- or under-exposed, or a wrong mask)",
+            lp_path.display()
+        )));
+    }
+    warnings.extend(report::solution_warnings(&result.stats, light_count));
+
+    // PTM and RTI files.
+    let t_ptm = Instant::now();
+    let ptm = match fits.ptm {
+        Some(fit) => Some(write::encode_ptm(&fit, opts, ptm_plugin, &result, solve_s)?),
+        None => None,
+    };
+    let ptm_s = ptm.as_ref().map(|_| t_ptm.elapsed().as_secs_f64());
+    let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
+
+    // Depth and mesh, from the float normals.
+    let mm = opts
+        .mm_per_pixel
+        .or(capture.as_ref().and_then(|c| c.mm_per_pixel));
+    let surface = depth::run(opts, &result, mask.as_deref(), mm, &lp_name)?;
+
+    // Write.
+    let t_write = Instant::now();
+    let written = write::stage_all(
+        &mut staged,
+        opts,
+        &result,
+        calibration.as_ref(),
+        surface.as_ref(),
+        ptm.as_ref(),
+        rti.as_deref(),
+    )?;
+    let write_s = t_write.elapsed().as_secs_f64();
+    let total_s = t_start.elapsed().as_secs_f64();
+
+    let stats = result.stats.clone();
+    let report = Report {
+        wedgelight_version: env!("CARGO_PKG_VERSION"),
+        created: wedgelight_processing::time::now_rfc3339(),
+        input: lp_path.display().to_string(),
+        solver: solver_id.clone(),
+        solver_plugin: plugin.map(|p| p.path.display().to_string()),
+        lights: light_count,
+        width: w,
+        height: h,
+        channels: info.channels,
+        bit_depth: info.depth.bits(),
+        calibration: calibration.as_ref().map(|c| CalibrationSummary {
+            method: c.method,
+            source: c.source.clone(),
+            dome: c.dome.clone(),
+            created: c.created.clone(),
+            falloff: c.lights.iter().any(|l| l.falloff.is_some()),
+        }),
+        memory,
+        timings: Timings {
+            read_lights_s,
+            calibrate_s,
+            decode_s,
+            solve_s,
+            ptm_s,
+            write_s,
+            total_s,
+        },
+        solve_s,
+        total_s,
+        inlier_fraction_mean: stats.inliers_mean / light_count as f64,
+        pixels: stats,
+        albedo_png_scale: written.albedo_png_scale,
+        stack_bytes: stack_bytes as usize,
+        peak_memory_bytes: peak_memory_bytes(),
+        excluded_leds: capture
+            .map(|c| c.excluded)
+            .unwrap_or_default()
+            .into_iter()
+            .chain(calibrated.excluded)
+            .collect(),
+        ptm: ptm.map(|p| p.summary),
+        depth: surface.map(|s| s.summary),
+        warnings,
+        outputs: written.names,
+    };
+    let json = serde_json::to_string_pretty(&report)
+        .map_err(|e| CliError::new(format!("the report cannot be encoded: {e}")))?;
+    // report.json goes last: its presence means the run is complete.
+    staged.stage_text("report.json", &json)?;
+    let outputs = staged.commit()?;
+    Ok(Outcome {
+        result,
+        report,
+        outputs,
+    })
+}
+
+impl Options {
+    fn quiet(&self) -> bool {
+        self.quiet
+    }
+}
+
+fn unknown_solver(host: &wedgelight_plugin_api::PluginHost, solver_id: &str) -> CliError {
+    let refused: Vec<String> = host
+        .refused
+        .iter()
+        .map(|r| format!("{} ({})", r.path.display(), r.reason))
+        .collect();
+    let mut ids = crate::plugins::solver_ids(host);
+    for b in wedgelight_plugin_api::BUILTIN_SOLVERS {
+        if !ids.contains(&b) {
+            ids.push(b);
+        }
+    }
+    CliError::usage(format!(
+        "solver {solver_id:?} is not known; the solvers are {}{}",
+        ids.join(", "),
+        if refused.is_empty() {
+            String::new()
+        } else {
+            format!("; plugins refused: {}", refused.join("; "))
+        }
+    ))
+}

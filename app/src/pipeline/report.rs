@@ -1,0 +1,178 @@
+//! What `report.json` holds, and the numbers it is made from.
+
+use serde::Serialize;
+use wedgelight_processing::calibration::{self, DomeIdentity};
+use wedgelight_processing::ps::PsStats;
+
+/// The depth part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DepthSummary {
+    pub solver: String,
+    pub unit: String,
+    pub mm_per_pixel: Option<f64>,
+    pub integrate_s: f64,
+    /// Lowest and highest height, in `unit`.
+    pub range: [f32; 2],
+    pub mesh_vertices: Option<usize>,
+    pub mesh_triangles: Option<usize>,
+    /// One vertex every this many pixels (decimated above the vertex budget).
+    pub mesh_step: Option<usize>,
+}
+
+/// The PTM part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PtmSummary {
+    pub file: String,
+    pub format: String,
+    pub fitter_plugin: Option<String>,
+    pub fit_s: f64,
+    /// Angle between the PTM-derived normals (Malzbender) and the
+    /// photometric-stereo normals, over pixels where both are defined.
+    pub normals_vs_ps_mean_deg: f64,
+    pub normals_vs_ps_median_deg: f64,
+    pub pixels_compared: usize,
+}
+
+/// Mean and median angle (degrees) between two normal maps where both are defined.
+#[must_use]
+pub fn compare_normals(a: &[[f32; 3]], b: &[[f32; 3]]) -> (f64, f64, usize) {
+    let mut angles: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x[0].is_finite() && y[0].is_finite())
+        .map(|(x, y)| {
+            let d = f64::from(x[0] * y[0] + x[1] * y[1] + x[2] * y[2]);
+            d.clamp(-1.0, 1.0).acos().to_degrees()
+        })
+        .collect();
+    if angles.is_empty() {
+        return (f64::NAN, f64::NAN, 0);
+    }
+    let mean = angles.iter().sum::<f64>() / angles.len() as f64;
+    angles.sort_by(f64::total_cmp);
+    (mean, angles[angles.len() / 2], angles.len())
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Timings {
+    pub read_lights_s: f64,
+    pub calibrate_s: f64,
+    pub decode_s: f64,
+    pub solve_s: f64,
+    /// With `--ptm`.
+    pub ptm_s: Option<f64>,
+    pub write_s: f64,
+    pub total_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationSummary {
+    pub method: calibration::CalibrationMethod,
+    pub source: String,
+    pub dome: DomeIdentity,
+    pub created: String,
+    pub falloff: bool,
+}
+
+/// The contents of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub wedgelight_version: &'static str,
+    pub created: String,
+    pub input: String,
+    pub solver: String,
+    /// The plugin library that solved; `None` when the built-in solver stood in.
+    pub solver_plugin: Option<String>,
+    pub lights: usize,
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub bit_depth: u32,
+    pub calibration: Option<CalibrationSummary>,
+    /// How the stack was held: in memory or in bands, and what that cost.
+    pub memory: MemorySummary,
+    /// Stage timings in seconds.
+    pub timings: Timings,
+    /// The solve stage alone, repeated at the top level for scripts.
+    pub solve_s: f64,
+    pub total_s: f64,
+    /// Pixel counts and per-pixel inlier statistics.
+    pub pixels: PsStats,
+    /// Inlier count as a share of the lights, averaged over solved pixels.
+    pub inlier_fraction_mean: f64,
+    /// Multiplier applied to the linear albedo before sRGB encoding in `albedo.png`.
+    pub albedo_png_scale: f32,
+    pub stack_bytes: usize,
+    /// Peak resident memory of this process (Linux).
+    pub peak_memory_bytes: Option<u64>,
+    /// LEDs of a capture folder left out, with the reason (dead or faulty LEDs).
+    pub excluded_leds: Vec<ExcludedLed>,
+    /// With `--ptm`.
+    pub ptm: Option<PtmSummary>,
+    /// With `--depth` or `--mesh`.
+    pub depth: Option<DepthSummary>,
+    pub warnings: Vec<String>,
+    pub outputs: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ExcludedLed {
+    pub led: usize,
+    pub reason: String,
+}
+
+/// The memory part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct MemorySummary {
+    /// The budget the run planned within (`--memory-limit`).
+    pub limit_bytes: u64,
+    /// `in-memory` or `banded`.
+    pub layout: String,
+    pub bands: usize,
+    pub rows_per_band: usize,
+    /// Samples of the largest band.
+    pub band_bytes: u64,
+    /// Size of the scratch store (removed at the end); 0 in memory.
+    pub scratch_bytes: u64,
+    pub scratch_dir: Option<String>,
+}
+
+/// Peak resident set size of this process, from `/proc/self/status`.
+#[must_use]
+pub fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+pub(crate) fn solution_warnings(stats: &PsStats, lights: usize) -> Vec<String> {
+    let mut out = Vec::new();
+    let attempted = stats.pixels - stats.masked_out;
+    if attempted > 0 && stats.undefined * 100 > attempted {
+        out.push(format!(
+            "{} of {attempted} pixels ({:.1} %) had fewer than three usable lights and are left undefined",
+            stats.undefined,
+            100.0 * stats.undefined as f64 / attempted as f64
+        ));
+    }
+    if stats.solved > 0 {
+        let sat = stats.saturated_samples as f64 / (stats.solved as f64 * lights as f64);
+        if sat > 0.02 {
+            out.push(format!(
+                "{:.1} % of measurements are saturated: a shorter exposure would keep more of the highlights",
+                100.0 * sat
+            ));
+        }
+        if stats.inliers_mean < 0.5 * lights as f64 {
+            out.push(format!(
+                "on average only {:.0} of {lights} lights fit the model at a pixel: check the light directions and the calibration",
+                stats.inliers_mean
+            ));
+        }
+    }
+    if lights < 6 {
+        out.push(format!("only {lights} lights: the robust solver needs several more than three to reject shadows and highlights"));
+    }
+    out
+}

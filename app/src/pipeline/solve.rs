@@ -1,0 +1,184 @@
+//! The solve stage, with the PTM and HSH fits: one pass over the stack's
+//! bands, each solved (plugin or built-in) and fitted into the whole
+//! image's buffers.
+
+use std::ops::Range;
+
+use wedgelight_plugin_api::LoadedPlugin;
+use wedgelight_processing::bands::{BandError, Source};
+use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::hsh::{self, HshFit};
+use wedgelight_processing::ps::{self, PsOptions, PsResult};
+use wedgelight_processing::ptm::{self, PtmFit, PtmFormat};
+use wedgelight_processing::stack::ImageStack;
+use wedgelight_processing::{Progress, Vec3};
+
+use crate::CliError;
+
+impl From<BandError> for CliError {
+    fn from(e: BandError) -> Self {
+        match e {
+            BandError::Stack(s) => s.into(),
+            other => CliError::new(other.to_string()),
+        }
+    }
+}
+
+/// Which solver runs: a plugin, or the built-in one standing in for it.
+#[derive(Clone, Copy)]
+pub(crate) enum SolverChoice<'a> {
+    Plugin(&'a LoadedPlugin),
+    Builtin,
+}
+
+/// What the pass produces besides the photometric-stereo result.
+pub(crate) struct Fits {
+    pub(crate) ptm: Option<PtmFit>,
+    pub(crate) hsh: Option<HshFit>,
+}
+
+pub(crate) struct FitRequest<'a> {
+    /// The PTM's layout and its fitter plugin (`None`: built-in).
+    pub(crate) ptm: Option<(PtmFormat, Option<&'a LoadedPlugin>)>,
+    /// The HSH fitter plugin (`None`: built-in), when an RTI is wanted.
+    pub(crate) hsh: Option<Option<&'a LoadedPlugin>>,
+}
+
+/// Solves and fits every band of `source`. `lp_name` names the input in errors.
+pub(crate) fn run(
+    source: &Source,
+    directions: &[Vec3],
+    calibration: Option<&LightCalibration>,
+    mask: Option<&[bool]>,
+    solver: SolverChoice<'_>,
+    options: &PsOptions,
+    fits: &FitRequest<'_>,
+    lp_name: &str,
+    progress: &Progress<'_>,
+) -> Result<(PsResult, Fits), CliError> {
+    let info = source.info();
+    let (w, h) = (info.width, info.height);
+    let pixels = w * h;
+    let mut result = PsResult {
+        width: w,
+        height: h,
+        solver: options.solver,
+        normals: vec![[f32::NAN; 3]; pixels],
+        albedo: vec![[f32::NAN; 3]; pixels],
+        inliers: vec![0; pixels],
+        residual: vec![f32::NAN; pixels],
+        stats: Default::default(),
+    };
+    let mut ptm_fit = fits.ptm.map(|(format, _)| PtmFit {
+        width: w,
+        height: h,
+        format,
+        coefficients: vec![0.0; pixels * if format == PtmFormat::Lrgb { 6 } else { 18 }],
+        rgb: if format == PtmFormat::Lrgb {
+            vec![[0.0; 3]; pixels]
+        } else {
+            Vec::new()
+        },
+    });
+    let mut hsh_fit = fits.hsh.map(|_| HshFit {
+        width: w,
+        height: h,
+        coefficients: vec![0.0; pixels * 3 * hsh::TERMS],
+    });
+    let bands = source.band_count();
+    // One band: the stages report their own progress; many: one step a band.
+    let none = Progress::none();
+    let inner = if bands == 1 { progress } else { &none };
+    if bands > 1 {
+        progress.start("solve", bands);
+    }
+    let mut saturated = 0u64;
+    source.for_each_band(|_, rows: Range<usize>, band: &ImageStack| -> Result<(), CliError> {
+        if progress.is_cancelled() {
+            return Err(CliError::new("processing was cancelled"));
+        }
+        let px = rows.start * w..rows.end * w;
+        let cal = calibration.map(|c| c.for_rows(rows.clone(), h));
+        let band_mask = mask.map(|m| &m[px.clone()]);
+        let part = solve_band(band, directions, cal.as_ref(), band_mask, solver, options, inner)?;
+        result.normals[px.clone()].copy_from_slice(&part.normals);
+        result.albedo[px.clone()].copy_from_slice(&part.albedo);
+        result.inliers[px.clone()].copy_from_slice(&part.inliers);
+        result.residual[px.clone()].copy_from_slice(&part.residual);
+        saturated += part.stats.saturated_samples;
+        if let (Some(fit), Some((format, plugin))) = (&mut ptm_fit, fits.ptm) {
+            let part = match plugin {
+                Some(p) => crate::plugins::fit_ptm(p, band.view(), directions, format, inner)?,
+                None => ptm::fit(band.view(), directions, format, inner).map_err(|e| {
+                    CliError::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
+                })?,
+            };
+            let per = part.coefficients.len() / px.len().max(1);
+            fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
+            if !fit.rgb.is_empty() {
+                fit.rgb[px.clone()].copy_from_slice(&part.rgb);
+            }
+        }
+        if let (Some(fit), Some(plugin)) = (&mut hsh_fit, fits.hsh) {
+            let part = match plugin {
+                Some(p) => crate::plugins::fit_hsh(p, band.view(), directions)?,
+                None => hsh::fit(band.view(), directions).map_err(|e| {
+                    CliError::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
+                })?,
+            };
+            let per = 3 * hsh::TERMS;
+            fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
+        }
+        if bands > 1 {
+            progress.advance("solve", 1, bands);
+        }
+        Ok(())
+    })?;
+    result.stats = ps::summarize(
+        &result.normals,
+        &result.inliers,
+        &result.residual,
+        mask,
+        source.len(),
+        saturated,
+    );
+    Ok((
+        result,
+        Fits {
+            ptm: ptm_fit,
+            hsh: hsh_fit,
+        },
+    ))
+}
+
+fn solve_band(
+    band: &ImageStack,
+    directions: &[Vec3],
+    calibration: Option<&LightCalibration>,
+    mask: Option<&[bool]>,
+    solver: SolverChoice<'_>,
+    options: &PsOptions,
+    progress: &Progress<'_>,
+) -> Result<PsResult, CliError> {
+    match solver {
+        SolverChoice::Plugin(p) => crate::plugins::solve(
+            p,
+            options.solver,
+            band.view(),
+            directions,
+            calibration,
+            mask,
+            &options.robust,
+            progress,
+        ),
+        SolverChoice::Builtin => {
+            let input = ps::PsInput {
+                stack: band.view(),
+                directions,
+                calibration,
+                mask,
+            };
+            ps::solve(&input, options, progress).map_err(CliError::from)
+        }
+    }
+}

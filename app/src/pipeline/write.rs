@@ -1,0 +1,125 @@
+//! The write stage: every output staged as `NAME.tmp`, renamed into place
+//! only when all are complete, `report.json` last (by the caller).
+
+use wedgelight_plugin_api::LoadedPlugin;
+use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::maps;
+use wedgelight_processing::ps::PsResult;
+use wedgelight_processing::ptm::{PtmFit, PtmFormat};
+
+use super::depth::Surface;
+use super::report::{compare_normals, PtmSummary};
+use super::Options;
+use crate::outputs::Staged;
+use crate::CliError;
+
+pub(crate) struct EncodedPtm {
+    pub(crate) bytes: Vec<u8>,
+    pub(crate) normals: Vec<[f32; 3]>,
+    pub(crate) summary: PtmSummary,
+}
+
+pub(crate) fn encode_ptm(
+    fit: &PtmFit,
+    opts: &Options,
+    plugin: Option<&LoadedPlugin>,
+    result: &PsResult,
+    fit_s: f64,
+) -> Result<EncodedPtm, CliError> {
+    let bytes = wedgelight_processing::ptm_file::encode(fit, opts.ptm_jpeg)
+        .map_err(|m| CliError::new(format!("tablet.ptm cannot be written: {m}")))?;
+    let normals = fit.normals();
+    let (mean, median, n) = compare_normals(&normals, &result.normals);
+    let summary = PtmSummary {
+        file: "tablet.ptm".into(),
+        format: match (opts.ptm_format, opts.ptm_jpeg) {
+            (_, Some(_)) => "PTM_FORMAT_JPEG_LRGB",
+            (PtmFormat::Lrgb, None) => "PTM_FORMAT_LRGB",
+            (PtmFormat::Rgb, None) => "PTM_FORMAT_RGB",
+        }
+        .into(),
+        fitter_plugin: plugin.map(|p| p.path.display().to_string()),
+        fit_s,
+        normals_vs_ps_mean_deg: mean,
+        normals_vs_ps_median_deg: median,
+        pixels_compared: n,
+    };
+    Ok(EncodedPtm {
+        bytes,
+        normals,
+        summary,
+    })
+}
+
+pub(crate) struct Written {
+    /// Every output's name, `report.json` last.
+    pub(crate) names: Vec<String>,
+    pub(crate) albedo_png_scale: f32,
+}
+
+pub(crate) fn stage_all(
+    staged: &mut Staged,
+    opts: &Options,
+    result: &PsResult,
+    calibration: Option<&LightCalibration>,
+    surface: Option<&Surface>,
+    ptm: Option<&EncodedPtm>,
+    rti: Option<&[u8]>,
+) -> Result<Written, CliError> {
+    let (w, h) = (result.width, result.height);
+    let defined = result.defined_mask();
+    let scale = maps::albedo_display_scale(&result.albedo);
+    let mut names: Vec<&str> = Vec::new();
+    staged.stage("normals.exr", |p| maps::write_exr_rgb(p, w, h, &result.normals))?;
+    staged.stage("normals.png", |p| {
+        maps::save_image(p, &maps::normals_png16(w, h, &result.normals))
+    })?;
+    staged.stage("albedo.exr", |p| maps::write_exr_rgb(p, w, h, &result.albedo))?;
+    staged.stage("albedo.png", |p| {
+        maps::save_image(p, &maps::albedo_png8(w, h, &result.albedo, scale))
+    })?;
+    staged.stage("mask.png", |p| maps::save_image(p, &maps::mask_png(w, h, &defined)))?;
+    names.extend(["normals.exr", "normals.png", "albedo.exr", "albedo.png", "mask.png"]);
+    if let (Some(cal), true) = (calibration, opts.white.is_some()) {
+        staged.stage_text("calibration.json", &cal.to_json())?;
+        names.push("calibration.json");
+    }
+    if let Some(s) = surface {
+        if opts.depth {
+            staged.stage("depth.exr", |p| maps::write_exr_grey(p, w, h, &s.heights))?;
+            names.push("depth.exr");
+        }
+        if let Some(m) = &s.mesh {
+            staged.stage("mesh.ply", |p| {
+                let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
+                m.write_ply(&mut f)?;
+                std::io::Write::flush(&mut f)
+            })?;
+            names.push("mesh.ply");
+            if opts.obj {
+                staged.stage("mesh.obj", |p| {
+                    let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
+                    m.write_obj(&mut f)?;
+                    std::io::Write::flush(&mut f)
+                })?;
+                names.push("mesh.obj");
+            }
+        }
+    }
+    if let Some(bytes) = rti {
+        staged.stage("tablet.rti", |p| std::fs::write(p, bytes))?;
+    }
+    if let Some(p) = ptm {
+        staged.stage("tablet.ptm", |path| std::fs::write(path, &p.bytes))?;
+        staged.stage("normals_ptm.exr", |path| maps::write_exr_rgb(path, w, h, &p.normals))?;
+        names.extend(["tablet.ptm", "normals_ptm.exr"]);
+    }
+    if rti.is_some() {
+        names.push("tablet.rti");
+    }
+    names.push("report.json");
+    Ok(Written {
+        names: names.into_iter().map(str::to_owned).collect(),
+        albedo_png_scale: scale,
+    })
+}

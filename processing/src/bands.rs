@@ -1,0 +1,647 @@
+//! Row bands: stacks larger than memory, processed a band of rows at a time.
+//!
+//! Every frame is decoded once, on all cores, and its rows are written into a
+//! band-major scratch file: band `b` is one contiguous run holding, light
+//! after light, that light's rows of the band. A band is then read back with
+//! one positioned read per light and scattered into the solver's tiled
+//! layout ([`crate::stack`]), so it is an ordinary [`ImageStack`] of
+//! `rows × width` pixels that every per-pixel algorithm takes as it is.
+//!
+//! Why a scratch store rather than streaming rows from all frames at once:
+//! the saturation level is a property of the whole stack (the clipping
+//! plateau of a camera that clips below full scale), and it must be known
+//! before the first pixel is solved for the result to equal the in-memory
+//! one. Decoding everything once before solving gives it exactly, works for
+//! every format the decoders read (PNG, TIFF, JPEG, EXR), and costs one
+//! sequential write and one read of the stack, which the page cache usually
+//! absorbs.
+//!
+//! The file is named `.wedgelight-scratch-PID-N.bands`; it is removed when
+//! the store is dropped, and [`remove_stale`] removes those of processes
+//! that no longer run (a killed run).
+
+use std::fs::File;
+use std::ops::Range;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use rayon::prelude::*;
+
+use crate::progress::Progress;
+use crate::stack::{self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError};
+
+/// The most samples a band holds by default: larger bands are no faster
+/// (the solver works on 64-pixel tiles) and only raise the peak.
+pub const BAND_TARGET_BYTES: u64 = 96 << 20;
+
+/// Prefix of scratch file names.
+pub const SCRATCH_PREFIX: &str = ".wedgelight-scratch-";
+
+/// Why a banded stack cannot be built or read.
+#[derive(Debug, thiserror::Error)]
+pub enum BandError {
+    #[error("a memory limit of {} is too small for these {count} images of {width}x{height}: one row of all of them with the outputs needs {}; raise --memory-limit to at least {}", format_bytes(*.limit), format_bytes(*.need), format_bytes(*.need * 2))]
+    BudgetTooSmall {
+        limit: u64,
+        need: u64,
+        count: usize,
+        width: usize,
+        height: usize,
+    },
+    #[error("the scratch store {0} cannot be written ({1}); it needs {2} free there: free space or point --scratch-dir at a folder that has it")]
+    ScratchWrite(PathBuf, String, String),
+    #[error("the scratch store {0} cannot be read back ({1})")]
+    ScratchRead(PathBuf, String),
+    #[error(transparent)]
+    Stack(#[from] StackError),
+}
+
+/// `1.5 GiB`, `320 MiB`, `12 KiB`.
+#[must_use]
+pub fn format_bytes(b: u64) -> String {
+    let b = b as f64;
+    if b >= (1u64 << 30) as f64 {
+        format!("{:.1} GiB", b / (1u64 << 30) as f64)
+    } else if b >= (1u64 << 20) as f64 {
+        format!("{:.0} MiB", b / (1u64 << 20) as f64)
+    } else {
+        format!("{:.0} KiB", (b / 1024.0).ceil())
+    }
+}
+
+/// How a stack is cut into bands of rows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BandPlan {
+    pub info: ImageInfo,
+    /// Images, one per light.
+    pub count: usize,
+    pub rows_per_band: usize,
+}
+
+impl BandPlan {
+    /// Bands of at most `rows_per_band` rows (the last may be shorter).
+    #[must_use]
+    pub fn new(info: ImageInfo, count: usize, rows_per_band: usize) -> Self {
+        Self {
+            info,
+            count,
+            rows_per_band: rows_per_band.clamp(1, info.height.max(1)),
+        }
+    }
+
+    /// Bytes of one row of every image.
+    #[must_use]
+    pub fn row_bytes(info: &ImageInfo, count: usize) -> u64 {
+        info.image_bytes() / info.height.max(1) as u64 * count as u64
+    }
+
+    #[must_use]
+    pub fn band_count(&self) -> usize {
+        self.info.height.div_ceil(self.rows_per_band)
+    }
+
+    /// Rows of band `b`.
+    #[must_use]
+    pub fn rows(&self, b: usize) -> Range<usize> {
+        let start = b * self.rows_per_band;
+        start..(start + self.rows_per_band).min(self.info.height)
+    }
+
+    /// Pixels of band `b`, row-major indices into the whole image.
+    #[must_use]
+    pub fn pixels(&self, b: usize) -> Range<usize> {
+        let r = self.rows(b);
+        r.start * self.info.width..r.end * self.info.width
+    }
+
+    /// Bytes of band `b` in the scratch store (all lights).
+    #[must_use]
+    pub fn band_bytes(&self, b: usize) -> u64 {
+        self.rows(b).len() as u64 * Self::row_bytes(&self.info, self.count)
+    }
+
+    /// Bytes of the whole stack.
+    #[must_use]
+    pub fn total_bytes(&self) -> u64 {
+        self.info.height as u64 * Self::row_bytes(&self.info, self.count)
+    }
+}
+
+/// Where a stack lives, and how large its bands are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// The whole stack in memory.
+    InMemory,
+    Banded(BandPlan),
+}
+
+/// What a run holds besides the stack, to plan within a budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Budget {
+    /// The most memory the run should use, in bytes.
+    pub limit_bytes: u64,
+    /// Bytes per pixel of outputs held for the whole image (maps, fits).
+    pub per_pixel_bytes: u64,
+    /// Force bands even when the stack would fit (tests, measurements).
+    pub force_bands: bool,
+}
+
+/// Chooses between an in-memory stack and bands, and the band height.
+///
+/// In memory when the stack takes at most a quarter of what the budget
+/// leaves after the outputs (so decoding and writing have room). Otherwise
+/// bands of at most [`BAND_TARGET_BYTES`], two of which are held at once
+/// (one solved while the next is read), next to the frames being decoded
+/// (one per core) while the scratch store is built.
+pub fn plan(
+    info: &ImageInfo,
+    count: usize,
+    budget: &Budget,
+    threads: usize,
+) -> Result<Layout, BandError> {
+    let pixels = (info.width * info.height) as u64;
+    let fixed = pixels * budget.per_pixel_bytes;
+    let stack_bytes = info.image_bytes() * count as u64;
+    let row = BandPlan::row_bytes(info, count);
+    let room = budget.limit_bytes.saturating_sub(fixed);
+    if !budget.force_bands && stack_bytes <= room / 4 {
+        return Ok(Layout::InMemory);
+    }
+    // Building the store holds one decoded frame per core (twice: the
+    // decoder's own buffer and ours), which must fit beside the outputs too.
+    let decode = info.image_bytes() * 2 * threads.max(1) as u64;
+    let need_one_row = fixed + 3 * row;
+    if room < 3 * row || budget.limit_bytes < fixed + decode.min(room) {
+        return Err(BandError::BudgetTooSmall {
+            limit: budget.limit_bytes,
+            need: need_one_row.max(fixed + decode),
+            count,
+            width: info.width,
+            height: info.height,
+        });
+    }
+    // Two bands in memory and a third's worth for the scatter buffers.
+    let band = (room / 3).min(BAND_TARGET_BYTES).max(row);
+    let rows = (band / row.max(1)).max(1) as usize;
+    Ok(Layout::Banded(BandPlan::new(*info, count, rows)))
+}
+
+/// A stack held on disk in bands.
+#[derive(Debug)]
+pub struct BandStore {
+    plan: BandPlan,
+    file: File,
+    path: PathBuf,
+    /// The whole stack's saturation level.
+    saturation: f32,
+    /// Byte offset of each band in the file.
+    offsets: Vec<u64>,
+}
+
+static SCRATCH_SEQ: AtomicUsize = AtomicUsize::new(0);
+
+/// Removes scratch stores in `dir` left by processes that no longer run.
+pub fn remove_stale(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.filter_map(Result::ok) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix(SCRATCH_PREFIX) else {
+            continue;
+        };
+        let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
+        let alive = pid.is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        if !alive {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+fn to_bytes(p: &Planar, range: Range<usize>, out: &mut Vec<u8>) {
+    out.clear();
+    match p {
+        Planar::U8(v) => out.extend_from_slice(&v[range]),
+        Planar::U16(v) => {
+            out.reserve(range.len() * 2);
+            for x in &v[range] {
+                out.extend_from_slice(&x.to_ne_bytes());
+            }
+        }
+        Planar::F32(v) => {
+            out.reserve(range.len() * 4);
+            for x in &v[range] {
+                out.extend_from_slice(&x.to_ne_bytes());
+            }
+        }
+    }
+}
+
+fn from_bytes(depth: SampleDepth, bytes: &[u8]) -> Planar {
+    match depth {
+        SampleDepth::U8 => Planar::U8(bytes.to_vec()),
+        SampleDepth::U16 => Planar::U16(
+            bytes
+                .chunks_exact(2)
+                .map(|b| u16::from_ne_bytes([b[0], b[1]]))
+                .collect(),
+        ),
+        SampleDepth::F32 => Planar::F32(
+            bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        ),
+    }
+}
+
+/// Lights read back per scatter pass: bounds the planar buffers to a
+/// sixteenth of a band at 256 lights.
+const READ_LIGHTS: usize = 16;
+
+impl BandStore {
+    /// Decodes every image of `paths` once (in parallel) into a scratch file
+    /// in `scratch_dir`. Every image must match the plan's size and format.
+    pub fn build(
+        paths: &[PathBuf],
+        plan: BandPlan,
+        scratch_dir: &Path,
+        progress: &Progress<'_>,
+    ) -> Result<Self, BandError> {
+        if paths.len() != plan.count {
+            return Err(StackError::Empty.into());
+        }
+        remove_stale(scratch_dir);
+        let path = scratch_dir.join(format!(
+            "{SCRATCH_PREFIX}{}-{}.bands",
+            std::process::id(),
+            SCRATCH_SEQ.fetch_add(1, Ordering::Relaxed)
+        ));
+        let total = plan.total_bytes();
+        let scratch_path = path.clone();
+        let write_err = move |e: &dyn std::fmt::Display| {
+            BandError::ScratchWrite(scratch_path.clone(), e.to_string(), format_bytes(total))
+        };
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| write_err(&e))?;
+        // From here on the store owns the file and removes it on any error.
+        let mut offsets = Vec::with_capacity(plan.band_count());
+        let mut at = 0u64;
+        for b in 0..plan.band_count() {
+            offsets.push(at);
+            at += plan.band_bytes(b);
+        }
+        let mut store = Self {
+            plan,
+            file,
+            path,
+            saturation: f32::INFINITY,
+            offsets,
+        };
+        store.file.set_len(total).map_err(|e| write_err(&e))?;
+        progress.start("decode", paths.len());
+        let info = plan.info;
+        let row_samples = info.width * info.channels;
+        let per_image: Vec<(f32, u64)> = paths
+            .par_iter()
+            .enumerate()
+            .map_init(Vec::new, |buf, (j, p)| -> Result<(f32, u64), BandError> {
+                if progress.is_cancelled() {
+                    return Err(StackError::Cancelled.into());
+                }
+                let d: Decoded = stack::decode_file(p)?;
+                check_shape(p, &d, &info)?;
+                let (m, c) = d.max_and_count();
+                for b in 0..store.plan.band_count() {
+                    let rows = store.plan.rows(b);
+                    let chunk = rows.len() as u64 * row_samples as u64 * info.depth.bytes() as u64;
+                    to_bytes(&d.pixels, rows.start * row_samples..rows.end * row_samples, buf);
+                    store
+                        .file
+                        .write_all_at(buf, store.offsets[b] + j as u64 * chunk)
+                        .map_err(|e| write_err(&e))?;
+                }
+                progress.advance("decode", 1, paths.len());
+                Ok((m, c))
+            })
+            .collect::<Result<_, _>>()?;
+        let (mut max, mut at_max) = (f32::NEG_INFINITY, 0u64);
+        for (m, c) in per_image {
+            if m > max {
+                max = m;
+                at_max = c;
+            } else if m == max {
+                at_max += c;
+            }
+        }
+        let samples = (info.width * info.height * info.channels * plan.count) as u64;
+        store.saturation = stack::saturation_level(info.depth, max, at_max, samples);
+        Ok(store)
+    }
+
+    #[must_use]
+    pub fn plan(&self) -> &BandPlan {
+        &self.plan
+    }
+
+    /// The whole stack's saturation level, which every band uses.
+    #[must_use]
+    pub fn saturation_level(&self) -> f32 {
+        self.saturation
+    }
+
+    /// Bytes of the scratch file.
+    #[must_use]
+    pub fn scratch_bytes(&self) -> u64 {
+        self.plan.total_bytes()
+    }
+
+    #[must_use]
+    pub fn scratch_path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Band `b` as a stack of its rows, in the solvers' tiled layout.
+    pub fn band(&self, b: usize) -> Result<ImageStack, BandError> {
+        let plan = &self.plan;
+        let rows = plan.rows(b);
+        let info = ImageInfo {
+            height: rows.len(),
+            ..plan.info
+        };
+        let chunk = info.image_bytes();
+        let mut builder = Builder::with_shape(&info, plan.count)?;
+        let read_err = |e: std::io::Error| BandError::ScratchRead(self.path.clone(), e.to_string());
+        let mut first = 0;
+        while first < plan.count {
+            let end = (first + READ_LIGHTS).min(plan.count);
+            let batch: Vec<(PathBuf, Decoded)> = (first..end)
+                .into_par_iter()
+                .map(|j| {
+                    let mut bytes = vec![0u8; chunk as usize];
+                    self.file
+                        .read_exact_at(&mut bytes, self.offsets[b] + j as u64 * chunk)
+                        .map_err(read_err)?;
+                    Ok((
+                        self.path.clone(),
+                        Decoded {
+                            width: info.width,
+                            height: info.height,
+                            channels: info.channels,
+                            pixels: from_bytes(info.depth, &bytes),
+                        },
+                    ))
+                })
+                .collect::<Result<_, BandError>>()?;
+            builder.insert_batch(first, batch)?;
+            first = end;
+        }
+        Ok(builder.finish_with_saturation(self.saturation))
+    }
+}
+
+impl Drop for BandStore {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+fn check_shape(path: &Path, d: &Decoded, info: &ImageInfo) -> Result<(), StackError> {
+    let found = d.info();
+    if found.width != info.width || found.height != info.height {
+        return Err(StackError::SizeMismatch {
+            path: path.to_path_buf(),
+            found: format!("{}x{}", found.width, found.height),
+            expected: format!("{}x{}", info.width, info.height),
+        });
+    }
+    if found.channels != info.channels || found.depth != info.depth {
+        return Err(StackError::FormatMismatch {
+            path: path.to_path_buf(),
+            found: found.describe(),
+            expected: info.describe(),
+        });
+    }
+    Ok(())
+}
+
+/// A decoded stack, whole or in bands.
+#[derive(Debug)]
+pub enum Source {
+    Memory(ImageStack),
+    Banded(BandStore),
+}
+
+impl Source {
+    #[must_use]
+    pub fn info(&self) -> ImageInfo {
+        match self {
+            Self::Memory(s) => ImageInfo {
+                width: s.width(),
+                height: s.height(),
+                channels: s.channels(),
+                depth: s.depth(),
+            },
+            Self::Banded(b) => b.plan.info,
+        }
+    }
+
+    /// Images, one per light.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Memory(s) => s.len(),
+            Self::Banded(b) => b.plan.count,
+        }
+    }
+
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Bytes of all samples.
+    #[must_use]
+    pub fn stack_bytes(&self) -> u64 {
+        match self {
+            Self::Memory(s) => s.size_bytes() as u64,
+            Self::Banded(b) => b.plan.total_bytes(),
+        }
+    }
+
+    /// Number of bands (1 in memory).
+    #[must_use]
+    pub fn band_count(&self) -> usize {
+        match self {
+            Self::Memory(_) => 1,
+            Self::Banded(b) => b.plan.band_count(),
+        }
+    }
+
+    /// Runs `f(band_index, rows, stack_of_those_rows)` over every band in
+    /// order, reading the next band while `f` works on this one.
+    pub fn for_each_band<E: From<BandError> + Send>(
+        &self,
+        mut f: impl FnMut(usize, Range<usize>, &ImageStack) -> Result<(), E> + Send,
+    ) -> Result<(), E> {
+        match self {
+            Self::Memory(s) => f(0, 0..s.height(), s),
+            Self::Banded(store) => {
+                let n = store.plan.band_count();
+                let mut current = store.band(0).map_err(E::from)?;
+                for b in 0..n {
+                    let (done, next) = rayon::join(
+                        || f(b, store.plan.rows(b), &current),
+                        || (b + 1 < n).then(|| store.band(b + 1)),
+                    );
+                    done?;
+                    match next {
+                        Some(next) => current = next.map_err(E::from)?,
+                        None => break,
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Decodes `paths` in memory or into a band store, as `layout` says.
+pub fn load(
+    paths: &[PathBuf],
+    layout: Layout,
+    scratch_dir: &Path,
+    progress: &Progress<'_>,
+) -> Result<Source, BandError> {
+    match layout {
+        Layout::InMemory => Ok(Source::Memory(ImageStack::load(paths, progress)?)),
+        Layout::Banded(plan) => Ok(Source::Banded(BandStore::build(
+            paths,
+            plan,
+            scratch_dir,
+            progress,
+        )?)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::{ImageBuffer, Rgb};
+
+    fn frames(dir: &Path, n: usize, w: u32, h: u32) -> Vec<PathBuf> {
+        (0..n)
+            .map(|j| {
+                let img = ImageBuffer::from_fn(w, h, |x, y| {
+                    Rgb([(x * 7 + j as u32) as u16, (y * 13) as u16, (x * y + j as u32 * 100) as u16])
+                });
+                let p = dir.join(format!("f{j}.png"));
+                img.save(&p).unwrap();
+                p
+            })
+            .collect()
+    }
+
+    #[test]
+    fn bands_hold_the_same_samples_as_the_whole_stack() {
+        let dir = tempfile::tempdir().unwrap();
+        let paths = frames(dir.path(), 5, 37, 11);
+        let whole = ImageStack::load(&paths, &Progress::none()).unwrap();
+        let info = stack::probe(&paths[0]).unwrap();
+        let plan = BandPlan::new(info, 5, 3);
+        assert_eq!(plan.band_count(), 4);
+        let source = load(&paths, Layout::Banded(plan), dir.path(), &Progress::none()).unwrap();
+        let mut seen_rows = 0;
+        source
+            .for_each_band(|_, rows, band| -> Result<(), BandError> {
+                assert_eq!(band.saturation_level(), whole.saturation_level());
+                for (k, y) in rows.clone().enumerate() {
+                    for x in 0..37 {
+                        for j in 0..5 {
+                            for c in 0..3 {
+                                assert_eq!(band.sample(k * 37 + x, j, c), whole.sample(y * 37 + x, j, c));
+                            }
+                        }
+                    }
+                }
+                seen_rows += rows.len();
+                Ok(())
+            })
+            .unwrap();
+        assert_eq!(seen_rows, 11);
+        let scratch = match &source {
+            Source::Banded(s) => s.scratch_path().to_path_buf(),
+            Source::Memory(_) => unreachable!(),
+        };
+        assert!(scratch.exists());
+        drop(source);
+        assert!(!scratch.exists(), "the scratch store is removed with the store");
+    }
+
+    #[test]
+    fn a_mismatched_frame_is_named_and_no_scratch_is_left() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut paths = frames(dir.path(), 3, 8, 8);
+        let odd = dir.path().join("odd.png");
+        ImageBuffer::from_pixel(8, 9, Rgb([1u16, 2, 3])).save(&odd).unwrap();
+        paths.push(odd);
+        let info = stack::probe(&paths[0]).unwrap();
+        let e = load(&paths, Layout::Banded(BandPlan::new(info, 4, 2)), dir.path(), &Progress::none())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("odd.png") && e.contains("8x9"), "{e}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().starts_with(SCRATCH_PREFIX))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+    }
+
+    #[test]
+    fn stale_scratch_of_a_dead_process_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        // PIDs wrap far below this.
+        let stale = dir.path().join(format!("{SCRATCH_PREFIX}4000000000-0.bands"));
+        std::fs::write(&stale, b"x").unwrap();
+        let mine = dir.path().join(format!("{SCRATCH_PREFIX}{}-99.bands", std::process::id()));
+        std::fs::write(&mine, b"x").unwrap();
+        remove_stale(dir.path());
+        assert!(!stale.exists() && mine.exists());
+    }
+
+    #[test]
+    fn the_plan_keeps_small_stacks_in_memory_and_refuses_tiny_budgets() {
+        let info = ImageInfo {
+            width: 1600,
+            height: 1200,
+            channels: 3,
+            depth: SampleDepth::U8,
+        };
+        let big = Budget {
+            limit_bytes: 64 << 30,
+            per_pixel_bytes: 48,
+            force_bands: false,
+        };
+        assert_eq!(plan(&info, 256, &big, 2).unwrap(), Layout::InMemory);
+        let small = Budget {
+            limit_bytes: 600 << 20,
+            ..big
+        };
+        let Layout::Banded(p) = plan(&info, 256, &small, 2).unwrap() else {
+            panic!("a 1.4 GiB stack in 600 MiB must be banded");
+        };
+        assert!(p.band_bytes(0) <= BAND_TARGET_BYTES, "{p:?}");
+        let tiny = Budget {
+            limit_bytes: 1 << 20,
+            ..big
+        };
+        let e = plan(&info, 256, &tiny, 2).unwrap_err().to_string();
+        assert!(e.contains("--memory-limit"), "{e}");
+    }
+}
