@@ -119,6 +119,15 @@ pub enum Command {
         size: (usize, usize),
         #[arg(long, default_value = "ps-robust")]
         solver: String,
+        /// Bits per sample of the generated frames: 8 or 16.
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(8..=16))]
+        bits: u32,
+        /// Passed to `process --memory-limit` (default: its own default).
+        #[arg(long = "memory-limit")]
+        memory_limit: Option<String>,
+        /// Also fit the PTM (`process --ptm`).
+        #[arg(long)]
+        ptm: bool,
         /// Generate the data set again even if it exists.
         #[arg(long)]
         regenerate: bool,
@@ -254,6 +263,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             images,
             size,
             solver,
+            bits,
+            memory_limit,
+            ptm,
             regenerate,
             plugin_overhead,
             ptm_depth,
@@ -266,6 +278,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 width: size.0,
                 height: size.1,
                 solver,
+                bits,
+                memory_limit,
+                ptm,
                 regenerate,
             };
             if preview {

@@ -197,7 +197,26 @@ pub struct BandStore {
     saturation: f32,
     /// Byte offset of each band in the file.
     offsets: Vec<u64>,
+    /// The stored images that make up the stack, in light order (all of
+    /// them unless [`BandStore::select`] picked some).
+    selection: Vec<usize>,
+    /// The file each slot was decoded from.
+    names: SlotNames,
 }
+
+/// A band store being filled image by image, in any order and from any
+/// thread (a capture hands it each frame as it is saved).
+#[derive(Debug)]
+pub struct BandWriter {
+    store: BandStore,
+    /// Largest sample, how many had it, and which images are in.
+    seen: std::sync::Mutex<(f32, u64, Vec<bool>)>,
+    names: std::sync::Mutex<SlotNames>,
+}
+
+/// What was put in each slot: the file names, to pair a finished store with
+/// a light file's images.
+type SlotNames = Vec<Option<PathBuf>>;
 
 static SCRATCH_SEQ: AtomicUsize = AtomicUsize::new(0);
 
@@ -272,76 +291,52 @@ impl BandStore {
         if paths.len() != plan.count {
             return Err(StackError::Empty.into());
         }
-        remove_stale(scratch_dir);
-        let path = scratch_dir.join(format!(
-            "{SCRATCH_PREFIX}{}-{}.bands",
-            std::process::id(),
-            SCRATCH_SEQ.fetch_add(1, Ordering::Relaxed)
-        ));
-        let total = plan.total_bytes();
-        let scratch_path = path.clone();
-        let write_err = move |e: &dyn std::fmt::Display| {
-            BandError::ScratchWrite(scratch_path.clone(), e.to_string(), format_bytes(total))
-        };
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(&path)
-            .map_err(|e| write_err(&e))?;
-        // From here on the store owns the file and removes it on any error.
-        let mut offsets = Vec::with_capacity(plan.band_count());
-        let mut at = 0u64;
-        for b in 0..plan.band_count() {
-            offsets.push(at);
-            at += plan.band_bytes(b);
-        }
-        let mut store = Self {
-            plan,
-            file,
-            path,
-            saturation: f32::INFINITY,
-            offsets,
-        };
-        store.file.set_len(total).map_err(|e| write_err(&e))?;
+        let writer = BandWriter::create(plan, scratch_dir)?;
         progress.start("decode", paths.len());
-        let info = plan.info;
-        let row_samples = info.width * info.channels;
-        let per_image: Vec<(f32, u64)> = paths
+        paths
             .par_iter()
             .enumerate()
-            .map_init(Vec::new, |buf, (j, p)| -> Result<(f32, u64), BandError> {
+            .try_for_each(|(j, p)| -> Result<(), BandError> {
                 if progress.is_cancelled() {
                     return Err(StackError::Cancelled.into());
                 }
-                let d: Decoded = stack::decode_file(p)?;
-                check_shape(p, &d, &info)?;
-                let (m, c) = d.max_and_count();
-                for b in 0..store.plan.band_count() {
-                    let rows = store.plan.rows(b);
-                    let chunk = rows.len() as u64 * row_samples as u64 * info.depth.bytes() as u64;
-                    to_bytes(&d.pixels, rows.start * row_samples..rows.end * row_samples, buf);
-                    store
-                        .file
-                        .write_all_at(buf, store.offsets[b] + j as u64 * chunk)
-                        .map_err(|e| write_err(&e))?;
-                }
+                writer.put_decoded(j, p, &stack::decode_file(p)?)?;
                 progress.advance("decode", 1, paths.len());
-                Ok((m, c))
-            })
-            .collect::<Result<_, _>>()?;
-        let (mut max, mut at_max) = (f32::NEG_INFINITY, 0u64);
-        for (m, c) in per_image {
-            if m > max {
-                max = m;
-                at_max = c;
-            } else if m == max {
-                at_max += c;
-            }
+                Ok(())
+            })?;
+        writer.finish()
+    }
+
+    /// Only the stored images `slots`, in that order, make up the stack
+    /// from now on (a capture's usable frames). `None` if a slot is out of range.
+    #[must_use]
+    pub fn select(mut self, slots: &[usize]) -> Option<Self> {
+        if slots.iter().any(|&s| s >= self.plan.count) {
+            return None;
         }
-        let samples = (info.width * info.height * info.channels * plan.count) as u64;
-        store.saturation = stack::saturation_level(info.depth, max, at_max, samples);
-        Ok(store)
+        self.selection = slots.to_vec();
+        Some(self)
+    }
+
+    /// For each of `paths`, the slot that was decoded from it; `None` if
+    /// any of them is not in the store.
+    #[must_use]
+    pub fn slots_of(&self, paths: &[PathBuf]) -> Option<Vec<usize>> {
+        paths
+            .iter()
+            .map(|p| self.names.iter().position(|n| n.as_deref() == Some(p.as_path())))
+            .collect()
+    }
+
+    /// Images, one per light, of the stack as selected.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.selection.len()
+    }
+
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.selection.is_empty()
     }
 
     #[must_use]
@@ -375,14 +370,15 @@ impl BandStore {
             ..plan.info
         };
         let chunk = info.image_bytes();
-        let mut builder = Builder::with_shape(&info, plan.count)?;
+        let count = self.selection.len();
+        let mut builder = Builder::with_shape(&info, count)?;
         let read_err = |e: std::io::Error| BandError::ScratchRead(self.path.clone(), e.to_string());
         let mut first = 0;
-        while first < plan.count {
-            let end = (first + READ_LIGHTS).min(plan.count);
-            let batch: Vec<(PathBuf, Decoded)> = (first..end)
-                .into_par_iter()
-                .map(|j| {
+        while first < count {
+            let end = (first + READ_LIGHTS).min(count);
+            let batch: Vec<(PathBuf, Decoded)> = self.selection[first..end]
+                .par_iter()
+                .map(|&j| {
                     let mut bytes = vec![0u8; chunk as usize];
                     self.file
                         .read_exact_at(&mut bytes, self.offsets[b] + j as u64 * chunk)
@@ -405,29 +401,136 @@ impl BandStore {
     }
 }
 
+impl BandWriter {
+    /// An empty store for `plan` in `scratch_dir` (which must exist).
+    pub fn create(plan: BandPlan, scratch_dir: &Path) -> Result<Self, BandError> {
+        remove_stale(scratch_dir);
+        let path = scratch_dir.join(format!(
+            "{SCRATCH_PREFIX}{}-{}.bands",
+            std::process::id(),
+            SCRATCH_SEQ.fetch_add(1, Ordering::Relaxed)
+        ));
+        let total = plan.total_bytes();
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| BandError::ScratchWrite(path.clone(), e.to_string(), format_bytes(total)))?;
+        let mut offsets = Vec::with_capacity(plan.band_count());
+        let mut at = 0u64;
+        for b in 0..plan.band_count() {
+            offsets.push(at);
+            at += plan.band_bytes(b);
+        }
+        // From here on the store owns the file and removes it on any error.
+        let store = BandStore {
+            plan,
+            file,
+            path,
+            saturation: f32::INFINITY,
+            offsets,
+            selection: (0..plan.count).collect(),
+            names: vec![None; plan.count],
+        };
+        store.file.set_len(total).map_err(|e| store.write_error(&e))?;
+        Ok(Self {
+            store,
+            seen: std::sync::Mutex::new((f32::NEG_INFINITY, 0, vec![false; plan.count])),
+            names: std::sync::Mutex::new(vec![None; plan.count]),
+        })
+    }
+
+    #[must_use]
+    pub fn plan(&self) -> &BandPlan {
+        &self.store.plan
+    }
+
+    /// Stores image `slot`, decoded from `path` (which names it in errors).
+    pub fn put_file(&self, slot: usize, path: &Path) -> Result<(), BandError> {
+        self.put_decoded(slot, path, &stack::decode_file(path)?)
+    }
+
+    /// Stores an image already in memory as image `slot`.
+    pub fn put_image(&self, slot: usize, name: &Path, img: image::DynamicImage) -> Result<(), BandError> {
+        self.put_decoded(slot, name, &stack::from_dynamic(img, name)?)
+    }
+
+    fn put_decoded(&self, slot: usize, path: &Path, d: &Decoded) -> Result<(), BandError> {
+        let store = &self.store;
+        let info = store.plan.info;
+        if slot >= store.plan.count {
+            return Err(BandError::ScratchWrite(
+                store.path.clone(),
+                format!("image {} is slot {slot} of {}", path.display(), store.plan.count),
+                format_bytes(store.plan.total_bytes()),
+            ));
+        }
+        stack::check_shape(path, &d.info(), &info)?;
+        let row_samples = info.width * info.channels;
+        let mut buf = Vec::new();
+        for b in 0..store.plan.band_count() {
+            let rows = store.plan.rows(b);
+            let chunk = rows.len() as u64 * row_samples as u64 * info.depth.bytes() as u64;
+            to_bytes(&d.pixels, rows.start * row_samples..rows.end * row_samples, &mut buf);
+            store
+                .file
+                .write_all_at(&buf, store.offsets[b] + slot as u64 * chunk)
+                .map_err(|e| store.write_error(&e))?;
+        }
+        let (m, c) = d.max_and_count();
+        self.named(slot, path);
+        let mut seen = self.seen.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        seen.2[slot] = true;
+        if m > seen.0 {
+            (seen.0, seen.1) = (m, c);
+        } else if m == seen.0 {
+            seen.1 += c;
+        }
+        Ok(())
+    }
+
+    fn named(&self, slot: usize, path: &Path) {
+        let mut names = self.names.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        names[slot] = Some(path.to_path_buf());
+    }
+
+    /// Whether image `slot` is in.
+    #[must_use]
+    pub fn has(&self, slot: usize) -> bool {
+        let seen = self.seen.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        seen.2.get(slot).copied().unwrap_or(false)
+    }
+
+    /// The finished store; its saturation level is the images' put so far.
+    /// Slots never put read as zeros: [`BandStore::select`] leaves them out.
+    pub fn finish(self) -> Result<BandStore, BandError> {
+        let (max, at_max, _) = self
+            .seen
+            .into_inner()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut store = self.store;
+        store.names = self
+            .names
+            .into_inner()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let info = store.plan.info;
+        let samples = (info.width * info.height * info.channels * store.plan.count) as u64;
+        store.saturation = stack::saturation_level(info.depth, max, at_max, samples);
+        Ok(store)
+    }
+}
+
+impl BandStore {
+    fn write_error(&self, e: &dyn std::fmt::Display) -> BandError {
+        BandError::ScratchWrite(self.path.clone(), e.to_string(), format_bytes(self.plan.total_bytes()))
+    }
+}
+
 impl Drop for BandStore {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
     }
-}
-
-fn check_shape(path: &Path, d: &Decoded, info: &ImageInfo) -> Result<(), StackError> {
-    let found = d.info();
-    if found.width != info.width || found.height != info.height {
-        return Err(StackError::SizeMismatch {
-            path: path.to_path_buf(),
-            found: format!("{}x{}", found.width, found.height),
-            expected: format!("{}x{}", info.width, info.height),
-        });
-    }
-    if found.channels != info.channels || found.depth != info.depth {
-        return Err(StackError::FormatMismatch {
-            path: path.to_path_buf(),
-            found: found.describe(),
-            expected: info.describe(),
-        });
-    }
-    Ok(())
 }
 
 /// A decoded stack, whole or in bands.
@@ -456,7 +559,7 @@ impl Source {
     pub fn len(&self) -> usize {
         match self {
             Self::Memory(s) => s.len(),
-            Self::Banded(b) => b.plan.count,
+            Self::Banded(b) => b.len(),
         }
     }
 
@@ -470,7 +573,7 @@ impl Source {
     pub fn stack_bytes(&self) -> u64 {
         match self {
             Self::Memory(s) => s.size_bytes() as u64,
-            Self::Banded(b) => b.plan.total_bytes(),
+            Self::Banded(b) => b.plan.total_bytes() / b.plan.count.max(1) as u64 * b.len() as u64,
         }
     }
 

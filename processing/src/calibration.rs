@@ -75,6 +75,15 @@ pub struct LightCalibration {
     pub warnings: Vec<String>,
 }
 
+/// Why a white sheet on disk cannot calibrate: an image, or the sheet.
+#[derive(Debug, thiserror::Error)]
+pub enum WhiteSheetError {
+    #[error(transparent)]
+    Image(#[from] crate::stack::StackError),
+    #[error(transparent)]
+    Sheet(#[from] CalibrationError),
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationError {
     #[error("the white sheet has {images} images for {lights} lights")]
@@ -158,10 +167,80 @@ impl LightCalibration {
         }
         let sat = sheet.saturation_level();
         let full = sheet.depth().full_scale();
+        let (w, h, ch) = (sheet.width(), sheet.height(), sheet.channels());
         let analysed: Vec<SheetLight> = (0..sheet.len())
             .into_par_iter()
-            .map(|j| analyse_light(sheet, j, sat, full, options))
+            .map(|j| analyse_image(&sheet.image(j), w, h, ch, sat, full, options))
             .collect();
+        Self::from_analysis(&analysed, directions, dome, source, [w, h])
+    }
+
+    /// [`Self::from_white_sheet`] on image files, decoded one per core at a
+    /// time rather than held as a stack: any size fits. The same result:
+    /// each image is analysed at full scale's saturation level, and only
+    /// when the whole sheet turns out to clip lower (a plateau) are the
+    /// images that reach that level decoded and analysed again.
+    pub fn from_white_sheet_files(
+        paths: &[PathBuf],
+        directions: &[Vec3],
+        dome: DomeIdentity,
+        source: &str,
+        options: &WhiteSheetOptions,
+        progress: &crate::Progress<'_>,
+    ) -> Result<Self, WhiteSheetError> {
+        if paths.len() != directions.len() {
+            return Err(CalibrationError::CountMismatch {
+                images: paths.len(),
+                lights: directions.len(),
+            }
+            .into());
+        }
+        let first = paths.first().ok_or(crate::stack::StackError::Empty)?;
+        let info = crate::stack::probe(first)?;
+        let (w, h, ch) = (info.width, info.height, info.channels);
+        let full = info.depth.full_scale();
+        let samples = (w * h * ch * paths.len()) as u64;
+        let at_full = crate::stack::saturation_level(info.depth, 0.0, 0, samples);
+        progress.start("white sheet", paths.len());
+        let analyse = |j: usize, sat: f32| -> Result<(SheetLight, f32, u64), WhiteSheetError> {
+            let (img, max, count) = crate::stack::load_f32(&paths[j], &info)?;
+            progress.advance("white sheet", 1, paths.len());
+            Ok((analyse_image(&img, w, h, ch, sat, full, options), max, count))
+        };
+        let mut analysed: Vec<(SheetLight, f32, u64)> = (0..paths.len())
+            .into_par_iter()
+            .map(|j| analyse(j, at_full))
+            .collect::<Result<_, _>>()?;
+        let (mut max, mut at_max) = (f32::NEG_INFINITY, 0u64);
+        for (_, m, c) in &analysed {
+            if *m > max {
+                (max, at_max) = (*m, *c);
+            } else if *m == max {
+                at_max += c;
+            }
+        }
+        let sat = crate::stack::saturation_level(info.depth, max, at_max, samples);
+        if sat < at_full {
+            let again: Vec<usize> = (0..paths.len()).filter(|&j| analysed[j].1 >= sat).collect();
+            let redone: Vec<(usize, (SheetLight, f32, u64))> = again
+                .into_par_iter()
+                .map(|j| analyse(j, sat).map(|a| (j, a)))
+                .collect::<Result<_, _>>()?;
+            for (j, a) in redone {
+                analysed[j] = a;
+            }
+        }
+        let lights: Vec<SheetLight> = analysed.into_iter().map(|(l, _, _)| l).collect();
+        Ok(Self::from_analysis(&lights, directions, dome, source, [w, h])?)
+    }
+
+    fn from_analysis(
+        analysed: &[SheetLight],
+        directions: &[Vec3],
+        dome: DomeIdentity,
+        source: &str,
+        image_size: [usize; 2],
+    ) -> Result<Self, CalibrationError> {
         let mut lights = Vec::with_capacity(directions.len());
         for (j, (a, d)) in analysed.iter().zip(directions).enumerate() {
             let grey = (a.mean_rgb[0] + a.mean_rgb[1] + a.mean_rgb[2]) / 3.0;
@@ -180,7 +259,7 @@ impl LightCalibration {
             });
         }
         normalise(&mut lights);
-        let warnings = sheet_warnings(&analysed);
+        let warnings = sheet_warnings(analysed);
         Ok(Self {
             format: FORMAT.to_owned(),
             version: VERSION,
@@ -188,7 +267,7 @@ impl LightCalibration {
             created: crate::time::now_rfc3339(),
             method: CalibrationMethod::WhiteSheet,
             source: source.to_owned(),
-            image_size: Some([sheet.width(), sheet.height()]),
+            image_size: Some(image_size),
             lights,
             warnings,
         })
@@ -385,15 +464,15 @@ fn normalise(lights: &mut [CalibratedLight]) {
     }
 }
 
-fn analyse_light(
-    sheet: &ImageStack,
-    j: usize,
+fn analyse_image(
+    img: &[f32],
+    w: usize,
+    h: usize,
+    ch: usize,
     sat: f32,
     full: f32,
     opt: &WhiteSheetOptions,
 ) -> SheetLight {
-    let (w, h, ch) = (sheet.width(), sheet.height(), sheet.channels());
-    let img = sheet.image(j);
     let step = (w.max(h) / opt.grid.max(1)).max(1);
     let (gw, gh) = (w.div_ceil(step), h.div_ceil(step));
     // Per block: sum per channel, usable pixel count.

@@ -315,6 +315,40 @@ pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
     })
 }
 
+/// One image as f32 samples (row-major, `info.channels` per pixel), with
+/// its largest sample and how many samples have it. The image must match
+/// `info` (size, channels and depth), or the error names it.
+pub fn load_f32(path: &Path, info: &ImageInfo) -> Result<(Vec<f32>, f32, u64), StackError> {
+    let d = decode_file(path)?;
+    check_shape(path, &d.info(), info)?;
+    let (max, count) = d.max_and_count();
+    let samples = match d.pixels {
+        Planar::U8(v) => v.into_iter().map(f32::from).collect(),
+        Planar::U16(v) => v.into_iter().map(f32::from).collect(),
+        Planar::F32(v) => v,
+    };
+    Ok((samples, max, count))
+}
+
+/// That an image has the first image's size, channels and depth; the error names it.
+pub(crate) fn check_shape(path: &Path, found: &ImageInfo, info: &ImageInfo) -> Result<(), StackError> {
+    if found.width != info.width || found.height != info.height {
+        return Err(StackError::SizeMismatch {
+            path: path.to_path_buf(),
+            found: format!("{}x{}", found.width, found.height),
+            expected: format!("{}x{}", info.width, info.height),
+        });
+    }
+    if found.channels != info.channels || found.depth != info.depth {
+        return Err(StackError::FormatMismatch {
+            path: path.to_path_buf(),
+            found: found.describe(),
+            expected: info.describe(),
+        });
+    }
+    Ok(())
+}
+
 /// Physical memory of this machine in bytes (Linux), if known.
 #[must_use]
 pub fn total_memory() -> Option<u64> {
@@ -356,11 +390,6 @@ impl Decoded {
         }
     }
 
-    fn describe_format(&self) -> String {
-        let ch = if self.channels == 1 { "grey" } else { "RGB" };
-        format!("{ch} {}-bit", self.depth().bits())
-    }
-
     pub(crate) fn max_and_count(&self) -> (f32, u64) {
         fn scan<T: Copy + PartialOrd + Into<f64>>(v: &[T]) -> (f32, u64) {
             let mut max = None::<T>;
@@ -390,7 +419,7 @@ impl Decoded {
     }
 }
 
-fn from_dynamic(img: DynamicImage, path: &Path) -> Result<Decoded, StackError> {
+pub(crate) fn from_dynamic(img: DynamicImage, path: &Path) -> Result<Decoded, StackError> {
     let (width, height) = (img.width() as usize, img.height() as usize);
     let (channels, pixels) = match img {
         DynamicImage::ImageLuma8(i) => (1, Planar::U8(i.into_raw())),
@@ -652,23 +681,14 @@ impl Builder {
         })
     }
 
-    pub(crate) fn check(&self, path: &Path, d: &Decoded) -> Result<(), StackError> {
-        if d.width != self.width || d.height != self.height {
-            return Err(StackError::SizeMismatch {
-                path: path.to_path_buf(),
-                found: format!("{}x{}", d.width, d.height),
-                expected: format!("{}x{}", self.width, self.height),
-            });
-        }
-        if d.channels != self.channels || d.depth() != self.depth {
-            let ch = if self.channels == 1 { "grey" } else { "RGB" };
-            return Err(StackError::FormatMismatch {
-                path: path.to_path_buf(),
-                found: d.describe_format(),
-                expected: format!("{ch} {}-bit", self.depth.bits()),
-            });
-        }
-        Ok(())
+    fn check(&self, path: &Path, d: &Decoded) -> Result<(), StackError> {
+        let expected = ImageInfo {
+            width: self.width,
+            height: self.height,
+            channels: self.channels,
+            depth: self.depth,
+        };
+        check_shape(path, &d.info(), &expected)
     }
 
     /// Scatters images `first..first + batch.len()` into the tiles.

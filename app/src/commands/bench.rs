@@ -23,6 +23,12 @@ pub struct BenchArgs {
     pub width: usize,
     pub height: usize,
     pub solver: String,
+    /// 8 or 16 bits per sample.
+    pub bits: u32,
+    /// `process --memory-limit`, passed through.
+    pub memory_limit: Option<String>,
+    /// `process --ptm`.
+    pub ptm: bool,
     pub regenerate: bool,
 }
 
@@ -32,7 +38,13 @@ struct DataSet {
     images: usize,
     width: usize,
     height: usize,
+    #[serde(default = "eight")]
+    bits: u32,
     generator: u32,
+}
+
+fn eight() -> u32 {
+    8
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -43,7 +55,16 @@ pub struct BenchResult {
     pub width: usize,
     pub height: usize,
     pub solver: String,
+    pub bits: u32,
     pub wall_s: f64,
+    pub ptm_s: Option<f64>,
+    /// `in-memory` or `banded`, with the band count and scratch size.
+    pub layout: String,
+    pub bands: u64,
+    pub scratch_bytes: u64,
+    pub memory_limit_bytes: u64,
+    /// Mean angular error of the normals over the tablet, against the simulation.
+    pub mean_error_deg: f64,
     pub decode_s: f64,
     pub solve_s: f64,
     pub write_s: f64,
@@ -66,10 +87,11 @@ fn cpu_model() -> String {
 
 fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     eprintln!(
-        "Generating {} simulated {}x{} RGB PNGs in {} (once; later runs reuse them)...",
+        "Generating {} simulated {}x{} RGB {}-bit PNGs in {} (once; later runs reuse them)...",
         set.images,
         set.width,
         set.height,
+        set.bits,
         dir.display()
     );
     let t = Instant::now();
@@ -81,8 +103,13 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     });
     let directions = fibonacci_hemisphere(set.images, 10.0);
     let lights = SimLight::uneven(&directions, 3, 0.25, 0.1);
-    let options = CaptureOptions::realistic(SampleDepth::U8);
-    // Default PNG compression, as cameras and RTIBuilder write them.
+    let options = CaptureOptions::realistic(if set.bits > 8 {
+        SampleDepth::U16
+    } else {
+        SampleDepth::U8
+    });
+    // Default PNG compression, as cameras and RTIBuilder write them; fast
+    // compression above 4 MP, where the default would take most of an hour.
     write_capture_folder(
         &dir.join("capture"),
         "capture",
@@ -90,7 +117,13 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
         &lights,
         &options,
         false,
-        false,
+        set.width * set.height > 4_000_000,
+    )?;
+    let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
+    wedgelight_processing::maps::write_exr_rgb(&dir.join("truth_normals.exr"), set.width, set.height, &normals)?;
+    wedgelight_processing::maps::save_image(
+        &dir.join("truth_mask.png"),
+        &wedgelight_processing::maps::mask_png(set.width, set.height, &tablet.tablet_mask),
     )?;
     let rgb: Vec<[f32; 3]> = lights.iter().map(|l| l.rgb).collect();
     let text = wedgelight_processing::calibration::intensities_text(&rgb);
@@ -110,7 +143,8 @@ fn ensure_dataset(args: &BenchArgs) -> Result<(), CliError> {
         images: args.images,
         width: args.width,
         height: args.height,
-        generator: 1,
+        bits: args.bits,
+        generator: 2,
     };
     std::fs::create_dir_all(&args.dir).map_err(|e| {
         CliError::new(format!(
@@ -138,15 +172,22 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         out.display()
     );
     let t = Instant::now();
-    let status = Command::new(&exe)
-        .arg("process")
+    let mut cmd = Command::new(&exe);
+    cmd.arg("process")
         .arg(args.dir.join("capture"))
         .arg("--out")
         .arg(&out)
         .arg("--light-intensities")
         .arg(args.dir.join("light_intensities.txt"))
         .arg("--solver")
-        .arg(&args.solver)
+        .arg(&args.solver);
+    if let Some(limit) = &args.memory_limit {
+        cmd.arg("--memory-limit").arg(limit);
+    }
+    if args.ptm {
+        cmd.arg("--ptm");
+    }
+    let status = cmd
         .status()
         .map_err(|e| CliError::new(format!("{} cannot be started: {e}", exe.display())))?;
     let wall_s = t.elapsed().as_secs_f64();
@@ -163,6 +204,7 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
     let num = |k: &str| report["timings"][k].as_f64().unwrap_or(f64::NAN);
     let stack_bytes = report["stack_bytes"].as_u64().unwrap_or(0);
     let peak = report["peak_memory_bytes"].as_u64().unwrap_or(0);
+    let mean_error_deg = error_against_truth(&args.dir, &out).unwrap_or(f64::NAN);
     let result = BenchResult {
         machine: cpu_model(),
         cores: std::thread::available_parallelism().map_or(1, usize::from),
@@ -170,7 +212,14 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         width: args.width,
         height: args.height,
         solver: args.solver.clone(),
+        bits: args.bits,
         wall_s,
+        ptm_s: report["timings"]["ptm_s"].as_f64(),
+        layout: report["memory"]["layout"].as_str().unwrap_or("?").to_owned(),
+        bands: report["memory"]["bands"].as_u64().unwrap_or(0),
+        scratch_bytes: report["memory"]["scratch_bytes"].as_u64().unwrap_or(0),
+        memory_limit_bytes: report["memory"]["limit_bytes"].as_u64().unwrap_or(0),
+        mean_error_deg,
         decode_s: num("decode_s"),
         solve_s: num("solve_s"),
         write_s: num("write_s"),
@@ -184,25 +233,33 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
     };
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
     println!(
-        "Benchmark: process on {} RGB 8-bit PNGs of {}x{}",
-        result.images, result.width, result.height
+        "Benchmark: process on {} RGB {}-bit PNGs of {}x{}",
+        result.images, result.bits, result.width, result.height
     );
     println!("  machine: {} ({} cores)", result.machine, result.cores);
-    println!(
-        "  wall, whole command: {:.2} s   (bar: 20 s)",
-        result.wall_s
-    );
+    println!("  wall, whole command: {:.2} s", result.wall_s);
     println!("  decode:              {:.2} s", result.decode_s);
-    println!(
-        "  solve ({}):   {:.2} s   (bar: 3 s)",
-        result.solver, result.solve_s
-    );
+    println!("  solve ({}):   {:.2} s", result.solver, result.solve_s);
+    if let Some(p) = result.ptm_s {
+        println!("  PTM file:            {p:.2} s");
+    }
     println!("  write outputs:       {:.2} s", result.write_s);
     println!(
-        "  peak memory:         {:.0} MiB = {:.2} x the stack's {:.0} MiB   (bar: 1.5 x)",
+        "  stack held:          {} ({} band(s), scratch {:.0} MiB, limit {:.0} MiB)",
+        result.layout,
+        result.bands,
+        mib(result.scratch_bytes),
+        mib(result.memory_limit_bytes)
+    );
+    println!(
+        "  peak memory:         {:.0} MiB = {:.2} x the stack's {:.0} MiB",
         mib(result.peak_memory_bytes),
         result.peak_over_stack,
         mib(result.stack_bytes)
+    );
+    println!(
+        "  normals' mean error: {:.3} deg over the tablet (against the simulation)",
+        result.mean_error_deg
     );
     let path = args.dir.join("bench.json");
     let _ = std::fs::write(
@@ -211,6 +268,23 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
     );
     println!("  written to {}", path.display());
     Ok(result)
+}
+
+/// Mean angular error of `out/normals.exr` against the generated tablet.
+fn error_against_truth(dir: &Path, out: &Path) -> Option<f64> {
+    let (_, _, truth) = wedgelight_processing::maps::read_exr_rgb(&dir.join("truth_normals.exr")).ok()?;
+    let (_, _, found) = wedgelight_processing::maps::read_exr_rgb(&out.join("normals.exr")).ok()?;
+    let mask: Vec<bool> = image::open(dir.join("truth_mask.png"))
+        .ok()?
+        .to_luma8()
+        .pixels()
+        .map(|p| p.0[0] > 0)
+        .collect();
+    let truth: Vec<wedgelight_processing::Vec3> = truth
+        .iter()
+        .map(|n| wedgelight_processing::Vec3::new(n[0], n[1], n[2]))
+        .collect();
+    Some(wedgelight_processing::ps::angular_error_deg(&found, &truth, Some(&mask)).0)
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -573,6 +647,9 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
         out.display()
     );
     let t0 = Instant::now();
+    let handoff = jobs::StackHandoff::default();
+    let job_handoff = handoff.clone();
+    let capture_dir = out.clone();
     let mut job = jobs::Job::spawn("capture", move |tx, control| {
         jobs::capture(
             &hw,
@@ -580,13 +657,14 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
             None,
             std::collections::BTreeMap::new(),
             false,
+            &job_handoff,
             tx,
             control,
         );
     })
     .map_err(CliError::new)?;
     let mut capture_s = None;
-    let (maps, after, tail, solve) = loop {
+    let ((maps, after, tail, solve), t_preview) = loop {
         let mut got = None;
         for e in job.drain() {
             match e {
@@ -602,7 +680,7 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
             }
         }
         if let Some(g) = got {
-            break g;
+            break (g, Instant::now());
         }
         if job.is_finished() {
             return Err(CliError::new("the capture ended without a preview"));
@@ -645,6 +723,36 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
     println!(
         "  last frame -> first relit preview: {:.2} s   (bar: 2 s)",
         after + render_s
+    );
+    // The full resolution, as the kiosk starts it on the preview: from the
+    // band store the decoder filled during the capture.
+    let results = jobs::results_folder(&capture_dir);
+    let stack = handoff.take(&capture_dir);
+    let preloaded = stack.is_some();
+    let (tx, rx) = std::sync::mpsc::channel();
+    jobs::process(&capture_dir, &results, stack, &tx);
+    let full_s = t_preview.elapsed().as_secs_f64();
+    let mut done = false;
+    for e in rx.try_iter() {
+        match e {
+            JobEvent::Processed { .. } => done = true,
+            JobEvent::Failed { message, .. } => return Err(CliError::new(message)),
+            _ => {}
+        }
+    }
+    if !done {
+        return Err(CliError::new("the full-resolution job ended without maps"));
+    }
+    println!(
+        "  last frame -> full-resolution maps ({}x{}, {}): {:.2} s   (bar: 3 s)",
+        args.width,
+        args.height,
+        if preloaded {
+            "frames decoded during the capture"
+        } else {
+            "frames read back from disk"
+        },
+        after + full_s
     );
     Ok(())
 }

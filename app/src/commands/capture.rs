@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use wedgelight_hal::PixelFormat;
 use wedgelight_processing::calibration::{LightCalibration, WhiteSheetOptions};
 use wedgelight_processing::capture::{self, Manifest, Subject};
-use wedgelight_processing::stack::ImageStack;
 use wedgelight_processing::Progress;
 
 use crate::capture::session::{self, Control, Event, SessionOptions, Summary};
@@ -200,8 +199,6 @@ pub fn calibration_from_folder(
     let bar = Bar::new(quiet);
     let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
     let progress = Progress::new(&callback);
-    let sheet = ImageStack::load(&lights.images(), &progress)?;
-    bar.finish();
     let dome = wedgelight_processing::calibration::DomeIdentity {
         model: manifest.dome.model.clone(),
         firmware: manifest.dome.firmware.clone(),
@@ -211,14 +208,20 @@ pub fn calibration_from_folder(
         falloff,
         ..WhiteSheetOptions::default()
     };
-    let mut cal = LightCalibration::from_white_sheet(
-        &sheet,
+    // Image by image: a white sheet of any size fits.
+    let mut cal = LightCalibration::from_white_sheet_files(
+        &lights.images(),
         &lights.directions(),
         dome,
         &dir.display().to_string(),
         &options,
+        &progress,
     )
-    .map_err(|e| CliError::new(format!("white-sheet capture {}: {e}", dir.display())))?;
+    .map_err(|e| match e {
+        wedgelight_processing::calibration::WhiteSheetError::Image(e) => CliError::from(e),
+        other => CliError::new(format!("white-sheet capture {}: {other}", dir.display())),
+    })?;
+    bar.finish();
     let (_, dark, faulty, _) = manifest.counts();
     if dark + faulty > 0 {
         cal.warnings.push(format!(

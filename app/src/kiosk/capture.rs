@@ -36,6 +36,7 @@ impl KioskApp {
         let mut metadata = std::collections::BTreeMap::new();
         metadata.insert("museum-number".to_owned(), self.saved.museum_number.clone());
         metadata.insert("side".to_owned(), self.saved.side.clone());
+        let handoff = self.handoff.clone();
         // The session makes the capture folder and its parents.
         self.job = self.spawn("capture", move |tx, control| {
             jobs::capture(
@@ -44,6 +45,7 @@ impl KioskApp {
                 calibration.as_deref(),
                 metadata,
                 resume,
+                &handoff,
                 tx,
                 control,
             );

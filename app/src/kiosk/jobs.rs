@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use wedgelight_hal::{CameraSettings, CaptureRequest, ErrorKind, FrameData};
+use wedgelight_processing::bands;
 use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::capture::{self as folder, FrameState, Manifest, Subject};
 
@@ -356,6 +357,7 @@ pub fn capture(
     calibration: Option<&Path>,
     metadata: std::collections::BTreeMap<String, String>,
     resume: bool,
+    handoff: &StackHandoff,
     tx: &Sender<JobEvent>,
     control: &Control,
 ) {
@@ -372,19 +374,27 @@ pub fn capture(
     opts.metadata = metadata;
 
     // The decoder thread: frames are read back from disk as they are
-    // saved (which also proves each file readable), shrunk and kept.
-    let (frame_tx, frame_rx) = mpsc::channel::<(usize, PathBuf)>();
+    // saved (which also proves each file readable), shrunk for the quick
+    // preview, and written at full resolution into the band store that
+    // the full-resolution solve starts from.
+    let (frame_tx, frame_rx) = mpsc::channel::<(usize, PathBuf, usize)>();
+    let results = results_folder(out);
     let decoder = std::thread::Builder::new()
         .name("wedgelight-decode".into())
         .spawn(move || {
             let mut live = LiveStack::new();
+            let mut full = FullStack::new(results);
             let mut errors = Vec::new();
-            for (led, path) in frame_rx {
-                if let Err(e) = live.add_file(led, &path) {
-                    errors.push(e);
+            for (led, path, leds) in frame_rx {
+                match image::open(&path) {
+                    Ok(img) => {
+                        live.add(led, &img);
+                        full.add(led, &path, img, leds);
+                    }
+                    Err(e) => errors.push(format!("{}: {e}", path.display())),
                 }
             }
-            (live, errors)
+            (live, full, errors)
         });
     let decoder = match decoder {
         Ok(d) => d,
@@ -401,7 +411,7 @@ pub fn capture(
                 Event::Saved { led, state, .. } if *state == FrameState::Ok => {
                     last_frame = Instant::now();
                     let name = folder::frame_file_name(*led, led_count.max(led + 1));
-                    let _ = frame_tx.send((*led, folder_dir.join(name)));
+                    let _ = frame_tx.send((*led, folder_dir.join(name), led_count.max(led + 1)));
                 }
                 _ => {}
             }
@@ -424,7 +434,7 @@ pub fn capture(
     }
     let joined = decoder.join();
     let decode_tail_s = last_frame.elapsed().as_secs_f64();
-    let Ok((mut live, errors)) = joined else {
+    let Ok((mut live, mut full, errors)) = joined else {
         return failed(tx, "the frame decoder stopped unexpectedly".into(), None);
     };
     for e in errors {
@@ -440,11 +450,21 @@ pub fn capture(
     };
     for f in &manifest.frames {
         if f.state == FrameState::Ok && !live.has(f.led) {
-            if let Err(e) = live.add_file(f.led, &out.join(&f.file)) {
-                let _ = tx.send(JobEvent::Warning(e));
+            let path = out.join(&f.file);
+            match image::open(&path) {
+                Ok(img) => {
+                    live.add(f.led, &img);
+                    full.add(f.led, &path, img, manifest.frames.len());
+                }
+                Err(e) => {
+                    let _ = tx.send(JobEvent::Warning(format!("{}: {e}", path.display())));
+                }
             }
         }
     }
+    // Hand the full-resolution stack over before the preview is announced:
+    // the UI starts the full-resolution job on that event.
+    handoff.put(out, full.finish());
     let cal = manifest
         .calibration
         .as_ref()
@@ -473,8 +493,114 @@ pub fn capture(
     }
 }
 
-/// Full resolution: `process` on the capture folder, into `results`.
-pub fn process(capture: &Path, results: &Path, tx: &Sender<JobEvent>) {
+/// Where the results of a capture folder go: `results-NAME` beside `capture-NAME`.
+#[must_use]
+pub fn results_folder(capture: &Path) -> PathBuf {
+    capture.with_file_name(format!(
+        "results-{}",
+        capture
+            .file_name()
+            .map(|n| n.to_string_lossy().trim_start_matches("capture-").to_owned())
+            .unwrap_or_default()
+    ))
+}
+
+/// The full-resolution frames of a capture, decoded once on the decoder
+/// thread into a band store (in the results folder) as they are saved.
+struct FullStack {
+    results: PathBuf,
+    writer: Option<bands::BandWriter>,
+    /// Set when the store cannot be used; the solve then reads the files.
+    failed: bool,
+}
+
+impl FullStack {
+    fn new(results: PathBuf) -> Self {
+        Self {
+            results,
+            writer: None,
+            failed: false,
+        }
+    }
+
+    /// Stores LED `led`'s frame; `leds` is the dome's LED count (the slots).
+    fn add(&mut self, led: usize, path: &Path, img: image::DynamicImage, leds: usize) {
+        if self.failed {
+            return;
+        }
+        if self.writer.is_none() {
+            let Ok(info) = wedgelight_processing::stack::probe(path) else {
+                self.failed = true;
+                return;
+            };
+            let budget = bands::Budget {
+                limit_bytes: crate::pipeline::default_memory_limit(),
+                per_pixel_bytes: crate::pipeline::per_pixel_bytes(&crate::pipeline::Options::default()),
+                force_bands: true,
+            };
+            let planned = bands::plan(&info, leds.max(led + 1), &budget, rayon::current_num_threads());
+            let made = std::fs::create_dir_all(&self.results)
+                .map_err(|e| e.to_string())
+                .and_then(|()| match planned {
+                    Ok(bands::Layout::Banded(plan)) => {
+                        bands::BandWriter::create(plan, &self.results).map_err(|e| e.to_string())
+                    }
+                    Ok(bands::Layout::InMemory) => Err("not banded".to_owned()),
+                    Err(e) => Err(e.to_string()),
+                });
+            match made {
+                Ok(w) => self.writer = Some(w),
+                Err(_) => {
+                    self.failed = true;
+                    return;
+                }
+            }
+        }
+        if let Some(w) = &self.writer {
+            if w.put_image(led, path, img).is_err() {
+                self.failed = true;
+                self.writer = None;
+            }
+        }
+    }
+
+    fn finish(self) -> Option<bands::BandStore> {
+        if self.failed {
+            return None;
+        }
+        self.writer.and_then(|w| w.finish().ok())
+    }
+}
+
+/// A finished capture's band store, passed from the capture job to the
+/// full-resolution job through the app (which starts the latter).
+#[derive(Debug, Clone, Default)]
+pub struct StackHandoff(Arc<std::sync::Mutex<Option<(PathBuf, bands::BandStore)>>>);
+
+impl StackHandoff {
+    fn put(&self, capture: &Path, store: Option<bands::BandStore>) {
+        let mut slot = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        *slot = store.map(|s| (capture.to_path_buf(), s));
+    }
+
+    /// The store of `capture`, if the capture job left one.
+    pub fn take(&self, capture: &Path) -> Option<bands::BandStore> {
+        let mut slot = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        match slot.take() {
+            Some((c, s)) if c == capture => Some(s),
+            _ => None,
+        }
+    }
+}
+
+/// Full resolution: the pipeline on the capture folder, into `results`,
+/// from the frames decoded during the capture when they are there.
+pub fn process(
+    capture: &Path,
+    results: &Path,
+    stack: Option<bands::BandStore>,
+    tx: &Sender<JobEvent>,
+) {
     let progress_tx = tx.clone();
     let t0 = Instant::now();
     let hook = move |stage: &str, done: usize, total: usize| {
@@ -494,7 +620,7 @@ pub fn process(capture: &Path, results: &Path, tx: &Sender<JobEvent>) {
         progress: Some(Arc::new(hook)),
         ..Default::default()
     };
-    if let Err(e) = crate::pipeline::run(&options) {
+    if let Err(e) = crate::pipeline::run_with_stack(&options, stack) {
         return failed(tx, e.to_string(), None);
     }
     match Maps::load(results) {

@@ -138,6 +138,9 @@ pub struct KioskApp {
     pending_calibration: Option<state::CalibrationEntry>,
     pub annotate: annotate::AnnotateUi,
     themed: bool,
+    /// The capture's frames, decoded into a band store as they were saved,
+    /// for the full-resolution solve to start without reading them back.
+    handoff: jobs::StackHandoff,
 }
 
 impl std::fmt::Debug for KioskApp {
@@ -183,6 +186,7 @@ impl KioskApp {
             pending_calibration: None,
             annotate: annotate::AnnotateUi::default(),
             themed: false,
+            handoff: jobs::StackHandoff::default(),
         };
         app.reopen();
         app
@@ -295,19 +299,11 @@ impl KioskApp {
         let Some(capture) = self.saved.capture.clone() else {
             return;
         };
-        let results = capture.with_file_name(format!(
-            "results-{}",
-            capture
-                .file_name()
-                .map(|n| n
-                    .to_string_lossy()
-                    .trim_start_matches("capture-")
-                    .to_owned())
-                .unwrap_or_default()
-        ));
+        let results = jobs::results_folder(&capture);
         self.background_progress = None;
+        let stack = self.handoff.take(&capture);
         self.background = self.spawn("process", move |tx, _| {
-            jobs::process(&capture, &results, tx)
+            jobs::process(&capture, &results, stack, tx)
         });
     }
 

@@ -3,10 +3,9 @@
 use std::path::PathBuf;
 
 use wedgelight_processing::calibration::{
-    self, DomeIdentity, LightCalibration, WhiteSheetOptions,
+    self, DomeIdentity, LightCalibration, WhiteSheetError, WhiteSheetOptions,
 };
 use wedgelight_processing::lp::LightFile;
-use wedgelight_processing::stack::ImageStack;
 use wedgelight_processing::{Progress, Vec3};
 
 use super::input::{check_same_lights, resolve_lp, CaptureInput};
@@ -116,27 +115,33 @@ fn white_sheet(
     let white_lp = resolve_lp(white, "white-sheet folder")?;
     let white_lights = LightFile::read(&white_lp)?;
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
-    let sheet = ImageStack::load(&white_lights.images(), progress)?;
     let options = WhiteSheetOptions {
         falloff: !opts.no_falloff,
         ..WhiteSheetOptions::default()
     };
-    LightCalibration::from_white_sheet(
-        &sheet,
+    // Image by image, never as a stack: a 24 MP sheet fits in any budget.
+    LightCalibration::from_white_sheet_files(
+        &white_lights.images(),
         &white_lights.directions(),
         dome,
         &white.display().to_string(),
         &options,
+        progress,
     )
     .map_err(|e| match e {
-        calibration::CalibrationError::DarkLight(j)
-        | calibration::CalibrationError::OverExposed(j) => {
+        WhiteSheetError::Image(e) => CliError::from(e),
+        WhiteSheetError::Sheet(
+            e @ (calibration::CalibrationError::DarkLight(j)
+            | calibration::CalibrationError::OverExposed(j)),
+        ) => {
             let image = white_lights
                 .entries
                 .get(j)
                 .map_or_else(String::new, |e| e.image.display().to_string());
             CliError::new(format!("{image}: {e}"))
         }
-        other => CliError::new(format!("white-sheet folder {}: {other}", white.display())),
+        WhiteSheetError::Sheet(other) => {
+            CliError::new(format!("white-sheet folder {}: {other}", white.display()))
+        }
     })
 }

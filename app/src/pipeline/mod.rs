@@ -101,7 +101,8 @@ pub fn default_memory_limit() -> u64 {
 
 /// Bytes per pixel held for the whole image besides the stack: the solver's
 /// outputs, the maps being written, and the fits and depth asked for.
-fn per_pixel_bytes(opts: &Options) -> u64 {
+#[must_use]
+pub fn per_pixel_bytes(opts: &Options) -> u64 {
     // normals, albedo (f32 x 3 each), inliers, residual, defined mask, and
     // the 16-bit normals PNG and EXR buffers while writing.
     let mut b = 12 + 12 + 2 + 4 + 1 + 6 + 12;
@@ -123,6 +124,14 @@ fn per_pixel_bytes(opts: &Options) -> u64 {
 
 /// Runs the whole pipeline; outputs appear only when all are complete.
 pub fn run(opts: &Options) -> Result<Outcome, CliError> {
+    run_with_stack(opts, None)
+}
+
+/// [`run`], with the frames already decoded into a band store (the kiosk
+/// fills one during the capture): nothing is read back from disk when the
+/// store holds every image of the input, in their files' names. Otherwise
+/// the store is dropped and the images are decoded as usual.
+pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Result<Outcome, CliError> {
     let t_start = Instant::now();
     if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
         return Err(CliError::usage(
@@ -211,14 +220,23 @@ pub fn run(opts: &Options) -> Result<Outcome, CliError> {
         per_pixel_bytes: per_pixel_bytes(opts),
         force_bands: false,
     };
-    let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
-    let source = bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
-        bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
-            "the images of light file {}: {e}",
-            lp_path.display()
-        )),
-        other => other.into(),
-    })?;
+    let preloaded = preloaded
+        .filter(|s| s.plan().info == info)
+        .and_then(|s| s.slots_of(&paths).and_then(|slots| s.select(&slots)));
+    let (layout, source, preloaded) = match preloaded {
+        Some(store) => (Layout::Banded(*store.plan()), bands::Source::Banded(store), true),
+        None => {
+            let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
+            let source = bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
+                bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
+                    "the images of light file {}: {e}",
+                    lp_path.display()
+                )),
+                other => other.into(),
+            })?;
+            (layout, source, false)
+        }
+    };
     let decode_s = t_decode.elapsed().as_secs_f64();
     let (w, h) = (info.width, info.height);
     if let Some([cw, ch]) = calibration.as_ref().and_then(|c| c.image_size) {
@@ -301,7 +319,11 @@ pub fn run(opts: &Options) -> Result<Outcome, CliError> {
             bands::Source::Banded(s) => s.scratch_bytes(),
             bands::Source::Memory(_) => 0,
         },
-        scratch_dir: matches!(layout, Layout::Banded(_)).then(|| scratch_dir.display().to_string()),
+        scratch_dir: match &source {
+            bands::Source::Banded(s) => s.scratch_path().parent().map(|d| d.display().to_string()),
+            bands::Source::Memory(_) => None,
+        },
+        frames_preloaded: preloaded,
     };
     let stack_bytes = source.stack_bytes();
     let light_count = source.len();

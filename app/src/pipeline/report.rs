@@ -135,6 +135,8 @@ pub struct MemorySummary {
     /// Size of the scratch store (removed at the end); 0 in memory.
     pub scratch_bytes: u64,
     pub scratch_dir: Option<String>,
+    /// The frames came decoded from the capture (the kiosk), not from disk.
+    pub frames_preloaded: bool,
 }
 
 /// Peak resident set size of this process, from `/proc/self/status`.
