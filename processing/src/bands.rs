@@ -275,9 +275,10 @@ fn from_bytes(depth: SampleDepth, bytes: &[u8]) -> Planar {
     }
 }
 
-/// Lights read back per scatter pass: bounds the planar buffers to a
-/// sixteenth of a band at 256 lights.
-const READ_LIGHTS: usize = 16;
+/// Lights read back per scatter pass: each pass writes every tile of the
+/// band, so fewer passes move less memory; the planar buffers are then a
+/// quarter of a band at 256 lights.
+const READ_LIGHTS: usize = 64;
 
 impl BandStore {
     /// Decodes every image of `paths` once (in parallel) into a scratch file
@@ -505,17 +506,18 @@ impl BandWriter {
     /// The finished store; its saturation level is the images' put so far.
     /// Slots never put read as zeros: [`BandStore::select`] leaves them out.
     pub fn finish(self) -> Result<BandStore, BandError> {
-        let (max, at_max, _) = self
+        let (max, at_max, put) = self
             .seen
             .into_inner()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let images = put.iter().filter(|p| **p).count();
         let mut store = self.store;
         store.names = self
             .names
             .into_inner()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         let info = store.plan.info;
-        let samples = (info.width * info.height * info.channels * store.plan.count) as u64;
+        let samples = (info.width * info.height * info.channels * images) as u64;
         store.saturation = stack::saturation_level(info.depth, max, at_max, samples);
         Ok(store)
     }
@@ -684,6 +686,41 @@ mod tests {
         assert!(scratch.exists());
         drop(source);
         assert!(!scratch.exists(), "the scratch store is removed with the store");
+    }
+
+    #[test]
+    fn a_store_filled_frame_by_frame_selects_the_frames_of_a_light_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let paths = frames(dir.path(), 6, 20, 9);
+        let info = stack::probe(&paths[0]).unwrap();
+        // Slots are LED numbers; frames arrive out of order, LED 2 never does.
+        let writer = BandWriter::create(BandPlan::new(info, 8, 4), dir.path()).unwrap();
+        for (led, p) in [(5, &paths[5]), (0, &paths[0]), (3, &paths[3]), (1, &paths[1])] {
+            writer.put_file(led, p).unwrap();
+        }
+        assert!(writer.has(3) && !writer.has(2));
+        let store = writer.finish().unwrap();
+        let wanted = vec![paths[0].clone(), paths[1].clone(), paths[3].clone(), paths[5].clone()];
+        assert_eq!(store.slots_of(&[paths[2].clone()]), None, "never put");
+        let slots = store.slots_of(&wanted).unwrap();
+        assert_eq!(slots, vec![0, 1, 3, 5]);
+        let store = store.select(&slots).unwrap();
+        let whole = ImageStack::load(&wanted, &Progress::none()).unwrap();
+        let source = Source::Banded(store);
+        assert_eq!(source.len(), 4);
+        source
+            .for_each_band(|_, rows, band| -> Result<(), BandError> {
+                assert_eq!(band.saturation_level(), whole.saturation_level());
+                for (k, y) in rows.enumerate() {
+                    for x in 0..20 {
+                        for j in 0..4 {
+                            assert_eq!(band.sample(k * 20 + x, j, 1), whole.sample(y * 20 + x, j, 1));
+                        }
+                    }
+                }
+                Ok(())
+            })
+            .unwrap();
     }
 
     #[test]

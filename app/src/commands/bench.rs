@@ -103,11 +103,16 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     });
     let directions = fibonacci_hemisphere(set.images, 10.0);
     let lights = SimLight::uneven(&directions, 3, 0.25, 0.1);
-    let options = CaptureOptions::realistic(if set.bits > 8 {
+    let mut options = CaptureOptions::realistic(if set.bits > 8 {
         SampleDepth::U16
     } else {
         SampleDepth::U8
     });
+    // The cast-shadow sweep walks the height field column by column, which
+    // at 24 MP would make generating the set take hours on two cores:
+    // larger sets have no cast shadows (sheen, noise and the rest stay).
+    let large = set.width * set.height > 4_000_000;
+    options.shadows &= !large;
     // Default PNG compression, as cameras and RTIBuilder write them; fast
     // compression above 4 MP, where the default would take most of an hour.
     write_capture_folder(
@@ -117,7 +122,7 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
         &lights,
         &options,
         false,
-        set.width * set.height > 4_000_000,
+        large,
     )?;
     let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
     wedgelight_processing::maps::write_exr_rgb(&dir.join("truth_normals.exr"), set.width, set.height, &normals)?;
