@@ -137,6 +137,10 @@ pub enum Command {
         /// Time the PTM fit and both normal integrations, N rounds each.
         #[arg(long = "ptm-depth", value_name = "N")]
         ptm_depth: Option<usize>,
+        /// Time both normal integrations at SIZE on a simulated tablet's
+        /// normals (no capture), with their peak memory.
+        #[arg(long = "depth")]
+        depth: bool,
         /// Frames per second of the CPU relighting (four lights, wet), over N frames.
         #[arg(long = "relight", value_name = "N")]
         relight: Option<usize>,
@@ -269,6 +273,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             regenerate,
             plugin_overhead,
             ptm_depth,
+            depth,
             relight: relight_frames,
             preview,
         }) => {
@@ -285,6 +290,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             };
             if preview {
                 return bench::preview_latency(&args);
+            }
+            if depth {
+                return bench::depth_at_size(&args);
             }
             match (plugin_overhead, ptm_depth, relight_frames) {
                 (Some(rounds), _, _) => bench::plugin_overhead(&args, rounds),

@@ -257,9 +257,10 @@ fn to_bytes(p: &Planar, range: Range<usize>, out: &mut Vec<u8>) {
     }
 }
 
-fn from_bytes(depth: SampleDepth, bytes: &[u8]) -> Planar {
+fn from_bytes(depth: SampleDepth, bytes: Vec<u8>) -> Planar {
     match depth {
-        SampleDepth::U8 => Planar::U8(bytes.to_vec()),
+        // Already the samples: no copy.
+        SampleDepth::U8 => Planar::U8(bytes),
         SampleDepth::U16 => Planar::U16(
             bytes
                 .chunks_exact(2)
@@ -390,7 +391,7 @@ impl BandStore {
                             width: info.width,
                             height: info.height,
                             channels: info.channels,
-                            pixels: from_bytes(info.depth, &bytes),
+                            pixels: from_bytes(info.depth, bytes),
                         },
                     ))
                 })

@@ -420,6 +420,52 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
 
 /// Times the PTM fit (through its plugin) and both normal integrations on
 /// the benchmark stack: the bars are 3 s and 2 s at 1600x1200.
+/// Both normal integrations at the bench's size (24 MP with `--size
+/// 6000x4000`), on the simulated tablet's true normals, with the process's
+/// peak memory after each (the tablet itself included).
+pub fn depth_at_size(args: &BenchArgs) -> Result<(), CliError> {
+    let (w, h) = (args.width, args.height);
+    eprintln!("Generating a {w}x{h} tablet...");
+    let tablet = VirtualTablet::generate(&TabletSpec {
+        width: w,
+        height: h,
+        seed: 3,
+        lines: 8,
+    });
+    let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
+    let mask = tablet.tablet_mask.clone();
+    drop(tablet);
+    let gib = |b: Option<u64>| b.map_or(f64::NAN, |b| b as f64 / (1u64 << 30) as f64);
+    let base = crate::pipeline::peak_memory_bytes();
+    println!(
+        "Normal integration, {w}x{h} ({} cores, {}); peak before: {:.2} GiB",
+        std::thread::available_parallelism().map_or(1, usize::from),
+        cpu_model(),
+        gib(base)
+    );
+    let t = Instant::now();
+    let z = wedgelight_processing::depth::integrate_poisson(&normals, w, h)
+        .map_err(|e| CliError::new(e.to_string()))?;
+    std::hint::black_box(&z);
+    drop(z);
+    println!(
+        "  Poisson (DCT), whole rectangle: {:.1} s, peak {:.2} GiB",
+        t.elapsed().as_secs_f64(),
+        gib(crate::pipeline::peak_memory_bytes())
+    );
+    let t = Instant::now();
+    let z = wedgelight_processing::depth::integrate_masked(&normals, &mask, w, h, &Default::default())
+        .map_err(|e| CliError::new(e.to_string()))?;
+    std::hint::black_box(&z);
+    println!(
+        "  masked (CG, coarse to fine), {} pixels: {:.1} s, peak {:.2} GiB",
+        mask.iter().filter(|m| **m).count(),
+        t.elapsed().as_secs_f64(),
+        gib(crate::pipeline::peak_memory_bytes())
+    );
+    Ok(())
+}
+
 pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
     use wedgelight_plugin_api::Kind;
     use wedgelight_processing::ps::{self, PsInput, PsOptions};
