@@ -102,3 +102,17 @@ pub(crate) fn run(
         summary,
     }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn meshes_are_decimated_to_the_vertex_budget_unless_a_step_is_given() {
+        assert_eq!(mesh_step(None, 1600, 1200), 1);
+        let step = mesh_step(None, 6000, 4000);
+        assert!(6000usize.div_ceil(step) * 4000usize.div_ceil(step) <= MESH_VERTEX_BUDGET);
+        assert!(6000usize.div_ceil(step - 1) * 4000usize.div_ceil(step - 1) > MESH_VERTEX_BUDGET);
+        assert_eq!(mesh_step(Some(1), 6000, 4000), 1, "an explicit step is kept");
+    }
+}

@@ -116,8 +116,11 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
         b += 27 * 4 + 27;
     }
     if opts.depth || opts.mesh {
-        // Heights, and the Poisson solver's f64 work arrays.
-        b += 4 + 3 * 8;
+        // Measured at 24 MP (`bench --depth`): the Poisson solver's work
+        // arrays take about 28 bytes a pixel, the masked solver's graph and
+        // conjugate-gradient vectors about 97.
+        let masked = opts.depth_solver == "masked" || (opts.depth_solver != "poisson" && opts.mask.is_some());
+        b += if masked { 100 } else { 32 };
     }
     b
 }
@@ -341,10 +344,11 @@ pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Re
     // PTM and RTI files.
     let t_ptm = Instant::now();
     let ptm = match fits.ptm {
-        Some(fit) => Some(write::encode_ptm(&fit, opts, ptm_plugin, &result, solve_s)?),
+        Some(fit) => Some(write::encode_ptm(&fit, opts, ptm_plugin, &result, fits.ptm_fit_s)?),
         None => None,
     };
-    let ptm_s = ptm.as_ref().map(|_| t_ptm.elapsed().as_secs_f64());
+    // The fit runs inside the solve pass (band by band); add the file's encoding.
+    let ptm_s = ptm.as_ref().map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
     let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
 
     // Depth and mesh, from the float normals.

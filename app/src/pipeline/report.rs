@@ -59,7 +59,8 @@ pub struct Timings {
     pub calibrate_s: f64,
     pub decode_s: f64,
     pub solve_s: f64,
-    /// With `--ptm`.
+    /// With `--ptm`: the fit (which runs within the solve pass, so
+    /// `solve_s` includes it too) and the file's encoding.
     pub ptm_s: Option<f64>,
     pub write_s: f64,
     pub total_s: f64,

@@ -35,6 +35,8 @@ pub(crate) enum SolverChoice<'a> {
 pub(crate) struct Fits {
     pub(crate) ptm: Option<PtmFit>,
     pub(crate) hsh: Option<HshFit>,
+    /// Seconds spent in the PTM fitter, over all bands.
+    pub(crate) ptm_fit_s: f64,
 }
 
 pub(crate) struct FitRequest<'a> {
@@ -93,6 +95,7 @@ pub(crate) fn run(
         progress.start("solve", bands);
     }
     let mut saturated = 0u64;
+    let mut ptm_fit_s = 0.0;
     source.for_each_band(|_, rows: Range<usize>, band: &ImageStack| -> Result<(), CliError> {
         if progress.is_cancelled() {
             return Err(CliError::new("processing was cancelled"));
@@ -107,6 +110,7 @@ pub(crate) fn run(
         result.residual[px.clone()].copy_from_slice(&part.residual);
         saturated += part.stats.saturated_samples;
         if let (Some(fit), Some((format, plugin))) = (&mut ptm_fit, fits.ptm) {
+            let t_fit = std::time::Instant::now();
             let part = match plugin {
                 Some(p) => crate::plugins::fit_ptm(p, band.view(), directions, format, inner)?,
                 None => ptm::fit(band.view(), directions, format, inner).map_err(|e| {
@@ -118,6 +122,7 @@ pub(crate) fn run(
             if !fit.rgb.is_empty() {
                 fit.rgb[px.clone()].copy_from_slice(&part.rgb);
             }
+            ptm_fit_s += t_fit.elapsed().as_secs_f64();
         }
         if let (Some(fit), Some(plugin)) = (&mut hsh_fit, fits.hsh) {
             let part = match plugin {
@@ -147,6 +152,7 @@ pub(crate) fn run(
         Fits {
             ptm: ptm_fit,
             hsh: hsh_fit,
+            ptm_fit_s,
         },
     ))
 }
