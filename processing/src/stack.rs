@@ -726,21 +726,25 @@ impl Builder {
                     .for_each(|(t, tile)| {
                         let p0 = t * TILE_PIXELS;
                         let n = (pixels - p0).min(TILE_PIXELS);
-                        // Each pixel's block holds all its lights: write this
-                        // batch's lights, which are adjacent, pixel by pixel.
-                        for (k, block) in tile.chunks_exact_mut(pixel_len).take(n).enumerate() {
-                            let dst = &mut block[first * ch..(first + srcs.len()) * ch];
-                            let at = (p0 + k) * ch;
+                        // Light by light: each source is read as one
+                        // contiguous run of the tile's pixels (one bounds
+                        // check), written at its place in every pixel's block.
+                        let span = p0 * ch..(p0 + n) * ch;
+                        for (j, src) in srcs.iter().enumerate() {
+                            let src = &src[span.clone()];
+                            let off = (first + j) * ch;
+                            let blocks = tile.chunks_exact_mut(pixel_len);
                             // Fixed-size copies: a 3-byte `copy_from_slice` is a memcpy call.
                             if ch == 3 {
-                                for (d, src) in dst.chunks_exact_mut(3).zip(&srcs) {
-                                    d[0] = src[at];
-                                    d[1] = src[at + 1];
-                                    d[2] = src[at + 2];
+                                for (block, s) in blocks.zip(src.chunks_exact(3)) {
+                                    let d = &mut block[off..off + 3];
+                                    d[0] = s[0];
+                                    d[1] = s[1];
+                                    d[2] = s[2];
                                 }
                             } else {
-                                for (d, src) in dst.iter_mut().zip(&srcs) {
-                                    *d = src[at];
+                                for (block, s) in blocks.zip(src) {
+                                    block[off] = *s;
                                 }
                             }
                         }
