@@ -141,6 +141,9 @@ pub enum Command {
         /// normals (no capture), with their peak memory.
         #[arg(long = "depth")]
         depth: bool,
+        /// Time PNG decoders side by side on the set's first N frames.
+        #[arg(long = "decode", value_name = "N")]
+        decode: Option<usize>,
         /// Frames per second of the CPU relighting (four lights, wet), over N frames.
         #[arg(long = "relight", value_name = "N")]
         relight: Option<usize>,
@@ -274,6 +277,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             plugin_overhead,
             ptm_depth,
             depth,
+            decode,
             relight: relight_frames,
             preview,
         }) => {
@@ -293,6 +297,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             }
             if depth {
                 return bench::depth_at_size(&args);
+            }
+            if let Some(frames) = decode {
+                return bench::decoders(&args, frames);
             }
             match (plugin_overhead, ptm_depth, relight_frames) {
                 (Some(rounds), _, _) => bench::plugin_overhead(&args, rounds),
