@@ -317,6 +317,57 @@ pub fn curvature_map(
     (h, scale)
 }
 
+/// The normals as the style shades them: unsharp-masked when it asks.
+fn sharpened<'a>(
+    normals: &'a [[f32; 3]],
+    width: usize,
+    height: usize,
+    style: &Style,
+    options: &StyleOptions,
+) -> Cow<'a, [[f32; 3]]> {
+    if style.unsharp && options.unsharp_radius > 0 {
+        let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
+        let k = options.unsharp_amount;
+        Cow::Owned(
+            normals
+                .par_iter()
+                .zip(&blurred)
+                .map(|(n, b)| {
+                    normalize([
+                        n[0] + k * (n[0] - b[0]),
+                        n[1] + k * (n[1] - b[1]),
+                        n[2] + k * (n[2] - b[2]),
+                    ])
+                    .unwrap_or(*n)
+                })
+                .collect::<Vec<_>>(),
+        )
+    } else {
+        Cow::Borrowed(normals)
+    }
+}
+
+/// How to render a view in bands of rows and get the whole view's pixels:
+/// the options with every whole-image statistic fixed (the curvature
+/// colour scale), and the rows of neighbours a band needs on each side.
+#[must_use]
+pub fn band_options(
+    normals: &[[f32; 3]],
+    width: usize,
+    height: usize,
+    style: &Style,
+    options: &StyleOptions,
+) -> (StyleOptions, usize) {
+    let mut fixed = *options;
+    if style.curvature && !(options.curvature_scale > 0.0) {
+        let n = sharpened(normals, width, height, style, options);
+        fixed.curvature_scale = curvature_map(&n, width, height, options).1;
+    }
+    // Curvature reads one neighbour; the unsharp mask its box radius.
+    let halo = 1 + if style.unsharp { options.unsharp_radius } else { 0 };
+    (fixed, halo)
+}
+
 /// Diverging colour map: -1 blue, 0 white, +1 red.
 #[must_use]
 pub fn diverging(t: f32) -> [f32; 3] {
@@ -410,26 +461,7 @@ impl<'a> Frame<'a> {
                     .flatten()
             })
             .collect();
-        let normals: Cow<'a, [[f32; 3]]> = if style.unsharp && options.unsharp_radius > 0 {
-            let blurred = box_blur_normals(normals, width, height, options.unsharp_radius);
-            let k = options.unsharp_amount;
-            Cow::Owned(
-                normals
-                    .par_iter()
-                    .zip(&blurred)
-                    .map(|(n, b)| {
-                        normalize([
-                            n[0] + k * (n[0] - b[0]),
-                            n[1] + k * (n[1] - b[1]),
-                            n[2] + k * (n[2] - b[2]),
-                        ])
-                        .unwrap_or(*n)
-                    })
-                    .collect::<Vec<_>>(),
-            )
-        } else {
-            Cow::Borrowed(normals)
-        };
+        let normals = sharpened(normals, width, height, style, options);
         let curvature = style
             .curvature
             .then(|| curvature_map(&normals, width, height, options));
@@ -780,6 +812,66 @@ pub fn render(
         normals, albedo, width, height, setup, style, options, &mut out,
     )?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod band_tests {
+    use super::*;
+
+    #[test]
+    fn every_style_rendered_in_bands_equals_the_whole_view() {
+        let (w, h) = (37, 29);
+        let normals: Vec<[f32; 3]> = (0..w * h)
+            .map(|p| {
+                let (x, y) = ((p % w) as f32 - 18.0, (p / w) as f32 - 14.0);
+                normalize([0.03 * x + 0.2 * (0.4 * y).sin(), 0.04 * y, 1.0]).unwrap_or([0.0, 0.0, 1.0])
+            })
+            .collect();
+        let albedo: Vec<[f32; 3]> = (0..w * h).map(|p| [0.3 + (p % 7) as f32 * 0.05, 0.5, 0.6]).collect();
+        let setup = LightSetup {
+            lights: vec![Light {
+                direction: [0.5, 0.3, 0.8],
+                colour: [1.0, 0.9, 0.8],
+                intensity: 1.5,
+            }],
+            ambient: [0.05; 3],
+        };
+        let options = StyleOptions::default();
+        for name in [
+            "dry",
+            "wet",
+            "shaded",
+            "exaggerated:4",
+            "curvature",
+            "exaggerated:3+curvature",
+            "normals",
+            "specular-enhancement",
+            "unsharp",
+            "unsharp+curvature",
+        ] {
+            let style = Style::parse(name).unwrap();
+            let whole = render(&normals, &albedo, w, h, &setup, &style, &options).unwrap();
+            let (fixed, halo) = band_options(&normals, w, h, &style, &options);
+            for rows in [1, 4, 10] {
+                let mut y = 0;
+                while y < h {
+                    let end = (y + rows).min(h);
+                    let (r0, r1) = (y.saturating_sub(halo), (end + halo).min(h));
+                    let band = render(&normals[r0 * w..r1 * w], &albedo[r0 * w..r1 * w], w, r1 - r0, &setup, &style, &fixed).unwrap();
+                    for yy in y..end {
+                        for x in 0..w {
+                            let a = whole[yy * w + x];
+                            let b = band[(yy - r0) * w + x];
+                            for c in 0..3 {
+                                assert!((a[c] - b[c]).abs() <= 1e-6 * a[c].abs().max(1.0), "{name}, bands of {rows}: pixel ({x}, {yy}) {a:?} vs {b:?}");
+                            }
+                        }
+                    }
+                    y = end;
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]

@@ -277,3 +277,57 @@ fn relight_on_the_gpu_matches_the_cpu_where_an_adapter_exists() {
         }
     }
 }
+
+#[test]
+fn a_view_larger_than_one_band_equals_the_whole_view_rendered_at_once() {
+    // 1100x1000 is more than one band (2^20 pixels): the seam must not show,
+    // also for the styles that read neighbours or whole-image statistics.
+    let dir = tempfile::tempdir().expect("tmp");
+    let (w, h) = (1100usize, 1000usize);
+    let normals: Vec<[f32; 3]> = (0..w * h)
+        .map(|p| {
+            let (x, y) = ((p % w) as f32, (p / w) as f32);
+            let (nx, ny) = (0.3 * (x * 0.02).sin(), 0.3 * (y * 0.031).cos());
+            let l = (nx * nx + ny * ny + 1.0).sqrt();
+            [nx / l, ny / l, 1.0 / l]
+        })
+        .collect();
+    let albedo = vec![[0.6f32, 0.5, 0.4]; w * h];
+    let res = dir.path().join("res");
+    std::fs::create_dir_all(&res).expect("dir");
+    wedgelight_processing::maps::write_exr_rgb(&res.join("normals.exr"), w, h, &normals).expect("n");
+    wedgelight_processing::maps::write_exr_rgb(&res.join("albedo.exr"), w, h, &albedo).expect("a");
+    for style in ["exaggerated:3+curvature", "unsharp"] {
+        let out = dir.path().join(format!("{}.png", style.replace([':', '+'], "_")));
+        let r = run(&["relight", s(&res), "--out", s(&out), "--style", style, "--light", "0.5,0.3,0.8"]);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let got = image::open(&out).expect("png").to_rgb8();
+        let setup = wedgelight_processing::relight::LightSetup {
+            lights: vec![wedgelight_processing::relight::Light {
+                direction: [0.5, 0.3, 0.8],
+                colour: [1.0; 3],
+                intensity: 1.0,
+            }],
+            ambient: [0.0; 3],
+        };
+        let parsed = wedgelight_processing::relight::Style::parse(style).expect("style");
+        let whole = wedgelight_processing::relight::render(
+            &normals,
+            &albedo,
+            w,
+            h,
+            &setup,
+            &parsed,
+            &Default::default(),
+        )
+        .expect("render");
+        let mut worst = 0i32;
+        for (p, c) in got.pixels().zip(&whole) {
+            for k in 0..3 {
+                let want = i32::from(wedgelight_processing::maps::srgb8(c[k]));
+                worst = worst.max((i32::from(p.0[k]) - want).abs());
+            }
+        }
+        assert!(worst <= 1, "{style}: differs by {worst} levels from the whole view");
+    }
+}

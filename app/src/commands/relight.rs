@@ -133,6 +133,9 @@ fn load_preset(name: &str) -> Result<Preset, CliError> {
         .map_err(|e| CliError::new(format!("preset file {}: {e}", path.display())))
 }
 
+/// Pixels a band of the full-resolution render holds (about 12 MB of linear RGB).
+const BAND_PIXELS: usize = 1 << 20;
+
 pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
     let style = Style::parse(&args.style).map_err(|e| CliError::usage(e.to_string()))?;
     let mut setup = match &args.preset {
@@ -188,48 +191,71 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
     } else {
         host.find(Kind::Filter, "npr-relight")
     };
-    let rgb = if args.gpu {
-        let gpu = crate::gpu::GpuRelighter::new().map_err(|e| {
+    // By bands of rows, each with the neighbours its style reads and the
+    // whole view's statistics fixed, written straight into the image: no
+    // linear frame of the whole view is held (288 MB at 24 MP).
+    let (band_opts, halo) = relight::band_options(&normals, w, h, &style, &options);
+    let rows_per_band = (BAND_PIXELS / w.max(1)).max(1);
+    let gpu = if args.gpu {
+        Some(crate::gpu::GpuRelighter::new().map_err(|e| {
             CliError::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
-        })?;
-        gpu.render(&normals, &albedo, w, h, &setup, &style, &options)
-            .map_err(|e| CliError::new(format!("--gpu ({}): {e}", gpu.adapter)))?
-    } else if let Some(p) = plugin {
-        let params = serde_json::json!({
-            "version": wedgelight_plugin_api::JSON_VERSION,
-            "style": args.style,
-            "setup": setup,
-            "options": options,
-        })
-        .to_string();
-        crate::plugins::filter(p, &normals, &albedo, w, h, &params)?
+        })?)
     } else {
-        eprintln!("warning: the npr filter plugin was not found; the built-in renderer was used");
-        relight::render(&normals, &albedo, w, h, &setup, &style, &options)
-            .map_err(|e| CliError::new(e.to_string()))?
+        None
     };
+    if gpu.is_none() && plugin.is_none() {
+        eprintln!("warning: the npr filter plugin was not found; the built-in renderer was used");
+    }
+    let params = serde_json::json!({
+        "version": wedgelight_plugin_api::JSON_VERSION,
+        "style": args.style,
+        "setup": setup,
+        "options": band_opts,
+    })
+    .to_string();
     let (w32, h32) = (w as u32, h as u32);
+    let mut img8: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::new(if args.linear { 0 } else { w32 }, if args.linear { 0 } else { h32 });
+    let mut img16: ImageBuffer<Rgb<u16>, Vec<u16>> = ImageBuffer::new(if args.linear { w32 } else { 0 }, if args.linear { h32 } else { 0 });
+    let mut y = 0;
+    while y < h {
+        let end = (y + rows_per_band).min(h);
+        let (r0, r1) = (y.saturating_sub(halo), (end + halo).min(h));
+        let (n, a) = (&normals[r0 * w..r1 * w], &albedo[r0 * w..r1 * w]);
+        let band = if let Some(gpu) = &gpu {
+            gpu.render(n, a, w, r1 - r0, &setup, &style, &band_opts)
+                .map_err(|e| CliError::new(format!("--gpu ({}): {e}", gpu.adapter)))?
+        } else if let Some(p) = plugin {
+            crate::plugins::filter(p, n, a, w, r1 - r0, &params)?
+        } else {
+            relight::render(n, a, w, r1 - r0, &setup, &style, &band_opts)
+                .map_err(|e| CliError::new(e.to_string()))?
+        };
+        let rows = &band[(y - r0) * w..(end - r0) * w];
+        if args.linear {
+            let out = &mut img16.as_mut()[y * w * 3..end * w * 3];
+            for (o, c) in out.chunks_exact_mut(3).zip(rows) {
+                for k in 0..3 {
+                    let v = c[k];
+                    o[k] = (if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 } * 65535.0).round() as u16;
+                }
+            }
+        } else {
+            let out = &mut img8.as_mut()[y * w * 3..end * w * 3];
+            for (o, c) in out.chunks_exact_mut(3).zip(rows) {
+                for k in 0..3 {
+                    o[k] = wedgelight_processing::maps::srgb8(c[k]);
+                }
+            }
+        }
+        y = end;
+    }
     let save = |r: Result<(), wedgelight_processing::maps::MapError>| {
         r.map_err(|e| CliError::new(e.to_string()))
     };
     if args.linear {
-        let img: ImageBuffer<Rgb<u16>, Vec<u16>> = ImageBuffer::from_fn(w32, h32, |x, y| {
-            let c = rgb[(y * w32 + x) as usize];
-            Rgb(c.map(|v| {
-                (if v.is_finite() {
-                    v.clamp(0.0, 1.0)
-                } else {
-                    0.0
-                } * 65535.0)
-                    .round() as u16
-            }))
-        });
-        save(wedgelight_processing::maps::save_image(&args.out, &img))?;
+        save(wedgelight_processing::maps::save_image(&args.out, &img16))?;
     } else {
-        let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_fn(w32, h32, |x, y| {
-            Rgb(rgb[(y * w32 + x) as usize].map(wedgelight_processing::maps::srgb8))
-        });
-        save(wedgelight_processing::maps::save_image(&args.out, &img))?;
+        save(wedgelight_processing::maps::save_image(&args.out, &img8))?;
     }
     let sidecar = Sidecar {
         format: "wedgelight-view",
