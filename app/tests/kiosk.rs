@@ -280,13 +280,22 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     // The full resolution came from the frames decoded during the capture,
     // not from reading them back, and left no band store behind.
     let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(results.join("report.json")).unwrap()).unwrap();
-    assert_eq!(report["memory"]["frames_preloaded"], true, "{}", report["memory"]);
+        serde_json::from_str(&std::fs::read_to_string(results.join("report.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        report["memory"]["frames_preloaded"], true,
+        "{}",
+        report["memory"]
+    );
     assert_eq!(report["memory"]["layout"], "banded");
     let scratch: Vec<_> = std::fs::read_dir(&results)
         .unwrap()
         .filter_map(Result::ok)
-        .filter(|e| e.file_name().to_string_lossy().starts_with(".wedgelight-scratch-"))
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with(".wedgelight-scratch-")
+        })
         .collect();
     assert!(scratch.is_empty(), "{scratch:?}");
     let capture = h.state().saved.capture.clone().expect("capture folder");

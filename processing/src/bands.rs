@@ -29,7 +29,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use crate::progress::Progress;
-use crate::stack::{self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError};
+use crate::stack::{
+    self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError,
+};
 
 /// The most samples a band holds by default: larger bands are no faster
 /// (the solver works on 64-pixel tiles) and only raise the peak.
@@ -231,7 +233,8 @@ pub fn remove_stale(dir: &Path) {
             continue;
         };
         let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
-        let alive = pid.is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
+        let alive = pid
+            .is_some_and(|p| p == std::process::id() || Path::new(&format!("/proc/{p}")).exists());
         if !alive {
             let _ = std::fs::remove_file(e.path());
         }
@@ -326,7 +329,11 @@ impl BandStore {
     pub fn slots_of(&self, paths: &[PathBuf]) -> Option<Vec<usize>> {
         paths
             .iter()
-            .map(|p| self.names.iter().position(|n| n.as_deref() == Some(p.as_path())))
+            .map(|p| {
+                self.names
+                    .iter()
+                    .position(|n| n.as_deref() == Some(p.as_path()))
+            })
             .collect()
     }
 
@@ -418,7 +425,9 @@ impl BandWriter {
             .write(true)
             .create_new(true)
             .open(&path)
-            .map_err(|e| BandError::ScratchWrite(path.clone(), e.to_string(), format_bytes(total)))?;
+            .map_err(|e| {
+                BandError::ScratchWrite(path.clone(), e.to_string(), format_bytes(total))
+            })?;
         let mut offsets = Vec::with_capacity(plan.band_count());
         let mut at = 0u64;
         for b in 0..plan.band_count() {
@@ -435,7 +444,10 @@ impl BandWriter {
             selection: (0..plan.count).collect(),
             names: vec![None; plan.count],
         };
-        store.file.set_len(total).map_err(|e| store.write_error(&e))?;
+        store
+            .file
+            .set_len(total)
+            .map_err(|e| store.write_error(&e))?;
         Ok(Self {
             store,
             seen: std::sync::Mutex::new((f32::NEG_INFINITY, 0, vec![false; plan.count])),
@@ -454,7 +466,12 @@ impl BandWriter {
     }
 
     /// Stores an image already in memory as image `slot`.
-    pub fn put_image(&self, slot: usize, name: &Path, img: image::DynamicImage) -> Result<(), BandError> {
+    pub fn put_image(
+        &self,
+        slot: usize,
+        name: &Path,
+        img: image::DynamicImage,
+    ) -> Result<(), BandError> {
         self.put_decoded(slot, name, &stack::from_dynamic(img, name)?)
     }
 
@@ -464,7 +481,11 @@ impl BandWriter {
         if slot >= store.plan.count {
             return Err(BandError::ScratchWrite(
                 store.path.clone(),
-                format!("image {} is slot {slot} of {}", path.display(), store.plan.count),
+                format!(
+                    "image {} is slot {slot} of {}",
+                    path.display(),
+                    store.plan.count
+                ),
                 format_bytes(store.plan.total_bytes()),
             ));
         }
@@ -474,7 +495,11 @@ impl BandWriter {
         for b in 0..store.plan.band_count() {
             let rows = store.plan.rows(b);
             let chunk = rows.len() as u64 * row_samples as u64 * info.depth.bytes() as u64;
-            to_bytes(&d.pixels, rows.start * row_samples..rows.end * row_samples, &mut buf);
+            to_bytes(
+                &d.pixels,
+                rows.start * row_samples..rows.end * row_samples,
+                &mut buf,
+            );
             store
                 .file
                 .write_all_at(&buf, store.offsets[b] + slot as u64 * chunk)
@@ -482,7 +507,10 @@ impl BandWriter {
         }
         let (m, c) = d.max_and_count();
         self.named(slot, path);
-        let mut seen = self.seen.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut seen = self
+            .seen
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         seen.2[slot] = true;
         if m > seen.0 {
             (seen.0, seen.1) = (m, c);
@@ -493,14 +521,20 @@ impl BandWriter {
     }
 
     fn named(&self, slot: usize, path: &Path) {
-        let mut names = self.names.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut names = self
+            .names
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         names[slot] = Some(path.to_path_buf());
     }
 
     /// Whether image `slot` is in.
     #[must_use]
     pub fn has(&self, slot: usize) -> bool {
-        let seen = self.seen.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let seen = self
+            .seen
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         seen.2.get(slot).copied().unwrap_or(false)
     }
 
@@ -526,7 +560,11 @@ impl BandWriter {
 
 impl BandStore {
     fn write_error(&self, e: &dyn std::fmt::Display) -> BandError {
-        BandError::ScratchWrite(self.path.clone(), e.to_string(), format_bytes(self.plan.total_bytes()))
+        BandError::ScratchWrite(
+            self.path.clone(),
+            e.to_string(),
+            format_bytes(self.plan.total_bytes()),
+        )
     }
 }
 
@@ -644,7 +682,11 @@ mod tests {
         (0..n)
             .map(|j| {
                 let img = ImageBuffer::from_fn(w, h, |x, y| {
-                    Rgb([(x * 7 + j as u32) as u16, (y * 13) as u16, (x * y + j as u32 * 100) as u16])
+                    Rgb([
+                        (x * 7 + j as u32) as u16,
+                        (y * 13) as u16,
+                        (x * y + j as u32 * 100) as u16,
+                    ])
                 });
                 let p = dir.join(format!("f{j}.png"));
                 img.save(&p).unwrap();
@@ -670,7 +712,10 @@ mod tests {
                     for x in 0..37 {
                         for j in 0..5 {
                             for c in 0..3 {
-                                assert_eq!(band.sample(k * 37 + x, j, c), whole.sample(y * 37 + x, j, c));
+                                assert_eq!(
+                                    band.sample(k * 37 + x, j, c),
+                                    whole.sample(y * 37 + x, j, c)
+                                );
                             }
                         }
                     }
@@ -686,7 +731,10 @@ mod tests {
         };
         assert!(scratch.exists());
         drop(source);
-        assert!(!scratch.exists(), "the scratch store is removed with the store");
+        assert!(
+            !scratch.exists(),
+            "the scratch store is removed with the store"
+        );
     }
 
     #[test]
@@ -696,12 +744,22 @@ mod tests {
         let info = stack::probe(&paths[0]).unwrap();
         // Slots are LED numbers; frames arrive out of order, LED 2 never does.
         let writer = BandWriter::create(BandPlan::new(info, 8, 4), dir.path()).unwrap();
-        for (led, p) in [(5, &paths[5]), (0, &paths[0]), (3, &paths[3]), (1, &paths[1])] {
+        for (led, p) in [
+            (5, &paths[5]),
+            (0, &paths[0]),
+            (3, &paths[3]),
+            (1, &paths[1]),
+        ] {
             writer.put_file(led, p).unwrap();
         }
         assert!(writer.has(3) && !writer.has(2));
         let store = writer.finish().unwrap();
-        let wanted = vec![paths[0].clone(), paths[1].clone(), paths[3].clone(), paths[5].clone()];
+        let wanted = vec![
+            paths[0].clone(),
+            paths[1].clone(),
+            paths[3].clone(),
+            paths[5].clone(),
+        ];
         assert_eq!(store.slots_of(&[paths[2].clone()]), None, "never put");
         let slots = store.slots_of(&wanted).unwrap();
         assert_eq!(slots, vec![0, 1, 3, 5]);
@@ -715,7 +773,10 @@ mod tests {
                 for (k, y) in rows.enumerate() {
                     for x in 0..20 {
                         for j in 0..4 {
-                            assert_eq!(band.sample(k * 20 + x, j, 1), whole.sample(y * 20 + x, j, 1));
+                            assert_eq!(
+                                band.sample(k * 20 + x, j, 1),
+                                whole.sample(y * 20 + x, j, 1)
+                            );
                         }
                     }
                 }
@@ -729,12 +790,19 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut paths = frames(dir.path(), 3, 8, 8);
         let odd = dir.path().join("odd.png");
-        ImageBuffer::from_pixel(8, 9, Rgb([1u16, 2, 3])).save(&odd).unwrap();
+        ImageBuffer::from_pixel(8, 9, Rgb([1u16, 2, 3]))
+            .save(&odd)
+            .unwrap();
         paths.push(odd);
         let info = stack::probe(&paths[0]).unwrap();
-        let e = load(&paths, Layout::Banded(BandPlan::new(info, 4, 2)), dir.path(), &Progress::none())
-            .unwrap_err()
-            .to_string();
+        let e = load(
+            &paths,
+            Layout::Banded(BandPlan::new(info, 4, 2)),
+            dir.path(),
+            &Progress::none(),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("odd.png") && e.contains("8x9"), "{e}");
         let left: Vec<_> = std::fs::read_dir(dir.path())
             .unwrap()
@@ -748,9 +816,13 @@ mod tests {
     fn stale_scratch_of_a_dead_process_is_removed() {
         let dir = tempfile::tempdir().unwrap();
         // PIDs wrap far below this.
-        let stale = dir.path().join(format!("{SCRATCH_PREFIX}4000000000-0.bands"));
+        let stale = dir
+            .path()
+            .join(format!("{SCRATCH_PREFIX}4000000000-0.bands"));
         std::fs::write(&stale, b"x").unwrap();
-        let mine = dir.path().join(format!("{SCRATCH_PREFIX}{}-99.bands", std::process::id()));
+        let mine = dir
+            .path()
+            .join(format!("{SCRATCH_PREFIX}{}-99.bands", std::process::id()));
         std::fs::write(&mine, b"x").unwrap();
         remove_stale(dir.path());
         assert!(!stale.exists() && mine.exists());

@@ -205,7 +205,11 @@ impl LightCalibration {
         let analyse = |j: usize, sat: f32| -> Result<(SheetLight, f32, u64), WhiteSheetError> {
             let (img, max, count) = crate::stack::load_f32(&paths[j], &info)?;
             progress.advance("white sheet", 1, paths.len());
-            Ok((analyse_image(&img, w, h, ch, sat, full, options), max, count))
+            Ok((
+                analyse_image(&img, w, h, ch, sat, full, options),
+                max,
+                count,
+            ))
         };
         let mut analysed: Vec<(SheetLight, f32, u64)> = (0..paths.len())
             .into_par_iter()
@@ -231,7 +235,13 @@ impl LightCalibration {
             }
         }
         let lights: Vec<SheetLight> = analysed.into_iter().map(|(l, _, _)| l).collect();
-        Ok(Self::from_analysis(&lights, directions, dome, source, [w, h])?)
+        Ok(Self::from_analysis(
+            &lights,
+            directions,
+            dome,
+            source,
+            [w, h],
+        )?)
     }
 
     fn from_analysis(

@@ -364,7 +364,11 @@ pub fn band_options(
         fixed.curvature_scale = curvature_map(&n, width, height, options).1;
     }
     // Curvature reads one neighbour; the unsharp mask its box radius.
-    let halo = 1 + if style.unsharp { options.unsharp_radius } else { 0 };
+    let halo = 1 + if style.unsharp {
+        options.unsharp_radius
+    } else {
+        0
+    };
     (fixed, halo)
 }
 
@@ -824,10 +828,13 @@ mod band_tests {
         let normals: Vec<[f32; 3]> = (0..w * h)
             .map(|p| {
                 let (x, y) = ((p % w) as f32 - 18.0, (p / w) as f32 - 14.0);
-                normalize([0.03 * x + 0.2 * (0.4 * y).sin(), 0.04 * y, 1.0]).unwrap_or([0.0, 0.0, 1.0])
+                normalize([0.03 * x + 0.2 * (0.4 * y).sin(), 0.04 * y, 1.0])
+                    .unwrap_or([0.0, 0.0, 1.0])
             })
             .collect();
-        let albedo: Vec<[f32; 3]> = (0..w * h).map(|p| [0.3 + (p % 7) as f32 * 0.05, 0.5, 0.6]).collect();
+        let albedo: Vec<[f32; 3]> = (0..w * h)
+            .map(|p| [0.3 + (p % 7) as f32 * 0.05, 0.5, 0.6])
+            .collect();
         let setup = LightSetup {
             lights: vec![Light {
                 direction: [0.5, 0.3, 0.8],
@@ -857,13 +864,25 @@ mod band_tests {
                 while y < h {
                     let end = (y + rows).min(h);
                     let (r0, r1) = (y.saturating_sub(halo), (end + halo).min(h));
-                    let band = render(&normals[r0 * w..r1 * w], &albedo[r0 * w..r1 * w], w, r1 - r0, &setup, &style, &fixed).unwrap();
+                    let band = render(
+                        &normals[r0 * w..r1 * w],
+                        &albedo[r0 * w..r1 * w],
+                        w,
+                        r1 - r0,
+                        &setup,
+                        &style,
+                        &fixed,
+                    )
+                    .unwrap();
                     for yy in y..end {
                         for x in 0..w {
                             let a = whole[yy * w + x];
                             let b = band[(yy - r0) * w + x];
                             for c in 0..3 {
-                                assert!((a[c] - b[c]).abs() <= 1e-6 * a[c].abs().max(1.0), "{name}, bands of {rows}: pixel ({x}, {yy}) {a:?} vs {b:?}");
+                                assert!(
+                                    (a[c] - b[c]).abs() <= 1e-6 * a[c].abs().max(1.0),
+                                    "{name}, bands of {rows}: pixel ({x}, {yy}) {a:?} vs {b:?}"
+                                );
                             }
                         }
                     }

@@ -242,7 +242,12 @@ pub enum StackError {
 /// largest sample of a whole stack, how many samples had it, and how many
 /// samples there are: shared by in-memory stacks and banded ones.
 #[must_use]
-pub fn saturation_level(depth: SampleDepth, max_sample: f32, samples_at_max: u64, total_samples: u64) -> f32 {
+pub fn saturation_level(
+    depth: SampleDepth,
+    max_sample: f32,
+    samples_at_max: u64,
+    total_samples: u64,
+) -> f32 {
     let full = depth.full_scale();
     if !full.is_finite() {
         return f32::INFINITY;
@@ -300,7 +305,9 @@ pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
         .with_guessed_format()
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?;
     let decoder = reader.into_decoder().map_err(|e| match e {
-        image::ImageError::Unsupported(u) => StackError::Unsupported(path.to_path_buf(), u.to_string()),
+        image::ImageError::Unsupported(u) => {
+            StackError::Unsupported(path.to_path_buf(), u.to_string())
+        }
         other => StackError::Decode(path.to_path_buf(), other.to_string()),
     })?;
     let (w, h) = decoder.dimensions();
@@ -331,7 +338,11 @@ pub fn load_f32(path: &Path, info: &ImageInfo) -> Result<(Vec<f32>, f32, u64), S
 }
 
 /// That an image has the first image's size, channels and depth; the error names it.
-pub(crate) fn check_shape(path: &Path, found: &ImageInfo, info: &ImageInfo) -> Result<(), StackError> {
+pub(crate) fn check_shape(
+    path: &Path,
+    found: &ImageInfo,
+    info: &ImageInfo,
+) -> Result<(), StackError> {
     if found.width != info.width || found.height != info.height {
         return Err(StackError::SizeMismatch {
             path: path.to_path_buf(),

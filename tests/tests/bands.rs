@@ -58,7 +58,10 @@ fn many_bands_give_the_in_memory_outputs_bit_for_bit() {
     assert_eq!(b["memory"]["layout"], "banded");
     let bands = b["memory"]["bands"].as_u64().unwrap();
     assert!(bands >= 8, "{}", b["memory"]);
-    assert_eq!(b["memory"]["scratch_bytes"].as_u64().unwrap(), 96 * 70 * 3 * 2 * 30);
+    assert_eq!(
+        b["memory"]["scratch_bytes"].as_u64().unwrap(),
+        96 * 70 * 3 * 2 * 30
+    );
     // Without a fall-off field every output is the same file, byte for byte
     // (the EXR and PNG writers are deterministic).
     for f in [
@@ -76,8 +79,14 @@ fn many_bands_give_the_in_memory_outputs_bit_for_bit() {
         let y = std::fs::read(banded.join(f)).unwrap();
         assert!(x == y, "{f} differs between in-memory and {bands} bands");
     }
-    assert_eq!(a["pixels"], b["pixels"], "the statistics are of the whole image");
-    assert!(scratch_files(&banded).is_empty(), "the band store is removed");
+    assert_eq!(
+        a["pixels"], b["pixels"],
+        "the statistics are of the whole image"
+    );
+    assert!(
+        scratch_files(&banded).is_empty(),
+        "the band store is removed"
+    );
 }
 
 #[test]
@@ -99,7 +108,10 @@ fn bands_with_a_falloff_field_match_to_float_rounding() {
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(x[0].is_nan(), y[0].is_nan());
         if x[0].is_finite() {
-            let d: f64 = (0..3).map(|c| f64::from(x[c] * y[c])).sum::<f64>().clamp(-1.0, 1.0);
+            let d: f64 = (0..3)
+                .map(|c| f64::from(x[c] * y[c]))
+                .sum::<f64>()
+                .clamp(-1.0, 1.0);
             worst = worst.max(d.acos().to_degrees());
         }
     }

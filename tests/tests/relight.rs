@@ -295,11 +295,23 @@ fn a_view_larger_than_one_band_equals_the_whole_view_rendered_at_once() {
     let albedo = vec![[0.6f32, 0.5, 0.4]; w * h];
     let res = dir.path().join("res");
     std::fs::create_dir_all(&res).expect("dir");
-    wedgelight_processing::maps::write_exr_rgb(&res.join("normals.exr"), w, h, &normals).expect("n");
+    wedgelight_processing::maps::write_exr_rgb(&res.join("normals.exr"), w, h, &normals)
+        .expect("n");
     wedgelight_processing::maps::write_exr_rgb(&res.join("albedo.exr"), w, h, &albedo).expect("a");
     for style in ["exaggerated:3+curvature", "unsharp"] {
-        let out = dir.path().join(format!("{}.png", style.replace([':', '+'], "_")));
-        let r = run(&["relight", s(&res), "--out", s(&out), "--style", style, "--light", "0.5,0.3,0.8"]);
+        let out = dir
+            .path()
+            .join(format!("{}.png", style.replace([':', '+'], "_")));
+        let r = run(&[
+            "relight",
+            s(&res),
+            "--out",
+            s(&out),
+            "--style",
+            style,
+            "--light",
+            "0.5,0.3,0.8",
+        ]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
         let got = image::open(&out).expect("png").to_rgb8();
         let setup = wedgelight_processing::relight::LightSetup {
@@ -328,6 +340,9 @@ fn a_view_larger_than_one_band_equals_the_whole_view_rendered_at_once() {
                 worst = worst.max((i32::from(p.0[k]) - want).abs());
             }
         }
-        assert!(worst <= 1, "{style}: differs by {worst} levels from the whole view");
+        assert!(
+            worst <= 1,
+            "{style}: differs by {worst} levels from the whole view"
+        );
     }
 }

@@ -125,7 +125,12 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
         large,
     )?;
     let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
-    wedgelight_processing::maps::write_exr_rgb(&dir.join("truth_normals.exr"), set.width, set.height, &normals)?;
+    wedgelight_processing::maps::write_exr_rgb(
+        &dir.join("truth_normals.exr"),
+        set.width,
+        set.height,
+        &normals,
+    )?;
     wedgelight_processing::maps::save_image(
         &dir.join("truth_mask.png"),
         &wedgelight_processing::maps::mask_png(set.width, set.height, &tablet.tablet_mask),
@@ -220,7 +225,10 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         bits: args.bits,
         wall_s,
         ptm_s: report["timings"]["ptm_s"].as_f64(),
-        layout: report["memory"]["layout"].as_str().unwrap_or("?").to_owned(),
+        layout: report["memory"]["layout"]
+            .as_str()
+            .unwrap_or("?")
+            .to_owned(),
         bands: report["memory"]["bands"].as_u64().unwrap_or(0),
         scratch_bytes: report["memory"]["scratch_bytes"].as_u64().unwrap_or(0),
         memory_limit_bytes: report["memory"]["limit_bytes"].as_u64().unwrap_or(0),
@@ -277,7 +285,8 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
 
 /// Mean angular error of `out/normals.exr` against the generated tablet.
 fn error_against_truth(dir: &Path, out: &Path) -> Option<f64> {
-    let (_, _, truth) = wedgelight_processing::maps::read_exr_rgb(&dir.join("truth_normals.exr")).ok()?;
+    let (_, _, truth) =
+        wedgelight_processing::maps::read_exr_rgb(&dir.join("truth_normals.exr")).ok()?;
     let (_, _, found) = wedgelight_processing::maps::read_exr_rgb(&out.join("normals.exr")).ok()?;
     let mask: Vec<bool> = image::open(dir.join("truth_mask.png"))
         .ok()?
@@ -445,9 +454,13 @@ pub fn decoders(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     for b in &bytes {
         let mut decoder = png::Decoder::new(std::io::Cursor::new(b.as_slice()));
         decoder.set_transformations(png::Transformations::EXPAND);
-        let mut reader = decoder.read_info().map_err(|e| CliError::new(e.to_string()))?;
+        let mut reader = decoder
+            .read_info()
+            .map_err(|e| CliError::new(e.to_string()))?;
         buf.resize(reader.output_buffer_size().unwrap_or(0), 0);
-        reader.next_frame(&mut buf).map_err(|e| CliError::new(e.to_string()))?;
+        reader
+            .next_frame(&mut buf)
+            .map_err(|e| CliError::new(e.to_string()))?;
         std::hint::black_box(&buf);
     }
     let png_s = t.elapsed().as_secs_f64() / bytes.len() as f64;
@@ -459,8 +472,14 @@ pub fn decoders(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
         args.height,
         cpu_model()
     );
-    println!("  image crate (process's path):      {:.1} ms a frame", image_s * 1000.0);
-    println!("  png crate, reused output buffer:   {:.1} ms a frame", png_s * 1000.0);
+    println!(
+        "  image crate (process's path):      {:.1} ms a frame",
+        image_s * 1000.0
+    );
+    println!(
+        "  png crate, reused output buffer:   {:.1} ms a frame",
+        png_s * 1000.0
+    );
     Ok(())
 }
 
@@ -498,8 +517,9 @@ pub fn depth_at_size(args: &BenchArgs) -> Result<(), CliError> {
         gib(crate::pipeline::peak_memory_bytes())
     );
     let t = Instant::now();
-    let z = wedgelight_processing::depth::integrate_masked(&normals, &mask, w, h, &Default::default())
-        .map_err(|e| CliError::new(e.to_string()))?;
+    let z =
+        wedgelight_processing::depth::integrate_masked(&normals, &mask, w, h, &Default::default())
+            .map_err(|e| CliError::new(e.to_string()))?;
     std::hint::black_box(&z);
     println!(
         "  masked (CG, coarse to fine), {} pixels: {:.1} s, peak {:.2} GiB",

@@ -22,10 +22,10 @@ use wedgelight_processing::stack::SampleDepth;
 use wedgelight_hal::PixelFormat;
 use wedgelight_processing::capture::{Manifest, Subject};
 
-use crate::pipeline::{self, Options};
 use crate::capture::bench::TabletScene;
 use crate::capture::session::{self, Control, Event, SessionOptions};
 use crate::capture::{hal_subject, open_devices};
+use crate::pipeline::{self, Options};
 use crate::term::Bar;
 use crate::CliError;
 

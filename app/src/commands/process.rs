@@ -83,7 +83,6 @@ pub struct ProcessArgs {
     pub plugins: crate::plugins::PluginArgs,
 }
 
-
 impl ProcessArgs {
     /// The pipeline's options for these flags.
     #[must_use]
@@ -147,7 +146,11 @@ pub fn parse_size(s: &str) -> Result<u64, String> {
         "m" | "mb" | "mib" => 1 << 20,
         "g" | "gb" | "gib" => 1 << 30,
         "t" | "tb" | "tib" => 1 << 40,
-        other => return Err(format!("{s:?} has an unknown unit {other:?}; use K, M, G or T")),
+        other => {
+            return Err(format!(
+                "{s:?} has an unknown unit {other:?}; use K, M, G or T"
+            ))
+        }
     };
     let bytes = value * mult as f64;
     if !(bytes.is_finite() && bytes >= 1.0 && bytes < 1.0e18) {

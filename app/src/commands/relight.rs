@@ -214,8 +214,14 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
     })
     .to_string();
     let (w32, h32) = (w as u32, h as u32);
-    let mut img8: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::new(if args.linear { 0 } else { w32 }, if args.linear { 0 } else { h32 });
-    let mut img16: ImageBuffer<Rgb<u16>, Vec<u16>> = ImageBuffer::new(if args.linear { w32 } else { 0 }, if args.linear { h32 } else { 0 });
+    let mut img8: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::new(
+        if args.linear { 0 } else { w32 },
+        if args.linear { 0 } else { h32 },
+    );
+    let mut img16: ImageBuffer<Rgb<u16>, Vec<u16>> = ImageBuffer::new(
+        if args.linear { w32 } else { 0 },
+        if args.linear { h32 } else { 0 },
+    );
     let mut y = 0;
     while y < h {
         let end = (y + rows_per_band).min(h);
@@ -236,7 +242,12 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
             for (o, c) in out.chunks_exact_mut(3).zip(rows) {
                 for k in 0..3 {
                     let v = c[k];
-                    o[k] = (if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 } * 65535.0).round() as u16;
+                    o[k] = (if v.is_finite() {
+                        v.clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    } * 65535.0)
+                        .round() as u16;
                 }
             }
         } else {

@@ -500,7 +500,10 @@ pub fn results_folder(capture: &Path) -> PathBuf {
         "results-{}",
         capture
             .file_name()
-            .map(|n| n.to_string_lossy().trim_start_matches("capture-").to_owned())
+            .map(|n| n
+                .to_string_lossy()
+                .trim_start_matches("capture-")
+                .to_owned())
             .unwrap_or_default()
     ))
 }
@@ -535,10 +538,17 @@ impl FullStack {
             };
             let budget = bands::Budget {
                 limit_bytes: crate::pipeline::default_memory_limit(),
-                per_pixel_bytes: crate::pipeline::per_pixel_bytes(&crate::pipeline::Options::default()),
+                per_pixel_bytes: crate::pipeline::per_pixel_bytes(
+                    &crate::pipeline::Options::default(),
+                ),
                 force_bands: true,
             };
-            let planned = bands::plan(&info, leds.max(led + 1), &budget, rayon::current_num_threads());
+            let planned = bands::plan(
+                &info,
+                leds.max(led + 1),
+                &budget,
+                rayon::current_num_threads(),
+            );
             let made = std::fs::create_dir_all(&self.results)
                 .map_err(|e| e.to_string())
                 .and_then(|()| match planned {
@@ -579,13 +589,19 @@ pub struct StackHandoff(Arc<std::sync::Mutex<Option<(PathBuf, bands::BandStore)>
 
 impl StackHandoff {
     fn put(&self, capture: &Path, store: Option<bands::BandStore>) {
-        let mut slot = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut slot = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         *slot = store.map(|s| (capture.to_path_buf(), s));
     }
 
     /// The store of `capture`, if the capture job left one.
     pub fn take(&self, capture: &Path) -> Option<bands::BandStore> {
-        let mut slot = self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut slot = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
         match slot.take() {
             Some((c, s)) if c == capture => Some(s),
             _ => None,

@@ -61,7 +61,11 @@ pub(crate) fn run(
             )
         }
     }
-    .map_err(|e| CliError::new(format!("the normals of {lp_name} cannot be integrated: {e}")))?;
+    .map_err(|e| {
+        CliError::new(format!(
+            "the normals of {lp_name} cannot be integrated: {e}"
+        ))
+    })?;
     let scale = mm.unwrap_or(1.0) as f32;
     for (v, &d) in z.iter_mut().zip(&defined) {
         *v = if d { *v * scale } else { f32::NAN };
@@ -70,7 +74,9 @@ pub(crate) fn run(
         .iter()
         .copied()
         .filter(|v| v.is_finite())
-        .fold([f32::INFINITY, f32::NEG_INFINITY], |r, v| [r[0].min(v), r[1].max(v)]);
+        .fold([f32::INFINITY, f32::NEG_INFINITY], |r, v| {
+            [r[0].min(v), r[1].max(v)]
+        });
     let unit = if mm.is_some() { "mm" } else { "pixels" };
     let step = mesh_step(opts.mesh_step, w, h);
     let mesh = opts.mesh.then(|| {
@@ -113,6 +119,10 @@ mod tests {
         let step = mesh_step(None, 6000, 4000);
         assert!(6000usize.div_ceil(step) * 4000usize.div_ceil(step) <= MESH_VERTEX_BUDGET);
         assert!(6000usize.div_ceil(step - 1) * 4000usize.div_ceil(step - 1) > MESH_VERTEX_BUDGET);
-        assert_eq!(mesh_step(Some(1), 6000, 4000), 1, "an explicit step is kept");
+        assert_eq!(
+            mesh_step(Some(1), 6000, 4000),
+            1,
+            "an explicit step is kept"
+        );
     }
 }

@@ -139,7 +139,11 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
     }
 }
 
-pub(crate) fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Path) -> Result<(), CliError> {
+pub(crate) fn check_same_lights(
+    white: &[Vec3],
+    capture: &[Vec3],
+    white_lp: &Path,
+) -> Result<(), CliError> {
     if white.len() != capture.len() {
         return Err(CliError::new(format!(
             "white-sheet light file {} has {} lights but the capture has {}",
@@ -159,4 +163,3 @@ pub(crate) fn check_same_lights(white: &[Vec3], capture: &[Vec3], white_lp: &Pat
     }
     Ok(())
 }
-

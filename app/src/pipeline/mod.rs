@@ -119,7 +119,8 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
         // Measured at 24 MP (`bench --depth`): the Poisson solver's work
         // arrays take about 28 bytes a pixel, the masked solver's graph and
         // conjugate-gradient vectors about 97.
-        let masked = opts.depth_solver == "masked" || (opts.depth_solver != "poisson" && opts.mask.is_some());
+        let masked = opts.depth_solver == "masked"
+            || (opts.depth_solver != "poisson" && opts.mask.is_some());
         b += if masked { 100 } else { 32 };
     }
     b
@@ -134,7 +135,10 @@ pub fn run(opts: &Options) -> Result<Outcome, CliError> {
 /// fills one during the capture): nothing is read back from disk when the
 /// store holds every image of the input, in their files' names. Otherwise
 /// the store is dropped and the images are decoded as usual.
-pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Result<Outcome, CliError> {
+pub fn run_with_stack(
+    opts: &Options,
+    preloaded: Option<bands::BandStore>,
+) -> Result<Outcome, CliError> {
     let t_start = Instant::now();
     if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
         return Err(CliError::usage(
@@ -194,7 +198,13 @@ pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Re
 
     // Calibration.
     let t_cal = Instant::now();
-    let calibrated = calibrate::run(opts, &mut lights, capture.as_ref(), &mut warnings, &progress)?;
+    let calibrated = calibrate::run(
+        opts,
+        &mut lights,
+        capture.as_ref(),
+        &mut warnings,
+        &progress,
+    )?;
     let calibration = calibrated.calibration;
     let directions = lights.directions();
     let calibrate_s = t_cal.elapsed().as_secs_f64();
@@ -227,16 +237,21 @@ pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Re
         .filter(|s| s.plan().info == info)
         .and_then(|s| s.slots_of(&paths).and_then(|slots| s.select(&slots)));
     let (layout, source, preloaded) = match preloaded {
-        Some(store) => (Layout::Banded(*store.plan()), bands::Source::Banded(store), true),
+        Some(store) => (
+            Layout::Banded(*store.plan()),
+            bands::Source::Banded(store),
+            true,
+        ),
         None => {
             let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
-            let source = bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
-                bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
-                    "the images of light file {}: {e}",
-                    lp_path.display()
-                )),
-                other => other.into(),
-            })?;
+            let source =
+                bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
+                    bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
+                        "the images of light file {}: {e}",
+                        lp_path.display()
+                    )),
+                    other => other.into(),
+                })?;
             (layout, source, false)
         }
     };
@@ -280,10 +295,12 @@ pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Re
     let ptm_plugin = host.find(Kind::PtmFitter, "ptm");
     let hsh_plugin = host.find(Kind::PtmFitter, "hsh");
     if opts.ptm && ptm_plugin.is_none() {
-        warnings.push("the PTM fitter plugin was not found; the built-in fitter was used".to_owned());
+        warnings
+            .push("the PTM fitter plugin was not found; the built-in fitter was used".to_owned());
     }
     if opts.rti && hsh_plugin.is_none() {
-        warnings.push("the HSH fitter plugin was not found; the built-in fitter was used".to_owned());
+        warnings
+            .push("the HSH fitter plugin was not found; the built-in fitter was used".to_owned());
     }
     let fit_request = solve::FitRequest {
         ptm: opts.ptm.then_some((opts.ptm_format, ptm_plugin)),
@@ -344,11 +361,19 @@ pub fn run_with_stack(opts: &Options, preloaded: Option<bands::BandStore>) -> Re
     // PTM and RTI files.
     let t_ptm = Instant::now();
     let ptm = match fits.ptm {
-        Some(fit) => Some(write::encode_ptm(&fit, opts, ptm_plugin, &result, fits.ptm_fit_s)?),
+        Some(fit) => Some(write::encode_ptm(
+            &fit,
+            opts,
+            ptm_plugin,
+            &result,
+            fits.ptm_fit_s,
+        )?),
         None => None,
     };
     // The fit runs inside the solve pass (band by band); add the file's encoding.
-    let ptm_s = ptm.as_ref().map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
+    let ptm_s = ptm
+        .as_ref()
+        .map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
     let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
 
     // Depth and mesh, from the float normals.

@@ -96,49 +96,59 @@ pub(crate) fn run(
     }
     let mut saturated = 0u64;
     let mut ptm_fit_s = 0.0;
-    source.for_each_band(|_, rows: Range<usize>, band: &ImageStack| -> Result<(), CliError> {
-        if progress.is_cancelled() {
-            return Err(CliError::new("processing was cancelled"));
-        }
-        let px = rows.start * w..rows.end * w;
-        let cal = calibration.map(|c| c.for_rows(rows.clone(), h));
-        let band_mask = mask.map(|m| &m[px.clone()]);
-        let part = solve_band(band, directions, cal.as_ref(), band_mask, solver, options, inner)?;
-        result.normals[px.clone()].copy_from_slice(&part.normals);
-        result.albedo[px.clone()].copy_from_slice(&part.albedo);
-        result.inliers[px.clone()].copy_from_slice(&part.inliers);
-        result.residual[px.clone()].copy_from_slice(&part.residual);
-        saturated += part.stats.saturated_samples;
-        if let (Some(fit), Some((format, plugin))) = (&mut ptm_fit, fits.ptm) {
-            let t_fit = std::time::Instant::now();
-            let part = match plugin {
-                Some(p) => crate::plugins::fit_ptm(p, band.view(), directions, format, inner)?,
-                None => ptm::fit(band.view(), directions, format, inner).map_err(|e| {
-                    CliError::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
-                })?,
-            };
-            let per = part.coefficients.len() / px.len().max(1);
-            fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
-            if !fit.rgb.is_empty() {
-                fit.rgb[px.clone()].copy_from_slice(&part.rgb);
+    source.for_each_band(
+        |_, rows: Range<usize>, band: &ImageStack| -> Result<(), CliError> {
+            if progress.is_cancelled() {
+                return Err(CliError::new("processing was cancelled"));
             }
-            ptm_fit_s += t_fit.elapsed().as_secs_f64();
-        }
-        if let (Some(fit), Some(plugin)) = (&mut hsh_fit, fits.hsh) {
-            let part = match plugin {
-                Some(p) => crate::plugins::fit_hsh(p, band.view(), directions)?,
-                None => hsh::fit(band.view(), directions).map_err(|e| {
-                    CliError::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
-                })?,
-            };
-            let per = 3 * hsh::TERMS;
-            fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
-        }
-        if bands > 1 {
-            progress.advance("solve", 1, bands);
-        }
-        Ok(())
-    })?;
+            let px = rows.start * w..rows.end * w;
+            let cal = calibration.map(|c| c.for_rows(rows.clone(), h));
+            let band_mask = mask.map(|m| &m[px.clone()]);
+            let part = solve_band(
+                band,
+                directions,
+                cal.as_ref(),
+                band_mask,
+                solver,
+                options,
+                inner,
+            )?;
+            result.normals[px.clone()].copy_from_slice(&part.normals);
+            result.albedo[px.clone()].copy_from_slice(&part.albedo);
+            result.inliers[px.clone()].copy_from_slice(&part.inliers);
+            result.residual[px.clone()].copy_from_slice(&part.residual);
+            saturated += part.stats.saturated_samples;
+            if let (Some(fit), Some((format, plugin))) = (&mut ptm_fit, fits.ptm) {
+                let t_fit = std::time::Instant::now();
+                let part = match plugin {
+                    Some(p) => crate::plugins::fit_ptm(p, band.view(), directions, format, inner)?,
+                    None => ptm::fit(band.view(), directions, format, inner).map_err(|e| {
+                        CliError::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
+                    })?,
+                };
+                let per = part.coefficients.len() / px.len().max(1);
+                fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
+                if !fit.rgb.is_empty() {
+                    fit.rgb[px.clone()].copy_from_slice(&part.rgb);
+                }
+                ptm_fit_s += t_fit.elapsed().as_secs_f64();
+            }
+            if let (Some(fit), Some(plugin)) = (&mut hsh_fit, fits.hsh) {
+                let part = match plugin {
+                    Some(p) => crate::plugins::fit_hsh(p, band.view(), directions)?,
+                    None => hsh::fit(band.view(), directions).map_err(|e| {
+                        CliError::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
+                    })?,
+                };
+                let per = 3 * hsh::TERMS;
+                fit.coefficients[px.start * per..px.end * per].copy_from_slice(&part.coefficients);
+            }
+            if bands > 1 {
+                progress.advance("solve", 1, bands);
+            }
+            Ok(())
+        },
+    )?;
     result.stats = ps::summarize(
         &result.normals,
         &result.inliers,

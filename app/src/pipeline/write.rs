@@ -70,16 +70,28 @@ pub(crate) fn stage_all(
     let defined = result.defined_mask();
     let scale = maps::albedo_display_scale(&result.albedo);
     let mut names: Vec<&str> = Vec::new();
-    staged.stage("normals.exr", |p| maps::write_exr_rgb(p, w, h, &result.normals))?;
+    staged.stage("normals.exr", |p| {
+        maps::write_exr_rgb(p, w, h, &result.normals)
+    })?;
     staged.stage("normals.png", |p| {
         maps::save_image(p, &maps::normals_png16(w, h, &result.normals))
     })?;
-    staged.stage("albedo.exr", |p| maps::write_exr_rgb(p, w, h, &result.albedo))?;
+    staged.stage("albedo.exr", |p| {
+        maps::write_exr_rgb(p, w, h, &result.albedo)
+    })?;
     staged.stage("albedo.png", |p| {
         maps::save_image(p, &maps::albedo_png8(w, h, &result.albedo, scale))
     })?;
-    staged.stage("mask.png", |p| maps::save_image(p, &maps::mask_png(w, h, &defined)))?;
-    names.extend(["normals.exr", "normals.png", "albedo.exr", "albedo.png", "mask.png"]);
+    staged.stage("mask.png", |p| {
+        maps::save_image(p, &maps::mask_png(w, h, &defined))
+    })?;
+    names.extend([
+        "normals.exr",
+        "normals.png",
+        "albedo.exr",
+        "albedo.png",
+        "mask.png",
+    ]);
     if let (Some(cal), true) = (calibration, opts.white.is_some()) {
         staged.stage_text("calibration.json", &cal.to_json())?;
         names.push("calibration.json");
@@ -111,7 +123,9 @@ pub(crate) fn stage_all(
     }
     if let Some(p) = ptm {
         staged.stage("tablet.ptm", |path| std::fs::write(path, &p.bytes))?;
-        staged.stage("normals_ptm.exr", |path| maps::write_exr_rgb(path, w, h, &p.normals))?;
+        staged.stage("normals_ptm.exr", |path| {
+            maps::write_exr_rgb(path, w, h, &p.normals)
+        })?;
         names.extend(["tablet.ptm", "normals_ptm.exr"]);
     }
     if rti.is_some() {
