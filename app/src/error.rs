@@ -70,5 +70,6 @@ from_display!(
     wedgelight_processing::calibration::CalibrationError,
     wedgelight_processing::ps::PsError,
     wedgelight_processing::maps::MapError,
-    wedgelight_processing::capture::CaptureFolderError
+    wedgelight_processing::capture::CaptureFolderError,
+    wedgelight_processing::bands::BandError
 );

@@ -55,6 +55,12 @@ pub enum BandError {
     ScratchWrite(PathBuf, String, String),
     #[error("the scratch store {0} cannot be read back ({1})")]
     ScratchRead(PathBuf, String),
+    #[error("image {path} would be number {slot} of a band store planned for {count} images")]
+    Slot {
+        path: PathBuf,
+        slot: usize,
+        count: usize,
+    },
     #[error(transparent)]
     Stack(#[from] StackError),
 }
@@ -211,9 +217,16 @@ pub struct BandStore {
 #[derive(Debug)]
 pub struct BandWriter {
     store: BandStore,
-    /// Largest sample, how many had it, and which images are in.
-    seen: std::sync::Mutex<(f32, u64, Vec<bool>)>,
-    names: std::sync::Mutex<SlotNames>,
+    /// Per slot, once put: the file, its largest sample and how many
+    /// samples had it (a retaken frame replaces its slot's entry).
+    slots: std::sync::Mutex<Vec<Option<PutImage>>>,
+}
+
+#[derive(Debug)]
+struct PutImage {
+    path: PathBuf,
+    max_sample: f32,
+    samples_at_max: u64,
 }
 
 /// What was put in each slot: the file names, to pair a finished store with
@@ -294,7 +307,15 @@ impl BandStore {
         progress: &Progress<'_>,
     ) -> Result<Self, BandError> {
         if paths.len() != plan.count {
-            return Err(StackError::Empty.into());
+            return Err(BandError::Slot {
+                path: paths
+                    .get(plan.count)
+                    .or(paths.last())
+                    .cloned()
+                    .unwrap_or_default(),
+                slot: paths.len(),
+                count: plan.count,
+            });
         }
         let writer = BandWriter::create(plan, scratch_dir)?;
         progress.start("decode", paths.len());
@@ -450,8 +471,7 @@ impl BandWriter {
             .map_err(|e| store.write_error(&e))?;
         Ok(Self {
             store,
-            seen: std::sync::Mutex::new((f32::NEG_INFINITY, 0, vec![false; plan.count])),
-            names: std::sync::Mutex::new(vec![None; plan.count]),
+            slots: std::sync::Mutex::new((0..plan.count).map(|_| None).collect()),
         })
     }
 
@@ -479,15 +499,11 @@ impl BandWriter {
         let store = &self.store;
         let info = store.plan.info;
         if slot >= store.plan.count {
-            return Err(BandError::ScratchWrite(
-                store.path.clone(),
-                format!(
-                    "image {} is slot {slot} of {}",
-                    path.display(),
-                    store.plan.count
-                ),
-                format_bytes(store.plan.total_bytes()),
-            ));
+            return Err(BandError::Slot {
+                path: path.to_path_buf(),
+                slot,
+                count: store.plan.count,
+            });
         }
         stack::check_shape(path, &d.info(), &info)?;
         let row_samples = info.width * info.channels;
@@ -505,52 +521,45 @@ impl BandWriter {
                 .write_all_at(&buf, store.offsets[b] + slot as u64 * chunk)
                 .map_err(|e| store.write_error(&e))?;
         }
-        let (m, c) = d.max_and_count();
-        self.named(slot, path);
-        let mut seen = self
-            .seen
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        seen.2[slot] = true;
-        if m > seen.0 {
-            (seen.0, seen.1) = (m, c);
-        } else if m == seen.0 {
-            seen.1 += c;
-        }
+        let (max_sample, samples_at_max) = d.max_and_count();
+        self.lock_slots()[slot] = Some(PutImage {
+            path: path.to_path_buf(),
+            max_sample,
+            samples_at_max,
+        });
         Ok(())
     }
 
-    fn named(&self, slot: usize, path: &Path) {
-        let mut names = self
-            .names
+    fn lock_slots(&self) -> std::sync::MutexGuard<'_, Vec<Option<PutImage>>> {
+        self.slots
             .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        names[slot] = Some(path.to_path_buf());
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// Whether image `slot` is in.
     #[must_use]
     pub fn has(&self, slot: usize) -> bool {
-        let seen = self
-            .seen
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        seen.2.get(slot).copied().unwrap_or(false)
+        self.lock_slots().get(slot).is_some_and(Option::is_some)
     }
 
     /// The finished store; its saturation level is the images' put so far.
     /// Slots never put read as zeros: [`BandStore::select`] leaves them out.
     pub fn finish(self) -> Result<BandStore, BandError> {
-        let (max, at_max, put) = self
-            .seen
+        let slots = self
+            .slots
             .into_inner()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let images = put.iter().filter(|p| **p).count();
+        let (mut max, mut at_max) = (f32::NEG_INFINITY, 0u64);
+        for p in slots.iter().flatten() {
+            if p.max_sample > max {
+                (max, at_max) = (p.max_sample, p.samples_at_max);
+            } else if p.max_sample == max {
+                at_max += p.samples_at_max;
+            }
+        }
+        let images = slots.iter().flatten().count();
         let mut store = self.store;
-        store.names = self
-            .names
-            .into_inner()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        store.names = slots.into_iter().map(|p| p.map(|p| p.path)).collect();
         let info = store.plan.info;
         let samples = (info.width * info.height * info.channels * images) as u64;
         store.saturation = stack::saturation_level(info.depth, max, at_max, samples);

@@ -787,6 +787,54 @@ mod tests {
     }
 
     #[test]
+    fn a_white_sheet_read_image_by_image_equals_the_stack_version() {
+        use image::{ImageBuffer, Luma};
+        let dir = tempfile::tempdir().unwrap();
+        let dirs: Vec<Vec3> = (0..6)
+            .map(|j| {
+                let a = j as f32;
+                Vec3::new(0.4 * a.cos(), 0.4 * a.sin(), 0.9)
+                    .normalized()
+                    .unwrap()
+            })
+            .collect();
+        // 16-bit, with a camera clipping at 4095 under light 2 (a plateau):
+        // the second pass must re-analyse that image at the lower level.
+        for plateau in [false, true] {
+            let paths: Vec<PathBuf> = (0..6)
+                .map(|j| {
+                    let img = ImageBuffer::from_fn(48, 40, |x, y| {
+                        let v = 1500 + 20 * x + 7 * y + 100 * j;
+                        Luma([if plateau && j == 2 && x < 12 {
+                            4095u16
+                        } else {
+                            v as u16
+                        }])
+                    });
+                    let p = dir.path().join(format!("w{plateau}{j}.png"));
+                    img.save(&p).unwrap();
+                    p
+                })
+                .collect();
+            let stack = ImageStack::load(&paths, &crate::Progress::none()).unwrap();
+            let opts = WhiteSheetOptions::default();
+            let whole =
+                LightCalibration::from_white_sheet(&stack, &dirs, dome(), "s", &opts).unwrap();
+            let files = LightCalibration::from_white_sheet_files(
+                &paths,
+                &dirs,
+                dome(),
+                "s",
+                &opts,
+                &crate::Progress::none(),
+            )
+            .unwrap();
+            assert_eq!(files.lights, whole.lights, "plateau {plateau}");
+            assert_eq!(files.warnings, whole.warnings);
+        }
+    }
+
+    #[test]
     fn intensities_parse_and_count() {
         let p = Path::new("li.txt");
         let v = parse_intensities("1 2 3\n\n0.5\n", p, 2).unwrap();

@@ -181,7 +181,7 @@ pub fn run_with_stack(
     bands::remove_stale(&scratch_dir);
     let read_lights_s = t_start.elapsed().as_secs_f64();
 
-    let bar = crate::term::Bar::new(opts.quiet());
+    let bar = crate::term::Bar::new(opts.quiet);
     let callback = |stage: &str, done: usize, total: usize| {
         bar.update(stage, done, total);
         if let Some(hook) = &opts.progress {
@@ -453,12 +453,6 @@ pub fn run_with_stack(
         report,
         outputs,
     })
-}
-
-impl Options {
-    fn quiet(&self) -> bool {
-        self.quiet
-    }
 }
 
 fn unknown_solver(host: &wedgelight_plugin_api::PluginHost, solver_id: &str) -> CliError {

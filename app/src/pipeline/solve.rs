@@ -5,7 +5,7 @@
 use std::ops::Range;
 
 use wedgelight_plugin_api::LoadedPlugin;
-use wedgelight_processing::bands::{BandError, Source};
+use wedgelight_processing::bands::Source;
 use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::hsh::{self, HshFit};
 use wedgelight_processing::ps::{self, PsOptions, PsResult};
@@ -14,15 +14,6 @@ use wedgelight_processing::stack::ImageStack;
 use wedgelight_processing::{Progress, Vec3};
 
 use crate::CliError;
-
-impl From<BandError> for CliError {
-    fn from(e: BandError) -> Self {
-        match e {
-            BandError::Stack(s) => s.into(),
-            other => CliError::new(other.to_string()),
-        }
-    }
-}
 
 /// Which solver runs: a plugin, or the built-in one standing in for it.
 #[derive(Clone, Copy)]
