@@ -153,7 +153,7 @@ pub fn parse_size(s: &str) -> Result<u64, String> {
         }
     };
     let bytes = value * mult as f64;
-    if !(bytes.is_finite() && bytes >= 1.0 && bytes < 1.0e18) {
+    if !(1.0..1.0e18).contains(&bytes) {
         return Err(format!("{s:?} is not a usable size"));
     }
     Ok(bytes as u64)

@@ -1,6 +1,6 @@
 //! The calibration stage: a white sheet, a saved calibration, an intensities file, or none.
 
-use std::path::PathBuf;
+use std::path::Path;
 
 use wedgelight_processing::calibration::{
     self, DomeIdentity, LightCalibration, WhiteSheetError, WhiteSheetOptions,
@@ -107,7 +107,7 @@ pub(crate) fn run(
 
 fn white_sheet(
     opts: &Options,
-    white: &PathBuf,
+    white: &Path,
     directions: &[Vec3],
     dome: DomeIdentity,
     progress: &Progress<'_>,
