@@ -29,6 +29,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use crate::progress::Progress;
+use crate::transfer::Decoding;
 use crate::stack::{
     self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError,
 };
@@ -300,10 +301,13 @@ const READ_LIGHTS: usize = 64;
 impl BandStore {
     /// Decodes every image of `paths` once (in parallel) into a scratch file
     /// in `scratch_dir`. Every image must match the plan's size and format.
+    /// `decoding` undoes each frame's transfer function; the plan's depth is
+    /// the storage depth it gives ([`stack::probe_with`]).
     pub fn build(
         paths: &[PathBuf],
         plan: BandPlan,
         scratch_dir: &Path,
+        decoding: &Decoding,
         progress: &Progress<'_>,
     ) -> Result<Self, BandError> {
         if paths.len() != plan.count {
@@ -326,7 +330,8 @@ impl BandStore {
                 if progress.is_cancelled() {
                     return Err(StackError::Cancelled.into());
                 }
-                writer.put_decoded(j, p, &stack::decode_file(p)?)?;
+                let d = stack::decode_file_as(p, decoding.transfer(j), plan.info.depth)?;
+                writer.put_decoded(j, p, &d)?;
                 progress.advance("decode", 1, paths.len());
                 Ok(())
             })?;
@@ -669,14 +674,18 @@ pub fn load(
     paths: &[PathBuf],
     layout: Layout,
     scratch_dir: &Path,
+    decoding: &Decoding,
     progress: &Progress<'_>,
 ) -> Result<Source, BandError> {
     match layout {
-        Layout::InMemory => Ok(Source::Memory(ImageStack::load(paths, progress)?)),
+        Layout::InMemory => Ok(Source::Memory(ImageStack::load_with(
+            paths, decoding, progress,
+        )?)),
         Layout::Banded(plan) => Ok(Source::Banded(BandStore::build(
             paths,
             plan,
             scratch_dir,
+            decoding,
             progress,
         )?)),
     }
@@ -712,7 +721,14 @@ mod tests {
         let info = stack::probe(&paths[0]).unwrap();
         let plan = BandPlan::new(info, 5, 3);
         assert_eq!(plan.band_count(), 4);
-        let source = load(&paths, Layout::Banded(plan), dir.path(), &Progress::none()).unwrap();
+        let source = load(
+            &paths,
+            Layout::Banded(plan),
+            dir.path(),
+            &Decoding::as_stored(),
+            &Progress::none(),
+        )
+        .unwrap();
         let mut seen_rows = 0;
         source
             .for_each_band(|_, rows, band| -> Result<(), BandError> {
@@ -808,6 +824,7 @@ mod tests {
             &paths,
             Layout::Banded(BandPlan::new(info, 4, 2)),
             dir.path(),
+            &Decoding::as_stored(),
             &Progress::none(),
         )
         .unwrap_err()

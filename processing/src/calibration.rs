@@ -180,12 +180,16 @@ impl LightCalibration {
     /// each image is analysed at full scale's saturation level, and only
     /// when the whole sheet turns out to clip lower (a plateau) are the
     /// images that reach that level decoded and analysed again.
+    ///
+    /// `decoding` undoes each image's transfer function (see [`crate::transfer`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn from_white_sheet_files(
         paths: &[PathBuf],
         directions: &[Vec3],
         dome: DomeIdentity,
         source: &str,
         options: &WhiteSheetOptions,
+        decoding: &crate::transfer::Decoding,
         progress: &crate::Progress<'_>,
     ) -> Result<Self, WhiteSheetError> {
         if paths.len() != directions.len() {
@@ -196,14 +200,14 @@ impl LightCalibration {
             .into());
         }
         let first = paths.first().ok_or(crate::stack::StackError::Empty)?;
-        let info = crate::stack::probe(first)?;
+        let info = crate::stack::probe_with(first, decoding)?;
         let (w, h, ch) = (info.width, info.height, info.channels);
         let full = info.depth.full_scale();
         let samples = (w * h * ch * paths.len()) as u64;
         let at_full = crate::stack::saturation_level(info.depth, 0.0, 0, samples);
         progress.start("white sheet", paths.len());
         let analyse = |j: usize, sat: f32| -> Result<(SheetLight, f32, u64), WhiteSheetError> {
-            let (img, max, count) = crate::stack::load_f32(&paths[j], &info)?;
+            let (img, max, count) = crate::stack::load_f32(&paths[j], &info, decoding.transfer(j))?;
             progress.advance("white sheet", 1, paths.len());
             Ok((
                 analyse_image(&img, w, h, ch, sat, full, options),
@@ -826,6 +830,7 @@ mod tests {
                 dome(),
                 "s",
                 &opts,
+                &crate::transfer::Decoding::as_stored(),
                 &crate::Progress::none(),
             )
             .unwrap();

@@ -102,6 +102,11 @@ pub struct CameraRecord {
     pub exposure_ms_applied: Option<f64>,
     pub auto_exposure: bool,
     pub gain: f64,
+    /// The frames' transfer function as written (`linear` for every frame
+    /// Wedgelight's cameras give), so that nothing is guessed for them;
+    /// `None` in manifests written before it was recorded (also linear).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transfer: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -417,6 +422,7 @@ mod tests {
                 exposure_ms_applied: Some(200.0),
                 auto_exposure: true,
                 gain: 1.0,
+                transfer: Some("linear".into()),
             },
             &dirs,
             255,

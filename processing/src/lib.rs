@@ -25,6 +25,7 @@ pub mod relight;
 pub mod sim;
 pub mod stack;
 pub mod time;
+pub mod transfer;
 
 pub use geometry::Vec3;
 pub use progress::Progress;

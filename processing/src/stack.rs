@@ -12,6 +12,8 @@ use image::DynamicImage;
 use rayon::prelude::*;
 
 use crate::progress::Progress;
+pub use crate::transfer::Decoding;
+use crate::transfer::Transfer;
 
 /// Samples at one value needed before it counts as a clipping plateau.
 pub const PLATEAU_MIN_SAMPLES: u64 = 64;
@@ -325,8 +327,12 @@ pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
 /// One image as f32 samples (row-major, `info.channels` per pixel), with
 /// its largest sample and how many samples have it. The image must match
 /// `info` (size, channels and depth), or the error names it.
-pub fn load_f32(path: &Path, info: &ImageInfo) -> Result<(Vec<f32>, f32, u64), StackError> {
-    let d = decode_file(path)?;
+pub fn load_f32(
+    path: &Path,
+    info: &ImageInfo,
+    transfer: &Transfer,
+) -> Result<(Vec<f32>, f32, u64), StackError> {
+    let d = decode_file_as(path, transfer, info.depth)?;
     check_shape(path, &d.info(), info)?;
     let (max, count) = d.max_and_count();
     let samples = match d.pixels {
@@ -477,13 +483,75 @@ pub(crate) fn decode_file(path: &Path) -> Result<Decoded, StackError> {
     from_dynamic(img, path)
 }
 
+/// Decodes `path` and undoes `transfer`, storing the samples at `storage`
+/// depth (see [`Decoding::storage`]).
+pub(crate) fn decode_file_as(
+    path: &Path,
+    transfer: &Transfer,
+    storage: SampleDepth,
+) -> Result<Decoded, StackError> {
+    Ok(linearise(decode_file(path)?, transfer, storage))
+}
+
+/// Undoes `transfer` on decoded samples. Integer frames that are linearised,
+/// or must match linearised ones, become 16-bit; linear frames at their own
+/// depth are returned untouched (bit for bit what was stored).
+pub(crate) fn linearise(mut d: Decoded, transfer: &Transfer, storage: SampleDepth) -> Decoded {
+    let ch = d.channels;
+    let table = |codes: usize| transfer.lut_u16(ch, codes);
+    let map = |v: &[u16], luts: &[Vec<u16>]| -> Vec<u16> {
+        let mut out = vec![0u16; v.len()];
+        out.par_chunks_mut(ch * 4096)
+            .zip(v.par_chunks(ch * 4096))
+            .for_each(|(o, i)| {
+                for (k, (o, &s)) in o.iter_mut().zip(i).enumerate() {
+                    *o = luts[k % ch][usize::from(s)];
+                }
+            });
+        out
+    };
+    d.pixels = match d.pixels {
+        Planar::U8(v) if transfer.is_linear() && storage == SampleDepth::U8 => Planar::U8(v),
+        Planar::U8(v) => {
+            let luts = table(256);
+            let wide: Vec<u16> = v.iter().map(|&s| u16::from(s)).collect();
+            Planar::U16(map(&wide, &luts))
+        }
+        Planar::U16(v) if transfer.is_linear() => Planar::U16(v),
+        Planar::U16(v) => Planar::U16(map(&v, &table(65536))),
+        Planar::F32(mut v) => {
+            transfer.apply_f32(&mut v, ch);
+            Planar::F32(v)
+        }
+    };
+    d
+}
+
+/// [`probe`], with the depth the stack will store the images at under `decoding`.
+pub fn probe_with(path: &Path, decoding: &Decoding) -> Result<ImageInfo, StackError> {
+    let mut info = probe(path)?;
+    info.depth = decoding.storage(info.depth);
+    Ok(info)
+}
+
 impl ImageStack {
-    /// Decodes `paths` in parallel into a stack, in order (image i pairs with light i).
+    /// Decodes `paths` in parallel into a stack, in order (image i pairs with
+    /// light i), with the samples as stored (see [`ImageStack::load_with`]).
     ///
     /// Every image must match the first one's size, channels and bit depth.
     pub fn load(paths: &[PathBuf], progress: &Progress<'_>) -> Result<Self, StackError> {
+        Self::load_with(paths, &Decoding::as_stored(), progress)
+    }
+
+    /// [`ImageStack::load`], undoing each frame's transfer function as `decoding` says.
+    pub fn load_with(
+        paths: &[PathBuf],
+        decoding: &Decoding,
+        progress: &Progress<'_>,
+    ) -> Result<Self, StackError> {
         let first = paths.first().ok_or(StackError::Empty)?;
-        let head = decode_file(first)?;
+        let storage = probe_with(first, decoding)?.depth;
+        let head = decode_file_as(first, decoding.transfer(0), storage)?;
         let mut builder = Builder::new(&head, paths.len())?;
         progress.start("decode", paths.len());
         builder.insert_batch(0, vec![(first.clone(), head)])?;
@@ -500,7 +568,11 @@ impl ImageStack {
             let end = (start + batch).min(paths.len());
             let decoded: Vec<(PathBuf, Decoded)> = paths[start..end]
                 .par_iter()
-                .map(|p| decode_file(p).map(|d| (p.clone(), d)))
+                .enumerate()
+                .map(|(k, p)| {
+                    decode_file_as(p, decoding.transfer(start + k), storage)
+                        .map(|d| (p.clone(), d))
+                })
                 .collect::<Result<_, _>>()?;
             builder.insert_batch(start, decoded)?;
             progress.advance("decode", end - start, paths.len());

@@ -13,7 +13,6 @@ use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{DynamicImage, ImageBuffer, Luma, Rgb};
 use rayon::prelude::*;
 use wedgelight_hal::{
@@ -225,12 +224,10 @@ fn encode_png(frame: &Frame) -> Result<Vec<u8>, String> {
         _ => None,
     }
     .ok_or("the frame's samples do not match its size and format")?;
-    let mut bytes = Vec::with_capacity(frame.data.len() * 2);
-    // Fast compression: the writer must keep up with the camera.
-    let encoder = PngEncoder::new_with_quality(&mut bytes, CompressionType::Fast, FilterType::Sub);
-    img.write_with_encoder(encoder)
-        .map_err(|e| format!("PNG encoding failed: {e}"))?;
-    Ok(bytes)
+    // Fast compression: the writer must keep up with the camera. A gAMA of
+    // 1.0 tells every reader that the samples are linear.
+    wedgelight_processing::transfer::linear_png_bytes(&img, true)
+        .map_err(|e| format!("PNG encoding failed: {e}"))
 }
 
 /// Saves frames and keeps the manifest; runs on its own thread so that
@@ -510,6 +507,8 @@ where
         exposure_ms_applied: applied.exposure_ms,
         auto_exposure: applied.auto_exposure,
         gain: applied.gain,
+        // The HAL's cameras deliver sensor-linear samples.
+        transfer: Some("linear".to_owned()),
     };
     let (mut manifest, kept) = prepare(opts, &dome_rec, &camera_rec, &directions, events)?;
 

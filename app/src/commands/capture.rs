@@ -215,6 +215,8 @@ pub fn calibration_from_folder(
         dome,
         &dir.display().to_string(),
         &options,
+        // Our own dome's white sheet: linear frames, as the capture wrote them.
+        &wedgelight_processing::transfer::Decoding::as_stored(),
         &progress,
     )
     .map_err(|e| match e {

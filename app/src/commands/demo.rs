@@ -9,8 +9,7 @@
 
 use std::path::{Path, PathBuf};
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{DynamicImage, ImageEncoder};
+use image::DynamicImage;
 use rayon::prelude::*;
 use serde::Serialize;
 use wedgelight_processing::lp::{LightFile, LpEntry};
@@ -76,30 +75,15 @@ pub struct DemoReport {
     pub ground_truth: String,
 }
 
-/// Encodes one image as PNG. `fast` trades file size for speed.
+/// Encodes one image of linear data as PNG, with a gAMA chunk of 1.0 so
+/// that other tools read it as linear too. `fast` trades file size for speed.
 pub fn write_png(path: &Path, img: &DynamicImage, fast: bool) -> Result<(), CliError> {
-    let fail = |e: &dyn std::fmt::Display| {
-        CliError::new(format!("{} cannot be written: {e}", path.display()))
-    };
-    let file = std::fs::File::create(path).map_err(|e| fail(&e))?;
-    let writer = std::io::BufWriter::new(file);
-    let compression = if fast {
-        CompressionType::Fast
-    } else {
-        CompressionType::Default
-    };
-    let enc = PngEncoder::new_with_quality(writer, compression, FilterType::Adaptive);
-    enc.write_image(
-        img.as_bytes(),
-        img.width(),
-        img.height(),
-        img.color().into(),
-    )
-    .map_err(|e| fail(&e))
+    let bytes = wedgelight_processing::transfer::linear_png_bytes(img, fast)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))?;
+    std::fs::write(path, bytes)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
 }
 
-/// Photographs `lights` one at a time into `dir` as `{prefix}_NNN.png` plus
-/// `{prefix}.lp`; the white sheet instead of the tablet when `white_sheet`.
 pub fn write_capture_folder(
     dir: &Path,
     prefix: &str,

@@ -73,6 +73,12 @@ pub struct ProcessArgs {
     /// Stacks larger than a share of it are processed in bands of rows.
     #[arg(long = "memory-limit", value_parser = parse_size)]
     pub memory_limit: Option<u64>,
+    /// How the images' samples relate to light: auto (each image's ICC profile,
+    /// PNG sRGB/gAMA chunk or EXIF colour space; else sRGB for 8-bit and
+    /// linear for 16-bit and float), linear, srgb or gamma:G. Applies to the
+    /// white sheet too.
+    #[arg(long = "input-transfer", default_value = "auto", value_parser = parse_transfer)]
+    pub input_transfer: wedgelight_processing::transfer::TransferRequest,
     /// Folder for the band store of a large stack (default: the output folder).
     #[arg(long = "scratch-dir")]
     pub scratch_dir: Option<PathBuf>,
@@ -110,6 +116,7 @@ impl ProcessArgs {
             mesh_step: self.mesh_step,
             memory_limit_bytes: self.memory_limit,
             scratch_dir: self.scratch_dir.clone(),
+            input_transfer: self.input_transfer,
             plugins: self.plugins.clone(),
             quiet: self.quiet,
             progress: None,
@@ -120,6 +127,10 @@ impl ProcessArgs {
 /// Runs `process` with these flags.
 pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
     pipeline::run(&args.to_options())
+}
+
+fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRequest, String> {
+    s.parse().map_err(|e: wedgelight_processing::transfer::TransferError| e.to_string())
 }
 
 fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, String> {

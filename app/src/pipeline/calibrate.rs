@@ -6,6 +6,7 @@ use wedgelight_processing::calibration::{
     self, DomeIdentity, LightCalibration, WhiteSheetError, WhiteSheetOptions,
 };
 use wedgelight_processing::lp::LightFile;
+use wedgelight_processing::transfer::{self, TransferSummary};
 use wedgelight_processing::{Progress, Vec3};
 
 use super::input::{check_same_lights, resolve_lp, CaptureInput};
@@ -18,6 +19,8 @@ pub(crate) struct Calibrated {
     pub(crate) calibration: Option<LightCalibration>,
     /// Extra LEDs left out because the calibration lacks them.
     pub(crate) excluded: Vec<ExcludedLed>,
+    /// How the white sheet's samples were made linear, when one was given.
+    pub(crate) white_transfer: Option<TransferSummary>,
 }
 
 /// Calibrates the lights; may drop lights (and their images) from `lights`
@@ -39,8 +42,11 @@ pub(crate) fn run(
         firmware: String::new(),
         led_count: directions.len(),
     };
+    let mut white_transfer = None;
     let calibration: Option<LightCalibration> = if let Some(white) = &opts.white {
-        Some(white_sheet(opts, white, &directions, dome, progress)?)
+        let (cal, summary) = white_sheet(opts, white, &directions, dome, warnings, progress)?;
+        white_transfer = Some(summary);
+        Some(cal)
     } else if let Some(path) = opts
         .calibration
         .as_ref()
@@ -102,6 +108,7 @@ pub(crate) fn run(
     Ok(Calibrated {
         calibration,
         excluded,
+        white_transfer,
     })
 }
 
@@ -110,11 +117,21 @@ fn white_sheet(
     white: &Path,
     directions: &[Vec3],
     dome: DomeIdentity,
+    warnings: &mut Vec<String>,
     progress: &Progress<'_>,
-) -> Result<LightCalibration, CliError> {
+) -> Result<(LightCalibration, TransferSummary), CliError> {
     let white_lp = resolve_lp(white, "white-sheet folder")?;
     let white_lights = LightFile::read(&white_lp)?;
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
+    // The sheet is linearised as the frames are: by its own tags, or as forced.
+    let forced_by = format!("--input-transfer {}", opts.input_transfer);
+    let survey = transfer::survey(
+        &white_lights.images(),
+        opts.input_transfer,
+        &forced_by,
+        "the white sheet's images",
+    )?;
+    warnings.extend(survey.warnings.iter().cloned());
     let options = WhiteSheetOptions {
         falloff: !opts.no_falloff,
         ..WhiteSheetOptions::default()
@@ -126,6 +143,7 @@ fn white_sheet(
         dome,
         &white.display().to_string(),
         &options,
+        &survey.decoding,
         progress,
     )
     .map_err(|e| match e {
@@ -144,4 +162,5 @@ fn white_sheet(
             CliError::new(format!("white-sheet folder {}: {other}", white.display()))
         }
     })
+    .map(|cal| (cal, survey.summary))
 }

@@ -6,6 +6,7 @@ use wedgelight_processing::calibration;
 use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
 use wedgelight_processing::geometry::angle_deg;
 use wedgelight_processing::lp::LightFile;
+use wedgelight_processing::transfer::TransferRequest;
 use wedgelight_processing::Vec3;
 
 use super::report::ExcludedLed;
@@ -26,6 +27,8 @@ pub(crate) struct CaptureInput {
     pub(crate) mm_per_pixel: Option<f64>,
     pub(crate) calibration: Option<PathBuf>,
     pub(crate) excluded: Vec<ExcludedLed>,
+    /// The frames' transfer as the manifest records it (`None`: written before it was).
+    pub(crate) transfer: Option<String>,
 }
 
 /// A capture folder through its manifest: complete, each usable frame
@@ -86,8 +89,41 @@ fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
                 .filter(|v| *v > 0.0 && v.is_finite()),
             calibration,
             excluded,
+            transfer: manifest.camera.transfer.clone(),
         }),
     })
+}
+
+/// The transfer request for the frames, and why when it is not `auto`:
+/// `--input-transfer` first, then a capture folder's own record (its
+/// frames are linear, so nothing is guessed).
+pub(crate) fn frames_transfer(
+    given: TransferRequest,
+    capture: Option<&CaptureInput>,
+    manifest: &Path,
+) -> Result<(TransferRequest, String), CliError> {
+    if given != TransferRequest::Auto {
+        return Ok((given, format!("--input-transfer {given}")));
+    }
+    let Some(c) = capture else {
+        return Ok((TransferRequest::Auto, String::new()));
+    };
+    match &c.transfer {
+        Some(t) => {
+            let request = t.parse::<TransferRequest>().map_err(|_| {
+                CliError::new(format!(
+                    "capture manifest {} records the frames' transfer as {t:?}, which is not auto, linear, srgb or gamma:G",
+                    manifest.display()
+                ))
+            })?;
+            Ok((request, format!("the capture manifest records {t} frames")))
+        }
+        None => Ok((
+            TransferRequest::Linear,
+            "a capture folder written before transfers were recorded: its frames are linear"
+                .to_owned(),
+        )),
+    }
 }
 
 pub(crate) fn resolve_input(input: &Path) -> Result<Input, CliError> {

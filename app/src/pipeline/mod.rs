@@ -20,11 +20,12 @@ use wedgelight_processing::maps;
 use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
 use wedgelight_processing::ptm::PtmFormat;
 use wedgelight_processing::stack::{self, StackError};
+use wedgelight_processing::transfer::{self, TransferRequest};
 use wedgelight_processing::Progress;
 
 pub use input::resolve_lp;
 pub use report::{compare_normals, peak_memory_bytes, Report};
-use report::{CalibrationSummary, MemorySummary, Timings};
+use report::{CalibrationSummary, InputTransfer, MemorySummary, Timings};
 
 use crate::outputs::Staged;
 use crate::CliError;
@@ -66,6 +67,8 @@ pub struct Options {
     pub memory_limit_bytes: Option<u64>,
     /// Where the band store goes; `None`: the output folder.
     pub scratch_dir: Option<PathBuf>,
+    /// `--input-transfer`: how samples relate to light (frames and white sheet).
+    pub input_transfer: TransferRequest,
     pub plugins: crate::plugins::PluginArgs,
     /// No progress bar on the terminal.
     pub quiet: bool,
@@ -209,11 +212,19 @@ pub fn run_with_stack(
     let directions = lights.directions();
     let calibrate_s = t_cal.elapsed().as_secs_f64();
 
-    // Decode: in memory, or into bands within the budget.
+    // Decode: each frame's transfer undone, in memory or into bands within the budget.
     let t_decode = Instant::now();
     let paths = lights.images();
     let first = paths.first().ok_or(StackError::Empty)?;
-    let info = stack::probe(first)?;
+    let (request, forced_by) =
+        input::frames_transfer(opts.input_transfer, capture.as_ref(), &lp_path)?;
+    let survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
+    warnings.extend(survey.warnings.iter().cloned());
+    let source_info = stack::probe(first)?;
+    let info = stack::probe_with(first, &survey.decoding)?;
+    let display = survey
+        .decoding
+        .display_encoder(source_info.depth, info.channels);
     if directions.len() < 3 {
         return Err(CliError::new(format!(
             "light file {} lists only {} lights, and photometric stereo needs at least 3",
@@ -245,7 +256,7 @@ pub fn run_with_stack(
         None => {
             let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
             let source =
-                bands::load(&paths, layout, &scratch_dir, &progress).map_err(|e| match e {
+                bands::load(&paths, layout, &scratch_dir, &survey.decoding, &progress).map_err(|e| match e {
                     bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
                         "the images of light file {}: {e}",
                         lp_path.display()
@@ -305,6 +316,7 @@ pub fn run_with_stack(
     let fit_request = solve::FitRequest {
         ptm: opts.ptm.then_some((opts.ptm_format, ptm_plugin)),
         hsh: opts.rti.then_some(hsh_plugin),
+        display: display.as_ref(),
     };
     let lp_name = lp_path.display().to_string();
     let (result, fits) = solve::run(
@@ -407,7 +419,11 @@ pub fn run_with_stack(
         width: w,
         height: h,
         channels: info.channels,
-        bit_depth: info.depth.bits(),
+        bit_depth: source_info.depth.bits(),
+        input_transfer: InputTransfer {
+            frames: survey.summary,
+            white_sheet: calibrated.white_transfer.clone(),
+        },
         calibration: calibration.as_ref().map(|c| CalibrationSummary {
             method: c.method,
             source: c.source.clone(),

@@ -3,6 +3,7 @@
 use serde::Serialize;
 use wedgelight_processing::calibration::{self, DomeIdentity};
 use wedgelight_processing::ps::PsStats;
+use wedgelight_processing::transfer::TransferSummary;
 
 /// The depth part of `report.json`.
 #[derive(Debug, Clone, Serialize)]
@@ -88,7 +89,10 @@ pub struct Report {
     pub width: usize,
     pub height: usize,
     pub channels: usize,
+    /// Bits per sample of the frames as stored on disk.
     pub bit_depth: u32,
+    /// How the frames' (and the white sheet's) samples were made linear.
+    pub input_transfer: InputTransfer,
     pub calibration: Option<CalibrationSummary>,
     /// How the stack was held: in memory or in bands, and what that cost.
     pub memory: MemorySummary,
@@ -114,6 +118,13 @@ pub struct Report {
     pub depth: Option<DepthSummary>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
+}
+
+/// The transfer part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct InputTransfer {
+    pub frames: TransferSummary,
+    pub white_sheet: Option<TransferSummary>,
 }
 
 #[derive(Debug, Clone, Serialize)]

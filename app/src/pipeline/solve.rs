@@ -11,6 +11,7 @@ use wedgelight_processing::hsh::{self, HshFit};
 use wedgelight_processing::ps::{self, PsOptions, PsResult};
 use wedgelight_processing::ptm::{self, PtmFit, PtmFormat};
 use wedgelight_processing::stack::ImageStack;
+use wedgelight_processing::transfer::DisplayEncoder;
 use wedgelight_processing::{Progress, Vec3};
 
 use crate::CliError;
@@ -35,6 +36,9 @@ pub(crate) struct FitRequest<'a> {
     pub(crate) ptm: Option<(PtmFormat, Option<&'a LoadedPlugin>)>,
     /// The HSH fitter plugin (`None`: built-in), when an RTI is wanted.
     pub(crate) hsh: Option<Option<&'a LoadedPlugin>>,
+    /// For linearised frames: back to the codes the files held, as PTM and
+    /// HSH viewers expect their fits to be.
+    pub(crate) display: Option<&'a DisplayEncoder>,
 }
 
 /// Solves and fits every band of `source`. `lp_name` names the input in errors.
@@ -109,11 +113,16 @@ pub(crate) fn run(
             result.inliers[px.clone()].copy_from_slice(&part.inliers);
             result.residual[px.clone()].copy_from_slice(&part.residual);
             saturated += part.stats.saturated_samples;
+            let shown = match fits.display {
+                Some(d) if fits.ptm.is_some() || fits.hsh.is_some() => d.encode(&band.view()),
+                _ => None,
+            };
+            let fit_view = shown.as_ref().map_or_else(|| band.view(), |s| s.view());
             if let (Some(fit), Some((format, plugin))) = (&mut ptm_fit, fits.ptm) {
                 let t_fit = std::time::Instant::now();
                 let part = match plugin {
-                    Some(p) => crate::plugins::fit_ptm(p, band.view(), directions, format, inner)?,
-                    None => ptm::fit(band.view(), directions, format, inner).map_err(|e| {
+                    Some(p) => crate::plugins::fit_ptm(p, fit_view, directions, format, inner)?,
+                    None => ptm::fit(fit_view, directions, format, inner).map_err(|e| {
                         CliError::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
                     })?,
                 };
@@ -126,8 +135,8 @@ pub(crate) fn run(
             }
             if let (Some(fit), Some(plugin)) = (&mut hsh_fit, fits.hsh) {
                 let part = match plugin {
-                    Some(p) => crate::plugins::fit_hsh(p, band.view(), directions)?,
-                    None => hsh::fit(band.view(), directions).map_err(|e| {
+                    Some(p) => crate::plugins::fit_hsh(p, fit_view, directions)?,
+                    None => hsh::fit(fit_view, directions).map_err(|e| {
                         CliError::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
                     })?,
                 };
