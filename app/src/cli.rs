@@ -128,6 +128,9 @@ pub enum Command {
         /// Also fit the PTM (`process --ptm`).
         #[arg(long)]
         ptm: bool,
+        /// Save the frames as a camera does, sRGB JPEG at quality Q (default: linear PNG).
+        #[arg(long, value_name = "Q", value_parser = clap::value_parser!(u8).range(1..=100))]
+        jpeg: Option<u8>,
         /// Generate the data set again even if it exists.
         #[arg(long)]
         regenerate: bool,
@@ -273,6 +276,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             bits,
             memory_limit,
             ptm,
+            jpeg,
             regenerate,
             plugin_overhead,
             ptm_depth,
@@ -290,6 +294,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 bits,
                 memory_limit,
                 ptm,
+                jpeg,
                 regenerate,
             };
             if preview {

@@ -29,10 +29,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use crate::progress::Progress;
-use crate::transfer::Decoding;
 use crate::stack::{
     self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError,
 };
+use crate::transfer::Decoding;
 
 /// The most samples a band holds by default: larger bands are no faster
 /// (the solver works on 64-pixel tiles) and only raise the peak.

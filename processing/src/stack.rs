@@ -570,8 +570,7 @@ impl ImageStack {
                 .par_iter()
                 .enumerate()
                 .map(|(k, p)| {
-                    decode_file_as(p, decoding.transfer(start + k), storage)
-                        .map(|d| (p.clone(), d))
+                    decode_file_as(p, decoding.transfer(start + k), storage).map(|d| (p.clone(), d))
                 })
                 .collect::<Result<_, _>>()?;
             builder.insert_batch(start, decoded)?;

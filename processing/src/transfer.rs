@@ -415,10 +415,7 @@ pub fn read_tags(path: &Path) -> Result<ColourTags, StackError> {
         }
         "JPEG" => {
             let j = jpeg_tags(&mut file()?).map_err(corrupt)?;
-            let (cs, interop) = j
-                .exif
-                .as_deref()
-                .map_or((None, None), exif_color_space);
+            let (cs, interop) = j.exif.as_deref().map_or((None, None), exif_color_space);
             Ok(ColourTags {
                 format,
                 bits: j.bits,
@@ -435,14 +432,9 @@ pub fn read_tags(path: &Path) -> Result<ColourTags, StackError> {
                 .map_err(open)?
                 .with_guessed_format()
                 .map_err(open)?;
-            let mut decoder = reader
-                .into_decoder()
-                .map_err(|e| corrupt(e.to_string()))?;
+            let mut decoder = reader.into_decoder().map_err(|e| corrupt(e.to_string()))?;
             let color = decoder.color_type();
-            let float = matches!(
-                color,
-                image::ColorType::Rgb32F | image::ColorType::Rgba32F
-            );
+            let float = matches!(color, image::ColorType::Rgb32F | image::ColorType::Rgba32F);
             let bits = (color.bytes_per_pixel() as u32 * 8) / u32::from(color.channel_count());
             Ok(ColourTags {
                 format,
@@ -635,7 +627,11 @@ impl Decoding {
         if !self.linearises() || source == SampleDepth::F32 {
             return None;
         }
-        let codes = if source == SampleDepth::U8 { 256 } else { 65536 };
+        let codes = if source == SampleDepth::U8 {
+            256
+        } else {
+            65536
+        };
         let mut distinct: Vec<&Transfer> = Vec::new();
         let mut which = Vec::with_capacity(self.frames.len());
         for t in &self.frames {
@@ -861,9 +857,17 @@ pub fn linear_png_bytes(img: &image::DynamicImage, fast: bool) -> Result<Vec<u8>
     let (w, h) = (img.width(), img.height());
     let (color, depth, data): (png::ColorType, png::BitDepth, std::borrow::Cow<'_, [u8]>) =
         match img {
-            D::ImageLuma8(i) => (png::ColorType::Grayscale, png::BitDepth::Eight, i.as_raw().into()),
+            D::ImageLuma8(i) => (
+                png::ColorType::Grayscale,
+                png::BitDepth::Eight,
+                i.as_raw().into(),
+            ),
             D::ImageRgb8(i) => (png::ColorType::Rgb, png::BitDepth::Eight, i.as_raw().into()),
-            D::ImageRgba8(i) => (png::ColorType::Rgba, png::BitDepth::Eight, i.as_raw().into()),
+            D::ImageRgba8(i) => (
+                png::ColorType::Rgba,
+                png::BitDepth::Eight,
+                i.as_raw().into(),
+            ),
             D::ImageLuma16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => {
                 let (c, raw): (png::ColorType, &[u16]) = match img {
                     D::ImageLuma16(i) => (png::ColorType::Grayscale, i.as_raw()),
@@ -909,7 +913,15 @@ mod tests {
         assert_eq!("linear".parse(), Ok(TransferRequest::Linear));
         assert_eq!("gamma:2.2".parse(), Ok(TransferRequest::Gamma(2.2)));
         assert_eq!("gamma:1".parse(), Ok(TransferRequest::Linear));
-        for bad in ["", "rec709", "gamma:", "gamma:0", "gamma:-2", "gamma:nan", "gamma:20"] {
+        for bad in [
+            "",
+            "rec709",
+            "gamma:",
+            "gamma:0",
+            "gamma:-2",
+            "gamma:nan",
+            "gamma:20",
+        ] {
             let e = bad.parse::<TransferRequest>().unwrap_err();
             assert!(e.to_string().contains("--input-transfer"), "{e}");
         }
@@ -1016,7 +1028,11 @@ mod tests {
             "",
         );
         assert_eq!(c.transfer, Transfer::Srgb);
-        assert!(c.reason.contains("ICC profile was not used"), "{}", c.reason);
+        assert!(
+            c.reason.contains("ICC profile was not used"),
+            "{}",
+            c.reason
+        );
     }
 
     fn exif_block(le: bool, space: u16, interop: Option<&[u8; 3]>) -> Vec<u8> {
@@ -1060,7 +1076,10 @@ mod tests {
 
     #[test]
     fn exif_color_space_is_read_in_both_byte_orders() {
-        assert_eq!(exif_color_space(&exif_block(true, 1, None)), (Some(1), None));
+        assert_eq!(
+            exif_color_space(&exif_block(true, 1, None)),
+            (Some(1), None)
+        );
         assert_eq!(
             exif_color_space(&exif_block(false, 0xFFFF, Some(b"R03"))),
             (Some(0xFFFF), Some("R03".to_owned()))

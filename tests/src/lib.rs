@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use wedgelight::commands::demo::write_capture_folder;
+use wedgelight::commands::demo::{write_capture_folder, FrameFormat};
 use wedgelight_processing::geometry::fibonacci_hemisphere;
 use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
 use wedgelight_processing::stack::SampleDepth;
@@ -107,8 +107,30 @@ pub struct Fixture {
 }
 
 impl Fixture {
+    /// Realistic frames (shadows, sheen, noise, vignetting) from distant
+    /// lights, saved as linear PNG.
     #[must_use]
     pub fn new(width: usize, height: usize, lights: usize, depth: SampleDepth) -> Self {
+        let mut options = CaptureOptions::realistic(depth);
+        options.near_lights = None;
+        Self::build(
+            width,
+            height,
+            lights,
+            &options,
+            FrameFormat::Png { fast: true },
+        )
+    }
+
+    /// Frames rendered with `options` and saved as `format`.
+    #[must_use]
+    pub fn build(
+        width: usize,
+        height: usize,
+        lights: usize,
+        options: &CaptureOptions,
+        format: FrameFormat,
+    ) -> Self {
         let dir = tempfile::tempdir().expect("temp dir");
         let tablet = VirtualTablet::generate(&TabletSpec {
             width,
@@ -117,16 +139,14 @@ impl Fixture {
             lines: 3,
         });
         let sim_lights = SimLight::uneven(&fibonacci_hemisphere(lights, 12.0), 5, 0.25, 0.1);
-        let mut options = CaptureOptions::realistic(depth);
-        options.near_lights = None;
         let capture_lp = write_capture_folder(
             &dir.path().join("capture"),
             "img",
             &tablet,
             &sim_lights,
-            &options,
+            options,
             false,
-            true,
+            format,
         )
         .expect("capture");
         let white_lp = write_capture_folder(
@@ -134,9 +154,9 @@ impl Fixture {
             "white",
             &tablet,
             &sim_lights,
-            &options,
+            options,
             true,
-            true,
+            format,
         )
         .expect("white");
         Self {

@@ -13,7 +13,7 @@ use wedgelight_processing::geometry::fibonacci_hemisphere;
 use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
 use wedgelight_processing::stack::SampleDepth;
 
-use super::demo::write_capture_folder;
+use super::demo::{write_capture_folder, FrameFormat};
 use crate::CliError;
 
 #[derive(Debug, Clone)]
@@ -29,6 +29,8 @@ pub struct BenchArgs {
     pub memory_limit: Option<String>,
     /// `process --ptm`.
     pub ptm: bool,
+    /// Save the frames as a camera does (sRGB JPEG at this quality) instead of linear PNG.
+    pub jpeg: Option<u8>,
     pub regenerate: bool,
 }
 
@@ -40,6 +42,9 @@ struct DataSet {
     height: usize,
     #[serde(default = "eight")]
     bits: u32,
+    /// JPEG quality of camera-style frames; `None`: linear PNG.
+    #[serde(default)]
+    jpeg: Option<u8>,
     generator: u32,
 }
 
@@ -115,6 +120,10 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     options.shadows &= !large;
     // Default PNG compression, as cameras and RTIBuilder write them; fast
     // compression above 4 MP, where the default would take most of an hour.
+    let format = match set.jpeg {
+        Some(quality) => FrameFormat::CameraJpeg { quality },
+        None => FrameFormat::Png { fast: large },
+    };
     write_capture_folder(
         &dir.join("capture"),
         "capture",
@@ -122,7 +131,7 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
         &lights,
         &options,
         false,
-        large,
+        format,
     )?;
     let normals: Vec<[f32; 3]> = tablet.normals.iter().map(|n| n.to_array()).collect();
     wedgelight_processing::maps::write_exr_rgb(
@@ -154,7 +163,9 @@ fn ensure_dataset(args: &BenchArgs) -> Result<(), CliError> {
         width: args.width,
         height: args.height,
         bits: args.bits,
-        generator: 2,
+        jpeg: args.jpeg,
+        // 3: PNG frames carry a gAMA chunk of 1.0.
+        generator: 3,
     };
     std::fs::create_dir_all(&args.dir).map_err(|e| {
         CliError::new(format!(
@@ -245,10 +256,16 @@ pub fn run(args: &BenchArgs) -> Result<BenchResult, CliError> {
         },
     };
     let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
-    println!(
-        "Benchmark: process on {} RGB {}-bit PNGs of {}x{}",
-        result.images, result.bits, result.width, result.height
-    );
+    match args.jpeg {
+        Some(q) => println!(
+            "Benchmark: process on {} RGB sRGB JPEGs (quality {q}) of {}x{}",
+            result.images, result.width, result.height
+        ),
+        None => println!(
+            "Benchmark: process on {} RGB {}-bit PNGs of {}x{}",
+            result.images, result.bits, result.width, result.height
+        ),
+    }
     println!("  machine: {} ({} cores)", result.machine, result.cores);
     println!("  wall, whole command: {:.2} s", result.wall_s);
     println!("  decode:              {:.2} s", result.decode_s);

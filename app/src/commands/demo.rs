@@ -84,6 +84,46 @@ pub fn write_png(path: &Path, img: &DynamicImage, fast: bool) -> Result<(), CliE
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
 }
 
+/// How simulated frames are saved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameFormat {
+    /// Linear PNG at the capture's depth, with a gAMA of 1.0 (what our
+    /// cameras write); `fast` trades file size for speed.
+    Png { fast: bool },
+    /// As a camera saves it: the linear rendering sRGB-encoded to 8 bits,
+    /// then JPEG at this quality, with no colour tag (as most cameras write).
+    CameraJpeg { quality: u8 },
+}
+
+/// Encodes linear samples in [0, 1] (grey or RGB) as a camera's sRGB JPEG.
+pub fn camera_jpeg_bytes(
+    linear: &[f32],
+    width: usize,
+    height: usize,
+    grey: bool,
+    quality: u8,
+) -> Result<Vec<u8>, String> {
+    use image::ImageEncoder;
+    let codes: Vec<u8> = linear
+        .iter()
+        .map(|&v| (wedgelight_processing::transfer::linear_to_srgb(v) * 255.0).round() as u8)
+        .collect();
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .write_image(
+            &codes,
+            width as u32,
+            height as u32,
+            if grey {
+                image::ExtendedColorType::L8
+            } else {
+                image::ExtendedColorType::Rgb8
+            },
+        )
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
 pub fn write_capture_folder(
     dir: &Path,
     prefix: &str,
@@ -91,20 +131,42 @@ pub fn write_capture_folder(
     lights: &[SimLight],
     options: &CaptureOptions,
     white_sheet: bool,
-    fast_png: bool,
+    format: FrameFormat,
 ) -> Result<PathBuf, CliError> {
     std::fs::create_dir_all(dir)
         .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", dir.display())))?;
+    let ext = match format {
+        FrameFormat::Png { .. } => "png",
+        FrameFormat::CameraJpeg { .. } => "jpg",
+    };
     let names: Vec<String> = (0..lights.len())
-        .map(|j| format!("{prefix}_{j:03}.png"))
+        .map(|j| format!("{prefix}_{j:03}.{ext}"))
         .collect();
     lights.par_iter().enumerate().try_for_each(|(j, light)| {
-        let img = if white_sheet {
-            tablet.render_white_sheet(light, options, j as u64)
-        } else {
-            tablet.render(light, options, j as u64)
-        };
-        write_png(&dir.join(&names[j]), &img, fast_png)
+        let path = dir.join(&names[j]);
+        match format {
+            FrameFormat::Png { fast } => {
+                let img = if white_sheet {
+                    tablet.render_white_sheet(light, options, j as u64)
+                } else {
+                    tablet.render(light, options, j as u64)
+                };
+                write_png(&path, &img, fast)
+            }
+            FrameFormat::CameraJpeg { quality } => {
+                let linear = if white_sheet {
+                    tablet.render_white_sheet_linear(light, options, j as u64)
+                } else {
+                    tablet.render_linear(light, options, j as u64)
+                };
+                let bytes =
+                    camera_jpeg_bytes(&linear, tablet.width, tablet.height, options.grey, quality)
+                        .and_then(|b| std::fs::write(&path, b).map_err(|e| e.to_string()));
+                bytes.map_err(|e| {
+                    CliError::new(format!("{} cannot be written: {e}", path.display()))
+                })
+            }
+        }
     })?;
     let lp = LightFile {
         entries: lights

@@ -130,7 +130,8 @@ pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
 }
 
 fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRequest, String> {
-    s.parse().map_err(|e: wedgelight_processing::transfer::TransferError| e.to_string())
+    s.parse()
+        .map_err(|e: wedgelight_processing::transfer::TransferError| e.to_string())
 }
 
 fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, String> {

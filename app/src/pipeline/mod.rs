@@ -255,8 +255,8 @@ pub fn run_with_stack(
         ),
         None => {
             let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
-            let source =
-                bands::load(&paths, layout, &scratch_dir, &survey.decoding, &progress).map_err(|e| match e {
+            let source = bands::load(&paths, layout, &scratch_dir, &survey.decoding, &progress)
+                .map_err(|e| match e {
                     bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
                         "the images of light file {}: {e}",
                         lp_path.display()
