@@ -71,5 +71,6 @@ from_display!(
     wedgelight_processing::ps::PsError,
     wedgelight_processing::maps::MapError,
     wedgelight_processing::capture::CaptureFolderError,
-    wedgelight_processing::bands::BandError
+    wedgelight_processing::bands::BandError,
+    wedgelight_processing::dome::DomeError
 );

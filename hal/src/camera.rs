@@ -198,6 +198,13 @@ pub trait Camera: ErrorType {
 
     /// Captures one frame with the current settings.
     fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, Self::Error>;
+
+    /// Width in mm of the field the frames show, when the camera knows it
+    /// (a fixed mount and lens); with the dome's LED positions it gives the
+    /// near-light geometry.
+    fn field_width_mm(&self) -> Result<Option<f64>, Self::Error> {
+        Ok(None)
+    }
 }
 
 impl<T: Camera + ?Sized> Camera for Box<T> {
@@ -209,5 +216,8 @@ impl<T: Camera + ?Sized> Camera for Box<T> {
     }
     fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, Self::Error> {
         (**self).capture(request)
+    }
+    fn field_width_mm(&self) -> Result<Option<f64>, Self::Error> {
+        (**self).field_width_mm()
     }
 }

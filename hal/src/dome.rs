@@ -37,6 +37,13 @@ pub trait Dome: ErrorType {
 
     /// Asks the dome whether it is alive.
     fn status(&mut self) -> Result<DomeStatus, Self::Error>;
+
+    /// Each LED's position in mm (image frame, origin at the centre of the
+    /// field on the object plane), in LED order, when the dome knows its
+    /// geometry: `process` then models the LEDs as near point sources.
+    fn positions_mm(&self) -> Result<Option<Vec<[f64; 3]>>, Self::Error> {
+        Ok(None)
+    }
 }
 
 impl<T: Dome + ?Sized> Dome for Box<T> {
@@ -54,5 +61,8 @@ impl<T: Dome + ?Sized> Dome for Box<T> {
     }
     fn status(&mut self) -> Result<DomeStatus, Self::Error> {
         (**self).status()
+    }
+    fn positions_mm(&self) -> Result<Option<Vec<[f64; 3]>>, Self::Error> {
+        (**self).positions_mm()
     }
 }

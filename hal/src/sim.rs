@@ -42,7 +42,16 @@ pub trait Scene: Send + Sync {
     /// lit at full level, at the nominal exposure and unity gain: 1.0 is
     /// full scale. Deterministic.
     fn render(&self, subject: Subject, led: usize) -> Vec<f32>;
+
+    /// Width in mm of the field the scene spans, if it models one.
+    fn field_width_mm(&self) -> Option<f64> {
+        None
+    }
 }
+
+/// The simulated dome's radius: its LEDs are point sources this far from
+/// the centre of the field.
+pub const SIM_DOME_RADIUS_MM: f64 = 500.0;
 
 /// A Lambertian grey card lit by the dome: the scene of the HAL's own
 /// tests. Full scale is reached by a light straight overhead.
@@ -201,6 +210,18 @@ impl Dome for SimDome {
 
     fn directions(&self) -> Result<Vec<[f64; 3]>, DeviceError> {
         Ok(self.directions.clone())
+    }
+
+    fn positions_mm(&self) -> Result<Option<Vec<[f64; 3]>>, DeviceError> {
+        Ok(Some(
+            self.directions
+                .iter()
+                .map(|d| {
+                    let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-12);
+                    d.map(|c| c / n * SIM_DOME_RADIUS_MM)
+                })
+                .collect(),
+        ))
     }
 
     fn light(&mut self, led: usize, level: u8) -> Result<(), DeviceError> {
@@ -397,6 +418,10 @@ impl ErrorType for SimCamera {
 }
 
 impl Camera for SimCamera {
+    fn field_width_mm(&self) -> Result<Option<f64>, DeviceError> {
+        Ok(self.scene.field_width_mm())
+    }
+
     fn capabilities(&self) -> Result<CameraCapabilities, DeviceError> {
         Ok(CameraCapabilities {
             name: "Wedgelight simulated camera".into(),

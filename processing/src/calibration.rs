@@ -16,6 +16,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::dome::NearGeometry;
 use crate::geometry::{angle_deg, Vec3};
 use crate::ps::falloff_eval;
 use crate::stack::ImageStack;
@@ -124,20 +125,38 @@ pub enum CalibrationError {
 
 /// Options of the white-sheet calibration.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct WhiteSheetOptions {
+pub struct WhiteSheetOptions<'a> {
     /// Fit the per-light spatial fall-off field (else intensities only).
     pub falloff: bool,
     /// Blocks across the longer side of the image for the field fit.
     pub grid: usize,
+    /// LEDs as near point sources: the sheet is first divided by what the
+    /// model explains (inverse square, emission cosine, the changing angle
+    /// of incidence), so that the field holds only the rest.
+    pub near: Option<&'a NearGeometry>,
 }
 
-impl Default for WhiteSheetOptions {
+impl Default for WhiteSheetOptions<'_> {
     fn default() -> Self {
         Self {
             falloff: true,
             grid: 32,
+            near: None,
         }
     }
+}
+
+/// Per pixel of a flat sheet on the object plane, LED `j`'s shading under
+/// the near-light model relative to the field's centre.
+fn near_sheet_model(g: &NearGeometry, j: usize, w: usize, h: usize) -> Vec<f32> {
+    let (centre, _) = g.light_at(j, Vec3::new(0.0, 0.0, 0.0));
+    let z0 = centre.z.max(1e-6);
+    (0..w * h)
+        .map(|p| {
+            let (d, irradiance) = g.light_at(j, g.point_mm(p % w, p / w, w, h, 0.0));
+            irradiance * d.z.max(0.0) / z0
+        })
+        .collect()
 }
 
 /// Per-light outcome of the sheet analysis.
@@ -170,7 +189,19 @@ impl LightCalibration {
         let (w, h, ch) = (sheet.width(), sheet.height(), sheet.channels());
         let analysed: Vec<SheetLight> = (0..sheet.len())
             .into_par_iter()
-            .map(|j| analyse_image(&sheet.image(j), w, h, ch, sat, full, options))
+            .map(|j| {
+                let model = options.near.map(|g| near_sheet_model(g, j, w, h));
+                analyse_image(
+                    &sheet.image(j),
+                    model.as_deref(),
+                    w,
+                    h,
+                    ch,
+                    sat,
+                    full,
+                    options,
+                )
+            })
             .collect();
         Self::from_analysis(&analysed, directions, dome, source, [w, h])
     }
@@ -210,7 +241,19 @@ impl LightCalibration {
             let (img, max, count) = crate::stack::load_f32(&paths[j], &info, decoding.transfer(j))?;
             progress.advance("white sheet", 1, paths.len());
             Ok((
-                analyse_image(&img, w, h, ch, sat, full, options),
+                analyse_image(
+                    &img,
+                    options
+                        .near
+                        .map(|g| near_sheet_model(g, j, w, h))
+                        .as_deref(),
+                    w,
+                    h,
+                    ch,
+                    sat,
+                    full,
+                    options,
+                ),
                 max,
                 count,
             ))
@@ -478,8 +521,12 @@ fn normalise(lights: &mut [CalibratedLight]) {
     }
 }
 
+/// `model`: per pixel, what the near-light model predicts relative to the
+/// centre; the samples are divided by it (saturation is judged on the raw ones).
+#[allow(clippy::too_many_arguments)]
 fn analyse_image(
     img: &[f32],
+    model: Option<&[f32]>,
     w: usize,
     h: usize,
     ch: usize,
@@ -501,8 +548,13 @@ fn analyse_image(
                 continue;
             }
             let b = (y / step) * gw + x / step;
+            let scale = match model {
+                Some(m) if m[y * w + x] > 1e-6 => 1.0 / f64::from(m[y * w + x]),
+                Some(_) => continue,
+                None => 1.0,
+            };
             for c in 0..3 {
-                sums[b][c] += f64::from(px[c.min(ch - 1)]);
+                sums[b][c] += f64::from(px[c.min(ch - 1)]) * scale;
             }
             counts[b] += 1;
         }

@@ -85,6 +85,11 @@ pub struct DomeRecord {
     pub model: String,
     pub firmware: String,
     pub led_count: usize,
+    /// Where the LEDs are (all `led_count`, by LED number) and the imaged
+    /// field's width, when the dome and camera know them: `process` then
+    /// models near lights with no flag.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<crate::dome::NearGeometry>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -410,6 +415,7 @@ mod tests {
                 model: "sim".into(),
                 firmware: "1".into(),
                 led_count: 3,
+                geometry: None,
             },
             CameraRecord {
                 spec: "mock:8x8".into(),

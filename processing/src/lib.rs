@@ -12,6 +12,7 @@ pub mod bands;
 pub mod calibration;
 pub mod capture;
 pub mod depth;
+pub mod dome;
 pub mod geometry;
 pub mod hsh;
 pub mod lp;

@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::calibration::LightCalibration;
+use crate::dome::NearGeometry;
 use crate::geometry::Vec3;
 use crate::progress::Progress;
 use crate::stack::{Samples, StackView, TILE_PIXELS};
@@ -121,6 +122,23 @@ pub struct PsInput<'a> {
     pub calibration: Option<&'a LightCalibration>,
     /// Row-major, `true` = solve this pixel; `None` solves every pixel.
     pub mask: Option<&'a [bool]>,
+    /// LEDs as near point sources: per-pixel directions and irradiance
+    /// replace `directions` (which must still be given, for the checks).
+    pub near: Option<NearField<'a>>,
+}
+
+/// The near-light model over a stack that may be a band of a larger image.
+#[derive(Debug, Clone, Copy)]
+pub struct NearField<'a> {
+    pub geometry: &'a NearGeometry,
+    /// The whole image's size in pixels.
+    pub image_width: usize,
+    pub image_height: usize,
+    /// The stack's first row in the whole image.
+    pub row0: usize,
+    /// Surface height in mm above the object plane, per pixel of the stack;
+    /// `None`: the object plane.
+    pub heights_mm: Option<&'a [f32]>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -216,21 +234,45 @@ struct Lighting {
     falloff: Vec<f32>,
 }
 
-impl Lighting {
+/// One pixel's light directions, planar and padded: the shared ones of
+/// distant lights, or the pixel's own under near lights.
+#[derive(Clone, Copy)]
+struct Dirs<'a> {
+    x: &'a [f32],
+    y: &'a [f32],
+    z: &'a [f32],
+}
+
+impl<'a> Dirs<'a> {
     /// Groups of LANES lights: directions x, y, z and two per-light arrays.
     #[inline(always)]
-    fn groups<'a>(
-        &'a self,
-        a: &'a [f32],
-        b: &'a [f32],
-    ) -> impl Iterator<Item = [&'a [f32]; 5]> + 'a {
-        self.lx
+    fn groups(self, a: &'a [f32], b: &'a [f32]) -> impl Iterator<Item = [&'a [f32]; 5]> + 'a {
+        self.x
             .chunks_exact(LANES)
-            .zip(self.ly.chunks_exact(LANES))
-            .zip(self.lz.chunks_exact(LANES))
+            .zip(self.y.chunks_exact(LANES))
+            .zip(self.z.chunks_exact(LANES))
             .zip(a.chunks_exact(LANES))
             .zip(b.chunks_exact(LANES))
             .map(|((((x, y), z), a), b)| [x, y, z, a, b])
+    }
+}
+
+/// Per-pixel lighting under near lights: directions and 1 / irradiance.
+#[derive(Default)]
+struct NearScratch {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    inv_irradiance: Vec<f32>,
+}
+
+impl Lighting {
+    fn dirs(&self) -> Dirs<'_> {
+        Dirs {
+            x: &self.lx,
+            y: &self.ly,
+            z: &self.lz,
+        }
     }
 }
 
@@ -383,6 +425,7 @@ pub fn solve_into(
         options,
         width: w,
         height: h,
+        near: input.near,
     };
     let saturated_total: u64 = normals
         .par_chunks_mut(TILE_PIXELS)
@@ -391,8 +434,8 @@ pub fn solve_into(
         .zip(residual.par_chunks_mut(TILE_PIXELS))
         .enumerate()
         .map_init(
-            Scratch::default,
-            |scratch, (t, (((n_out, a_out), i_out), r_out))| {
+            || (Scratch::default(), NearScratch::default()),
+            |(scratch, near), (t, (((n_out, a_out), i_out), r_out))| {
                 if progress.is_cancelled() {
                     return 0;
                 }
@@ -404,9 +447,9 @@ pub fn solve_into(
                     residual: r_out,
                 };
                 let sat_count = match stack.samples() {
-                    Samples::U8(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
-                    Samples::U16(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
-                    Samples::F32(d) => ctx.tile(&d[range], t, input.mask, outs, scratch),
+                    Samples::U8(d) => ctx.tile(&d[range], t, input.mask, outs, scratch, near),
+                    Samples::U16(d) => ctx.tile(&d[range], t, input.mask, outs, scratch, near),
+                    Samples::F32(d) => ctx.tile(&d[range], t, input.mask, outs, scratch, near),
                 };
                 progress.advance("solve", 1, tiles);
                 sat_count
@@ -515,6 +558,7 @@ struct Ctx<'a> {
     options: &'a PsOptions,
     width: usize,
     height: usize,
+    near: Option<NearField<'a>>,
 }
 
 /// Normalised image coordinates of pixel `p` for the fall-off polynomial:
@@ -579,12 +623,8 @@ impl NormalEquations {
 
     /// Adds light `j` with measurement `g` and weight `w` (negative removes it).
     #[inline(always)]
-    fn add(&mut self, li: &Lighting, j: usize, g: f32, w: f32) {
-        let (x, y, z) = (
-            f64::from(li.lx[j]),
-            f64::from(li.ly[j]),
-            f64::from(li.lz[j]),
-        );
+    fn add(&mut self, d: Dirs<'_>, j: usize, g: f32, w: f32) {
+        let (x, y, z) = (f64::from(d.x[j]), f64::from(d.y[j]), f64::from(d.z[j]));
         let (w, g) = (f64::from(w), f64::from(g));
         self.a[0] += w * x * x;
         self.a[1] += w * x * y;
@@ -737,6 +777,7 @@ impl Ctx<'_> {
         mask: Option<&[bool]>,
         out: TileOut<'_>,
         s: &mut Scratch,
+        ns: &mut NearScratch,
     ) -> u64 {
         let mut sat_count = 0u64;
         for k in 0..out.normals.len() {
@@ -744,7 +785,7 @@ impl Ctx<'_> {
             if mask.is_some_and(|m| !m[p]) {
                 continue;
             }
-            let px = self.pixel(tile, k, p, s);
+            let px = self.pixel(tile, k, p, s, ns);
             out.normals[k] = px.normal;
             out.albedo[k] = px.albedo.map(|a| a * self.albedo_unit);
             out.inliers[k] = px.inliers;
@@ -755,10 +796,48 @@ impl Ctx<'_> {
     }
 
     #[inline(always)]
-    fn pixel<T: Sample>(&self, tile: &[T], k: usize, p: usize, s: &mut Scratch) -> PixelOut {
+    fn pixel<T: Sample>(
+        &self,
+        tile: &[T],
+        k: usize,
+        p: usize,
+        s: &mut Scratch,
+        ns: &mut NearScratch,
+    ) -> PixelOut {
         match self.channels {
-            1 => self.pixel_c::<T, 1>(tile, k, p, s),
-            _ => self.pixel_c::<T, 3>(tile, k, p, s),
+            1 => self.pixel_c::<T, 1>(tile, k, p, s, ns),
+            _ => self.pixel_c::<T, 3>(tile, k, p, s, ns),
+        }
+    }
+
+    /// Fills `ns` with pixel `p`'s directions and 1 / irradiance under near lights.
+    fn near_lights(&self, near: &NearField<'_>, p: usize, ns: &mut NearScratch) {
+        let li = self.lighting;
+        let np = li.padded;
+        for v in [&mut ns.x, &mut ns.y, &mut ns.z, &mut ns.inv_irradiance] {
+            v.clear();
+            v.resize(np, 0.0);
+        }
+        let (x, y) = (p % self.width, p / self.width + near.row0);
+        let h_mm = near
+            .heights_mm
+            .and_then(|h| h.get(p))
+            .copied()
+            .filter(|h| h.is_finite())
+            .unwrap_or(0.0);
+        let point = near
+            .geometry
+            .point_mm(x, y, near.image_width, near.image_height, h_mm);
+        for j in 0..li.n.min(near.geometry.leds_mm.len()) {
+            let (d, irradiance) = near.geometry.light_at(j, point);
+            ns.x[j] = d.x;
+            ns.y[j] = d.y;
+            ns.z[j] = d.z;
+            ns.inv_irradiance[j] = if irradiance > 1e-6 {
+                1.0 / irradiance
+            } else {
+                0.0
+            };
         }
     }
 
@@ -769,9 +848,13 @@ impl Ctx<'_> {
         k: usize,
         p: usize,
         s: &mut Scratch,
+        ns: &mut NearScratch,
     ) -> PixelOut {
         let li = self.lighting;
         let (nl, np) = (li.n, li.padded);
+        if let Some(near) = &self.near {
+            self.near_lights(near, p, ns);
+        }
         s.v.resize(C * np, 0.0);
         s.g.resize(np, 0.0);
         s.usable.resize(np, 0.0);
@@ -815,6 +898,22 @@ impl Ctx<'_> {
             }
             pad.fill(0.0);
         }
+        if self.near.is_some() {
+            // Irradiance of each near LED at this point (inverse square,
+            // emission cosine): divided out like the fall-off field.
+            for (j, &inv) in ns.inv_irradiance.iter().enumerate().take(nl) {
+                if inv > 0.0 {
+                    for c in 0..C {
+                        s.v[c * np + j] *= inv;
+                    }
+                } else {
+                    s.usable[j] = 0.0;
+                    for c in 0..C {
+                        s.v[c * np + j] = 0.0;
+                    }
+                }
+            }
+        }
         // Packed: divide by the fall-off field, average the channels.
         let (u, v) = falloff_coords(p, self.width, self.height);
         let mono = [1.0, u, v, u * u, u * v, v * v].map(Lanes::splat);
@@ -856,30 +955,38 @@ impl Ctx<'_> {
         }
 
         s.w.copy_from_slice(&s.usable);
+        let d = if self.near.is_some() {
+            Dirs {
+                x: &ns.x,
+                y: &ns.y,
+                z: &ns.z,
+            }
+        } else {
+            li.dirs()
+        };
         let g = match self.options.solver {
-            SolverId::L2 => self.fit(s),
-            SolverId::Robust => self.robust(s),
+            SolverId::L2 => self.fit(s, d),
+            SolverId::Robust => self.robust(s, d),
         };
         match g {
-            Some(g) => self.finish::<C>(s, g, saturated),
+            Some(g) => self.finish::<C>(s, d, g, saturated),
             None => UNDEFINED,
         }
     }
 
     /// Least squares over the lights weighted by `s.w` (0 or 1).
     #[inline(always)]
-    fn fit(&self, s: &Scratch) -> Option<[f64; 3]> {
-        self.accumulate(s).solve()
+    fn fit(&self, s: &Scratch, d: Dirs<'_>) -> Option<[f64; 3]> {
+        self.accumulate(s, d).solve()
     }
 
     /// The normal equations over the lights weighted by `s.w`.
     #[inline(always)]
-    fn accumulate(&self, s: &Scratch) -> NormalEquations {
-        let li = self.lighting;
+    fn accumulate(&self, s: &Scratch, d: Dirs<'_>) -> NormalEquations {
         // Ten independent sums of LANES lanes; written on `Lanes` so that
         // they compile to packed arithmetic rather than serial scalar chains.
         let mut acc = [Lanes::ZERO; 10];
-        for [x, y, z, g, w] in li.groups(&s.g, &s.w) {
+        for [x, y, z, g, w] in d.groups(&s.g, &s.w) {
             let (x, y, z, g, w) = (
                 Lanes::load(x),
                 Lanes::load(y),
@@ -925,22 +1032,20 @@ impl Ctx<'_> {
     /// Fills `s.resid` for the fit `g`; returns the mean |residual| of the
     /// current fit set, or `None` if it has fewer than three lights.
     #[inline(always)]
-    fn residual_mean_abs(&self, s: &mut Scratch, g: [f64; 3]) -> Option<f32> {
-        let li = self.lighting;
+    fn residual_mean_abs(&self, s: &mut Scratch, d: Dirs<'_>, g: [f64; 3]) -> Option<f32> {
         let (gx4, gy4, gz4) = (
             Lanes::splat(g[0] as f32),
             Lanes::splat(g[1] as f32),
             Lanes::splat(g[2] as f32),
         );
         let (mut sum, mut count) = (Lanes::ZERO, Lanes::ZERO);
-        let groups = li
-            .lx
-            .chunks_exact(LANES)
-            .zip(li.ly.chunks_exact(LANES))
-            .zip(li.lz.chunks_exact(LANES))
-            .zip(s.g.chunks_exact(LANES))
-            .zip(s.resid.chunks_exact_mut(LANES))
-            .zip(s.w.chunks_exact(LANES));
+        let groups =
+            d.x.chunks_exact(LANES)
+                .zip(d.y.chunks_exact(LANES))
+                .zip(d.z.chunks_exact(LANES))
+                .zip(s.g.chunks_exact(LANES))
+                .zip(s.resid.chunks_exact_mut(LANES))
+                .zip(s.w.chunks_exact(LANES));
         for (((((x, y), z), meas), resid), w) in groups {
             let (signed, r) = Self::residual_lanes(x, y, z, meas, [gx4, gy4, gz4]);
             signed.store(resid);
@@ -973,7 +1078,7 @@ impl Ctx<'_> {
 
     /// The paper's iteration: residuals, keep the small ones, re-solve.
     #[inline(always)]
-    fn robust(&self, s: &mut Scratch) -> Option<[f64; 3]> {
+    fn robust(&self, s: &mut Scratch, d: Dirs<'_>) -> Option<[f64; 3]> {
         let opt = &self.options.robust;
         let li = self.lighting;
         // The window: drop shadows and grazing lights, below a fraction of
@@ -1003,7 +1108,7 @@ impl Ctx<'_> {
             }
         }
         s.w.copy_from_slice(&s.usable);
-        let mut ne = self.accumulate(s);
+        let mut ne = self.accumulate(s, d);
         let mut g = ne.solve()?;
         for it in 0..opt.max_iterations {
             let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt() as f32;
@@ -1014,10 +1119,10 @@ impl Ctx<'_> {
             let sigma = if it == 0 {
                 // Robust start without sorting: the mean |residual| of the
                 // lights within twice the plain mean |residual|.
-                let m1 = self.residual_mean_abs(s, g)?;
+                let m1 = self.residual_mean_abs(s, d, g)?;
                 1.2533 * self.trimmed_mean_abs(s, 2.0 * m1)
             } else {
-                1.2533 * self.residual_mean_abs(s, g)?
+                1.2533 * self.residual_mean_abs(s, d, g)?
             };
             let scale = sigma.max(opt.min_scale_fraction * norm);
             // Asymmetric: a highlight (brighter than the model) is cut sooner
@@ -1044,7 +1149,7 @@ impl Ctx<'_> {
                         let delta = new_w - old_w;
                         if delta != 0.0 {
                             let light = group * LANES + i;
-                            ne.add(li, light, s.g[light], delta);
+                            ne.add(d, light, s.g[light], delta);
                             s.flipped.push(light as u32);
                         }
                     }
@@ -1078,7 +1183,13 @@ impl Ctx<'_> {
 
     /// Normal, per-channel albedo and residual from the final fit set.
     #[inline(always)]
-    fn finish<const C: usize>(&self, s: &Scratch, g: [f64; 3], saturated: u32) -> PixelOut {
+    fn finish<const C: usize>(
+        &self,
+        s: &Scratch,
+        d: Dirs<'_>,
+        g: [f64; 3],
+        saturated: u32,
+    ) -> PixelOut {
         let li = self.lighting;
         let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
         if !(norm > 0.0) || !norm.is_finite() {
@@ -1093,7 +1204,7 @@ impl Ctx<'_> {
         let np = li.padded;
         let mut planes: [std::slice::ChunksExact<'_, f32>; C] =
             std::array::from_fn(|c| s.v[c * np..(c + 1) * np].chunks_exact(LANES));
-        for [x, y, z, g, w] in li.groups(&s.g, &s.w) {
+        for [x, y, z, g, w] in d.groups(&s.g, &s.w) {
             let w = Lanes::load(w);
             let shade = w * (Lanes::load(x) * nx4 + Lanes::load(y) * ny4 + Lanes::load(z) * nz4);
             den = den + shade * shade;

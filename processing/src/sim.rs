@@ -115,12 +115,25 @@ pub struct Noise {
     pub shot_sigma_at_full_scale: f32,
 }
 
-/// Near-light geometry: LEDs on a dome, so irradiance falls off across the field.
+/// Near-light geometry: LEDs as point sources on a dome centred on the
+/// object plane, so direction and irradiance change across the field.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct NearLights {
     pub dome_radius_mm: f32,
     /// Width of the imaged field.
     pub field_width_mm: f32,
+}
+
+impl NearLights {
+    /// The LED positions of lights along `directions`, as [`crate::dome`] takes them.
+    #[must_use]
+    pub fn geometry(&self, directions: &[Vec3]) -> crate::dome::NearGeometry {
+        crate::dome::NearGeometry::on_sphere(
+            directions,
+            f64::from(self.dome_radius_mm),
+            f64::from(self.field_width_mm),
+        )
+    }
 }
 
 /// How to photograph the tablet.
@@ -361,6 +374,21 @@ impl VirtualTablet {
         }
     }
 
+    /// The same tablet with its relief (height above the plane, pixels)
+    /// scaled so that its highest point stands `relief_px` high; the normals follow.
+    #[must_use]
+    pub fn with_relief(mut self, relief_px: f32) -> Self {
+        let top = self.height_px.iter().copied().fold(0.0f32, f32::max);
+        if top > 0.0 && relief_px.is_finite() && relief_px > 0.0 {
+            let k = relief_px / top;
+            for v in &mut self.height_px {
+                *v *= k;
+            }
+            self.normals = normals_from_height(&self.height_px, self.width, self.height);
+        }
+        self
+    }
+
     /// Renders the tablet under one light.
     #[must_use]
     pub fn render(&self, light: &SimLight, opt: &CaptureOptions, index: u64) -> DynamicImage {
@@ -583,19 +611,31 @@ fn render_surface_linear(
             for x in 0..w {
                 let p = row * w + x;
                 let (n, albedo, height, lit, spec) = surface(p);
+                // Distant lights: the LED's direction everywhere. Near
+                // lights: a point source at R l, seen from this surface point
+                // (mm, origin at the image centre, on the object plane), its
+                // irradiance falling as 1/d^2 times its emission cosine (the
+                // LED aims at the dome's centre).
+                let (l, irradiance) = match (opt.near_lights, mm_per_px) {
+                    (Some(nearl), Some(mm)) => {
+                        let led = light.direction.scale(nearl.dome_radius_mm);
+                        let pt = Vec3::new(
+                            (x as f32 + 0.5 - w as f32 / 2.0) * mm,
+                            (h as f32 / 2.0 - row as f32 - 0.5) * mm,
+                            height * mm,
+                        );
+                        let d = led - pt;
+                        let d2 = d.dot(d);
+                        let u = d.scale(1.0 / d2.sqrt());
+                        let emission = u.dot(light.direction).max(0.0);
+                        (
+                            u,
+                            nearl.dome_radius_mm * nearl.dome_radius_mm / d2 * emission,
+                        )
+                    }
+                    _ => (l, 1.0),
+                };
                 let nl = n.dot(l);
-                let mut irradiance = 1.0;
-                if let (Some(nearl), Some(mm)) = (opt.near_lights, mm_per_px) {
-                    // LED at R l; surface point in mm, origin at the image centre.
-                    let led = l.scale(nearl.dome_radius_mm);
-                    let pt = Vec3::new(
-                        (x as f32 + 0.5 - w as f32 / 2.0) * mm,
-                        (h as f32 / 2.0 - row as f32 - 0.5) * mm,
-                        height * mm,
-                    );
-                    let d2 = (led - pt).dot(led - pt);
-                    irradiance = nearl.dome_radius_mm * nearl.dome_radius_mm / d2;
-                }
                 let (dx, dy) = (
                     x as f32 + 0.5 - w as f32 / 2.0,
                     row as f32 + 0.5 - h as f32 / 2.0,

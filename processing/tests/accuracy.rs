@@ -52,6 +52,7 @@ fn error(
         directions: dirs,
         calibration: cal,
         mask: None,
+        near: None,
     };
     let opts = PsOptions {
         solver,
@@ -105,6 +106,7 @@ fn robust_beats_least_squares_with_shadows_highlights_and_noise() {
         directions: &dirs,
         calibration: None,
         mask: None,
+        near: None,
     };
     let mut precise = PsOptions::default();
     precise.robust.convergence_rad =
@@ -227,6 +229,7 @@ fn float_input_with_nan_samples_drops_only_those_samples() {
         directions: &dirs,
         calibration: None,
         mask: None,
+        near: None,
     };
     let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
     assert_eq!(
@@ -251,6 +254,7 @@ fn a_vanishing_light_intensity_only_loses_that_light() {
         directions: &dirs,
         calibration: Some(&cal),
         mask: None,
+        near: None,
     };
     let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
     assert_eq!(r.stats.undefined, 0);

@@ -131,13 +131,24 @@ impl Fixture {
         options: &CaptureOptions,
         format: FrameFormat,
     ) -> Self {
-        let dir = tempfile::tempdir().expect("temp dir");
         let tablet = VirtualTablet::generate(&TabletSpec {
             width,
             height,
             seed: 5,
             lines: 3,
         });
+        Self::of_tablet(tablet, lights, options, format)
+    }
+
+    /// `tablet` under `lights` lights, rendered with `options`, saved as `format`.
+    #[must_use]
+    pub fn of_tablet(
+        tablet: VirtualTablet,
+        lights: usize,
+        options: &CaptureOptions,
+        format: FrameFormat,
+    ) -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
         let sim_lights = SimLight::uneven(&fibonacci_hemisphere(lights, 12.0), 5, 0.25, 0.1);
         let capture_lp = write_capture_folder(
             &dir.path().join("capture"),

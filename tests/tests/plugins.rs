@@ -279,6 +279,7 @@ fn process_through_the_plugins_is_bit_identical_to_direct_calls() {
                 directions: &dirs,
                 calibration: None,
                 mask: None,
+                near: None,
             },
             &PsOptions {
                 solver: SolverId::from_id(solver).expect("id"),

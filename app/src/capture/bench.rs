@@ -43,6 +43,10 @@ impl TabletScene {
         let mut options = CaptureOptions::realistic(SampleDepth::F32);
         options.noise = None;
         options.exposure = 0.8;
+        // The LEDs sit where the simulated dome says they are.
+        if let Some(n) = &mut options.near_lights {
+            n.dome_radius_mm = wedgelight_hal::sim::SIM_DOME_RADIUS_MM as f32;
+        }
         Self {
             tablet,
             lights,
@@ -73,5 +77,11 @@ impl Scene for TabletScene {
                     .render_white_sheet_linear(light, &self.options, led as u64)
             }
         }
+    }
+
+    fn field_width_mm(&self) -> Option<f64> {
+        self.options
+            .near_lights
+            .map(|n| f64::from(n.field_width_mm))
     }
 }

@@ -490,11 +490,29 @@ where
             aborted: false,
             message: format!("{e}"),
         })?;
+    // Near-light geometry, when the dome knows where its LEDs are and the
+    // camera the width of its field.
+    let geometry = match (
+        dome.positions_mm().map_err(setup)?,
+        camera.field_width_mm().map_err(setup)?,
+    ) {
+        (Some(p), Some(w)) if p.len() == identity.led_count && w > 0.0 => {
+            Some(wedgelight_processing::dome::NearGeometry {
+                leds_mm: p
+                    .iter()
+                    .map(|q| Vec3::new(q[0] as f32, q[1] as f32, q[2] as f32))
+                    .collect(),
+                image_width_mm: w,
+            })
+        }
+        _ => None,
+    };
     let dome_rec = DomeRecord {
         spec: opts.dome_spec.clone(),
         model: identity.model.clone(),
         firmware: identity.firmware.clone(),
         led_count: identity.led_count,
+        geometry,
     };
     let camera_rec = CameraRecord {
         spec: opts.camera_spec.clone(),

@@ -373,6 +373,7 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         directions: &directions,
         calibration: Some(&calibration),
         mask: None,
+        near: None,
     };
     let (mut direct, mut via) = (Vec::new(), Vec::new());
     for round in 0..rounds {
@@ -583,6 +584,7 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
             directions: &directions,
             calibration: None,
             mask: None,
+            near: None,
         },
         &PsOptions::default(),
         &Progress::none(),

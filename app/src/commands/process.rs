@@ -79,6 +79,11 @@ pub struct ProcessArgs {
     /// white sheet too.
     #[arg(long = "input-transfer", default_value = "auto", value_parser = parse_transfer)]
     pub input_transfer: wedgelight_processing::transfer::TransferRequest,
+    /// A dome geometry file (Relight's `.dome` JSON) placing each LED: the
+    /// lights are then modelled as near point sources (a capture folder
+    /// whose manifest records its dome's geometry needs no flag).
+    #[arg(long = "dome-geometry")]
+    pub dome_geometry: Option<PathBuf>,
     /// Folder for the band store of a large stack (default: the output folder).
     #[arg(long = "scratch-dir")]
     pub scratch_dir: Option<PathBuf>,
@@ -117,6 +122,7 @@ impl ProcessArgs {
             memory_limit_bytes: self.memory_limit,
             scratch_dir: self.scratch_dir.clone(),
             input_transfer: self.input_transfer,
+            dome_geometry: self.dome_geometry.clone(),
             plugins: self.plugins.clone(),
             quiet: self.quiet,
             progress: None,

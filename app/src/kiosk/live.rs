@@ -170,6 +170,7 @@ impl LiveStack {
             directions: &directions,
             calibration: cal.as_ref(),
             mask: None,
+            near: None,
         };
         let result = ps::solve(&input, &PsOptions::default(), progress)
             .map_err(|e| format!("the quick preview cannot be solved: {e}"))?;

@@ -5,6 +5,7 @@ use std::path::Path;
 use wedgelight_processing::calibration::{
     self, DomeIdentity, LightCalibration, WhiteSheetError, WhiteSheetOptions,
 };
+use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::lp::LightFile;
 use wedgelight_processing::transfer::{self, TransferSummary};
 use wedgelight_processing::{Progress, Vec3};
@@ -21,6 +22,8 @@ pub(crate) struct Calibrated {
     pub(crate) excluded: Vec<ExcludedLed>,
     /// How the white sheet's samples were made linear, when one was given.
     pub(crate) white_transfer: Option<TransferSummary>,
+    /// When lights were dropped: the indices (into the lights as given) of those kept.
+    pub(crate) kept: Option<Vec<usize>>,
 }
 
 /// Calibrates the lights; may drop lights (and their images) from `lights`
@@ -29,11 +32,13 @@ pub(crate) fn run(
     opts: &Options,
     lights: &mut LightFile,
     capture: Option<&CaptureInput>,
+    near: Option<&NearGeometry>,
     warnings: &mut Vec<String>,
     progress: &Progress<'_>,
 ) -> Result<Calibrated, CliError> {
     let directions = lights.directions();
     let mut excluded = Vec::new();
+    let mut kept = None;
     let dome = DomeIdentity {
         model: opts
             .dome_model
@@ -44,7 +49,7 @@ pub(crate) fn run(
     };
     let mut white_transfer = None;
     let calibration: Option<LightCalibration> = if let Some(white) = &opts.white {
-        let (cal, summary) = white_sheet(opts, white, &directions, dome, warnings, progress)?;
+        let (cal, summary) = white_sheet(opts, white, &directions, dome, near, warnings, progress)?;
         white_transfer = Some(summary);
         Some(cal)
     } else if let Some(path) = opts
@@ -81,6 +86,7 @@ pub(crate) fn run(
                         path.display()
                     ));
                     lights.entries = keep.iter().map(|&i| lights.entries[i].clone()).collect();
+                    kept = Some(keep.clone());
                     excluded.extend(missing.into_iter().map(|led| ExcludedLed {
                         led,
                         reason: "no entry in the light calibration".to_owned(),
@@ -109,6 +115,7 @@ pub(crate) fn run(
         calibration,
         excluded,
         white_transfer,
+        kept,
     })
 }
 
@@ -117,6 +124,7 @@ fn white_sheet(
     white: &Path,
     directions: &[Vec3],
     dome: DomeIdentity,
+    near: Option<&NearGeometry>,
     warnings: &mut Vec<String>,
     progress: &Progress<'_>,
 ) -> Result<(LightCalibration, TransferSummary), CliError> {
@@ -134,6 +142,7 @@ fn white_sheet(
     warnings.extend(survey.warnings.iter().cloned());
     let options = WhiteSheetOptions {
         falloff: !opts.no_falloff,
+        near,
         ..WhiteSheetOptions::default()
     };
     // Image by image, never as a stack: a 24 MP sheet fits in any budget.

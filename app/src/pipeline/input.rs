@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use wedgelight_processing::calibration;
 use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
+use wedgelight_processing::dome::{DomeGeometry, NearGeometry};
 use wedgelight_processing::geometry::angle_deg;
 use wedgelight_processing::lp::LightFile;
 use wedgelight_processing::transfer::TransferRequest;
@@ -29,6 +30,10 @@ pub(crate) struct CaptureInput {
     pub(crate) excluded: Vec<ExcludedLed>,
     /// The frames' transfer as the manifest records it (`None`: written before it was).
     pub(crate) transfer: Option<String>,
+    /// The LED count of the dome, and the near-light geometry the capture
+    /// recorded, for the LEDs used (in `leds` order).
+    pub(crate) dome_leds: usize,
+    pub(crate) geometry: Option<NearGeometry>,
 }
 
 /// A capture folder through its manifest: complete, each usable frame
@@ -90,8 +95,59 @@ fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
             calibration,
             excluded,
             transfer: manifest.camera.transfer.clone(),
+            dome_leds: manifest.dome.led_count,
+            geometry: manifest
+                .dome
+                .geometry
+                .as_ref()
+                .and_then(|g| subset_geometry(g, &manifest.usable_leds())),
         }),
     })
+}
+
+/// The geometry of LEDs `leds` of `g`; `None` if one is out of range.
+fn subset_geometry(g: &NearGeometry, leds: &[usize]) -> Option<NearGeometry> {
+    Some(NearGeometry {
+        leds_mm: leds
+            .iter()
+            .map(|&l| g.leds_mm.get(l).copied())
+            .collect::<Option<_>>()?,
+        image_width_mm: g.image_width_mm,
+    })
+}
+
+/// The light model: near point sources from `--dome-geometry` or the
+/// capture's record, else distant lights. Returns the geometry (for the
+/// lights in order) and where it came from.
+pub(crate) fn near_geometry(
+    dome_file: Option<&Path>,
+    lights: usize,
+    capture: Option<&CaptureInput>,
+) -> Result<Option<(NearGeometry, String)>, CliError> {
+    if let Some(path) = dome_file {
+        // A capture's dome file lists every LED of the dome; use those captured.
+        let expected = capture.map_or(lights, |c| c.dome_leds);
+        return Ok(match DomeGeometry::read(path, expected)? {
+            DomeGeometry::Directional => None,
+            DomeGeometry::Near(g) => {
+                let g = match capture {
+                    Some(c) => subset_geometry(&g, &c.leds).ok_or_else(|| {
+                        CliError::new(format!(
+                            "dome file {} has fewer LEDs than the capture uses",
+                            path.display()
+                        ))
+                    })?,
+                    None => g,
+                };
+                Some((g, format!("--dome-geometry {}", path.display())))
+            }
+        });
+    }
+    Ok(capture.and_then(|c| {
+        c.geometry
+            .clone()
+            .map(|g| (g, "the capture manifest's dome geometry".to_owned()))
+    }))
 }
 
 /// The transfer request for the frames, and why when it is not `auto`:

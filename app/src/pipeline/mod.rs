@@ -6,6 +6,7 @@
 mod calibrate;
 mod depth;
 mod input;
+mod near;
 pub mod report;
 mod solve;
 mod write;
@@ -16,6 +17,7 @@ use std::time::Instant;
 
 use wedgelight_plugin_api::Kind;
 use wedgelight_processing::bands::{self, Budget, Layout};
+use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
 use wedgelight_processing::ptm::PtmFormat;
@@ -25,7 +27,7 @@ use wedgelight_processing::Progress;
 
 pub use input::resolve_lp;
 pub use report::{compare_normals, peak_memory_bytes, Report};
-use report::{CalibrationSummary, InputTransfer, MemorySummary, Timings};
+use report::{CalibrationSummary, InputTransfer, LightModel, MemorySummary, Timings};
 
 use crate::outputs::Staged;
 use crate::CliError;
@@ -36,6 +38,12 @@ pub type ProgressFn = dyn Fn(&str, usize, usize) + Send + Sync;
 /// Above this many vertices a mesh is decimated unless a step is given:
 /// a 24 MP mesh at one vertex a pixel is a 1.3 GB PLY that few tools open.
 pub const MESH_VERTEX_BUDGET: usize = 4_000_000;
+
+/// Solve passes under near lights, at most: the first on the object plane,
+/// then at the heights each pass integrates.
+pub const NEAR_MAX_PASSES: usize = 4;
+/// The normals have settled when a pass moves them by less than this on average.
+pub const NEAR_SETTLED_DEG: f64 = 0.005;
 
 /// Everything a run of the pipeline takes.
 #[derive(Clone, Default)]
@@ -69,6 +77,8 @@ pub struct Options {
     pub scratch_dir: Option<PathBuf>,
     /// `--input-transfer`: how samples relate to light (frames and white sheet).
     pub input_transfer: TransferRequest,
+    /// `--dome-geometry`: a `.dome` file placing the LEDs (near lights).
+    pub dome_geometry: Option<PathBuf>,
     pub plugins: crate::plugins::PluginArgs,
     /// No progress bar on the terminal.
     pub quiet: bool,
@@ -177,6 +187,12 @@ pub fn run_with_stack(
         capture,
     } = input::resolve_input(&opts.input)?;
     let mut lights = lights;
+    // The light model: near point sources where the geometry is known.
+    let near = input::near_geometry(
+        opts.dome_geometry.as_deref(),
+        lights.entries.len(),
+        capture.as_ref(),
+    )?;
     // Check the destination before the long part, not after it.
     let mut staged = Staged::new(&opts.out)?;
     let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
@@ -199,15 +215,27 @@ pub fn run_with_stack(
         }
     }
 
-    // Calibration.
+    // Calibration (under the same light model).
     let t_cal = Instant::now();
     let calibrated = calibrate::run(
         opts,
         &mut lights,
         capture.as_ref(),
+        near.as_ref().map(|(g, _)| g),
         &mut warnings,
         &progress,
     )?;
+    // Lights the calibration dropped leave the geometry too.
+    let near = match (&calibrated.kept, near) {
+        (Some(kept), Some((g, from))) => Some((
+            NearGeometry {
+                leds_mm: kept.iter().map(|&i| g.leds_mm[i]).collect(),
+                image_width_mm: g.image_width_mm,
+            },
+            from,
+        )),
+        (_, near) => near,
+    };
     let calibration = calibrated.calibration;
     let directions = lights.directions();
     let calibrate_s = t_cal.elapsed().as_secs_f64();
@@ -319,7 +347,13 @@ pub fn run_with_stack(
         display: display.as_ref(),
     };
     let lp_name = lp_path.display().to_string();
-    let (result, fits) = solve::run(
+    if let (Some((_, from)), solve::SolverChoice::Plugin(p)) = (&near, &choice) {
+        warnings.push(format!(
+            "near lights ({from}) are solved by the built-in {solver_id} solver; the solver plugin {} takes distant lights only",
+            p.path.display()
+        ));
+    }
+    let (mut result, fits) = solve::run(
         &source,
         &directions,
         calibration.as_ref(),
@@ -327,9 +361,59 @@ pub fn run_with_stack(
         choice,
         &options,
         &fit_request,
+        near.as_ref().map(|(g, _)| solve::Near {
+            geometry: g,
+            heights_mm: None,
+        }),
         &lp_name,
         &progress,
     )?;
+    // Near lights: the surface's height changes each LED's direction and
+    // distance. Integrate, re-solve at those heights, until the normals settle.
+    let light_model = match &near {
+        None => LightModel::directional(),
+        Some((g, from)) => {
+            let no_fits = solve::FitRequest {
+                ptm: None,
+                hsh: None,
+                display: None,
+            };
+            let mut model = LightModel {
+                model: "near".to_owned(),
+                source: Some(from.clone()),
+                image_width_mm: Some(g.image_width_mm),
+                passes: 1,
+                normal_change_deg: Vec::new(),
+            };
+            let mm = g.mm_per_px(w);
+            for _ in 1..NEAR_MAX_PASSES {
+                let heights = near::surface_heights_mm(&result, mm)?;
+                let (next, _) = solve::run(
+                    &source,
+                    &directions,
+                    calibration.as_ref(),
+                    mask.as_deref(),
+                    choice,
+                    &options,
+                    &no_fits,
+                    Some(solve::Near {
+                        geometry: g,
+                        heights_mm: Some(&heights),
+                    }),
+                    &lp_name,
+                    &Progress::none(),
+                )?;
+                let change = near::mean_change_deg(&result.normals, &next.normals);
+                result = next;
+                model.passes += 1;
+                model.normal_change_deg.push(change);
+                if change < NEAR_SETTLED_DEG {
+                    break;
+                }
+            }
+            model
+        }
+    };
     let solve_s = t_solve.elapsed().as_secs_f64();
     let memory = MemorySummary {
         limit_bytes: limit,
@@ -420,6 +504,7 @@ pub fn run_with_stack(
         height: h,
         channels: info.channels,
         bit_depth: source_info.depth.bits(),
+        lights_model: light_model,
         input_transfer: InputTransfer {
             frames: survey.summary,
             white_sheet: calibrated.white_transfer.clone(),

@@ -91,6 +91,8 @@ pub struct Report {
     pub channels: usize,
     /// Bits per sample of the frames as stored on disk.
     pub bit_depth: u32,
+    /// Distant lights, or near point sources and how the solve iterated.
+    pub lights_model: LightModel,
     /// How the frames' (and the white sheet's) samples were made linear.
     pub input_transfer: InputTransfer,
     pub calibration: Option<CalibrationSummary>,
@@ -118,6 +120,33 @@ pub struct Report {
     pub depth: Option<DepthSummary>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
+}
+
+/// The light-model part of `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LightModel {
+    /// `directional` or `near`.
+    pub model: String,
+    /// Where the geometry came from (`--dome-geometry FILE` or the capture manifest).
+    pub source: Option<String>,
+    pub image_width_mm: Option<f64>,
+    /// Solve passes (near lights: each at the heights the previous one integrated).
+    pub passes: usize,
+    /// Mean change of the normals made by each pass after the first, degrees.
+    pub normal_change_deg: Vec<f64>,
+}
+
+impl LightModel {
+    #[must_use]
+    pub fn directional() -> Self {
+        Self {
+            model: "directional".to_owned(),
+            source: None,
+            image_width_mm: None,
+            passes: 1,
+            normal_change_deg: Vec::new(),
+        }
+    }
 }
 
 /// The transfer part of `report.json`.

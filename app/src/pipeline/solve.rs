@@ -7,6 +7,7 @@ use std::ops::Range;
 use wedgelight_plugin_api::LoadedPlugin;
 use wedgelight_processing::bands::Source;
 use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::hsh::{self, HshFit};
 use wedgelight_processing::ps::{self, PsOptions, PsResult};
 use wedgelight_processing::ptm::{self, PtmFit, PtmFormat};
@@ -41,7 +42,17 @@ pub(crate) struct FitRequest<'a> {
     pub(crate) display: Option<&'a DisplayEncoder>,
 }
 
+/// The near-light model for a pass: the LEDs, and the surface heights (mm,
+/// whole image) found by the previous pass, if any.
+#[derive(Clone, Copy)]
+pub(crate) struct Near<'a> {
+    pub(crate) geometry: &'a NearGeometry,
+    pub(crate) heights_mm: Option<&'a [f32]>,
+}
+
 /// Solves and fits every band of `source`. `lp_name` names the input in errors.
+/// Under near lights the built-in solver runs (plugins take distant lights).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn run(
     source: &Source,
     directions: &[Vec3],
@@ -50,6 +61,7 @@ pub(crate) fn run(
     solver: SolverChoice<'_>,
     options: &PsOptions,
     fits: &FitRequest<'_>,
+    near: Option<Near<'_>>,
     lp_name: &str,
     progress: &Progress<'_>,
 ) -> Result<(PsResult, Fits), CliError> {
@@ -99,6 +111,13 @@ pub(crate) fn run(
             let px = rows.start * w..rows.end * w;
             let cal = calibration.map(|c| c.for_rows(rows.clone(), h));
             let band_mask = mask.map(|m| &m[px.clone()]);
+            let band_near = near.map(|n| ps::NearField {
+                geometry: n.geometry,
+                image_width: w,
+                image_height: h,
+                row0: rows.start,
+                heights_mm: n.heights_mm.map(|z| &z[px.clone()]),
+            });
             let part = solve_band(
                 band,
                 directions,
@@ -106,6 +125,7 @@ pub(crate) fn run(
                 band_mask,
                 solver,
                 options,
+                band_near,
                 inner,
             )?;
             result.normals[px.clone()].copy_from_slice(&part.normals);
@@ -167,6 +187,7 @@ pub(crate) fn run(
     ))
 }
 
+#[allow(clippy::too_many_arguments)]
 fn solve_band(
     band: &ImageStack,
     directions: &[Vec3],
@@ -174,10 +195,11 @@ fn solve_band(
     mask: Option<&[bool]>,
     solver: SolverChoice<'_>,
     options: &PsOptions,
+    near: Option<ps::NearField<'_>>,
     progress: &Progress<'_>,
 ) -> Result<PsResult, CliError> {
     match solver {
-        SolverChoice::Plugin(p) => crate::plugins::solve(
+        SolverChoice::Plugin(p) if near.is_none() => crate::plugins::solve(
             p,
             options.solver,
             band.view(),
@@ -187,12 +209,13 @@ fn solve_band(
             &options.robust,
             progress,
         ),
-        SolverChoice::Builtin => {
+        SolverChoice::Plugin(_) | SolverChoice::Builtin => {
             let input = ps::PsInput {
                 stack: band.view(),
                 directions,
                 calibration,
                 mask,
+                near,
             };
             ps::solve(&input, options, progress).map_err(CliError::from)
         }

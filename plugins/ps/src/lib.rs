@@ -101,6 +101,7 @@ impl Solver for PsSolver {
             directions: &directions,
             calibration: calibration.as_ref(),
             mask: mask.as_deref(),
+            near: None,
         };
         let options = PsOptions {
             solver: self.0,
