@@ -48,6 +48,10 @@ pub struct CalibratedLight {
     /// image coordinates (u right, v up, in [-1, 1]); mean 1 over the image.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub falloff: Option<[f32; 6]>,
+    /// The LED's position in mm when the sheet was calibrated under the
+    /// near-light model: the field then holds only what the model does not explain.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_mm: Option<Vec3>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -71,6 +75,10 @@ pub struct LightCalibration {
     /// Size of the white-sheet images, `[width, height]`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_size: Option<[usize; 2]>,
+    /// With near lights: the width of the imaged field in mm (the LEDs'
+    /// positions are in `lights`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_width_mm: Option<f64>,
     pub lights: Vec<CalibratedLight>,
     #[serde(default)]
     pub warnings: Vec<String>,
@@ -203,7 +211,7 @@ impl LightCalibration {
                 )
             })
             .collect();
-        Self::from_analysis(&analysed, directions, dome, source, [w, h])
+        Self::from_analysis(&analysed, directions, dome, source, [w, h], options.near)
     }
 
     /// [`Self::from_white_sheet`] on image files, decoded one per core at a
@@ -288,6 +296,7 @@ impl LightCalibration {
             dome,
             source,
             [w, h],
+            options.near,
         )?)
     }
 
@@ -297,6 +306,7 @@ impl LightCalibration {
         dome: DomeIdentity,
         source: &str,
         image_size: [usize; 2],
+        near: Option<&NearGeometry>,
     ) -> Result<Self, CalibrationError> {
         let mut lights = Vec::with_capacity(directions.len());
         for (j, (a, d)) in analysed.iter().zip(directions).enumerate() {
@@ -313,6 +323,7 @@ impl LightCalibration {
                 direction: *d,
                 rgb: a.mean_rgb.map(|m| (m / lz) as f32),
                 falloff: a.falloff,
+                position_mm: near.and_then(|g| g.leds_mm.get(j).copied()),
             });
         }
         normalise(&mut lights);
@@ -325,6 +336,7 @@ impl LightCalibration {
             method: CalibrationMethod::WhiteSheet,
             source: source.to_owned(),
             image_size: Some(image_size),
+            image_width_mm: near.map(|g| g.image_width_mm),
             lights,
             warnings,
         })
@@ -345,6 +357,7 @@ impl LightCalibration {
                 direction: *d,
                 rgb: *c,
                 falloff: None,
+                position_mm: None,
             })
             .collect();
         normalise(&mut lights);
@@ -356,9 +369,23 @@ impl LightCalibration {
             method: CalibrationMethod::IntensitiesFile,
             source: source.to_owned(),
             image_size: None,
+            image_width_mm: None,
             lights,
             warnings: Vec::new(),
         }
+    }
+
+    /// The near-light geometry the sheet was calibrated under, if it was.
+    #[must_use]
+    pub fn near_geometry(&self) -> Option<NearGeometry> {
+        Some(NearGeometry {
+            leds_mm: self
+                .lights
+                .iter()
+                .map(|l| l.position_mm)
+                .collect::<Option<_>>()?,
+            image_width_mm: self.image_width_mm?,
+        })
     }
 
     /// The calibration as seen by rows `rows` of an image `height` rows

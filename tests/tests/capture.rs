@@ -117,6 +117,12 @@ fn calibrate_capture_process_meets_the_accuracy_bars() {
         report["calibration"]["method"], "white-sheet",
         "the folder's calibration is used"
     );
+    // The simulated dome and camera record where the LEDs are: near lights, no flag.
+    assert_eq!(report["lights_model"]["model"], "near");
+    assert_eq!(
+        report["lights_model"]["source"],
+        "the capture manifest's dome geometry"
+    );
     let (e_robust, e_l2) = (mean_error(&robust, 320, 240), mean_error(&l2, 320, 240));
     println!("256-LED simulated capture, 320x240, 12-bit: ps-robust {e_robust:.3} deg, ps-l2 {e_l2:.3} deg");
     assert!(e_robust < 0.5, "{e_robust}");

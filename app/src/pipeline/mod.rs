@@ -236,6 +236,12 @@ pub fn run_with_stack(
         )),
         (_, near) => near,
     };
+    let near = near::reconcile(
+        near,
+        calibrated.calibration.as_ref(),
+        opts.dome_geometry.is_some(),
+        &mut warnings,
+    );
     let calibration = calibrated.calibration;
     let directions = lights.directions();
     let calibrate_s = t_cal.elapsed().as_secs_f64();

@@ -1,6 +1,8 @@
 //! The near-light iteration's helpers: the surface's heights from the
 //! normals, and how far a pass moved them.
 
+use wedgelight_processing::calibration::{CalibrationMethod, LightCalibration};
+use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::ps::PsResult;
 
 use crate::CliError;
@@ -37,6 +39,43 @@ pub(crate) fn surface_heights_mm(result: &PsResult, mm_per_px: f64) -> Result<Ve
             }
         })
         .collect())
+}
+
+/// The light model a calibration allows: a white sheet calibrated for
+/// distant lights has the near lights' fall-off in its field already, so
+/// the near model would count it twice; one calibrated under near lights
+/// brings its geometry along.
+pub(crate) fn reconcile(
+    near: Option<(NearGeometry, String)>,
+    calibration: Option<&LightCalibration>,
+    flagged: bool,
+    warnings: &mut Vec<String>,
+) -> Option<(NearGeometry, String)> {
+    let Some(cal) = calibration else {
+        return near;
+    };
+    match (near, cal.near_geometry()) {
+        (None, Some(g)) => Some((g, format!("the light calibration {}", cal.source))),
+        (Some(n), None)
+            if cal.method == CalibrationMethod::WhiteSheet
+                && cal.lights.iter().any(|l| l.falloff.is_some()) =>
+        {
+            if flagged {
+                warnings.push(format!(
+                    "the light calibration ({}) was made for distant lights, so its fall-off field already holds part of what the near-light model of {} explains; calibrate the white sheet with the same geometry",
+                    cal.source, n.1
+                ));
+                Some(n)
+            } else {
+                warnings.push(format!(
+                    "the light calibration ({}) was made for distant lights: the near-light model of {} is not used",
+                    cal.source, n.1
+                ));
+                None
+            }
+        }
+        (near, _) => near,
+    }
 }
 
 /// Mean angle in degrees between two normal maps, over pixels defined in both.
