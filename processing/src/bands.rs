@@ -330,7 +330,7 @@ impl BandStore {
                 if progress.is_cancelled() {
                     return Err(StackError::Cancelled.into());
                 }
-                let d = stack::decode_file_as(p, decoding.transfer(j), plan.info.depth)?;
+                let d = stack::decode_file_as(p, decoding, j, plan.info.depth)?;
                 writer.put_decoded(j, p, &d)?;
                 progress.advance("decode", 1, paths.len());
                 Ok(())

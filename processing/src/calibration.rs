@@ -246,7 +246,7 @@ impl LightCalibration {
         let at_full = crate::stack::saturation_level(info.depth, 0.0, 0, samples);
         progress.start("white sheet", paths.len());
         let analyse = |j: usize, sat: f32| -> Result<(SheetLight, f32, u64), WhiteSheetError> {
-            let (img, max, count) = crate::stack::load_f32(&paths[j], &info, decoding.transfer(j))?;
+            let (img, max, count) = crate::stack::load_f32(&paths[j], &info, decoding, j)?;
             progress.advance("white sheet", 1, paths.len());
             Ok((
                 analyse_image(

@@ -125,6 +125,23 @@ pub struct PsInput<'a> {
     /// LEDs as near point sources: per-pixel directions and irradiance
     /// replace `directions` (which must still be given, for the checks).
     pub near: Option<NearField<'a>>,
+    /// Frames demosaiced from a colour filter array: each pixel's normal
+    /// from the colour its photosite measured.
+    pub cfa: Option<CfaField<'a>>,
+}
+
+/// A colour filter array over a stack that may be a band of a larger image.
+#[derive(Debug, Clone, Copy)]
+pub struct CfaField<'a> {
+    pub pattern: &'a crate::raw::CfaPattern,
+    /// The stack's first row in the whole image.
+    pub row0: usize,
+}
+
+impl CfaField<'_> {
+    fn colour_at(&self, x: usize, y: usize) -> usize {
+        self.pattern.colour_at(x, y + self.row0)
+    }
 }
 
 /// The near-light model over a stack that may be a band of a larger image.
@@ -426,6 +443,7 @@ pub fn solve_into(
         width: w,
         height: h,
         near: input.near,
+        cfa: input.cfa.filter(|_| stack.channels() == 3),
     };
     let saturated_total: u64 = normals
         .par_chunks_mut(TILE_PIXELS)
@@ -559,6 +577,7 @@ struct Ctx<'a> {
     width: usize,
     height: usize,
     near: Option<NearField<'a>>,
+    cfa: Option<CfaField<'a>>,
 }
 
 /// Normalised image coordinates of pixel `p` for the fall-off polynomial:
@@ -951,6 +970,16 @@ impl Ctx<'_> {
                 usable.store(&mut s.usable[j..j + LANES]);
                 (usable * sum * third).store(&mut s.g[j..j + LANES]);
                 j += LANES;
+            }
+        }
+        if let (Some(cfa), 3) = (&self.cfa, C) {
+            // A RAW frame measured one colour here; the other two were
+            // interpolated from neighbours whose normals differ. The normal
+            // comes from the measured one alone, calibrated like the rest.
+            let own = cfa.colour_at(p % self.width, p / self.width);
+            let plane = &s.v[own * np..(own + 1) * np];
+            for ((g, &u), &v) in s.g.iter_mut().zip(&s.usable).zip(plane) {
+                *g = u * v;
             }
         }
 

@@ -234,6 +234,8 @@ pub enum StackError {
     },
     #[error("image {0} has a pixel format that is not supported ({1}); use grey or RGB at 8 or 16 bits, or float")]
     Unsupported(PathBuf, String),
+    #[error("RAW file {0} is from a camera or mode the RAW decoder does not support ({1}); convert it to DNG (Adobe DNG Converter or dnglab) and process that")]
+    RawUnsupported(PathBuf, String),
     #[error("the stack would need {:.1} GiB of memory{}", *.0 as f64 / 1073741824.0, .1.map_or(String::new(), |t| format!(", but this machine has {:.1} GiB", t as f64 / 1073741824.0)))]
     TooLarge(u128, Option<u64>),
     #[error("cancelled")]
@@ -299,9 +301,13 @@ fn channels_and_depth(color: image::ColorType) -> Option<(usize, SampleDepth)> {
     })
 }
 
-/// Reads an image's size and format without decoding its pixels.
+/// Reads an image's size and format without decoding its pixels (a camera
+/// RAW file is decoded: its size is known only after cropping).
 pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
     use image::ImageDecoder;
+    if crate::raw::is_raw(path) {
+        return Ok(decode_file_opts(path, false)?.info());
+    }
     let reader = image::ImageReader::open(path)
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
         .with_guessed_format()
@@ -330,9 +336,10 @@ pub fn probe(path: &Path) -> Result<ImageInfo, StackError> {
 pub fn load_f32(
     path: &Path,
     info: &ImageInfo,
-    transfer: &Transfer,
+    decoding: &Decoding,
+    j: usize,
 ) -> Result<(Vec<f32>, f32, u64), StackError> {
-    let d = decode_file_as(path, transfer, info.depth)?;
+    let d = decode_file_as(path, decoding, j, info.depth)?;
     check_shape(path, &d.info(), info)?;
     let (max, count) = d.max_and_count();
     let samples = match d.pixels {
@@ -376,12 +383,14 @@ pub fn total_memory() -> Option<u64> {
 }
 
 /// One decoded image, reduced to what the stack stores.
+#[derive(Debug)]
 pub(crate) enum Planar {
     U8(Vec<u8>),
     U16(Vec<u16>),
     F32(Vec<f32>),
 }
 
+#[derive(Debug)]
 pub(crate) struct Decoded {
     pub(crate) width: usize,
     pub(crate) height: usize,
@@ -465,6 +474,14 @@ pub(crate) fn from_dynamic(img: DynamicImage, path: &Path) -> Result<Decoded, St
 }
 
 pub(crate) fn decode_file(path: &Path) -> Result<Decoded, StackError> {
+    decode_file_opts(path, false)
+}
+
+/// [`decode_file`]; camera RAW at half resolution (2x2 binned) with `raw_half`.
+pub(crate) fn decode_file_opts(path: &Path, raw_half: bool) -> Result<Decoded, StackError> {
+    if crate::raw::is_raw(path) {
+        return crate::raw::decode(path, raw_half);
+    }
     let reader = image::ImageReader::open(path)
         .map_err(|e| StackError::Open(path.to_path_buf(), e.to_string()))?
         .with_guessed_format()
@@ -483,14 +500,17 @@ pub(crate) fn decode_file(path: &Path) -> Result<Decoded, StackError> {
     from_dynamic(img, path)
 }
 
-/// Decodes `path` and undoes `transfer`, storing the samples at `storage`
-/// depth (see [`Decoding::storage`]).
+/// Decodes frame `j` of a stack at `path` as `decoding` says (its transfer
+/// undone, RAW at full or half resolution), storing the samples at
+/// `storage` depth (see [`Decoding::storage`]).
 pub(crate) fn decode_file_as(
     path: &Path,
-    transfer: &Transfer,
+    decoding: &Decoding,
+    j: usize,
     storage: SampleDepth,
 ) -> Result<Decoded, StackError> {
-    Ok(linearise(decode_file(path)?, transfer, storage))
+    let d = decode_file_opts(path, decoding.raw_half())?;
+    Ok(linearise(d, decoding.transfer(j), storage))
 }
 
 /// Undoes `transfer` on decoded samples. Integer frames that are linearised,
@@ -527,9 +547,13 @@ pub(crate) fn linearise(mut d: Decoded, transfer: &Transfer, storage: SampleDept
     d
 }
 
-/// [`probe`], with the depth the stack will store the images at under `decoding`.
+/// [`probe`], with the size and depth the stack will store the images at under `decoding`.
 pub fn probe_with(path: &Path, decoding: &Decoding) -> Result<ImageInfo, StackError> {
-    let mut info = probe(path)?;
+    let mut info = if crate::raw::is_raw(path) {
+        decode_file_opts(path, decoding.raw_half())?.info()
+    } else {
+        probe(path)?
+    };
     info.depth = decoding.storage(info.depth);
     Ok(info)
 }
@@ -551,7 +575,7 @@ impl ImageStack {
     ) -> Result<Self, StackError> {
         let first = paths.first().ok_or(StackError::Empty)?;
         let storage = probe_with(first, decoding)?.depth;
-        let head = decode_file_as(first, decoding.transfer(0), storage)?;
+        let head = decode_file_as(first, decoding, 0, storage)?;
         let mut builder = Builder::new(&head, paths.len())?;
         progress.start("decode", paths.len());
         builder.insert_batch(0, vec![(first.clone(), head)])?;
@@ -570,7 +594,7 @@ impl ImageStack {
                 .par_iter()
                 .enumerate()
                 .map(|(k, p)| {
-                    decode_file_as(p, decoding.transfer(start + k), storage).map(|d| (p.clone(), d))
+                    decode_file_as(p, decoding, start + k, storage).map(|d| (p.clone(), d))
                 })
                 .collect::<Result<_, _>>()?;
             builder.insert_batch(start, decoded)?;

@@ -239,6 +239,13 @@ pub fn decide(tags: &ColourTags, request: TransferRequest, forced_by: &str) -> C
         TransferRequest::Gamma(g) => return forced(Transfer::Gamma(g)),
         TransferRequest::Auto => {}
     }
+    if tags.format == "RAW" {
+        return Choice {
+            transfer: Transfer::Linear,
+            reason: "camera RAW: linear sensor data".to_owned(),
+            deep_with_gamma_tag: false,
+        };
+    }
     let deep = tags.bits > 8;
     let tagged = |transfer: Transfer, reason: String| Choice {
         deep_with_gamma_tag: deep && !transfer.is_linear(),
@@ -373,6 +380,15 @@ fn sniff(head: &[u8]) -> &'static str {
 pub fn read_tags(path: &Path) -> Result<ColourTags, StackError> {
     let open = |e: std::io::Error| StackError::Open(path.to_path_buf(), e.to_string());
     let corrupt = |e: String| StackError::Decode(path.to_path_buf(), e);
+    if crate::raw::is_raw(path) {
+        // Sensor data: linear, whatever its container's tags say.
+        std::fs::metadata(path).map_err(open)?;
+        return Ok(ColourTags {
+            format: "RAW",
+            bits: 16,
+            ..ColourTags::default()
+        });
+    }
     let mut head = [0u8; 8];
     {
         let mut f = std::fs::File::open(path).map_err(open)?;
@@ -579,6 +595,7 @@ pub fn exif_color_space(tiff: &[u8]) -> (Option<u16>, Option<String>) {
 #[derive(Debug, Clone, Default)]
 pub struct Decoding {
     frames: Vec<Transfer>,
+    raw_half: bool,
 }
 
 impl Decoding {
@@ -590,7 +607,22 @@ impl Decoding {
 
     #[must_use]
     pub fn new(frames: Vec<Transfer>) -> Self {
-        Self { frames }
+        Self {
+            frames,
+            raw_half: false,
+        }
+    }
+
+    /// Camera RAW frames binned 2x2 to half resolution instead of demosaiced.
+    #[must_use]
+    pub fn with_raw_half(mut self, half: bool) -> Self {
+        self.raw_half = half;
+        self
+    }
+
+    #[must_use]
+    pub fn raw_half(&self) -> bool {
+        self.raw_half
     }
 
     /// Frame `j`'s transfer (linear where none was given).

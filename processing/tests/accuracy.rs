@@ -53,6 +53,7 @@ fn error(
         calibration: cal,
         mask: None,
         near: None,
+        cfa: None,
     };
     let opts = PsOptions {
         solver,
@@ -107,6 +108,7 @@ fn robust_beats_least_squares_with_shadows_highlights_and_noise() {
         calibration: None,
         mask: None,
         near: None,
+        cfa: None,
     };
     let mut precise = PsOptions::default();
     precise.robust.convergence_rad =
@@ -230,6 +232,7 @@ fn float_input_with_nan_samples_drops_only_those_samples() {
         calibration: None,
         mask: None,
         near: None,
+        cfa: None,
     };
     let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
     assert_eq!(
@@ -255,6 +258,7 @@ fn a_vanishing_light_intensity_only_loses_that_light() {
         calibration: Some(&cal),
         mask: None,
         near: None,
+        cfa: None,
     };
     let r = solve(&input, &PsOptions::default(), &Progress::none()).unwrap();
     assert_eq!(r.stats.undefined, 0);

@@ -280,6 +280,7 @@ fn process_through_the_plugins_is_bit_identical_to_direct_calls() {
                 calibration: None,
                 mask: None,
                 near: None,
+                cfa: None,
             },
             &PsOptions {
                 solver: SolverId::from_id(solver).expect("id"),

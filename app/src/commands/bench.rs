@@ -374,6 +374,7 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         calibration: Some(&calibration),
         mask: None,
         near: None,
+        cfa: None,
     };
     let (mut direct, mut via) = (Vec::new(), Vec::new());
     for round in 0..rounds {
@@ -585,6 +586,7 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
             calibration: None,
             mask: None,
             near: None,
+            cfa: None,
         },
         &PsOptions::default(),
         &Progress::none(),

@@ -93,6 +93,9 @@ pub enum FrameFormat {
     /// As a camera saves it: the linear rendering sRGB-encoded to 8 bits,
     /// then JPEG at this quality, with no colour tag (as most cameras write).
     CameraJpeg { quality: u8 },
+    /// As a camera's RAW: an RGGB Bayer mosaic of 14-bit counts (black 512)
+    /// in an uncompressed DNG.
+    Dng,
 }
 
 /// Encodes linear samples in [0, 1] (grey or RGB) as a camera's sRGB JPEG.
@@ -138,6 +141,7 @@ pub fn write_capture_folder(
     let ext = match format {
         FrameFormat::Png { .. } => "png",
         FrameFormat::CameraJpeg { .. } => "jpg",
+        FrameFormat::Dng => "dng",
     };
     let names: Vec<String> = (0..lights.len())
         .map(|j| format!("{prefix}_{j:03}.{ext}"))
@@ -152,6 +156,26 @@ pub fn write_capture_folder(
                     tablet.render(light, options, j as u64)
                 };
                 write_png(&path, &img, fast)
+            }
+            FrameFormat::Dng => {
+                use wedgelight_processing::raw::{dng_bytes, rggb_mosaic, DngSensor};
+                let linear = if white_sheet {
+                    tablet.render_white_sheet_linear(light, options, j as u64)
+                } else {
+                    tablet.render_linear(light, options, j as u64)
+                };
+                let sensor = DngSensor::default();
+                let rgb: Vec<f32> = if options.grey {
+                    linear.iter().flat_map(|&v| [v; 3]).collect()
+                } else {
+                    linear
+                };
+                let mosaic = rggb_mosaic(&rgb, tablet.width, tablet.height, &sensor);
+                std::fs::write(
+                    &path,
+                    dng_bytes(&mosaic, tablet.width, tablet.height, &sensor),
+                )
+                .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
             }
             FrameFormat::CameraJpeg { quality } => {
                 let linear = if white_sheet {

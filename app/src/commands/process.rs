@@ -79,6 +79,10 @@ pub struct ProcessArgs {
     /// white sheet too.
     #[arg(long = "input-transfer", default_value = "auto", value_parser = parse_transfer)]
     pub input_transfer: wedgelight_processing::transfer::TransferRequest,
+    /// Camera RAW frames binned 2x2 to half resolution instead of demosaiced
+    /// (four times fewer pixels, and often enough).
+    #[arg(long = "raw-half")]
+    pub raw_half: bool,
     /// A dome geometry file (Relight's `.dome` JSON) placing each LED: the
     /// lights are then modelled as near point sources (a capture folder
     /// whose manifest records its dome's geometry needs no flag).
@@ -123,6 +127,7 @@ impl ProcessArgs {
             scratch_dir: self.scratch_dir.clone(),
             input_transfer: self.input_transfer,
             dome_geometry: self.dome_geometry.clone(),
+            raw_half: self.raw_half,
             plugins: self.plugins.clone(),
             quiet: self.quiet,
             progress: None,

@@ -171,6 +171,7 @@ impl LiveStack {
             calibration: cal.as_ref(),
             mask: None,
             near: None,
+            cfa: None,
         };
         let result = ps::solve(&input, &PsOptions::default(), progress)
             .map_err(|e| format!("the quick preview cannot be solved: {e}"))?;

@@ -133,13 +133,14 @@ fn white_sheet(
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
     // The sheet is linearised as the frames are: by its own tags, or as forced.
     let forced_by = format!("--input-transfer {}", opts.input_transfer);
-    let survey = transfer::survey(
+    let mut survey = transfer::survey(
         &white_lights.images(),
         opts.input_transfer,
         &forced_by,
         "the white sheet's images",
     )?;
     warnings.extend(survey.warnings.iter().cloned());
+    survey.decoding = survey.decoding.with_raw_half(opts.raw_half);
     let options = WhiteSheetOptions {
         falloff: !opts.no_falloff,
         near,

@@ -79,6 +79,8 @@ pub struct Options {
     pub input_transfer: TransferRequest,
     /// `--dome-geometry`: a `.dome` file placing the LEDs (near lights).
     pub dome_geometry: Option<PathBuf>,
+    /// `--raw-half`: camera RAW frames binned 2x2 instead of demosaiced.
+    pub raw_half: bool,
     pub plugins: crate::plugins::PluginArgs,
     /// No progress bar on the terminal.
     pub quiet: bool,
@@ -252,13 +254,20 @@ pub fn run_with_stack(
     let first = paths.first().ok_or(StackError::Empty)?;
     let (request, forced_by) =
         input::frames_transfer(opts.input_transfer, capture.as_ref(), &lp_path)?;
-    let survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
+    let mut survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
+    survey.decoding = survey.decoding.with_raw_half(opts.raw_half);
     warnings.extend(survey.warnings.iter().cloned());
     let source_info = stack::probe(first)?;
     let info = stack::probe_with(first, &survey.decoding)?;
     let display = survey
         .decoding
         .display_encoder(source_info.depth, info.channels);
+    // Demosaiced RAW frames: each pixel's normal from its own photosite.
+    let cfa = if wedgelight_processing::raw::is_raw(first) {
+        wedgelight_processing::raw::cfa_pattern(first, opts.raw_half)?
+    } else {
+        None
+    };
     if directions.len() < 3 {
         return Err(CliError::new(format!(
             "light file {} lists only {} lights, and photometric stereo needs at least 3",
@@ -358,6 +367,11 @@ pub fn run_with_stack(
             "near lights ({from}) are solved by the built-in {solver_id} solver; the solver plugin {} takes distant lights only",
             p.path.display()
         ));
+    } else if let (Some(_), solve::SolverChoice::Plugin(p)) = (&cfa, &choice) {
+        warnings.push(format!(
+            "demosaiced RAW frames are solved by the built-in {solver_id} solver, from each pixel's own photosite; the solver plugin {} takes full RGB only",
+            p.path.display()
+        ));
     }
     let (mut result, fits) = solve::run(
         &source,
@@ -371,6 +385,7 @@ pub fn run_with_stack(
             geometry: g,
             heights_mm: None,
         }),
+        cfa.as_ref(),
         &lp_name,
         &progress,
     )?;
@@ -406,6 +421,7 @@ pub fn run_with_stack(
                         geometry: g,
                         heights_mm: Some(&heights),
                     }),
+                    cfa.as_ref(),
                     &lp_name,
                     &Progress::none(),
                 )?;

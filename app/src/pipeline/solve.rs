@@ -11,6 +11,7 @@ use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::hsh::{self, HshFit};
 use wedgelight_processing::ps::{self, PsOptions, PsResult};
 use wedgelight_processing::ptm::{self, PtmFit, PtmFormat};
+use wedgelight_processing::raw::CfaPattern;
 use wedgelight_processing::stack::ImageStack;
 use wedgelight_processing::transfer::DisplayEncoder;
 use wedgelight_processing::{Progress, Vec3};
@@ -62,6 +63,7 @@ pub(crate) fn run(
     options: &PsOptions,
     fits: &FitRequest<'_>,
     near: Option<Near<'_>>,
+    cfa: Option<&CfaPattern>,
     lp_name: &str,
     progress: &Progress<'_>,
 ) -> Result<(PsResult, Fits), CliError> {
@@ -126,6 +128,10 @@ pub(crate) fn run(
                 solver,
                 options,
                 band_near,
+                cfa.map(|pattern| ps::CfaField {
+                    pattern,
+                    row0: rows.start,
+                }),
                 inner,
             )?;
             result.normals[px.clone()].copy_from_slice(&part.normals);
@@ -196,10 +202,11 @@ fn solve_band(
     solver: SolverChoice<'_>,
     options: &PsOptions,
     near: Option<ps::NearField<'_>>,
+    cfa: Option<ps::CfaField<'_>>,
     progress: &Progress<'_>,
 ) -> Result<PsResult, CliError> {
     match solver {
-        SolverChoice::Plugin(p) if near.is_none() => crate::plugins::solve(
+        SolverChoice::Plugin(p) if near.is_none() && cfa.is_none() => crate::plugins::solve(
             p,
             options.solver,
             band.view(),
@@ -216,6 +223,7 @@ fn solve_band(
                 calibration,
                 mask,
                 near,
+                cfa,
             };
             ps::solve(&input, options, progress).map_err(CliError::from)
         }

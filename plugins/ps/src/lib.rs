@@ -102,6 +102,7 @@ impl Solver for PsSolver {
             calibration: calibration.as_ref(),
             mask: mask.as_deref(),
             near: None,
+            cfa: None,
         };
         let options = PsOptions {
             solver: self.0,
