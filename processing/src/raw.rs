@@ -325,8 +325,8 @@ fn bin_half(m: &Mosaic) -> Decoded {
                                 }
                             }
                         }
-                        if n > 0 {
-                            v = Some(if clipped { u16::MAX } else { (sum / n) as u16 });
+                        if let Some(mean) = sum.checked_div(n) {
+                            v = Some(if clipped { u16::MAX } else { mean as u16 });
                             break;
                         }
                     }

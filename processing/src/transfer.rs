@@ -576,15 +576,12 @@ pub fn exif_color_space(tiff: &[u8]) -> (Option<u16>, Option<String>) {
     let Some(ifd0) = u32_at(4).map(|o| o as usize) else {
         return (None, None);
     };
-    let Some(exif_ifd) = find(ifd0, 0x8769)
-        .and_then(|v| u32_at(v))
-        .map(|o| o as usize)
-    else {
+    let Some(exif_ifd) = find(ifd0, 0x8769).and_then(&u32_at).map(|o| o as usize) else {
         return (None, None);
     };
-    let space = find(exif_ifd, 0xA001).and_then(|v| u16_at(v));
+    let space = find(exif_ifd, 0xA001).and_then(&u16_at);
     let interop = find(exif_ifd, 0xA005)
-        .and_then(|v| u32_at(v))
+        .and_then(&u32_at)
         .and_then(|o| find(o as usize, 0x0001))
         .and_then(|v| tiff.get(v..v + 3))
         .map(|b| String::from_utf8_lossy(b).into_owned());

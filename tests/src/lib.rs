@@ -184,6 +184,41 @@ impl Fixture {
         self.dir.path().join(rel)
     }
 
+    /// Runs `process` on the capture, calibrated by its white sheet, into
+    /// `out` (inside the fixture's folder) with `extra` flags.
+    #[must_use]
+    pub fn process_white<S: AsRef<std::ffi::OsStr>>(
+        &self,
+        out: &str,
+        extra: &[S],
+    ) -> (Output, PathBuf) {
+        let out = self.path(out);
+        let white = self.white_lp.parent().expect("white folder");
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "process".as_ref(),
+            self.capture_lp.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--white".as_ref(),
+            white.as_os_str(),
+            "--quiet".as_ref(),
+        ];
+        args.extend(extra.iter().map(AsRef::as_ref));
+        (wedgelight(&args), out)
+    }
+
+    /// [`Fixture::process_white`], which must succeed; returns the output folder.
+    #[must_use]
+    pub fn process_white_ok<S: AsRef<std::ffi::OsStr>>(&self, out: &str, extra: &[S]) -> PathBuf {
+        let (run, out) = self.process_white(out, extra);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        out
+    }
+
     /// Mean angular error in degrees of `normals.exr` in `out` over the tablet.
     #[must_use]
     pub fn error_deg(&self, out: &Path) -> f64 {

@@ -6,7 +6,7 @@ use std::ffi::OsStr;
 use wedgelight::commands::demo::FrameFormat;
 use wedgelight_processing::sim::{CaptureOptions, NearLights, TabletSpec, VirtualTablet};
 use wedgelight_processing::stack::SampleDepth;
-use wedgelight_tests::{assert_one_sentence_error, wedgelight, Fixture};
+use wedgelight_tests::{assert_one_sentence_error, Fixture};
 
 const FIELD_MM: f32 = 100.0;
 const RADIUS_MM: f32 = 500.0;
@@ -48,18 +48,7 @@ fn process(
     out: &str,
     extra: &[&OsStr],
 ) -> (std::process::Output, std::path::PathBuf) {
-    let out = fx.path(out);
-    let mut args: Vec<&OsStr> = vec![
-        OsStr::new("process"),
-        fx.capture_lp.as_os_str(),
-        OsStr::new("--out"),
-        out.as_os_str(),
-        OsStr::new("--white"),
-        fx.white_lp.parent().expect("white folder").as_os_str(),
-        OsStr::new("--quiet"),
-    ];
-    args.extend_from_slice(extra);
-    (wedgelight(&args), out)
+    fx.process_white(out, extra)
 }
 
 fn report(out: &std::path::Path) -> serde_json::Value {

@@ -18,24 +18,7 @@ fn options() -> CaptureOptions {
 }
 
 fn process(fx: &Fixture, out: &str, extra: &[&str]) -> PathBuf {
-    let out = fx.path(out);
-    let mut args: Vec<&OsStr> = vec![
-        OsStr::new("process"),
-        fx.capture_lp.as_os_str(),
-        OsStr::new("--out"),
-        out.as_os_str(),
-        OsStr::new("--white"),
-        fx.white_lp.parent().expect("white folder").as_os_str(),
-        OsStr::new("--quiet"),
-    ];
-    args.extend(extra.iter().map(OsStr::new));
-    let run = wedgelight(&args);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    out
+    fx.process_white_ok(out, extra)
 }
 
 /// Mean error of a half-resolution normal map against the truth binned 2x2.

@@ -19,23 +19,7 @@ fn options(depth: SampleDepth) -> CaptureOptions {
 }
 
 fn process(fx: &Fixture, out: &str, extra: &[&str]) -> serde_json::Value {
-    let out = fx.path(out);
-    let mut args: Vec<&OsStr> = vec![
-        OsStr::new("process"),
-        fx.capture_lp.as_os_str(),
-        OsStr::new("--out"),
-        out.as_os_str(),
-        OsStr::new("--white"),
-        fx.white_lp.parent().expect("white folder").as_os_str(),
-        OsStr::new("--quiet"),
-    ];
-    args.extend(extra.iter().map(OsStr::new));
-    let run = wedgelight(&args);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let out = fx.process_white_ok(out, extra);
     let text = std::fs::read_to_string(out.join("report.json")).expect("report.json");
     serde_json::from_str(&text).expect("report JSON")
 }

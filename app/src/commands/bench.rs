@@ -91,12 +91,15 @@ fn cpu_model() -> String {
 }
 
 fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
+    let kind = match set.jpeg {
+        Some(q) => format!("sRGB JPEGs (quality {q})"),
+        None => format!("{}-bit PNGs", set.bits),
+    };
     eprintln!(
-        "Generating {} simulated {}x{} RGB {}-bit PNGs in {} (once; later runs reuse them)...",
+        "Generating {} simulated {}x{} RGB {kind} in {} (once; later runs reuse them)...",
         set.images,
         set.width,
         set.height,
-        set.bits,
         dir.display()
     );
     let t = Instant::now();
@@ -118,6 +121,9 @@ fn generate(dir: &Path, set: &DataSet) -> Result<(), CliError> {
     // larger sets have no cast shadows (sheen, noise and the rest stay).
     let large = set.width * set.height > 4_000_000;
     options.shadows &= !large;
+    // Distant lights: the speed bars are about decoding and solving; the
+    // near-light model's passes are measured by the tests' accuracy runs.
+    options.near_lights = None;
     // Default PNG compression, as cameras and RTIBuilder write them; fast
     // compression above 4 MP, where the default would take most of an hour.
     let format = match set.jpeg {
@@ -164,8 +170,8 @@ fn ensure_dataset(args: &BenchArgs) -> Result<(), CliError> {
         height: args.height,
         bits: args.bits,
         jpeg: args.jpeg,
-        // 3: PNG frames carry a gAMA chunk of 1.0.
-        generator: 3,
+        // 3: PNG frames carry a gAMA chunk of 1.0; 4: distant lights.
+        generator: 4,
     };
     std::fs::create_dir_all(&args.dir).map_err(|e| {
         CliError::new(format!(
