@@ -40,10 +40,12 @@ pub type ProgressFn = dyn Fn(&str, usize, usize) + Send + Sync;
 pub const MESH_VERTEX_BUDGET: usize = 4_000_000;
 
 /// Solve passes under near lights, at most: the first on the object plane,
-/// then at the heights each pass integrates.
-pub const NEAR_MAX_PASSES: usize = 4;
-/// The normals have settled when a pass moves them by less than this on average.
-pub const NEAR_SETTLED_DEG: f64 = 0.005;
+/// then at the heights each pass integrates. Each costs a whole solve; on
+/// the simulated tablets the third moves the normals by 0.005 deg or less.
+pub const NEAR_MAX_PASSES: usize = 3;
+/// The normals have settled when a pass moves them by less than this on
+/// average (a twentieth of the first correction on the simulated tablets).
+pub const NEAR_SETTLED_DEG: f64 = 0.02;
 
 /// Everything a run of the pipeline takes.
 #[derive(Clone, Default)]
