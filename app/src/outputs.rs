@@ -17,12 +17,16 @@ pub struct Staged {
     /// (temporary, final) paths, in commit order.
     files: Vec<(PathBuf, PathBuf)>,
     committed: bool,
+    /// This run made the folder: a failed run takes it away again if it is
+    /// still empty, so that a bad input leaves nothing behind.
+    created: bool,
 }
 
 impl Staged {
     /// Creates `dir` if needed and checks that it can be written, before any
     /// long computation starts.
     pub fn new(dir: &Path) -> Result<Self, CliError> {
+        let created = !dir.exists();
         std::fs::create_dir_all(dir).map_err(|e| {
             CliError::new(format!(
                 "output folder {} cannot be created: {e}",
@@ -41,6 +45,7 @@ impl Staged {
             dir: dir.to_path_buf(),
             files: Vec::new(),
             committed: false,
+            created,
         })
     }
 
@@ -111,6 +116,10 @@ impl Drop for Staged {
         if !self.committed {
             for (tmp, _) in &self.files {
                 let _ = std::fs::remove_file(tmp);
+            }
+            if self.created {
+                // Fails, as it should, when anything else is in it.
+                let _ = std::fs::remove_dir(&self.dir);
             }
         }
     }

@@ -101,7 +101,7 @@ fn truncated_and_unsupported_raws_are_one_sentence_naming_the_file() {
         .to_string_lossy()
         .into_owned();
     assert_one_sentence_error(&run, &name);
-    assert!(!out.join("normals.exr").exists());
+    assert!(!out.exists(), "a failed run left its output folder behind");
 
     // A TIFF-based RAW from a maker the decoder does not know.
     let mut foreign = bytes.clone();
