@@ -1183,6 +1183,32 @@ mod tests {
         }
     }
 
+    #[test]
+    fn a_jpeg_with_an_adobe_rgb_profile_is_linearised_by_it() {
+        use image::ImageEncoder;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("adobe.jpg");
+        let mut bytes = Vec::new();
+        let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 95);
+        enc.set_icc_profile(ColorProfile::new_adobe_rgb().encode().unwrap())
+            .unwrap();
+        enc.write_image(&[128u8; 16 * 8 * 3], 16, 8, image::ExtendedColorType::Rgb8)
+            .unwrap();
+        std::fs::write(&p, bytes).unwrap();
+        let tags = read_tags(&p).unwrap();
+        assert_eq!((tags.format, tags.bits), ("JPEG", 8));
+        let c = decide(&tags, TransferRequest::Auto, "");
+        assert!(matches!(c.transfer, Transfer::Icc(_)), "{c:?}");
+        assert!(c.reason.contains("embedded ICC profile"), "{}", c.reason);
+        // A dark code through Adobe RGB's 2.2 curve, not sRGB's (which is
+        // half as steep there: 0.0037 against 0.0070).
+        let code = 20.0f32 / 255.0;
+        let lin = f32::from(c.transfer.lut_u16(3, 256)[0][20]) / 65535.0;
+        let adobe = code.powf(ADOBE_RGB_GAMMA);
+        assert!((lin - adobe).abs() < 0.05 * adobe, "{lin} vs {adobe}");
+        assert!((lin / srgb_to_linear(code) - 1.0).abs() > 0.3, "{lin}");
+    }
+
     proptest! {
         #[test]
         fn header_parsers_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..400)) {
