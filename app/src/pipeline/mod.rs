@@ -286,7 +286,14 @@ pub fn run_with_stack(
     let limit = opts.memory_limit_bytes.unwrap_or_else(default_memory_limit);
     let budget = Budget {
         limit_bytes: limit,
-        per_pixel_bytes: per_pixel_bytes(opts),
+        per_pixel_bytes: per_pixel_bytes(opts)
+            + if near.is_some() {
+                // A pass's whole PsResult beside the last one (30 bytes a
+                // pixel), the heights (4) and the Poisson solver's arrays (32).
+                30 + 4 + 32
+            } else {
+                0
+            },
         force_bands: false,
     };
     let preloaded = preloaded
