@@ -95,12 +95,8 @@ fn decode_with_pattern(
     })?;
     let fail = |why: String| StackError::Decode(path.to_path_buf(), why);
     let cpp = raw.cpp.max(1);
-    let (full_w, full_h) = (raw.width / cpp.max(1), raw.height);
-    let (full_w, full_h) = if raw.width % cpp == 0 && cpp > 1 {
-        (full_w, full_h)
-    } else {
-        (raw.width, raw.height)
-    };
+    // rawler's width is in pixels; the data hold `cpp` samples a pixel.
+    let (full_w, full_h) = (raw.width, raw.height);
     let samples: Vec<f32> = match &raw.data {
         rawler::RawImageData::Integer(v) => v.iter().map(|&x| f32::from(x)).collect(),
         rawler::RawImageData::Float(v) => v.clone(),
@@ -368,6 +364,16 @@ impl Default for DngSensor {
 /// less the preview and the colour profile.
 #[must_use]
 pub fn dng_bytes(mosaic: &[u16], width: usize, height: usize, sensor: &DngSensor) -> Vec<u8> {
+    dng_with(mosaic, width, height, 1, sensor)
+}
+
+/// [`dng_bytes`] of demosaiced linear RGB (`LinearRaw`, three samples a pixel).
+#[must_use]
+pub fn linear_dng_bytes(rgb: &[u16], width: usize, height: usize, sensor: &DngSensor) -> Vec<u8> {
+    dng_with(rgb, width, height, 3, sensor)
+}
+
+fn dng_with(samples: &[u16], width: usize, height: usize, cpp: u16, sensor: &DngSensor) -> Vec<u8> {
     // TIFF field types.
     const BYTE: u16 = 1;
     const ASCII: u16 = 2;
@@ -387,20 +393,26 @@ pub fn dng_bytes(mosaic: &[u16], width: usize, height: usize, sensor: &DngSensor
             .flat_map(|(n, d)| n.to_le_bytes().into_iter().chain(d.to_le_bytes()))
             .collect::<Vec<u8>>()
     };
-    let image_bytes = (width * height * 2) as u32;
+    let image_bytes = (width * height * 2 * usize::from(cpp)) as u32;
+    let photometric = if cpp == 1 { 32803 } else { 34892 };
     // (tag, type, count, value bytes); the strip offset is patched below.
     let mut entries: Vec<(u16, u16, u32, Vec<u8>)> = vec![
         (254, LONG, 1, longs(&[0])),
         (256, LONG, 1, longs(&[width as u32])),
         (257, LONG, 1, longs(&[height as u32])),
-        (258, SHORT, 1, shorts(&[16])),
+        (
+            258,
+            SHORT,
+            u32::from(cpp),
+            shorts(&vec![16; usize::from(cpp)]),
+        ),
         (259, SHORT, 1, shorts(&[1])),
-        (262, SHORT, 1, shorts(&[32803])),
+        (262, SHORT, 1, shorts(&[photometric])),
         (271, ASCII, 0, ascii(&sensor.make)),
         (272, ASCII, 0, ascii(&sensor.model)),
         (273, LONG, 1, longs(&[0])),
         (274, SHORT, 1, shorts(&[1])),
-        (277, SHORT, 1, shorts(&[1])),
+        (277, SHORT, 1, shorts(&[cpp])),
         (278, LONG, 1, longs(&[height as u32])),
         (279, LONG, 1, longs(&[image_bytes])),
         (284, SHORT, 1, shorts(&[1])),
@@ -416,7 +428,12 @@ pub fn dng_bytes(mosaic: &[u16], width: usize, height: usize, sensor: &DngSensor
         ),
         (50710, BYTE, 3, vec![0, 1, 2]),
         (50711, SHORT, 1, shorts(&[1])),
-        (50714, SHORT, 1, shorts(&[sensor.black])),
+        (
+            50714,
+            SHORT,
+            u32::from(cpp),
+            shorts(&vec![sensor.black; usize::from(cpp)]),
+        ),
         (50717, LONG, 1, longs(&[u32::from(sensor.white)])),
         (
             50721,
@@ -437,6 +454,10 @@ pub fn dng_bytes(mosaic: &[u16], width: usize, height: usize, sensor: &DngSensor
         (50728, RATIONAL, 3, rationals(&[(1, 1), (1, 1), (1, 1)])),
         (50778, SHORT, 1, shorts(&[21])),
     ];
+    if cpp != 1 {
+        // No filter array: drop its pattern, plane colours and layout.
+        entries.retain(|e| !matches!(e.0, 33421 | 33422 | 50710 | 50711));
+    }
     for e in &mut entries {
         if e.1 == ASCII {
             e.2 = e.3.len() as u32;
@@ -480,7 +501,7 @@ pub fn dng_bytes(mosaic: &[u16], width: usize, height: usize, sensor: &DngSensor
     out.extend_from_slice(&ifd);
     out.extend_from_slice(&extra);
     debug_assert_eq!(out.len(), strip_offset as usize);
-    out.extend(mosaic.iter().flat_map(|s| s.to_le_bytes()));
+    out.extend(samples.iter().flat_map(|s| s.to_le_bytes()));
     out
 }
 
@@ -553,6 +574,44 @@ mod tests {
             "block (1, 1) holds the clipped red"
         );
         assert!(near(hv[3 * 3 + 2], 0.8));
+    }
+
+    #[test]
+    fn a_linear_rgb_dng_keeps_its_width_and_levels() {
+        let (w, h) = (6, 4);
+        let sensor = DngSensor::default();
+        // Each pixel's red encodes its column, green its row.
+        let span = f32::from(sensor.white - sensor.black);
+        let rgb: Vec<u16> = (0..w * h)
+            .flat_map(|p| {
+                let (x, y) = (p % w, p / w);
+                [x as f32 / 8.0, y as f32 / 8.0, 0.5]
+                    .map(|v| sensor.black + (v * span).round() as u16)
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(
+            dir.path(),
+            "rgb.dng",
+            &linear_dng_bytes(&rgb, w, h, &sensor),
+        );
+        let d = decode(&p, false).unwrap();
+        assert_eq!((d.width, d.height, d.channels), (w, h, 3));
+        assert!(cfa_pattern(&p, false).unwrap().is_none());
+        let Planar::U16(v) = &d.pixels else { panic!() };
+        let at = |x: usize, y: usize, c: usize| f32::from(v[(y * w + x) * 3 + c]) / 65534.0;
+        for (x, y) in [(5, 0), (0, 3), (4, 2)] {
+            assert!(
+                (at(x, y, 0) - x as f32 / 8.0).abs() < 2e-4,
+                "red at ({x}, {y})"
+            );
+            assert!(
+                (at(x, y, 1) - y as f32 / 8.0).abs() < 2e-4,
+                "green at ({x}, {y})"
+            );
+        }
+        let half = decode(&p, true).unwrap();
+        assert_eq!((half.width, half.height), (w / 2, h / 2));
     }
 
     #[test]
