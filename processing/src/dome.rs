@@ -210,6 +210,19 @@ fn check_count(path: &Path, found: usize, expected: usize) -> Result<(), DomeErr
 }
 
 impl NearGeometry {
+    /// The geometry of LEDs `leds` (indices into these), in that order;
+    /// `None` if one is out of range.
+    #[must_use]
+    pub fn subset(&self, leds: &[usize]) -> Option<Self> {
+        Some(Self {
+            leds_mm: leds
+                .iter()
+                .map(|&l| self.leds_mm.get(l).copied())
+                .collect::<Option<_>>()?,
+            image_width_mm: self.image_width_mm,
+        })
+    }
+
     /// Millimetres per pixel for images `width` pixels wide.
     #[must_use]
     pub fn mm_per_px(&self, width: usize) -> f64 {

@@ -833,8 +833,9 @@ impl Ctx<'_> {
     fn near_lights(&self, near: &NearField<'_>, p: usize, ns: &mut NearScratch) {
         let li = self.lighting;
         let np = li.padded;
+        // Sized once a thread; the padding stays zero, every light is
+        // rewritten below for each pixel.
         for v in [&mut ns.x, &mut ns.y, &mut ns.z, &mut ns.inv_irradiance] {
-            v.clear();
             v.resize(np, 0.0);
         }
         let (x, y) = (p % self.width, p / self.width + near.row0);

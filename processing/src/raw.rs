@@ -65,6 +65,16 @@ pub fn cfa_pattern(path: &Path, half: bool) -> Result<Option<CfaPattern>, StackE
     Ok(decode_with_pattern(path, half)?.1)
 }
 
+/// The size and format of RAW file `path` as [`decode`] gives it (at half
+/// resolution with `half`), and [`cfa_pattern`]'s pattern: one decode for both.
+pub fn probe(
+    path: &Path,
+    half: bool,
+) -> Result<(crate::stack::ImageInfo, Option<CfaPattern>), StackError> {
+    let (d, pattern) = decode_with_pattern(path, half)?;
+    Ok((d.info(), pattern))
+}
+
 /// A mosaic normalised to 0..=65535 (clipped photosites exactly at 65535),
 /// with each photosite's colour (0 R, 1 G, 2 B).
 struct Mosaic {

@@ -518,27 +518,23 @@ pub(crate) fn decode_file_as(
 /// depth are returned untouched (bit for bit what was stored).
 pub(crate) fn linearise(mut d: Decoded, transfer: &Transfer, storage: SampleDepth) -> Decoded {
     let ch = d.channels;
-    let table = |codes: usize| transfer.lut_u16(ch, codes);
-    let map = |v: &[u16], luts: &[Vec<u16>]| -> Vec<u16> {
+    // Each channel's table, applied to interleaved samples of any integer type.
+    fn map<T: Copy + Into<usize> + Sync>(v: &[T], luts: &[Vec<u16>], ch: usize) -> Vec<u16> {
         let mut out = vec![0u16; v.len()];
         out.par_chunks_mut(ch * 4096)
             .zip(v.par_chunks(ch * 4096))
             .for_each(|(o, i)| {
                 for (k, (o, &s)) in o.iter_mut().zip(i).enumerate() {
-                    *o = luts[k % ch][usize::from(s)];
+                    *o = luts[k % ch][s.into()];
                 }
             });
         out
-    };
+    }
     d.pixels = match d.pixels {
         Planar::U8(v) if transfer.is_linear() && storage == SampleDepth::U8 => Planar::U8(v),
-        Planar::U8(v) => {
-            let luts = table(256);
-            let wide: Vec<u16> = v.iter().map(|&s| u16::from(s)).collect();
-            Planar::U16(map(&wide, &luts))
-        }
+        Planar::U8(v) => Planar::U16(map(&v, &transfer.lut_u16(ch, 256), ch)),
         Planar::U16(v) if transfer.is_linear() => Planar::U16(v),
-        Planar::U16(v) => Planar::U16(map(&v, &table(65536))),
+        Planar::U16(v) => Planar::U16(map(&v, &transfer.lut_u16(ch, 65536), ch)),
         Planar::F32(mut v) => {
             transfer.apply_f32(&mut v, ch);
             Planar::F32(v)
@@ -574,8 +570,10 @@ impl ImageStack {
         progress: &Progress<'_>,
     ) -> Result<Self, StackError> {
         let first = paths.first().ok_or(StackError::Empty)?;
-        let storage = probe_with(first, decoding)?.depth;
-        let head = decode_file_as(first, decoding, 0, storage)?;
+        // The first frame sets the storage depth: decoded once, not probed first.
+        let raw_head = decode_file_opts(first, decoding.raw_half())?;
+        let storage = decoding.storage(raw_head.depth());
+        let head = linearise(raw_head, decoding.transfer(0), storage);
         let mut builder = Builder::new(&head, paths.len())?;
         progress.start("decode", paths.len());
         builder.insert_batch(0, vec![(first.clone(), head)])?;

@@ -412,6 +412,10 @@ pub fn read_tags(path: &Path) -> Result<ColourTags, StackError> {
                 png::BitDepth::Sixteen => 16,
                 _ => 8,
             };
+            let (exif_color_space, exif_interop) = info
+                .exif_metadata
+                .as_deref()
+                .map_or((None, None), exif_color_space);
             Ok(ColourTags {
                 format,
                 bits,
@@ -419,14 +423,8 @@ pub fn read_tags(path: &Path) -> Result<ColourTags, StackError> {
                 icc: info.icc_profile.as_ref().map(|c| c.to_vec()),
                 srgb_chunk: info.srgb.is_some(),
                 file_gamma: info.gama_chunk.map(|g| g.into_value()),
-                exif_color_space: info
-                    .exif_metadata
-                    .as_ref()
-                    .and_then(|e| exif_color_space(e).0),
-                exif_interop: info
-                    .exif_metadata
-                    .as_ref()
-                    .and_then(|e| exif_color_space(e).1),
+                exif_color_space,
+                exif_interop,
             })
         }
         "JPEG" => {

@@ -206,16 +206,11 @@ pub fn calibration_from_folder(
     };
     // Under the near-light model when the dome and camera recorded where
     // the LEDs are (the usable ones, in the light file's order).
-    let leds = manifest.usable_leds();
-    let near = manifest.dome.geometry.as_ref().and_then(|g| {
-        Some(wedgelight_processing::dome::NearGeometry {
-            leds_mm: leds
-                .iter()
-                .map(|&l| g.leds_mm.get(l).copied())
-                .collect::<Option<_>>()?,
-            image_width_mm: g.image_width_mm,
-        })
-    });
+    let near = manifest
+        .dome
+        .geometry
+        .as_ref()
+        .and_then(|g| g.subset(&manifest.usable_leds()));
     let options = WhiteSheetOptions {
         falloff,
         near: near.as_ref(),

@@ -100,19 +100,8 @@ fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
                 .dome
                 .geometry
                 .as_ref()
-                .and_then(|g| subset_geometry(g, &manifest.usable_leds())),
+                .and_then(|g| g.subset(&manifest.usable_leds())),
         }),
-    })
-}
-
-/// The geometry of LEDs `leds` of `g`; `None` if one is out of range.
-fn subset_geometry(g: &NearGeometry, leds: &[usize]) -> Option<NearGeometry> {
-    Some(NearGeometry {
-        leds_mm: leds
-            .iter()
-            .map(|&l| g.leds_mm.get(l).copied())
-            .collect::<Option<_>>()?,
-        image_width_mm: g.image_width_mm,
     })
 }
 
@@ -131,7 +120,7 @@ pub(crate) fn near_geometry(
             DomeGeometry::Directional => None,
             DomeGeometry::Near(g) => {
                 let g = match capture {
-                    Some(c) => subset_geometry(&g, &c.leds).ok_or_else(|| {
+                    Some(c) => g.subset(&c.leds).ok_or_else(|| {
                         CliError::new(format!(
                             "dome file {} has fewer LEDs than the capture uses",
                             path.display()

@@ -17,7 +17,6 @@ use std::time::Instant;
 
 use wedgelight_plugin_api::Kind;
 use wedgelight_processing::bands::{self, Budget, Layout};
-use wedgelight_processing::dome::NearGeometry;
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
 use wedgelight_processing::ptm::PtmFormat;
@@ -231,13 +230,7 @@ pub fn run_with_stack(
     )?;
     // Lights the calibration dropped leave the geometry too.
     let near = match (&calibrated.kept, near) {
-        (Some(kept), Some((g, from))) => Some((
-            NearGeometry {
-                leds_mm: kept.iter().map(|&i| g.leds_mm[i]).collect(),
-                image_width_mm: g.image_width_mm,
-            },
-            from,
-        )),
+        (Some(kept), Some((g, from))) => g.subset(kept).map(|g| (g, from)),
         (_, near) => near,
     };
     let near = near::reconcile(
@@ -259,17 +252,21 @@ pub fn run_with_stack(
     let mut survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
     survey.decoding = survey.decoding.with_raw_half(opts.raw_half);
     warnings.extend(survey.warnings.iter().cloned());
-    let source_info = stack::probe(first)?;
-    let info = stack::probe_with(first, &survey.decoding)?;
+    // The frames as stored, and for demosaiced RAW frames the filter
+    // pattern, each pixel's normal then coming from its own photosite (one
+    // decode of the first RAW frame gives both).
+    let (source_info, cfa) = if wedgelight_processing::raw::is_raw(first) {
+        wedgelight_processing::raw::probe(first, opts.raw_half)?
+    } else {
+        (stack::probe(first)?, None)
+    };
+    let info = stack::ImageInfo {
+        depth: survey.decoding.storage(source_info.depth),
+        ..source_info
+    };
     let display = survey
         .decoding
         .display_encoder(source_info.depth, info.channels);
-    // Demosaiced RAW frames: each pixel's normal from its own photosite.
-    let cfa = if wedgelight_processing::raw::is_raw(first) {
-        wedgelight_processing::raw::cfa_pattern(first, opts.raw_half)?
-    } else {
-        None
-    };
     if directions.len() < 3 {
         return Err(CliError::new(format!(
             "light file {} lists only {} lights, and photometric stereo needs at least 3",
@@ -277,7 +274,7 @@ pub fn run_with_stack(
             directions.len()
         )));
     }
-    if opts.ptm && opts.ptm_jpeg.is_some() && info.width % 8 != 0 {
+    if opts.ptm && opts.ptm_jpeg.is_some() && !info.width.is_multiple_of(8) {
         return Err(CliError::usage(format!(
             "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
             info.width
