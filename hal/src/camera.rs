@@ -76,6 +76,9 @@ pub struct CameraSettings {
     pub gain: f64,
     /// `None` takes the camera's preferred format.
     pub pixel_format: Option<PixelFormat>,
+    /// Lens aperture as an f-number, for cameras that set it (DSLRs);
+    /// `None` leaves it as it is.
+    pub f_number: Option<f64>,
 }
 
 impl Default for CameraSettings {
@@ -84,6 +87,21 @@ impl Default for CameraSettings {
             exposure_ms: None,
             gain: 1.0,
             pixel_format: None,
+            f_number: None,
+        }
+    }
+}
+
+impl CameraSettings {
+    /// The error of a camera that has no aperture to set, when one is asked.
+    pub(crate) fn refuse_f_number(&self, device: &str) -> Result<(), crate::DeviceError> {
+        match self.f_number {
+            Some(f) => Err(crate::DeviceError::new(
+                crate::ErrorKind::InvalidConfiguration,
+                device,
+                format!("the camera cannot set its aperture (asked f/{f}); set it on the lens and leave --f-number out"),
+            )),
+            None => Ok(()),
         }
     }
 }
@@ -101,6 +119,8 @@ pub struct AppliedSettings {
     pub height: u32,
     /// Significant bits per sample.
     pub bits: u8,
+    /// The aperture the camera reports, when it sets one.
+    pub f_number: Option<f64>,
 }
 
 /// One frame request. It names the lit LED so that a simulated camera can
@@ -144,6 +164,10 @@ pub struct FrameMeta {
     /// Counts frames since the camera was opened, from 0.
     pub sequence: u64,
     pub led: Option<usize>,
+    /// The camera's own frame id (GenICam block id), when it numbers frames.
+    pub camera_frame_id: Option<u64>,
+    /// The camera's own timestamp, in ns of its clock, when it gives one.
+    pub camera_timestamp_ns: Option<u64>,
 }
 
 /// A captured frame.
@@ -221,3 +245,22 @@ impl<T: Camera + ?Sized> Camera for Box<T> {
         (**self).field_width_mm()
     }
 }
+
+/// A camera file (RAW or JPEG, as a tethered camera downloads it) decoded
+/// into linear samples.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DecodedFile {
+    pub width: u32,
+    pub height: u32,
+    pub format: PixelFormat,
+    /// Significant bits per sample, left-aligned in 16-bit formats.
+    pub bits: u8,
+    pub data: FrameData,
+}
+
+/// Decodes a downloaded camera file from its bytes and its file name (whose
+/// extension names the format). The app supplies it: the RAW decoder lives
+/// in `processing`, which `hal` does not depend on. The message of an error
+/// is one sentence.
+pub type FileDecoder =
+    std::sync::Arc<dyn Fn(&[u8], &str) -> Result<DecodedFile, String> + Send + Sync>;

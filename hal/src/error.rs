@@ -17,6 +17,8 @@ pub enum ErrorKind {
     Busy,
     /// The request does not fit what the device can do: change the settings.
     InvalidConfiguration,
+    /// The device sent damaged data (lost packets, a cut transfer): take it again.
+    Corrupt,
     /// The operating system failed to talk to the device.
     Io,
     Other,
@@ -26,7 +28,7 @@ impl ErrorKind {
     /// Whether repeating the same call may succeed.
     #[must_use]
     pub fn is_transient(self) -> bool {
-        matches!(self, Self::Timeout | Self::Busy)
+        matches!(self, Self::Timeout | Self::Busy | Self::Corrupt)
     }
 
     /// What to tell a person, in a few words.
@@ -37,6 +39,7 @@ impl ErrorKind {
             Self::Timeout => "retry; if it keeps happening, power-cycle the device",
             Self::Busy => "close the other program using the device, then retry",
             Self::InvalidConfiguration => "change the settings to ones the device supports",
+            Self::Corrupt => "retry; if it keeps happening, check the cable and the network",
             Self::Io => "reconnect the device; check its permissions",
             Self::Other => "retry; if it keeps happening, reconnect the device",
         }
@@ -50,6 +53,7 @@ impl fmt::Display for ErrorKind {
             Self::Timeout => "timeout",
             Self::Busy => "busy",
             Self::InvalidConfiguration => "invalid configuration",
+            Self::Corrupt => "corrupt data",
             Self::Io => "I/O error",
             Self::Other => "other",
         })

@@ -94,13 +94,7 @@ pub fn open_dome(
     ProtocolDome::open(link, &format!("serial:{path}"), options)
 }
 
-/// A serial port the system lists.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct PortInfo {
-    pub path: String,
-    /// `VID:PID` and product for USB adapters.
-    pub usb: Option<String>,
-}
+pub use crate::spec::PortInfo;
 
 /// USB serial ports present: where a dome controller appears. Built-in
 /// ports (`/dev/ttyS*`, which every PC lists whether or not anything is

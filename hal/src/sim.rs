@@ -440,6 +440,7 @@ impl Camera for SimCamera {
     }
 
     fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, DeviceError> {
+        settings.refuse_f_number(SIM_CAMERA_DEVICE)?;
         if let Some(ms) = settings.exposure_ms {
             if !(EXPOSURE_MS_RANGE.0..=EXPOSURE_MS_RANGE.1).contains(&ms) {
                 return Err(Self::err(
@@ -475,6 +476,7 @@ impl Camera for SimCamera {
             width: self.width,
             height: self.height,
             bits,
+            f_number: None,
         };
         self.applied = Some(applied);
         Ok(applied)
@@ -553,6 +555,8 @@ impl Camera for SimCamera {
                 timestamp: SystemTime::now(),
                 sequence: self.sequence,
                 led: request.led,
+                camera_frame_id: None,
+                camera_timestamp_ns: None,
             },
         };
         self.sequence += 1;
@@ -626,6 +630,7 @@ mod tests {
                 exposure_ms: Some(100.0),
                 gain: 1.0,
                 pixel_format: None,
+                f_number: None,
             })
             .expect("cfg");
         assert_eq!(
@@ -647,6 +652,7 @@ mod tests {
             exposure_ms: Some(800.0),
             gain: 2.0,
             pixel_format: Some(PixelFormat::Grey16),
+            f_number: None,
         })
         .expect("cfg");
         let f = cam

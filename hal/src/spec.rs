@@ -2,7 +2,11 @@
 //! the backend a spec names.
 //!
 //! - Domes: `mock[,OPTION...]`, `serial:PATH`, `usb:VID:PID`.
-//! - Cameras: `mock[:WIDTHxHEIGHT][,OPTION...]`, `uvc:INDEX`.
+//! - Cameras: `mock[:WIDTHxHEIGHT][,OPTION...]`, `uvc:INDEX`, `genicam:ID`
+//!   (or `genicam:first`), `gphoto2:MODEL` (or `gphoto2:first`).
+//!
+//! Every spec parses in every build. Opening one whose backend this build
+//! left out (see [`BACKENDS`]) is one sentence that says so.
 //!
 //! Options of the simulated dome: `leds=N`, `dead=I+J...` (LEDs that stay
 //! dark), `faulty=I+J...` (LEDs the dome reports faulty), `silent-after=N`
@@ -13,7 +17,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::Arc;
 
-use crate::camera::Camera;
+use crate::camera::{Camera, FileDecoder};
 use crate::dome::Dome;
 use crate::error::DeviceError;
 use crate::protocol::ProtocolOptions;
@@ -48,6 +52,117 @@ pub enum CameraSpec {
         config: SimCameraConfig,
     },
     Uvc(u32),
+    /// An Aravis device id or address; `None` for the first camera found.
+    Genicam(Option<String>),
+    /// A libgphoto2 model name; `None` for the first camera found.
+    Gphoto2(Option<String>),
+}
+
+/// A hardware backend, and whether this build has it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Backend {
+    /// The cargo feature and the spec prefix (`genicam`).
+    pub name: &'static str,
+    /// What it drives.
+    pub drives: &'static str,
+    pub compiled: bool,
+    /// The Debian packages a build with it needs.
+    pub packages: &'static str,
+}
+
+/// Every backend that needs a system library; the simulated dome and
+/// camera are always built.
+pub const BACKENDS: [Backend; 5] = [
+    Backend {
+        name: "uvc",
+        drives: "UVC (V4L2) cameras",
+        compiled: cfg!(feature = "uvc"),
+        packages: "libclang-dev",
+    },
+    Backend {
+        name: "genicam",
+        drives: "GigE Vision and USB3 Vision cameras (Aravis)",
+        compiled: cfg!(feature = "genicam"),
+        packages: "libaravis-dev libusb-1.0-0-dev",
+    },
+    Backend {
+        name: "gphoto2",
+        drives: "tethered DSLR and mirrorless cameras (libgphoto2)",
+        compiled: cfg!(feature = "gphoto2"),
+        packages: "libgphoto2-dev",
+    },
+    Backend {
+        name: "serial",
+        drives: "domes on a serial port",
+        compiled: cfg!(feature = "serial"),
+        packages: "libudev-dev",
+    },
+    Backend {
+        name: "usb",
+        drives: "domes on USB",
+        compiled: cfg!(feature = "usb"),
+        packages: "libudev-dev",
+    },
+];
+
+/// The error of opening a spec whose backend this build left out.
+#[cfg_attr(
+    all(
+        feature = "uvc",
+        feature = "genicam",
+        feature = "gphoto2",
+        feature = "serial",
+        feature = "usb"
+    ),
+    allow(dead_code)
+)]
+fn left_out(device: &str, backend: &str) -> DeviceError {
+    let packages = BACKENDS
+        .iter()
+        .find(|b| b.name == backend)
+        .map_or("", |b| b.packages);
+    DeviceError::new(
+        crate::error::ErrorKind::InvalidConfiguration,
+        device,
+        format!(
+            "this build of Wedgelight was made without the {backend} backend; install {packages} and build with `--features {backend}`"
+        ),
+    )
+}
+
+/// A camera a backend found.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct CameraInfo {
+    /// The spec that opens it.
+    pub spec: String,
+    pub backend: String,
+    pub name: String,
+    pub description: String,
+}
+
+/// A serial port the system lists.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct PortInfo {
+    pub path: String,
+    /// `VID:PID` and product for USB adapters.
+    pub usb: Option<String>,
+}
+
+/// An attached USB dome.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct UsbDomeInfo {
+    pub spec: String,
+    pub name: String,
+    pub bus: u8,
+    pub address: u8,
+}
+
+/// Parses `VID:PID` in hexadecimal.
+#[must_use]
+pub fn parse_ids(s: &str) -> Option<(u16, u16)> {
+    let (v, p) = s.split_once(':')?;
+    let hex = |t: &str| u16::from_str_radix(t.trim_start_matches("0x"), 16).ok();
+    Some((hex(v)?, hex(p)?))
 }
 
 /// A spec that does not parse; the message is one sentence.
@@ -110,7 +225,7 @@ impl FromStr for DomeSpec {
             return Ok(Self::Serial(path.to_owned()));
         }
         if let Some(ids) = spec.strip_prefix("usb:") {
-            let (vid, pid) = crate::usb::parse_ids(ids).ok_or_else(|| {
+            let (vid, pid) = parse_ids(ids).ok_or_else(|| {
                 SpecError(format!(
                     "dome spec `{spec}` needs hexadecimal IDs, such as usb:1209:d07e"
                 ))
@@ -150,6 +265,22 @@ impl FromStr for CameraSpec {
     type Err = SpecError;
 
     fn from_str(spec: &str) -> Result<Self, SpecError> {
+        for (prefix, what) in [("genicam:", "Aravis device id"), ("gphoto2:", "camera model")] {
+            if let Some(name) = spec.strip_prefix(prefix) {
+                let name = name.trim();
+                if name.is_empty() {
+                    return Err(SpecError(format!(
+                        "camera spec `{spec}` needs a {what} as `wedgelight devices` lists it, or {prefix}first"
+                    )));
+                }
+                let name = (!name.eq_ignore_ascii_case("first")).then(|| name.to_owned());
+                return Ok(if prefix == "genicam:" {
+                    Self::Genicam(name)
+                } else {
+                    Self::Gphoto2(name)
+                });
+            }
+        }
         if let Some(i) = spec.strip_prefix("uvc:") {
             return i.parse().map(Self::Uvc).map_err(|_| {
                 SpecError(format!(
@@ -159,7 +290,7 @@ impl FromStr for CameraSpec {
         }
         let Some((arg, opts)) = mock_parts(spec) else {
             return Err(SpecError(format!(
-                "camera spec `{spec}` is not one of mock[:WIDTHxHEIGHT], uvc:INDEX"
+                "camera spec `{spec}` is not one of mock[:WIDTHxHEIGHT], uvc:INDEX, genicam:ID, gphoto2:MODEL"
             )));
         };
         let (width, height) = match arg {
@@ -224,8 +355,16 @@ impl DomeSpec {
                 }
                 Box::new(bench.dome(dirs, faults.clone()))
             }
+            #[cfg(feature = "serial")]
             Self::Serial(path) => Box::new(crate::serial::open_dome(path, options)?),
+            #[cfg(not(feature = "serial"))]
+            Self::Serial(path) => return Err(left_out(&format!("serial:{path}"), "serial")),
+            #[cfg(feature = "usb")]
             Self::Usb { vid, pid } => Box::new(crate::usb::open_dome(*vid, *pid, options)?),
+            #[cfg(not(feature = "usb"))]
+            Self::Usb { vid, pid } => {
+                return Err(left_out(&format!("usb:{vid:04x}:{pid:04x}"), "usb"))
+            }
         })
     }
 }
@@ -236,6 +375,17 @@ impl CameraSpec {
         matches!(self, Self::Mock { .. })
     }
 
+    /// The name of the backend that opens it (`mock` for the simulated camera).
+    #[must_use]
+    pub fn backend(&self) -> &'static str {
+        match self {
+            Self::Mock { .. } => "mock",
+            Self::Uvc(_) => "uvc",
+            Self::Genicam(_) => "genicam",
+            Self::Gphoto2(_) => "gphoto2",
+        }
+    }
+
     /// Opens the camera. A simulated one joins `bench` and photographs the
     /// scene `scene` builds for its size.
     pub fn open(
@@ -243,32 +393,89 @@ impl CameraSpec {
         bench: &SimBench,
         scene: impl FnOnce(u32, u32) -> Arc<dyn Scene>,
     ) -> Result<DynCamera, DeviceError> {
+        self.open_with(bench, scene, None)
+    }
+
+    /// As [`open`](Self::open); a tethered camera decodes the files it
+    /// downloads (RAW) with `files`, JPEG only without it.
+    #[cfg_attr(not(feature = "gphoto2"), allow(unused_variables))]
+    pub fn open_with(
+        &self,
+        bench: &SimBench,
+        scene: impl FnOnce(u32, u32) -> Arc<dyn Scene>,
+        files: Option<FileDecoder>,
+    ) -> Result<DynCamera, DeviceError> {
         Ok(match self {
             Self::Mock {
                 width,
                 height,
                 config,
             } => Box::new(bench.camera(scene(*width, *height), config.clone())),
+            #[cfg(feature = "uvc")]
             Self::Uvc(i) => Box::new(crate::uvc::UvcCamera::open(*i)?),
+            #[cfg(not(feature = "uvc"))]
+            Self::Uvc(i) => return Err(left_out(&format!("uvc:{i}"), "uvc")),
+            #[cfg(feature = "genicam")]
+            Self::Genicam(id) => Box::new(crate::genicam::GenicamCamera::open(id.as_deref())?),
+            #[cfg(not(feature = "genicam"))]
+            Self::Genicam(id) => {
+                return Err(left_out(
+                    &format!("genicam:{}", id.as_deref().unwrap_or("first")),
+                    "genicam",
+                ))
+            }
+            #[cfg(feature = "gphoto2")]
+            Self::Gphoto2(model) => {
+                Box::new(crate::gphoto2::TetheredCamera::open(model.as_deref(), files)?)
+            }
+            #[cfg(not(feature = "gphoto2"))]
+            Self::Gphoto2(model) => {
+                return Err(left_out(
+                    &format!("gphoto2:{}", model.as_deref().unwrap_or("first")),
+                    "gphoto2",
+                ))
+            }
         })
     }
 }
 
-/// Every device found on this machine.
+/// Every device found on this machine, by the backends this build has.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct Discovered {
-    pub cameras: Vec<crate::uvc::UvcInfo>,
-    pub serial_ports: Vec<crate::serial::PortInfo>,
-    pub usb_domes: Vec<crate::usb::UsbDomeInfo>,
+    /// All backends, compiled in or not.
+    pub backends: Vec<Backend>,
+    pub cameras: Vec<CameraInfo>,
+    pub serial_ports: Vec<PortInfo>,
+    pub usb_domes: Vec<UsbDomeInfo>,
 }
 
 /// Looks for cameras and domes; never fails (a missing subsystem is an empty list).
 #[must_use]
 pub fn discover() -> Discovered {
+    #[allow(unused_mut)]
+    let mut cameras = Vec::new();
+    #[cfg(feature = "uvc")]
+    cameras.extend(crate::uvc::list_cameras());
+    #[cfg(feature = "genicam")]
+    cameras.extend(crate::genicam::list_cameras().into_iter().map(|c| CameraInfo {
+        spec: c.spec,
+        backend: "genicam".into(),
+        name: format!("{} {}", c.vendor, c.model).trim().to_owned(),
+        description: format!("{} at {}", c.protocol, c.address),
+    }));
+    #[cfg(feature = "gphoto2")]
+    cameras.extend(crate::gphoto2::list_cameras());
     Discovered {
-        cameras: crate::uvc::list_cameras(),
+        backends: BACKENDS.to_vec(),
+        cameras,
+        #[cfg(feature = "serial")]
         serial_ports: crate::serial::list_ports(),
+        #[cfg(not(feature = "serial"))]
+        serial_ports: Vec::new(),
+        #[cfg(feature = "usb")]
         usb_domes: crate::usb::list_domes(),
+        #[cfg(not(feature = "usb"))]
+        usb_domes: Vec::new(),
     }
 }
 
@@ -343,7 +550,19 @@ mod tests {
         );
         assert_eq!(config.corrupt_frames, vec![5, 9]);
         assert_eq!("uvc:2".parse(), Ok(CameraSpec::Uvc(2)));
+        assert_eq!(
+            "genicam:Aravis-Fake-GV01".parse(),
+            Ok(CameraSpec::Genicam(Some("Aravis-Fake-GV01".into())))
+        );
+        assert_eq!("genicam:first".parse(), Ok(CameraSpec::Genicam(None)));
+        assert_eq!(
+            "gphoto2:Canon EOS 5D Mark III".parse(),
+            Ok(CameraSpec::Gphoto2(Some("Canon EOS 5D Mark III".into())))
+        );
+        assert_eq!("gphoto2:first".parse(), Ok(CameraSpec::Gphoto2(None)));
         for bad in [
+            "genicam:",
+            "gphoto2: ",
             "uvc:",
             "uvc:x",
             "mock:0x0",
@@ -352,6 +571,35 @@ mod tests {
             "webcam",
         ] {
             assert!(bad.parse::<CameraSpec>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn backends_left_out_say_so_in_one_sentence() {
+        let bench = SimBench::new();
+        let scene = |w, h| {
+            Arc::new(crate::sim::GreyCard {
+                width: w,
+                height: h,
+                directions: vec![[0.0, 0.0, 1.0]],
+                albedo: 0.5,
+            }) as Arc<dyn Scene>
+        };
+        for spec in ["uvc:7", "genicam:No-Such-Camera", "gphoto2:No Such Camera"] {
+            let parsed: CameraSpec = spec.parse().expect("parses in every build");
+            let backend = BACKENDS
+                .iter()
+                .find(|b| b.name == parsed.backend())
+                .expect("listed");
+            let Err(e) = parsed.open(&bench, scene) else {
+                panic!("{spec}: there is no such camera here")
+            };
+            assert!(e.to_string().starts_with(&format!("{spec}: ")), "{e}");
+            assert_eq!(
+                e.message.contains("made without"),
+                !backend.compiled,
+                "{spec}: {e}"
+            );
         }
     }
 }

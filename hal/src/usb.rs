@@ -150,12 +150,7 @@ impl ControlPipe for RusbPipe {
     }
 }
 
-/// Parses `VID:PID` in hexadecimal.
-pub fn parse_ids(s: &str) -> Option<(u16, u16)> {
-    let (v, p) = s.split_once(':')?;
-    let hex = |t: &str| u16::from_str_radix(t.trim_start_matches("0x"), 16).ok();
-    Some((hex(v)?, hex(p)?))
-}
+pub use crate::spec::parse_ids;
 
 fn context(device: &str) -> Result<Context, DeviceError> {
     Context::new().map_err(|e| {
@@ -206,14 +201,7 @@ pub fn open_dome(
     ProtocolDome::open(UsbLink::new(RusbPipe { handle }), &device, options)
 }
 
-/// An attached USB dome.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct UsbDomeInfo {
-    pub spec: String,
-    pub name: String,
-    pub bus: u8,
-    pub address: u8,
-}
+pub use crate::spec::UsbDomeInfo;
 
 /// Known domes on the USB buses; empty when there is no USB at all.
 #[must_use]

@@ -24,23 +24,18 @@ const CID_EXPOSURE_AUTO: u128 = 0x009a_0901;
 /// V4L2_CID_EXPOSURE_ABSOLUTE, in 100 µs units.
 const CID_EXPOSURE_ABSOLUTE: u128 = 0x009a_0902;
 
-/// A camera the system lists.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct UvcInfo {
-    pub spec: String,
-    pub name: String,
-    pub description: String,
-}
+use crate::spec::CameraInfo;
 
 /// The V4L2 cameras present; empty when there are none (or no V4L2).
 #[must_use]
-pub fn list_cameras() -> Vec<UvcInfo> {
+pub fn list_cameras() -> Vec<CameraInfo> {
     nokhwa::query(ApiBackend::Video4Linux)
         .unwrap_or_default()
         .into_iter()
         .filter_map(|c| match c.index() {
-            CameraIndex::Index(i) => Some(UvcInfo {
+            CameraIndex::Index(i) => Some(CameraInfo {
                 spec: format!("uvc:{i}"),
+                backend: "uvc".into(),
                 name: c.human_name(),
                 description: c.description().to_owned(),
             }),
@@ -125,6 +120,7 @@ impl UvcCamera {
             width: caps.width,
             height: caps.height,
             bits: 8,
+            f_number: None,
         };
         Ok(Self {
             device,
@@ -147,6 +143,7 @@ impl Camera for UvcCamera {
 
     fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, DeviceError> {
         let dev = self.device.clone();
+        settings.refuse_f_number(&dev)?;
         if let Some(f) = settings.pixel_format {
             if !self.caps.formats.contains(&f) {
                 return Err(DeviceError::new(
@@ -260,6 +257,8 @@ impl Camera for UvcCamera {
                 timestamp,
                 sequence: self.sequence,
                 led: request.led,
+                camera_frame_id: None,
+                camera_timestamp_ns: None,
             },
         };
         self.sequence += 1;

@@ -98,7 +98,9 @@ fn camera_conformance(name: &str, cam: &mut DynCamera) {
     }
 }
 
+#[cfg(feature = "serial")]
 struct Emulator(Child);
+#[cfg(feature = "serial")]
 impl Drop for Emulator {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -106,6 +108,7 @@ impl Drop for Emulator {
     }
 }
 
+#[cfg(feature = "serial")]
 fn emulator() -> (Emulator, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_wedgelight-dome-emulator"))
         .stdout(Stdio::piped())
@@ -153,16 +156,20 @@ fn every_dome_backend_conforms() {
     let mem: DynDome =
         Box::new(ProtocolDome::open(FirmwareLink::new(fw), "memory", opts).expect("memory"));
     domes.push(("protocol over memory".into(), mem));
+    #[cfg(feature = "serial")]
     let (_emu, path) = emulator();
-    let serial = format!("serial:{path}");
-    domes.push((
-        serial.clone(),
-        serial
-            .parse::<DomeSpec>()
-            .expect("spec")
-            .open(&bench, opts)
-            .expect("serial"),
-    ));
+    #[cfg(feature = "serial")]
+    {
+        let serial = format!("serial:{path}");
+        domes.push((
+            serial.clone(),
+            serial
+                .parse::<DomeSpec>()
+                .expect("spec")
+                .open(&bench, opts)
+                .expect("serial"),
+        ));
+    }
     if hardware() {
         let specs: Vec<String> = match std::env::var("WEDGELIGHT_DOME") {
             Ok(s) => vec![s],
@@ -222,6 +229,157 @@ fn every_camera_backend_conforms() {
         println!("camera backend: {name}");
         camera_conformance(&name, &mut cam);
     }
+}
+
+/// The fake GigE Vision camera of Debian's aravis-tools, serving on the
+/// loopback interface for as long as this lives.
+#[cfg(feature = "genicam")]
+mod fake_gv {
+    use super::*;
+
+    pub struct FakeGv(Child);
+    impl Drop for FakeGv {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+
+    /// One fake camera at a time: they all listen on 127.0.0.1:3956.
+    pub static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    /// Starts it with `extra` arguments, and waits until Aravis sees it.
+    pub fn start(extra: &[&str]) -> FakeGv {
+        let child = Command::new("arv-fake-gv-camera-0.8")
+            .args(["-i", "127.0.0.1", "-s", "WL01"])
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("arv-fake-gv-camera-0.8 must be installed (Debian package aravis-tools)");
+        let fake = FakeGv(child);
+        for _ in 0..100 {
+            if wedgelight_hal::genicam::list_cameras()
+                .iter()
+                .any(|c| c.id == "Aravis-Fake-WL01")
+            {
+                return fake;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        panic!("the fake GigE Vision camera did not appear on 127.0.0.1");
+    }
+}
+
+#[cfg(feature = "genicam")]
+#[test]
+fn the_fake_gige_vision_camera_conforms() {
+    let _one = fake_gv::ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _fake = fake_gv::start(&[]);
+    let bench = SimBench::new();
+    let dirs = wedgelight_hal::geodesic::default_dome();
+    // By the id discovery gives, and by address.
+    for spec in ["genicam:Aravis-Fake-WL01", "genicam:127.0.0.1"] {
+        let mut cam = spec
+            .parse::<CameraSpec>()
+            .expect("spec")
+            .open(&bench, card(dirs.clone()))
+            .expect("the fake camera opens");
+        println!("camera backend: {spec}");
+        camera_conformance(spec, &mut cam);
+    }
+    let mut cam = "genicam:Aravis-Fake-WL01"
+        .parse::<CameraSpec>()
+        .expect("spec")
+        .open(&bench, card(dirs))
+        .expect("opens");
+    let caps = cam.capabilities().expect("caps");
+    assert_eq!(caps.name, "Aravis Fake");
+    // Every format it offers, delivered at its depth.
+    for format in caps.formats.clone() {
+        let a = cam
+            .configure(&CameraSettings {
+                pixel_format: Some(format),
+                exposure_ms: Some(5.0),
+                gain: 2.0,
+                ..CameraSettings::default()
+            })
+            .expect("format");
+        assert_eq!(a.pixel_format, format);
+        assert!((a.exposure_ms.expect("applied") - 5.0).abs() < 0.01);
+        assert!((a.gain - 2.0).abs() < 0.01, "{a:?}");
+        let f = cam.capture(&CaptureRequest::default()).expect("frame");
+        assert!(f.is_consistent() && f.format == format, "{format:?}");
+        assert!(f.meta.camera_frame_id.is_some() && f.meta.camera_timestamp_ns.is_some());
+        assert!(f.mean_fraction() > 0.01, "{format:?}: the fake's pattern is not black");
+    }
+    // Frame ids advance: each frame is a new exposure.
+    let a = cam.capture(&CaptureRequest::default()).expect("a");
+    let b = cam.capture(&CaptureRequest::default()).expect("b");
+    assert!(b.meta.camera_frame_id > a.meta.camera_frame_id);
+    let e = cam
+        .configure(&CameraSettings {
+            exposure_ms: Some(1e9),
+            ..CameraSettings::default()
+        })
+        .expect_err("out of range");
+    assert_eq!(e.kind, ErrorKind::InvalidConfiguration, "{e}");
+    assert!(e.message.contains("outside"), "{e}");
+}
+
+#[cfg(feature = "genicam")]
+#[test]
+fn a_fake_camera_that_dies_is_disconnected_and_lost_packets_are_corrupt_or_resent() {
+    let _one = fake_gv::ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let bench = SimBench::new();
+    let dirs = wedgelight_hal::geodesic::default_dome();
+    let open = || {
+        "genicam:Aravis-Fake-WL01"
+            .parse::<CameraSpec>()
+            .expect("spec")
+            .open(&bench, card(dirs.clone()))
+            .expect("opens")
+    };
+    {
+        // Two packets in a thousand lost. The fake camera does not resend
+        // them, so a frame that misses one is Corrupt (which the session
+        // retakes), never damaged samples.
+        let _lossy = fake_gv::start(&["-r", "2"]);
+        let mut cam = open();
+        cam.configure(&CameraSettings {
+            pixel_format: Some(wedgelight_hal::PixelFormat::Grey8),
+            ..CameraSettings::default()
+        })
+        .expect("configure");
+        let (mut good, mut corrupt) = (0, 0);
+        for _ in 0..20 {
+            match cam.capture(&CaptureRequest::default()) {
+                Ok(f) => {
+                    assert!(f.is_consistent());
+                    good += 1;
+                }
+                Err(e) => {
+                    assert_eq!(e.kind, ErrorKind::Corrupt, "{e}");
+                    corrupt += 1;
+                }
+            }
+        }
+        println!("lossy fake camera: {good} frames complete, {corrupt} corrupt");
+        assert!(good > 0 && corrupt > 0, "{good} good, {corrupt} corrupt");
+    }
+    let fake = fake_gv::start(&[]);
+    let mut cam = open();
+    cam.configure(&CameraSettings {
+        exposure_ms: Some(2.0),
+        ..CameraSettings::default()
+    })
+    .expect("configure");
+    cam.capture(&CaptureRequest::default()).expect("alive");
+    drop(fake);
+    let e = cam
+        .capture(&CaptureRequest::default())
+        .expect_err("the camera is gone");
+    assert_eq!(e.kind, ErrorKind::Disconnected, "{e}");
 }
 
 #[test]

@@ -107,6 +107,13 @@ pub struct CameraRecord {
     pub exposure_ms_applied: Option<f64>,
     pub auto_exposure: bool,
     pub gain: f64,
+    /// The gain asked for (the camera may round it); absent in manifests
+    /// written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain_requested: Option<f64>,
+    /// The aperture the camera reported (tethered cameras that set it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub f_number: Option<f64>,
     /// The frames' transfer function as written (`linear` for every frame
     /// Wedgelight's cameras give), so that nothing is guessed for them;
     /// `None` in manifests written before it was recorded (also linear).
@@ -141,6 +148,12 @@ pub struct FrameRecord {
     /// Why a frame is not `ok`, for a person.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
+    /// The camera's own id and timestamp (ns of its clock) of the frame,
+    /// where it gives them (GenICam).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_frame_id: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_timestamp_ns: Option<u64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -245,6 +258,8 @@ impl Manifest {
                     sequence: None,
                     mean_level: None,
                     note: None,
+                    camera_frame_id: None,
+                    camera_timestamp_ns: None,
                 })
                 .collect(),
         }
@@ -428,6 +443,8 @@ mod tests {
                 exposure_ms_applied: Some(200.0),
                 auto_exposure: true,
                 gain: 1.0,
+                gain_requested: None,
+                f_number: None,
                 transfer: Some("linear".into()),
             },
             &dirs,

@@ -543,6 +543,40 @@ pub(crate) fn linearise(mut d: Decoded, transfer: &Transfer, storage: SampleDept
     d
 }
 
+/// One image in linear light, 16 bits a sample, channels interleaved.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinearImage {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub samples: Vec<u16>,
+}
+
+/// Decodes one camera file into linear light as `process --input-transfer
+/// auto` would: RAW through the RAW path (levels, demosaic), JPEG, PNG and
+/// TIFF by their colour tags. A tethered camera's downloads come this way.
+pub fn decode_linear_u16(path: &Path) -> Result<LinearImage, StackError> {
+    let paths = [path.to_path_buf()];
+    let survey = crate::transfer::survey(&paths, crate::transfer::TransferRequest::Auto, "", "the frame")?;
+    let mut d = decode_file_as(path, &survey.decoding, 0, SampleDepth::U16)?;
+    // A linear 8-bit file is kept at its depth by the decode; widen it.
+    if let Planar::U8(v) = &d.pixels {
+        d.pixels = Planar::U16(v.iter().map(|&s| u16::from(s) * 257).collect());
+    }
+    match d.pixels {
+        Planar::U16(samples) => Ok(LinearImage {
+            width: d.width,
+            height: d.height,
+            channels: d.channels,
+            samples,
+        }),
+        Planar::U8(_) | Planar::F32(_) => Err(StackError::Open(
+            path.to_path_buf(),
+            "a floating-point image is not a camera file".into(),
+        )),
+    }
+}
+
 /// [`probe`], with the size and depth the stack will store the images at under `decoding`.
 pub fn probe_with(path: &Path, decoding: &Decoding) -> Result<ImageInfo, StackError> {
     let mut info = if crate::raw::is_raw(path) {

@@ -57,7 +57,11 @@ pub fn open_devices(
         .directions()
         .map_err(|e| CliError::new(e.to_string()))?;
     let camera = camera_parsed
-        .open(&bench, |w, h| bench::TabletScene::shared(w, h, &directions))
+        .open_with(
+            &bench,
+            |w, h| bench::TabletScene::shared(w, h, &directions),
+            Some(camera_file_decoder()),
+        )
         .map_err(|e| CliError::new(format!("{e}; {}", e.kind.advice())))?;
     Ok(Devices {
         dome,
@@ -65,6 +69,43 @@ pub fn open_devices(
         bench,
         dome_spec: dome_spec.to_owned(),
         camera_spec: camera_spec.to_owned(),
+    })
+}
+
+/// Decodes the files a tethered camera downloads (RAW through
+/// `processing`'s RAW path, JPEG by its colour tags) into linear 16-bit RGB.
+#[must_use]
+pub fn camera_file_decoder() -> wedgelight_hal::FileDecoder {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    std::sync::Arc::new(|bytes: &[u8], name: &str| {
+        // The RAW decoder reads files: a private temporary one, removed after.
+        let safe: String = name
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '_' })
+            .collect();
+        let path = std::env::temp_dir().join(format!(
+            "wedgelight-{}-{}-{safe}",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::Relaxed)
+        ));
+        std::fs::write(&path, bytes)
+            .map_err(|e| format!("cannot hold the downloaded {name} in {}: {e}", path.display()))?;
+        let decoded = wedgelight_processing::stack::decode_linear_u16(&path);
+        let _ = std::fs::remove_file(&path);
+        let img = decoded.map_err(|e| format!("the downloaded {name} does not decode ({e})"))?;
+        let format = match img.channels {
+            1 => wedgelight_hal::PixelFormat::Grey16,
+            3 => wedgelight_hal::PixelFormat::Rgb16,
+            n => return Err(format!("the downloaded {name} has {n} channels, not 1 or 3")),
+        };
+        Ok(wedgelight_hal::DecodedFile {
+            width: img.width as u32,
+            height: img.height as u32,
+            format,
+            bits: 16,
+            data: wedgelight_hal::FrameData::U16(img.samples),
+        })
     })
 }
 

@@ -35,6 +35,8 @@ pub struct SessionOptions {
     pub gain: f64,
     /// `None`: the camera's preferred format.
     pub pixel_format: Option<PixelFormat>,
+    /// Lens aperture, for cameras that set it; `None` leaves it.
+    pub f_number: Option<f64>,
     /// LED drive level.
     pub level: u8,
     /// Wait after lighting an LED before exposing.
@@ -48,7 +50,8 @@ pub struct SessionOptions {
     pub camera_spec: String,
     /// Free-form details for the manifest (museum number, side, operator).
     pub metadata: std::collections::BTreeMap<String, String>,
-    /// Tries per frame when the camera hands back a corrupt one.
+    /// Tries per frame when the camera hands back a corrupt one, or fails
+    /// in a way that a retry may mend (lost packets, a timeout).
     pub frame_attempts: u32,
 }
 
@@ -60,6 +63,7 @@ impl Default for SessionOptions {
             exposure_ms: None,
             gain: 1.0,
             pixel_format: None,
+            f_number: None,
             level: 255,
             settle_ms: 0,
             resume: false,
@@ -261,6 +265,8 @@ fn writer(
                     rec.sequence = Some(frame.meta.sequence);
                     rec.mean_level = Some(mean_level);
                     rec.note = note;
+                    rec.camera_frame_id = frame.meta.camera_frame_id;
+                    rec.camera_timestamp_ns = frame.meta.camera_timestamp_ns;
                     manifest
                         .write(dir)
                         .map_err(|e| format!("cannot save the manifest: {e}"))?;
@@ -362,24 +368,32 @@ fn prepare(
     }
     clean_temporaries(out);
     let mut m = Manifest::read(out).map_err(|e| folder_err(e.to_string()))?;
-    let mismatch = |what: &str, was: String, now: String| {
+    // Each difference is named with how to match it: the devices, or the
+    // settings (which `--resume` alone takes from the manifest).
+    let refuse = |what: String, fix: &str| {
         folder_err(format!(
-            "cannot resume the capture in {}: it was taken with {what} {was}, and now it is {now}; reconnect the same devices",
+            "cannot resume the capture in {}: {what}; {fix}",
             out.display()
         ))
     };
+    const SAME_SETTINGS: &str =
+        "run `capture --out DIR --resume` without setting flags to take the capture's own";
     if m.subject != opts.subject {
-        return Err(mismatch(
-            "subject",
-            format!("{:?}", m.subject),
-            format!("{:?}", opts.subject),
+        return Err(refuse(
+            format!(
+                "it is a {:?} capture, not a {:?} one",
+                m.subject, opts.subject
+            ),
+            "resume it with the command that began it (capture or calibrate)",
         ));
     }
     if m.dome.led_count != dome.led_count || m.dome.model != dome.model {
-        return Err(mismatch(
-            "the dome",
-            format!("{} ({} LEDs)", m.dome.model, m.dome.led_count),
-            format!("{} ({} LEDs)", dome.model, dome.led_count),
+        return Err(refuse(
+            format!(
+                "it was taken with the dome {} ({} LEDs), and the dome now is {} ({} LEDs)",
+                m.dome.model, m.dome.led_count, dome.model, dome.led_count
+            ),
+            &format!("connect the dome it was taken with ({})", m.dome.spec),
         ));
     }
     for (f, d) in m.frames.iter().zip(directions) {
@@ -390,46 +404,90 @@ fn prepare(
         );
         let b = Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32);
         if wedgelight_processing::geometry::angle_deg(a, b) > 0.5 {
-            return Err(mismatch(
-                "LED directions",
-                "as recorded".into(),
-                format!("different at LED {}", f.led),
+            return Err(refuse(
+                format!("the dome reports another direction for LED {}", f.led),
+                &format!(
+                    "connect the dome it was taken with ({}), or recalibrate its geometry",
+                    m.dome.spec
+                ),
             ));
         }
     }
     let c = &m.camera;
-    if (c.width, c.height, c.pixel_format.as_str(), c.bits)
-        != (
-            camera.width,
-            camera.height,
-            camera.pixel_format.as_str(),
-            camera.bits,
-        )
-    {
-        return Err(mismatch(
-            "the camera at",
+    if c.name != camera.name {
+        return Err(refuse(
             format!(
-                "{}x{} {} ({} bits)",
-                c.width, c.height, c.pixel_format, c.bits
+                "it was taken with the camera {} ({}), and the camera now is {}",
+                c.name, c.spec, camera.name
             ),
+            &format!("connect the camera it was taken with ({})", c.spec),
+        ));
+    }
+    if (c.width, c.height) != (camera.width, camera.height) {
+        return Err(refuse(
             format!(
-                "{}x{} {} ({} bits)",
-                camera.width, camera.height, camera.pixel_format, camera.bits
+                "its frames are {}x{}, and the camera now gives {}x{}",
+                c.width, c.height, camera.width, camera.height
+            ),
+            "set the camera back to the resolution the capture began with",
+        ));
+    }
+    if (c.pixel_format.as_str(), c.bits) != (camera.pixel_format.as_str(), camera.bits) {
+        return Err(refuse(
+            format!(
+                "its frames are {} ({} bits), and the camera now gives {} ({} bits)",
+                c.pixel_format, c.bits, camera.pixel_format, camera.bits
+            ),
+            &format!("give --pixel-format {}, or {SAME_SETTINGS}", c.pixel_format),
+        ));
+    }
+    let ms = |v: Option<f64>| v.map_or_else(|| "automatic".to_owned(), |v| format!("{v} ms"));
+    if c.exposure_ms_applied != camera.exposure_ms_applied {
+        let flag = c
+            .exposure_ms_requested
+            .map_or_else(|| "0".to_owned(), |v| v.to_string());
+        return Err(refuse(
+            format!(
+                "it was exposed {}, and the camera now applies {}",
+                ms(c.exposure_ms_applied),
+                ms(camera.exposure_ms_applied)
+            ),
+            &format!("give --exposure-ms {flag}, or {SAME_SETTINGS}"),
+        ));
+    }
+    if (c.gain - camera.gain).abs() > 1e-9 {
+        return Err(refuse(
+            format!(
+                "it was taken at gain {}, and the camera now applies gain {}",
+                c.gain, camera.gain
+            ),
+            &format!(
+                "give --gain {}, or {SAME_SETTINGS}",
+                c.gain_requested.unwrap_or(c.gain)
             ),
         ));
     }
-    if c.exposure_ms_applied != camera.exposure_ms_applied || (c.gain - camera.gain).abs() > 1e-9 {
-        return Err(mismatch(
-            "exposure and gain",
-            format!("{:?} ms, gain {}", c.exposure_ms_applied, c.gain),
-            format!("{:?} ms, gain {}", camera.exposure_ms_applied, camera.gain),
+    if c.f_number != camera.f_number {
+        let f = |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("f/{v}"));
+        return Err(refuse(
+            format!(
+                "it was taken at aperture {}, and the lens is now at {}",
+                f(c.f_number),
+                f(camera.f_number)
+            ),
+            &c.f_number.map_or_else(
+                || SAME_SETTINGS.to_owned(),
+                |v| format!("give --f-number {v}, or {SAME_SETTINGS}"),
+            ),
         ));
     }
     if m.level != opts.level {
-        return Err(mismatch(
-            "LED level",
-            m.level.to_string(),
-            opts.level.to_string(),
+        return Err(refuse(
+            format!(
+                "its LEDs were driven at level {}, not {}",
+                m.level, opts.level
+            ),
+            &format!("give --level {}, or {SAME_SETTINGS}", m.level),
         ));
     }
     // Re-verify every saved frame, in parallel; retake those that fail.
@@ -484,6 +542,7 @@ where
             exposure_ms: opts.exposure_ms,
             gain: opts.gain,
             pixel_format: opts.pixel_format,
+            f_number: opts.f_number,
         })
         .map_err(|e| SessionError {
             kind: Some(e.kind),
@@ -525,6 +584,8 @@ where
         exposure_ms_applied: applied.exposure_ms,
         auto_exposure: applied.auto_exposure,
         gain: applied.gain,
+        gain_requested: Some(opts.gain),
+        f_number: applied.f_number,
         // The HAL's cameras deliver sensor-linear samples.
         transfer: Some("linear".to_owned()),
     };
@@ -710,6 +771,13 @@ where
                         "the camera sent a corrupt frame for LED {led}; taking it again"
                     )));
                 }
+                // Lost packets, a late frame: the same LED is still lit.
+                Err(e) if e.kind.is_transient() => {
+                    last_corrupt = e.to_string();
+                    events(Event::Warning(format!(
+                        "{e}; taking the frame of LED {led} again"
+                    )));
+                }
                 Err(e) => {
                     let _ = dome.all_off();
                     outcome = Err(Stop::Device(e));
@@ -723,9 +791,12 @@ where
         }
         let Some(frame) = frame else {
             outcome = Err(Stop::Device(DeviceError::new(
-                ErrorKind::Other,
+                ErrorKind::Corrupt,
                 &opts.camera_spec,
-                format!("the camera sent only corrupt frames for LED {led} ({last_corrupt})"),
+                format!(
+                    "the camera gave no good frame for LED {led} in {} tries (last: {last_corrupt})",
+                    opts.frame_attempts.max(1)
+                ),
             )));
             break;
         };

@@ -12,32 +12,38 @@ use crate::capture::{hal_subject, open_devices};
 use crate::term::Bar;
 use crate::CliError;
 
-/// The options `capture` and `calibrate` share.
+/// The options `capture` and `calibrate` share. With `--resume`, every one
+/// of them comes from the capture's manifest; a setting given must agree
+/// with it, and a device spec given says where the same device is now.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DeviceArgs {
     /// The dome: mock, serial:PATH or usb:VID:PID.
     #[arg(long)]
-    pub dome: String,
-    /// The camera: mock[:WIDTHxHEIGHT] or uvc:INDEX.
+    pub dome: Option<String>,
+    /// The camera: mock[:WIDTHxHEIGHT], uvc:INDEX, genicam:ID or gphoto2:MODEL.
     #[arg(long)]
-    pub camera: String,
+    pub camera: Option<String>,
     /// Exposure time; 0 (the default) leaves the camera's automatic exposure on.
-    #[arg(long = "exposure-ms", default_value_t = 0.0)]
-    pub exposure_ms: f64,
-    /// Analogue gain (1 = unity).
-    #[arg(long, default_value_t = 1.0)]
-    pub gain: f64,
+    #[arg(long = "exposure-ms")]
+    pub exposure_ms: Option<f64>,
+    /// Analogue gain (1 = unity; for a DSLR, its lowest ISO). Default 1.
+    #[arg(long)]
+    pub gain: Option<f64>,
     /// grey8, rgb8, grey16 or rgb16; default: the camera's preferred format.
     #[arg(long = "pixel-format", value_parser = parse_format)]
     pub pixel_format: Option<PixelFormat>,
-    /// LED drive level, 1 to 255.
-    #[arg(long, default_value_t = 255, value_parser = clap::value_parser!(u8).range(1..))]
-    pub level: u8,
+    /// Lens aperture, for cameras that set it (DSLRs); default: as it is.
+    #[arg(long = "f-number")]
+    pub f_number: Option<f64>,
+    /// LED drive level, 1 to 255 (default 255).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..))]
+    pub level: Option<u8>,
     /// Wait after lighting an LED before exposing, in ms; default 0 for the
     /// simulated dome, 50 for real ones.
     #[arg(long = "settle-ms")]
     pub settle_ms: Option<u64>,
-    /// Continue the interrupted capture in the output folder.
+    /// Continue the interrupted capture in the output folder, with the
+    /// devices and settings its manifest records.
     #[arg(long)]
     pub resume: bool,
     /// No progress bar.
@@ -89,38 +95,91 @@ pub struct CalibrateArgs {
     pub no_falloff: bool,
 }
 
-fn session_options(
-    d: &DeviceArgs,
+/// A setting given on the command line against the one a resumed capture
+/// was taken with: the same, or one sentence naming both and the fix.
+fn agree<T: PartialEq + std::fmt::Display>(
+    flag: &str,
+    given: Option<T>,
+    recorded: T,
     out: &Path,
-    subject: Subject,
-    dome_is_mock: bool,
-) -> SessionOptions {
-    SessionOptions {
+) -> Result<(), CliError> {
+    match given {
+        Some(g) if g != recorded => Err(CliError::usage(format!(
+            "{flag} {g} differs from the {recorded} that the capture in {} was taken with; leave {flag} out to continue with the capture's own, or give {flag} {recorded}",
+            out.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// The session's devices and settings: from the flags for a new capture,
+/// from the manifest (checked against any flags given) for a resumed one.
+fn session_options(d: &DeviceArgs, out: &Path, subject: Subject) -> Result<SessionOptions, CliError> {
+    if let Some(ms) = d.exposure_ms.filter(|ms| !ms.is_finite() || *ms < 0.0) {
+        return Err(CliError::usage(format!(
+            "--exposure-ms {ms} is not a duration; give milliseconds, or 0 for automatic exposure"
+        )));
+    }
+    if let Some(f) = d.f_number.filter(|f| !f.is_finite() || *f <= 0.0) {
+        return Err(CliError::usage(format!(
+            "--f-number {f} is not an aperture; give an f-number such as 8"
+        )));
+    }
+    let defaults = |dome: &str| if dome.starts_with("mock") { 0 } else { 50 };
+    let mut opts = SessionOptions {
         out: out.to_path_buf(),
         subject,
-        exposure_ms: (d.exposure_ms > 0.0).then_some(d.exposure_ms),
-        gain: d.gain,
-        pixel_format: d.pixel_format,
-        level: d.level,
-        settle_ms: d.settle_ms.unwrap_or(if dome_is_mock { 0 } else { 50 }),
         resume: d.resume,
-        calibration: None,
-        dome_spec: d.dome.clone(),
-        camera_spec: d.camera.clone(),
-        metadata: std::collections::BTreeMap::new(),
-        frame_attempts: 3,
+        frame_attempts: 5,
+        ..SessionOptions::default()
+    };
+    if d.resume && Manifest::exists_in(out) {
+        let m = Manifest::read(out)?;
+        let c = &m.camera;
+        let gain = c.gain_requested.unwrap_or(c.gain);
+        let fmt = |f: Option<PixelFormat>| f.map(|f| f.name().to_owned());
+        agree("--exposure-ms", d.exposure_ms, c.exposure_ms_requested.unwrap_or(0.0), out)?;
+        agree("--gain", d.gain, gain, out)?;
+        agree("--pixel-format", fmt(d.pixel_format), c.pixel_format.clone(), out)?;
+        if let Some(f) = c.f_number {
+            agree("--f-number", d.f_number, f, out)?;
+        }
+        agree("--level", d.level, m.level, out)?;
+        agree("--settle-ms", d.settle_ms, m.settle_ms, out)?;
+        opts.dome_spec = d.dome.clone().unwrap_or_else(|| m.dome.spec.clone());
+        opts.camera_spec = d.camera.clone().unwrap_or_else(|| c.spec.clone());
+        opts.exposure_ms = c.exposure_ms_requested;
+        opts.gain = gain;
+        opts.pixel_format = PixelFormat::parse(&c.pixel_format);
+        opts.f_number = c.f_number.or(d.f_number);
+        opts.level = m.level;
+        opts.settle_ms = m.settle_ms;
+        return Ok(opts);
     }
+    let (Some(dome), Some(camera)) = (&d.dome, &d.camera) else {
+        let why = if d.resume {
+            format!("{} holds no capture to resume", out.display())
+        } else {
+            "a capture needs both".to_owned()
+        };
+        return Err(CliError::usage(format!(
+            "{why}; give --dome and --camera (see `wedgelight devices`), or --resume with the --out of an interrupted capture"
+        )));
+    };
+    opts.exposure_ms = d.exposure_ms.filter(|&ms| ms > 0.0);
+    opts.gain = d.gain.unwrap_or(1.0);
+    opts.pixel_format = d.pixel_format;
+    opts.f_number = d.f_number;
+    opts.level = d.level.unwrap_or(255);
+    opts.settle_ms = d.settle_ms.unwrap_or_else(|| defaults(dome));
+    opts.dome_spec.clone_from(dome);
+    opts.camera_spec.clone_from(camera);
+    Ok(opts)
 }
 
 /// Runs a session with a progress bar; warnings go to stderr.
 fn run_session(d: &DeviceArgs, opts: &SessionOptions) -> Result<Summary, CliError> {
-    if !d.exposure_ms.is_finite() || d.exposure_ms < 0.0 {
-        return Err(CliError::usage(format!(
-            "--exposure-ms {} is not a duration; give milliseconds, or 0 for automatic exposure",
-            d.exposure_ms
-        )));
-    }
-    let mut devices = open_devices(&d.dome, &d.camera, hal_subject(opts.subject))?;
+    let mut devices = open_devices(&opts.dome_spec, &opts.camera_spec, hal_subject(opts.subject))?;
     let bar = Bar::new(d.quiet);
     let stage = match opts.subject {
         Subject::Tablet => "capture",
@@ -165,12 +224,7 @@ fn print_summary(s: &Summary, what: &str) {
 }
 
 pub fn capture(args: &CaptureArgs) -> Result<Summary, CliError> {
-    let mut opts = session_options(
-        &args.devices,
-        &args.out,
-        Subject::Tablet,
-        args.devices.dome.starts_with("mock"),
-    );
+    let mut opts = session_options(&args.devices, &args.out, Subject::Tablet)?;
     opts.calibration.clone_from(&args.calibration);
     opts.metadata = args.metadata.iter().cloned().collect();
     let summary = run_session(&args.devices, &opts)?;
@@ -259,12 +313,7 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<LightCalibration, CliError> {
         .frames
         .clone()
         .unwrap_or_else(|| default_frames_dir(&args.out));
-    let opts = session_options(
-        &args.devices,
-        &frames,
-        Subject::WhiteSheet,
-        args.devices.dome.starts_with("mock"),
-    );
+    let opts = session_options(&args.devices, &frames, Subject::WhiteSheet)?;
     let summary = run_session(&args.devices, &opts)?;
     print_summary(&summary, "White sheet");
     let cal = calibration_from_folder(&frames, !args.no_falloff, args.devices.quiet)?;
@@ -289,6 +338,15 @@ pub fn devices(json: bool) -> Result<(), CliError> {
             .map_err(|e| CliError::new(format!("cannot list devices: {e}")))?;
         println!("{text}");
         return Ok(());
+    }
+    println!("Backends in this build:");
+    for b in &found.backends {
+        let state = if b.compiled {
+            "built in".to_owned()
+        } else {
+            format!("left out (needs {}; build with --features {})", b.packages, b.name)
+        };
+        println!("  {:<8} {} — {state}", b.name, b.drives);
     }
     println!("Cameras:");
     for c in &found.cameras {

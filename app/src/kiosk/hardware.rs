@@ -78,11 +78,31 @@ impl KioskApp {
                             }
                         }
                         for c in &found.cameras {
-                            let label = format!("Camera: {}", c.name);
+                            let kind = match c.backend.as_str() {
+                                "genicam" => "machine-vision camera",
+                                "gphoto2" => "tethered DSLR",
+                                _ => "USB camera",
+                            };
+                            let label = format!("Camera: {} ({kind}, {})", c.name, c.description);
                             if theme::choice(ui, hw.camera == c.spec, &label).clicked() {
                                 self.saved.hardware.camera.clone_from(&c.spec);
                                 self.save();
                             }
+                        }
+                        let missing: Vec<&str> = found
+                            .backends
+                            .iter()
+                            .filter(|b| !b.compiled)
+                            .map(|b| b.drives)
+                            .collect();
+                        if !missing.is_empty() {
+                            ui.label(
+                                RichText::new(format!(
+                                    "This build cannot drive {}.",
+                                    missing.join(", ")
+                                ))
+                                .color(theme::MUTED),
+                            );
                         }
                         if theme::button(ui, "Look for devices again", self.side_job.is_none())
                             .clicked()

@@ -201,6 +201,7 @@ pub fn check_exposure(hw: &Hardware, tx: &Sender<JobEvent>) {
                 exposure_ms: (hw.exposure_ms > 0.0).then_some(hw.exposure_ms),
                 gain: 1.0,
                 pixel_format: None,
+                f_number: None,
             })
             .map_err(dev)?;
         d.dome.light(top, 255).map_err(dev)?;

@@ -83,6 +83,9 @@ impl UserError {
                 "The device did not answer in time. Press Retry; if it happens again, switch the dome off and on."
             }
             Some(ErrorKind::Busy) => "Another program is using the device. Close it, then press Retry.",
+            Some(ErrorKind::Corrupt) => {
+                "The camera kept sending damaged frames. Check its cable (or network link), then press Retry."
+            }
             Some(ErrorKind::InvalidConfiguration) => {
                 "The settings do not suit this device. Go back to Hardware or Calibration and change them."
             }

@@ -1,0 +1,662 @@
+//! The GenICam camera backend (`genicam:ID`, `genicam:first`): GigE Vision
+//! and USB3 Vision machine-vision cameras, through Aravis 0.8. No Aravis
+//! type appears in a public signature.
+//!
+//! - Exposure (`ExposureTime`, µs) and gain (`Gain`, in dB where the camera
+//!   says so) are set with their automatic modes off, and read back.
+//! - Pixel formats: Mono8/10/12/14/16, RGB8 and the Bayer ones (8 to 16
+//!   bits), demosaiced here; deeper samples are left-aligned in 16 bits.
+//! - Each frame is a software trigger into a running stream of a few
+//!   buffers, popped with a timeout. A camera without software trigger is
+//!   read one single-frame acquisition at a time.
+//! - A buffer that arrives incomplete (lost packets the resend could not
+//!   recover) is a `Corrupt` error, which the capture session retakes. A
+//!   timeout is `Disconnected` when the camera no longer answers a register
+//!   read, `Timeout` otherwise.
+
+use std::sync::{Mutex, OnceLock};
+use std::time::{Duration, SystemTime};
+
+use aravis::prelude::*;
+use aravis::{Aravis, Auto, BufferStatus, Stream};
+
+use crate::bayer::{self, BayerPattern};
+use crate::camera::{
+    AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, Frame, FrameData,
+    FrameMeta, PixelFormat,
+};
+use crate::error::{DeviceError, ErrorKind, ErrorType};
+
+/// Buffers queued on the stream: enough to absorb a late resend.
+const STREAM_BUFFERS: usize = 4;
+/// How long a frame may take beyond its exposure before it is a timeout.
+const FRAME_SLACK: Duration = Duration::from_secs(3);
+
+/// Aravis's global state (the device list) is initialised once a process.
+static ARAVIS: OnceLock<Option<Mutex<Aravis>>> = OnceLock::new();
+
+/// A camera Aravis lists.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct GenicamInfo {
+    pub spec: String,
+    pub id: String,
+    pub vendor: String,
+    pub model: String,
+    /// `GigEVision` or `USB3Vision`.
+    pub protocol: String,
+    /// The IP address of a GigE Vision camera, the bus path of a USB one.
+    pub address: String,
+}
+
+/// The GenICam cameras present; empty when there are none.
+#[must_use]
+pub fn list_cameras() -> Vec<GenicamInfo> {
+    let Some(Some(aravis)) = Some(ARAVIS.get_or_init(|| Aravis::initialize().ok().map(Mutex::new)))
+    else {
+        return Vec::new();
+    };
+    let Ok(aravis) = aravis.lock() else {
+        return Vec::new();
+    };
+    aravis
+        .get_device_list()
+        .into_iter()
+        .map(|d| {
+            let s = |c: std::ffi::CString| c.to_string_lossy().into_owned();
+            let id = s(d.id);
+            GenicamInfo {
+                spec: format!("genicam:{id}"),
+                id,
+                vendor: s(d.vendor),
+                model: s(d.model),
+                protocol: s(d.protocol),
+                address: s(d.address),
+            }
+        })
+        .collect()
+}
+
+/// How a camera format's samples are laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    Mono,
+    Rgb,
+    Bayer(BayerPattern),
+}
+
+/// A pixel format of the camera's that this backend reads.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Native {
+    /// The GenICam name (`BayerRG12`).
+    name: String,
+    layout: Layout,
+    /// Significant bits of a sample.
+    bits: u8,
+}
+
+impl Native {
+    /// Parses the SFNC names this backend supports; packed formats are not.
+    fn parse(name: &str) -> Option<Self> {
+        let (layout, depth) = if let Some(d) = name.strip_prefix("Mono") {
+            (Layout::Mono, d)
+        } else if let Some(d) = name.strip_prefix("RGB") {
+            (Layout::Rgb, d.strip_suffix("Packed").unwrap_or(d))
+        } else if let Some(rest) = name.strip_prefix("Bayer") {
+            let pattern = match rest.get(..2)? {
+                "RG" => BayerPattern::Rggb,
+                "BG" => BayerPattern::Bggr,
+                "GR" => BayerPattern::Grbg,
+                "GB" => BayerPattern::Gbrg,
+                _ => return None,
+            };
+            (Layout::Bayer(pattern), &rest[2..])
+        } else {
+            return None;
+        };
+        let bits: u8 = depth.parse().ok()?;
+        let ok = match layout {
+            Layout::Rgb => bits == 8,
+            Layout::Mono | Layout::Bayer(_) => matches!(bits, 8 | 10 | 12 | 14 | 16),
+        };
+        ok.then(|| Self {
+            name: name.to_owned(),
+            layout,
+            bits,
+        })
+    }
+
+    /// The format frames are delivered in.
+    fn ours(&self) -> PixelFormat {
+        match (self.layout, self.bits > 8) {
+            (Layout::Mono, false) => PixelFormat::Grey8,
+            (Layout::Mono, true) => PixelFormat::Grey16,
+            (_, false) => PixelFormat::Rgb8,
+            (_, true) => PixelFormat::Rgb16,
+        }
+    }
+
+    /// Bytes of one pixel in the buffer.
+    fn bytes_per_pixel(&self) -> usize {
+        let sample = if self.bits > 8 { 2 } else { 1 };
+        match self.layout {
+            Layout::Rgb => 3 * sample,
+            Layout::Mono | Layout::Bayer(_) => sample,
+        }
+    }
+}
+
+/// For each format we deliver, the camera format that gives it best: the
+/// most bits, and RGB over a mosaic. Our formats in order of preference:
+/// depth first, because the solver works on linear signal.
+fn choose_natives(names: &[String]) -> Vec<(PixelFormat, Native)> {
+    let natives: Vec<Native> = names.iter().filter_map(|n| Native::parse(n)).collect();
+    [
+        PixelFormat::Rgb16,
+        PixelFormat::Grey16,
+        PixelFormat::Rgb8,
+        PixelFormat::Grey8,
+    ]
+    .into_iter()
+    .filter_map(|ours| {
+        natives
+            .iter()
+            .filter(|n| n.ours() == ours)
+            .max_by_key(|n| (n.bits, n.layout == Layout::Rgb))
+            .map(|n| (ours, n.clone()))
+    })
+    .collect()
+}
+
+/// Turns one buffer's bytes into a frame's samples.
+fn samples(
+    native: &Native,
+    bytes: &[u8],
+    width: usize,
+    height: usize,
+) -> Result<FrameData, String> {
+    let expected = width * height * native.bytes_per_pixel();
+    if bytes.len() < expected {
+        return Err(format!(
+            "{} bytes for a {width}x{height} {} image of {expected}",
+            bytes.len(),
+            native.name
+        ));
+    }
+    let bytes = &bytes[..expected];
+    if native.bits <= 8 {
+        return Ok(FrameData::U8(match native.layout {
+            Layout::Bayer(p) => bayer::demosaic(bytes, width, height, p, 255)
+                .ok_or("the mosaic does not match the image size")?,
+            Layout::Mono | Layout::Rgb => bytes.to_vec(),
+        }));
+    }
+    // Unpacked deeper samples are little-endian and right-aligned; ours
+    // are left-aligned, so that full scale is near 65535 at any depth.
+    let shift = 16 - u32::from(native.bits);
+    // Bits above the depth are noise on some cameras: clamp, do not wrap.
+    let max = ((1u32 << native.bits) - 1) as u16;
+    let wide: Vec<u16> = bytes
+        .chunks_exact(2)
+        .map(|b| u16::from_le_bytes([b[0], b[1]]).min(max) << shift)
+        .collect();
+    Ok(FrameData::U16(match native.layout {
+        Layout::Bayer(p) => {
+            bayer::demosaic(&wide, width, height, p, max << shift)
+                .ok_or("the mosaic does not match the image size")?
+        }
+        Layout::Mono | Layout::Rgb => wide,
+    }))
+}
+
+/// A buffer's status, image bytes, size, frame id and timestamp. The image
+/// is read only from a complete buffer (Aravis has none in another).
+fn read_buffer(buffer: &aravis::Buffer) -> (BufferStatus, Vec<u8>, i32, i32, u64, u64) {
+    let status = buffer.status();
+    let complete = status == BufferStatus::Success
+        && buffer.payload_type() == aravis::BufferPayloadType::Image;
+    let (bytes, w, h) = if complete {
+        (buffer.image_data(), buffer.image_width(), buffer.image_height())
+    } else {
+        (Vec::new(), 0, 0)
+    };
+    (status, bytes, w, h, buffer.frame_id(), buffer.timestamp())
+}
+
+/// A stream with its acquisition running.
+struct Streaming {
+    stream: Stream,
+}
+
+/// An opened GenICam camera.
+pub struct GenicamCamera {
+    device: String,
+    camera: aravis::Camera,
+    caps: CameraCapabilities,
+    /// The camera format behind each of ours.
+    natives: Vec<(PixelFormat, Native)>,
+    native: Native,
+    applied: AppliedSettings,
+    /// The camera's gain feature is in dB (SFNC); ours is a factor.
+    gain_db: bool,
+    software_trigger: bool,
+    streaming: Option<Streaming>,
+    sequence: u64,
+}
+
+impl std::fmt::Debug for GenicamCamera {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GenicamCamera")
+            .field("device", &self.device)
+            .field("caps", &self.caps)
+            .finish_non_exhaustive()
+    }
+}
+
+fn err(kind: ErrorKind, device: &str, what: &str, e: &aravis::glib::Error) -> DeviceError {
+    DeviceError::new(kind, device, format!("{what}: {}", e.message()))
+}
+
+fn gain_unit_is_db(camera: &aravis::Camera) -> bool {
+    use aravis::glib::prelude::Cast;
+    camera
+        .device()
+        .and_then(|d| d.feature("Gain"))
+        .and_then(|node| node.dynamic_cast::<aravis::GcFloat>().ok())
+        .and_then(|f| f.unit())
+        .is_some_and(|u| u.trim().eq_ignore_ascii_case("db"))
+}
+
+impl GenicamCamera {
+    /// Opens the camera with Aravis id (or address) `id`, or the first one.
+    pub fn open(id: Option<&str>) -> Result<Self, DeviceError> {
+        let device = format!("genicam:{}", id.unwrap_or("first"));
+        // The device list must be current for an id to resolve.
+        let listed = list_cameras();
+        if id.is_none() && listed.is_empty() {
+            return Err(DeviceError::new(
+                ErrorKind::Disconnected,
+                &device,
+                "no GenICam camera was found (check its cable or network, and that it is on this machine's subnet)",
+            ));
+        }
+        let camera = aravis::Camera::new(id).map_err(|e| {
+            DeviceError::new(
+                ErrorKind::Disconnected,
+                &device,
+                format!("no GenICam camera answers to this id ({})", e.message()),
+            )
+        })?;
+        let dev = device.as_str();
+        if camera.is_gv_device() {
+            // The largest packet the path carries: fewer packets a frame,
+            // so fewer to lose. Failing that, the camera's default stands.
+            let _ = camera.gv_auto_packet_size();
+        }
+        let names: Vec<String> = camera
+            .dup_available_pixel_formats_as_strings()
+            .map_err(|e| err(ErrorKind::Io, dev, "listing pixel formats", &e))?
+            .into_iter()
+            .map(|s| s.to_string())
+            .collect();
+        let natives = choose_natives(&names);
+        let Some((_, preferred)) = natives.first().cloned() else {
+            return Err(DeviceError::new(
+                ErrorKind::InvalidConfiguration,
+                dev,
+                format!(
+                    "the camera offers none of the pixel formats this backend reads (it has {}; Mono8-16, RGB8 and Bayer8-16 are read)",
+                    names.join(", ")
+                ),
+            ));
+        };
+        let (_, _, width, height) = camera
+            .region()
+            .map_err(|e| err(ErrorKind::Io, dev, "reading the image size", &e))?;
+        let exposure_ms_range = camera
+            .is_exposure_time_available()
+            .unwrap_or(false)
+            .then(|| camera.exposure_time_bounds().ok())
+            .flatten()
+            .map(|(lo, hi)| (lo / 1000.0, hi / 1000.0));
+        let gain_db = gain_unit_is_db(&camera);
+        let gain_range = camera
+            .is_gain_available()
+            .unwrap_or(false)
+            .then(|| camera.gain_bounds().ok())
+            .flatten()
+            .map(|(lo, hi)| {
+                if gain_db {
+                    (10f64.powf(lo / 20.0), 10f64.powf(hi / 20.0))
+                } else {
+                    (lo, hi)
+                }
+            });
+        let vendor = camera.vendor_name().map(|s| s.to_string()).unwrap_or_default();
+        let model = camera.model_name().map(|s| s.to_string()).unwrap_or_default();
+        let caps = CameraCapabilities {
+            name: format!("{vendor} {model}").trim().to_owned(),
+            width: width.max(0) as u32,
+            height: height.max(0) as u32,
+            formats: natives.iter().map(|(f, _)| *f).collect(),
+            sensor_bits: preferred.bits,
+            exposure_ms_range,
+            gain_range,
+        };
+        let applied = AppliedSettings {
+            exposure_ms: None,
+            auto_exposure: true,
+            gain: 1.0,
+            pixel_format: preferred.ours(),
+            width: caps.width,
+            height: caps.height,
+            bits: preferred.bits,
+            f_number: None,
+        };
+        Ok(Self {
+            device,
+            camera,
+            caps,
+            natives,
+            native: preferred,
+            applied,
+            gain_db,
+            software_trigger: false,
+            streaming: None,
+            sequence: 0,
+        })
+    }
+
+    fn stop(&mut self) {
+        if let Some(s) = self.streaming.take() {
+            let _ = self.camera.stop_acquisition();
+            drop(s);
+        }
+    }
+
+    fn fail(&self, kind: ErrorKind, message: impl Into<String>) -> DeviceError {
+        DeviceError::new(kind, &self.device, message)
+    }
+
+    /// After a timeout: a camera that no longer answers a register read is gone.
+    fn timeout_or_gone(&self, what: &str) -> DeviceError {
+        match self.camera.region() {
+            Ok(_) => self.fail(ErrorKind::Timeout, format!("{what}: no frame arrived in time")),
+            Err(e) => self.fail(
+                ErrorKind::Disconnected,
+                format!("{what}: the camera stopped answering ({})", e.message()),
+            ),
+        }
+    }
+
+    fn frame_timeout(&self) -> Duration {
+        let exposure = Duration::from_secs_f64(self.applied.exposure_ms.unwrap_or(1000.0) / 1000.0);
+        exposure + FRAME_SLACK
+    }
+
+    fn start_stream(&mut self) -> Result<(), DeviceError> {
+        let dev = self.device.clone();
+        let payload = self
+            .camera
+            .payload()
+            .map_err(|e| err(ErrorKind::Io, &dev, "reading the payload size", &e))?;
+        let stream = self
+            .camera
+            .create_stream()
+            .map_err(|e| err(ErrorKind::Disconnected, &dev, "opening the stream", &e))?;
+        for _ in 0..STREAM_BUFFERS {
+            stream.push_buffer(aravis::Buffer::new_allocate(payload as usize));
+        }
+        self.camera
+            .start_acquisition()
+            .map_err(|e| err(ErrorKind::Disconnected, &dev, "starting the acquisition", &e))?;
+        self.streaming = Some(Streaming { stream });
+        Ok(())
+    }
+
+    /// One buffer, triggered now; its data copied out and the buffer requeued.
+    fn grab(&mut self) -> Result<(BufferStatus, Vec<u8>, i32, i32, u64, u64), DeviceError> {
+        let timeout_us = self.frame_timeout().as_micros() as u64;
+        if !self.software_trigger {
+            let dev = self.device.clone();
+            let buffer = self.camera.acquisition(timeout_us).map_err(|e| {
+                let what = format!("acquiring a frame: {}", e.message());
+                match self.camera.region() {
+                    Ok(_) => self.fail(ErrorKind::Timeout, what),
+                    Err(_) => DeviceError::new(ErrorKind::Disconnected, &dev, what),
+                }
+            })?;
+            return Ok(read_buffer(&buffer));
+        }
+        if self.streaming.is_none() {
+            self.start_stream()?;
+        }
+        let Some(s) = self.streaming.as_ref() else {
+            return Err(self.fail(ErrorKind::Other, "the stream is not running"));
+        };
+        // Frames that arrived before this request belong to no LED.
+        while let Some(stale) = s.stream.try_pop_buffer() {
+            s.stream.push_buffer(stale);
+        }
+        if let Err(e) = self.camera.software_trigger() {
+            return Err(match self.camera.region() {
+                Ok(_) => err(ErrorKind::Io, &self.device, "triggering a frame", &e),
+                Err(_) => err(ErrorKind::Disconnected, &self.device, "triggering a frame", &e),
+            });
+        }
+        let Some(buffer) = s.stream.timeout_pop_buffer(timeout_us) else {
+            return Err(self.timeout_or_gone("waiting for a frame"));
+        };
+        let got = read_buffer(&buffer);
+        s.stream.push_buffer(buffer);
+        Ok(got)
+    }
+}
+
+impl Drop for GenicamCamera {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+impl ErrorType for GenicamCamera {
+    type Error = DeviceError;
+}
+
+impl Camera for GenicamCamera {
+    fn capabilities(&self) -> Result<CameraCapabilities, DeviceError> {
+        Ok(self.caps.clone())
+    }
+
+    fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, DeviceError> {
+        // Formats and triggers change only with the acquisition stopped.
+        self.stop();
+        let dev = self.device.clone();
+        settings.refuse_f_number(&dev)?;
+        let want = settings.pixel_format.unwrap_or(self.caps.formats[0]);
+        let Some((_, native)) = self.natives.iter().find(|(f, _)| *f == want).cloned() else {
+            return Err(self.fail(
+                ErrorKind::InvalidConfiguration,
+                format!(
+                    "the camera cannot deliver {} (it delivers {})",
+                    want.name(),
+                    self.caps
+                        .formats
+                        .iter()
+                        .map(|f| f.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ));
+        };
+        self.camera
+            .set_pixel_format_from_string(&native.name)
+            .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the pixel format", &e))?;
+        match settings.exposure_ms {
+            Some(ms) => {
+                let Some((lo, hi)) = self.caps.exposure_ms_range else {
+                    return Err(self.fail(
+                        ErrorKind::InvalidConfiguration,
+                        "the camera has no exposure time to set; use its automatic exposure (--exposure-ms 0)",
+                    ));
+                };
+                if !(ms.is_finite() && ms >= lo * 0.999 && ms <= hi * 1.001) {
+                    return Err(self.fail(
+                        ErrorKind::InvalidConfiguration,
+                        format!("exposure {ms} ms is outside the camera's {lo} to {hi} ms"),
+                    ));
+                }
+                if self.camera.is_exposure_auto_available().unwrap_or(false) {
+                    self.camera
+                        .set_exposure_time_auto(Auto::Off)
+                        .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "switching off automatic exposure", &e))?;
+                }
+                self.camera
+                    .set_exposure_time((ms * 1000.0).clamp(lo * 1000.0, hi * 1000.0))
+                    .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the exposure", &e))?;
+                let kept = self
+                    .camera
+                    .exposure_time()
+                    .map_err(|e| err(ErrorKind::Io, &dev, "reading the exposure back", &e))?;
+                self.applied.exposure_ms = Some(kept / 1000.0);
+                self.applied.auto_exposure = false;
+            }
+            None => {
+                let auto = self.camera.is_exposure_auto_available().unwrap_or(false)
+                    && self.camera.set_exposure_time_auto(Auto::Continuous).is_ok();
+                self.applied.auto_exposure = auto;
+                // Without an automatic mode, the camera's own setting stands.
+                self.applied.exposure_ms = if auto {
+                    None
+                } else {
+                    self.camera.exposure_time().ok().map(|us| us / 1000.0)
+                };
+            }
+        }
+        let gain = settings.gain;
+        match self.caps.gain_range {
+            None if (gain - 1.0).abs() > 1e-9 => {
+                return Err(self.fail(
+                    ErrorKind::InvalidConfiguration,
+                    "the camera has no gain to set; ask for gain 1",
+                ))
+            }
+            None => self.applied.gain = 1.0,
+            Some((lo, hi)) => {
+                if !(gain.is_finite() && gain >= lo * 0.999 && gain <= hi * 1.001) {
+                    return Err(self.fail(
+                        ErrorKind::InvalidConfiguration,
+                        format!("gain {gain} is outside the camera's {lo:.3} to {hi:.3}"),
+                    ));
+                }
+                if self.camera.is_gain_auto_available().unwrap_or(false) {
+                    self.camera
+                        .set_gain_auto(Auto::Off)
+                        .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "switching off automatic gain", &e))?;
+                }
+                let raw = if self.gain_db { 20.0 * gain.log10() } else { gain };
+                self.camera
+                    .set_gain(raw)
+                    .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the gain", &e))?;
+                let kept = self
+                    .camera
+                    .gain()
+                    .map_err(|e| err(ErrorKind::Io, &dev, "reading the gain back", &e))?;
+                self.applied.gain = if self.gain_db { 10f64.powf(kept / 20.0) } else { kept };
+            }
+        }
+        // One frame per trigger, when the camera can be triggered by software.
+        self.software_trigger = self.camera.is_software_trigger_supported().is_ok()
+            && self.camera.set_trigger("Software").is_ok();
+        let (_, _, w, h) = self
+            .camera
+            .region()
+            .map_err(|e| err(ErrorKind::Disconnected, &dev, "reading the image size", &e))?;
+        self.applied.width = w.max(0) as u32;
+        self.applied.height = h.max(0) as u32;
+        self.applied.pixel_format = native.ours();
+        self.applied.bits = native.bits;
+        self.native = native;
+        Ok(self.applied)
+    }
+
+    fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, DeviceError> {
+        let (status, bytes, w, h, frame_id, timestamp_ns) = self.grab()?;
+        if status != BufferStatus::Success {
+            return Err(self.fail(
+                ErrorKind::Corrupt,
+                format!("frame {frame_id} arrived incomplete ({status:?})"),
+            ));
+        }
+        let (width, height) = (w.max(0) as u32, h.max(0) as u32);
+        let data = samples(&self.native, &bytes, width as usize, height as usize)
+            .map_err(|why| self.fail(ErrorKind::Corrupt, format!("frame {frame_id} is damaged: {why}")))?;
+        let frame = Frame {
+            width,
+            height,
+            format: self.native.ours(),
+            bits: self.native.bits,
+            data,
+            meta: FrameMeta {
+                exposure_ms: self.applied.exposure_ms,
+                gain: self.applied.gain,
+                timestamp: SystemTime::now(),
+                sequence: self.sequence,
+                led: request.led,
+                camera_frame_id: Some(frame_id),
+                camera_timestamp_ns: Some(timestamp_ns),
+            },
+        };
+        self.sequence += 1;
+        Ok(frame)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn formats_parse_and_the_deepest_is_preferred() {
+        let names: Vec<String> = ["Mono8", "Mono12", "Mono12Packed", "BayerRG8", "BayerRG12", "RGB8", "YUV422_8"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        let chosen = choose_natives(&names);
+        let view: Vec<(PixelFormat, &str)> = chosen.iter().map(|(f, n)| (*f, n.name.as_str())).collect();
+        assert_eq!(
+            view,
+            vec![
+                (PixelFormat::Rgb16, "BayerRG12"),
+                (PixelFormat::Grey16, "Mono12"),
+                (PixelFormat::Rgb8, "RGB8"),
+                (PixelFormat::Grey8, "Mono8"),
+            ]
+        );
+        assert!(Native::parse("BayerXY8").is_none() && Native::parse("Mono9").is_none());
+    }
+
+    #[test]
+    fn deep_samples_are_left_aligned_and_short_buffers_refused() {
+        let mono12 = Native::parse("Mono12").expect("format");
+        // 4095 (full scale) and 1, little-endian.
+        let FrameData::U16(v) = samples(&mono12, &[0xff, 0x0f, 0x01, 0x00], 2, 1).expect("ok") else {
+            panic!("16-bit")
+        };
+        assert_eq!(v, vec![65520, 16]);
+        assert!(samples(&mono12, &[0xff, 0x0f, 0x01], 2, 1).is_err());
+        let bayer = Native::parse("BayerGR8").expect("format");
+        let FrameData::U8(rgb) = samples(&bayer, &[10, 20, 30, 40], 2, 2).expect("ok") else {
+            panic!("8-bit")
+        };
+        assert_eq!(rgb.len(), 12);
+        // (0, 0) is green in GRBG: its own 10, red from (1, 0), blue from (0, 1).
+        assert_eq!(&rgb[..3], &[20, 10, 30]);
+    }
+
+    #[test]
+    fn no_camera_by_this_id_is_a_clean_error() {
+        let e = GenicamCamera::open(Some("Wedgelight-No-Such-Camera")).expect_err("absent");
+        assert_eq!(e.kind, ErrorKind::Disconnected);
+        assert!(e.to_string().starts_with("genicam:Wedgelight-No-Such-Camera: "), "{e}");
+    }
+}

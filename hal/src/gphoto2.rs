@@ -1,0 +1,524 @@
+//! The tethered-camera backend (`gphoto2:MODEL`, `gphoto2:first`): DSLR and
+//! mirrorless cameras over USB (PTP), through libgphoto2. No gphoto2 type
+//! appears in a public signature.
+//!
+//! Settings go through the camera's own configuration widgets, whose names
+//! differ by maker; each setting tries the names libgphoto2's drivers use:
+//! - exposure mode to manual (`autoexposuremode`, `expprogram`), focus to
+//!   manual (`focusmode`), where the camera lets software set them; a mode
+//!   dial that is not on M is refused with the fix;
+//! - shutter speed (`shutterspeed`, `shutterspeed2`), the nearest choice;
+//! - ISO (`iso`): gain 1 is the lowest ISO, gain 2 twice it, and so on;
+//! - aperture (`aperture`, `f-number`, `fnumber`), the nearest choice;
+//! - RAW files (`imageformat`, `imagequality`) into the camera's RAM
+//!   (`capturetarget`).
+//!
+//! Each frame is one capture, downloaded and deleted from the camera, with
+//! a bounded wait. RAW files are decoded by the app's [`FileDecoder`]
+//! (`processing`'s RAW path); without one, JPEG through the sRGB curve.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Poll, Wake, Waker};
+use std::time::{Duration, Instant, SystemTime};
+
+use gphoto2::widget::RadioWidget;
+use gphoto2::Context;
+
+use crate::camera::{
+    AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, DecodedFile,
+    FileDecoder, Frame, FrameData, FrameMeta, PixelFormat,
+};
+use crate::error::{DeviceError, ErrorKind, ErrorType};
+use crate::spec::CameraInfo;
+
+/// How long one capture and download may take beyond its exposure.
+const CAPTURE_SLACK: Duration = Duration::from_secs(20);
+/// How long a configuration read or write may take.
+const CONFIG_WAIT: Duration = Duration::from_secs(10);
+
+const MODE_KEYS: [&str; 3] = ["autoexposuremode", "expprogram", "exposureprogram"];
+const MANUAL_MODES: [&str; 3] = ["manual", "m", "m (manual)"];
+const FOCUS_KEYS: [&str; 2] = ["focusmode", "focusmode2"];
+const MANUAL_FOCUS: [&str; 3] = ["manual", "mf", "manual focus"];
+const SHUTTER_KEYS: [&str; 3] = ["shutterspeed", "shutterspeed2", "eosshutterspeed"];
+const ISO_KEYS: [&str; 2] = ["iso", "isospeed"];
+const APERTURE_KEYS: [&str; 3] = ["aperture", "f-number", "fnumber"];
+const FORMAT_KEYS: [&str; 2] = ["imageformat", "imagequality"];
+
+/// Wakes the thread that waits on a libgphoto2 task.
+struct ThreadWaker(std::thread::Thread);
+
+impl Wake for ThreadWaker {
+    fn wake(self: Arc<Self>) {
+        self.0.unpark();
+    }
+}
+
+/// Waits for a libgphoto2 task at most `timeout`; on time out the task is
+/// asked to cancel and `None` returned.
+fn bounded<T: Send + 'static>(mut task: gphoto2::task::Task<T>, timeout: Duration) -> Option<T> {
+    let waker = Waker::from(Arc::new(ThreadWaker(std::thread::current())));
+    let mut cx = std::task::Context::from_waker(&waker);
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Poll::Ready(v) = Pin::new(&mut task).poll(&mut cx) {
+            return Some(v);
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            task.cancel();
+            return None;
+        }
+        std::thread::park_timeout(deadline - now);
+    }
+}
+
+/// The cameras libgphoto2 detects; empty when there are none.
+#[must_use]
+pub fn list_cameras() -> Vec<CameraInfo> {
+    let Ok(ctx) = Context::new() else {
+        return Vec::new();
+    };
+    match bounded(ctx.list_cameras(), CONFIG_WAIT) {
+        Some(Ok(list)) => list
+            .map(|d| CameraInfo {
+                spec: format!("gphoto2:{}", d.model),
+                backend: "gphoto2".into(),
+                name: d.model,
+                description: format!("tethered on {}", d.port),
+            })
+            .collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// Parses a shutter-speed choice (`1/125`, `0.5`, `30"`, `2s`) into ms.
+fn shutter_ms(choice: &str) -> Option<f64> {
+    let t = choice.trim().trim_end_matches(['"', 's']).trim();
+    let seconds = match t.split_once('/') {
+        Some((a, b)) => a.trim().parse::<f64>().ok()? / b.trim().parse::<f64>().ok()?,
+        None => t.parse::<f64>().ok()?,
+    };
+    (seconds.is_finite() && seconds > 0.0).then_some(seconds * 1000.0)
+}
+
+/// Parses an aperture choice (`5.6`, `f/5.6`, `F5.6`).
+fn f_number(choice: &str) -> Option<f64> {
+    let t = choice.trim().trim_start_matches(['f', 'F']).trim_start_matches('/');
+    t.parse::<f64>().ok().filter(|f| *f > 0.0)
+}
+
+/// The choice whose value is nearest `want` on a log scale.
+fn nearest<'a>(choices: &'a [String], want: f64, value: fn(&str) -> Option<f64>) -> Option<(&'a str, f64)> {
+    choices
+        .iter()
+        .filter_map(|c| value(c).map(|v| (c.as_str(), v)))
+        .min_by(|a, b| (a.1 / want).ln().abs().total_cmp(&(b.1 / want).ln().abs()))
+}
+
+/// The choice meaning RAW alone (not RAW + JPEG).
+fn raw_choice(choices: &[String]) -> Option<&str> {
+    choices
+        .iter()
+        .map(String::as_str)
+        .find(|c| {
+            let l = c.to_ascii_lowercase();
+            (l.contains("raw") || l.contains("nef") || l.contains("arw")) && !l.contains('+')
+        })
+}
+
+/// Linearises an 8-bit sRGB JPEG into left-aligned 16-bit samples.
+fn jpeg_linear(bytes: &[u8]) -> Result<DecodedFile, String> {
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
+        .map_err(|e| format!("the camera sent a JPEG that does not decode ({e})"))?
+        .to_rgb8();
+    let lut: Vec<u16> = (0..256)
+        .map(|c| {
+            let v = f64::from(c) / 255.0;
+            let lin = if v <= 0.04045 { v / 12.92 } else { ((v + 0.055) / 1.055).powf(2.4) };
+            (lin * 65535.0).round() as u16
+        })
+        .collect();
+    let (w, h) = img.dimensions();
+    Ok(DecodedFile {
+        width: w,
+        height: h,
+        format: PixelFormat::Rgb16,
+        bits: 16,
+        data: FrameData::U16(img.into_raw().iter().map(|&c| lut[usize::from(c)]).collect()),
+    })
+}
+
+/// An opened tethered camera.
+pub struct TetheredCamera {
+    device: String,
+    context: Context,
+    camera: gphoto2::Camera,
+    files: Option<FileDecoder>,
+    caps: CameraCapabilities,
+    applied: AppliedSettings,
+    /// The lowest ISO the camera offers: gain 1.
+    base_iso: Option<f64>,
+    sequence: u64,
+}
+
+impl std::fmt::Debug for TetheredCamera {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TetheredCamera")
+            .field("device", &self.device)
+            .field("caps", &self.caps)
+            .finish_non_exhaustive()
+    }
+}
+
+fn gp_kind(e: &gphoto2::Error) -> ErrorKind {
+    use gphoto2::error::ErrorKind as K;
+    match e.kind() {
+        K::Timeout => ErrorKind::Timeout,
+        K::CameraBusy => ErrorKind::Busy,
+        K::IoUsbFind | K::IoUsbClaim | K::ModelNotFound => ErrorKind::Disconnected,
+        K::CorruptedData => ErrorKind::Corrupt,
+        K::Io | K::IoRead | K::IoWrite => ErrorKind::Io,
+        K::NotSupported | K::BadParameters => ErrorKind::InvalidConfiguration,
+        _ => ErrorKind::Other,
+    }
+}
+
+impl TetheredCamera {
+    /// Opens camera `model` (as libgphoto2 names it), or the first detected.
+    pub fn open(model: Option<&str>, files: Option<FileDecoder>) -> Result<Self, DeviceError> {
+        let device = format!("gphoto2:{}", model.unwrap_or("first"));
+        let none_found = |why: String| {
+            DeviceError::new(
+                ErrorKind::Disconnected,
+                &device,
+                format!("no camera was found ({why}); connect it by USB, switch it on, and close any program that mounts it"),
+            )
+        };
+        let context = Context::new().map_err(|e| none_found(e.to_string()))?;
+        let opened = match model {
+            None => bounded(context.autodetect_camera(), CONFIG_WAIT),
+            Some(m) => {
+                let listed = bounded(context.list_cameras(), CONFIG_WAIT)
+                    .ok_or_else(|| none_found("detection timed out".into()))?
+                    .map_err(|e| none_found(e.to_string()))?;
+                let Some(desc) = listed.into_iter().find(|d| d.model.eq_ignore_ascii_case(m)) else {
+                    return Err(none_found(format!("none named `{m}` is attached")));
+                };
+                bounded(context.get_camera(&desc), CONFIG_WAIT)
+            }
+        };
+        let camera = opened
+            .ok_or_else(|| none_found("opening timed out".into()))?
+            .map_err(|e| none_found(e.to_string()))?;
+        let name = camera.abilities().model().to_string();
+        let caps = CameraCapabilities {
+            name,
+            // Learnt from the first frame, in `configure`.
+            width: 0,
+            height: 0,
+            formats: vec![PixelFormat::Rgb16],
+            sensor_bits: 16,
+            exposure_ms_range: None,
+            gain_range: None,
+        };
+        let applied = AppliedSettings {
+            exposure_ms: None,
+            auto_exposure: true,
+            gain: 1.0,
+            pixel_format: PixelFormat::Rgb16,
+            width: 0,
+            height: 0,
+            bits: 16,
+            f_number: None,
+        };
+        let mut cam = Self {
+            device,
+            context,
+            camera,
+            files,
+            caps,
+            applied,
+            base_iso: None,
+            sequence: 0,
+        };
+        cam.learn_ranges();
+        Ok(cam)
+    }
+
+    fn fail(&self, kind: ErrorKind, message: impl Into<String>) -> DeviceError {
+        DeviceError::new(kind, &self.device, message)
+    }
+
+    /// The first of `keys` the camera has, as a menu.
+    fn radio(&self, keys: &[&str]) -> Option<(String, RadioWidget)> {
+        keys.iter().find_map(|k| {
+            bounded(self.camera.config_key::<RadioWidget>(k), CONFIG_WAIT)
+                .and_then(Result::ok)
+                .map(|w| ((*k).to_owned(), w))
+        })
+    }
+
+    fn choices(w: &RadioWidget) -> Vec<String> {
+        w.choices_iter().collect()
+    }
+
+    /// Sets menu `key` to `choice` and writes it to the camera.
+    fn set(&self, key: &str, w: &RadioWidget, choice: &str) -> Result<(), DeviceError> {
+        w.set_choice(choice)
+            .map_err(|e| self.fail(ErrorKind::InvalidConfiguration, format!("{key} = {choice}: {e}")))?;
+        match bounded(self.camera.set_config(w), CONFIG_WAIT) {
+            None => Err(self.fail(ErrorKind::Timeout, format!("setting {key} timed out"))),
+            Some(Err(e)) => Err(self.fail(gp_kind(&e), format!("setting {key} to {choice}: {e}"))),
+            Some(Ok(())) => Ok(()),
+        }
+    }
+
+    fn learn_ranges(&mut self) {
+        if let Some((_, w)) = self.radio(&SHUTTER_KEYS) {
+            let ms: Vec<f64> = Self::choices(&w).iter().filter_map(|c| shutter_ms(c)).collect();
+            if let (Some(lo), Some(hi)) = (
+                ms.iter().copied().reduce(f64::min),
+                ms.iter().copied().reduce(f64::max),
+            ) {
+                self.caps.exposure_ms_range = Some((lo, hi));
+            }
+        }
+        if let Some((_, w)) = self.radio(&ISO_KEYS) {
+            let isos: Vec<f64> = Self::choices(&w).iter().filter_map(|c| c.trim().parse().ok()).collect();
+            if let (Some(lo), Some(hi)) = (
+                isos.iter().copied().reduce(f64::min),
+                isos.iter().copied().reduce(f64::max),
+            ) {
+                self.base_iso = Some(lo);
+                self.caps.gain_range = Some((1.0, hi / lo));
+            }
+        }
+    }
+
+    /// One capture into the camera's RAM, downloaded, deleted there and decoded.
+    fn shoot(&self) -> Result<DecodedFile, DeviceError> {
+        let wait = CAPTURE_SLACK
+            + Duration::from_secs_f64(self.applied.exposure_ms.unwrap_or(1000.0) / 1000.0);
+        let path = match bounded(self.camera.capture_image(), wait) {
+            None => {
+                return Err(self.fail(
+                    ErrorKind::Timeout,
+                    format!("the camera took no picture within {} s", wait.as_secs()),
+                ))
+            }
+            Some(Err(e)) => return Err(self.fail(gp_kind(&e), format!("capturing: {e}"))),
+            Some(Ok(p)) => p,
+        };
+        let (folder, name) = (path.folder().into_owned(), path.name().into_owned());
+        let fs = self.camera.fs();
+        let file = match bounded(fs.download(&folder, &name), wait) {
+            None => return Err(self.fail(ErrorKind::Timeout, format!("downloading {name} timed out"))),
+            Some(Err(e)) => return Err(self.fail(gp_kind(&e), format!("downloading {name}: {e}"))),
+            Some(Ok(f)) => f,
+        };
+        let bytes = match bounded(file.get_data(&self.context), wait) {
+            None => return Err(self.fail(ErrorKind::Timeout, format!("reading {name} timed out"))),
+            Some(Err(e)) => return Err(self.fail(ErrorKind::Corrupt, format!("reading {name}: {e}"))),
+            Some(Ok(b)) => b,
+        };
+        // The card or RAM must not fill up over 256 frames.
+        let _ = bounded(fs.delete_file(&folder, &name), CONFIG_WAIT);
+        let decoded = match &self.files {
+            Some(decode) => decode(&bytes, &name),
+            None if name.to_ascii_lowercase().ends_with(".jpg") => jpeg_linear(&bytes),
+            None => Err(format!(
+                "{name} is a RAW file and this program has no RAW decoder; set the camera to JPEG"
+            )),
+        };
+        decoded.map_err(|why| self.fail(ErrorKind::Corrupt, why))
+    }
+}
+
+impl ErrorType for TetheredCamera {
+    type Error = DeviceError;
+}
+
+impl Camera for TetheredCamera {
+    fn capabilities(&self) -> Result<CameraCapabilities, DeviceError> {
+        Ok(self.caps.clone())
+    }
+
+    fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, DeviceError> {
+        if let Some(f) = settings.pixel_format.filter(|f| *f != PixelFormat::Rgb16) {
+            return Err(self.fail(
+                ErrorKind::InvalidConfiguration,
+                format!("a tethered camera's frames are rgb16 (decoded RAW), not {}", f.name()),
+            ));
+        }
+        // Manual exposure and focus for the whole capture.
+        if let Some((key, w)) = self.radio(&MODE_KEYS) {
+            let choices = Self::choices(&w);
+            let manual = choices.iter().find(|c| MANUAL_MODES.contains(&c.to_ascii_lowercase().as_str()));
+            let now_manual = MANUAL_MODES.contains(&w.choice().to_ascii_lowercase().as_str());
+            match manual {
+                Some(m) if !now_manual && !w.readonly() => self.set(&key, &w, m)?,
+                _ if now_manual => {}
+                _ => {
+                    return Err(self.fail(
+                        ErrorKind::InvalidConfiguration,
+                        format!("the camera is in {} mode; turn its mode dial to M (manual)", w.choice()),
+                    ))
+                }
+            }
+        }
+        if let Some((key, w)) = self.radio(&FOCUS_KEYS) {
+            let mf = Self::choices(&w)
+                .into_iter()
+                .find(|c| MANUAL_FOCUS.contains(&c.to_ascii_lowercase().as_str()));
+            // Many lenses set focus with a switch that software cannot move.
+            if let (Some(mf), false) = (mf, w.readonly()) {
+                let _ = self.set(&key, &w, &mf);
+            }
+        }
+        if let Some((key, w)) = self.radio(&["capturetarget"]) {
+            if let Some(ram) = Self::choices(&w).into_iter().find(|c| c.to_ascii_lowercase().contains("ram")) {
+                self.set(&key, &w, &ram)?;
+            }
+        }
+        if self.files.is_some() {
+            if let Some((key, w)) = self.radio(&FORMAT_KEYS) {
+                if let Some(raw) = raw_choice(&Self::choices(&w)).map(str::to_owned) {
+                    self.set(&key, &w, &raw)?;
+                }
+            }
+        }
+        match (settings.exposure_ms, self.radio(&SHUTTER_KEYS)) {
+            (Some(ms), Some((key, w))) => {
+                let choices = Self::choices(&w);
+                let Some((choice, got)) = nearest(&choices, ms, shutter_ms) else {
+                    return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera lists no shutter speeds"));
+                };
+                if let Some((lo, hi)) = self.caps.exposure_ms_range {
+                    if ms < lo * 0.99 || ms > hi * 1.01 {
+                        return Err(self.fail(
+                            ErrorKind::InvalidConfiguration,
+                            format!("exposure {ms} ms is outside the camera's {lo} to {hi} ms"),
+                        ));
+                    }
+                }
+                self.set(&key, &w, choice)?;
+                self.applied.exposure_ms = Some(got);
+                self.applied.auto_exposure = false;
+            }
+            (Some(_), None) => {
+                return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera has no shutter-speed setting"))
+            }
+            (None, shutter) => {
+                // Manual mode: the shutter speed set on the camera stands.
+                self.applied.exposure_ms = shutter.and_then(|(_, w)| shutter_ms(&w.choice()));
+                self.applied.auto_exposure = false;
+            }
+        }
+        if let (Some(base), Some((key, w))) = (self.base_iso, self.radio(&ISO_KEYS)) {
+            let choices = Self::choices(&w);
+            let parse_iso = |c: &str| c.trim().parse::<f64>().ok();
+            if let Some((choice, iso)) = nearest(&choices, base * settings.gain, parse_iso) {
+                self.set(&key, &w, choice)?;
+                self.applied.gain = iso / base;
+            }
+        } else if (settings.gain - 1.0).abs() > 1e-9 {
+            return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera has no ISO setting; ask for gain 1"));
+        }
+        if let Some(want) = settings.f_number {
+            let Some((key, w)) = self.radio(&APERTURE_KEYS) else {
+                return Err(self.fail(
+                    ErrorKind::InvalidConfiguration,
+                    "the camera cannot set its aperture (a manual lens?); set it on the lens and leave --f-number out",
+                ));
+            };
+            let choices = Self::choices(&w);
+            let Some((choice, got)) = nearest(&choices, want, f_number) else {
+                return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera lists no apertures"));
+            };
+            self.set(&key, &w, choice)?;
+            self.applied.f_number = Some(got);
+        } else {
+            self.applied.f_number = self.radio(&APERTURE_KEYS).and_then(|(_, w)| f_number(&w.choice()));
+        }
+        // The frame size is known once a frame is taken.
+        let probe = self.shoot()?;
+        self.caps.width = probe.width;
+        self.caps.height = probe.height;
+        self.applied.width = probe.width;
+        self.applied.height = probe.height;
+        self.applied.bits = probe.bits;
+        Ok(self.applied)
+    }
+
+    fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, DeviceError> {
+        let d = self.shoot()?;
+        let frame = Frame {
+            width: d.width,
+            height: d.height,
+            format: d.format,
+            bits: d.bits,
+            data: d.data,
+            meta: FrameMeta {
+                exposure_ms: self.applied.exposure_ms,
+                gain: self.applied.gain,
+                timestamp: SystemTime::now(),
+                sequence: self.sequence,
+                led: request.led,
+                camera_frame_id: None,
+                camera_timestamp_ns: None,
+            },
+        };
+        self.sequence += 1;
+        Ok(frame)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn widget_choices_parse() {
+        assert_eq!(shutter_ms("1/125"), Some(8.0));
+        assert_eq!(shutter_ms("0.5"), Some(500.0));
+        assert_eq!(shutter_ms("30\""), Some(30000.0));
+        assert_eq!(shutter_ms("2s"), Some(2000.0));
+        assert_eq!(shutter_ms("bulb"), None);
+        assert_eq!(f_number("f/5.6"), Some(5.6));
+        assert_eq!(f_number("8"), Some(8.0));
+        assert_eq!(f_number("implicit auto"), None);
+        let choices: Vec<String> = ["bulb", "1/250", "1/125", "1/60"].iter().map(|s| (*s).to_owned()).collect();
+        assert_eq!(nearest(&choices, 10.0, shutter_ms).map(|c| c.0), Some("1/125"));
+        let formats: Vec<String> = ["Large Fine JPEG", "RAW + Large Fine JPEG", "RAW"].iter().map(|s| (*s).to_owned()).collect();
+        assert_eq!(raw_choice(&formats), Some("RAW"));
+    }
+
+    #[test]
+    fn no_camera_here_is_a_clean_error() {
+        // The build machines have no camera attached.
+        if list_cameras().is_empty() {
+            let e = TetheredCamera::open(None, None).expect_err("no camera");
+            assert_eq!(e.kind, ErrorKind::Disconnected);
+            assert!(e.to_string().starts_with("gphoto2:first: "), "{e}");
+            let e = TetheredCamera::open(Some("Nikon DSC D850"), None).expect_err("no camera");
+            assert!(e.to_string().starts_with("gphoto2:Nikon DSC D850: "), "{e}");
+        }
+    }
+
+    #[test]
+    fn jpeg_fallback_is_linear() {
+        let img = image::RgbImage::from_pixel(4, 2, image::Rgb([128, 128, 128]));
+        let mut bytes = Vec::new();
+        image::DynamicImage::ImageRgb8(img)
+            .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Jpeg)
+            .expect("encode");
+        let d = jpeg_linear(&bytes).expect("decode");
+        let FrameData::U16(v) = d.data else { panic!("16-bit") };
+        // sRGB 128 is 21.6 % linear.
+        assert!((f64::from(v[0]) / 65535.0 - 0.216).abs() < 0.01, "{}", v[0]);
+        assert!(jpeg_linear(b"not a jpeg").is_err());
+    }
+}
