@@ -440,7 +440,10 @@ impl GenicamCamera {
         if let Err(e) = self.camera.software_trigger() {
             return Err(match self.camera.region() {
                 Ok(_) => err(ErrorKind::Io, &self.device, "triggering a frame", &e),
-                Err(_) => err(ErrorKind::Disconnected, &self.device, "triggering a frame", &e),
+                Err(_) => self.fail(
+                    ErrorKind::Disconnected,
+                    format!("triggering a frame: the camera stopped answering ({})", e.message()),
+                ),
             });
         }
         let Some(buffer) = s.stream.timeout_pop_buffer(timeout_us) else {

@@ -217,7 +217,9 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.subsec_nanos());
     let target = 10 + (nanos as usize % 230);
-    // `realtime` makes each frame take its 5 ms exposure, so the kill lands mid-capture.
+    // `realtime` makes each frame take its 5 ms exposure, so the kill lands
+    // mid-capture. Exposure and gain are not the defaults: `--resume` alone
+    // must take them from the manifest.
     let mut child = Command::new(binary())
         .args([
             "capture",
@@ -227,6 +229,8 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
             "mock:96x72,realtime",
             "--exposure-ms",
             "5",
+            "--gain",
+            "2",
             "--out",
             s(&cut),
             "-q",
@@ -247,21 +251,16 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
     let done = partial.iter().filter(|f| f.1 == FrameState::Ok).count();
     println!("killed after {done} frames (aimed at {target})");
     assert!(done < 256, "the kill came too late to test anything");
-    let stdout = ok(&run(&[
-        "capture",
-        "--dome",
-        "mock",
-        "--camera",
-        "mock:96x72,realtime",
-        "--exposure-ms",
-        "5",
-        "--out",
-        s(&cut),
-        "--resume",
-        "-q",
-    ]));
+    // A setting that disagrees with the manifest is named, with both values
+    // and the fix, and nothing is lost.
+    let refused = run(&["capture", "--out", s(&cut), "--resume", "--exposure-ms", "7"]);
+    assert_one_sentence_error(&refused, "--exposure-ms 7 differs from the 5");
+    let why = String::from_utf8_lossy(&refused.stderr).into_owned();
+    assert!(why.contains("leave --exposure-ms out"), "{why}");
+    assert_eq!(verified_frames(&cut), partial);
+    let stdout = ok(&run(&["capture", "--out", s(&cut), "--resume", "-q"]));
     assert!(stdout.contains(&format!("{done} kept")), "{stdout}");
-    // Same exposure as `whole`? No: compare with an uninterrupted 5 ms capture.
+    // Compare with an uninterrupted capture at the same 5 ms and gain 2.
     let whole5 = dir.path().join("whole5");
     ok(&run(&[
         "capture",
@@ -271,11 +270,18 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
         "mock:96x72",
         "--exposure-ms",
         "5",
+        "--gain",
+        "2",
         "--out",
         s(&whole5),
         "-q",
     ]));
     assert_eq!(verified_frames(&cut), verified_frames(&whole5));
+    let camera = Manifest::read(&cut).expect("manifest").camera;
+    assert_eq!(
+        (camera.spec.as_str(), camera.exposure_ms_applied, camera.gain),
+        ("mock:96x72,realtime", Some(5.0), 2.0)
+    );
     let leftovers: Vec<String> = std::fs::read_dir(&cut)
         .expect("ls")
         .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
