@@ -1,0 +1,86 @@
+//! The hardware backends are cargo features: a build without them needs
+//! none of their system libraries (libclang, libudev, libusb, Aravis,
+//! libgphoto2), and the hal's gates compile that way.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
+}
+
+fn cargo(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO"))
+        .args(args)
+        .current_dir(workspace())
+        .output()
+        .expect("cargo runs");
+    assert!(
+        out.status.success(),
+        "cargo {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The crates that bind a system library or need one to build.
+const SYSTEM_BOUND: [&str; 7] = [
+    "clang-sys",
+    "nokhwa",
+    "libudev-sys",
+    "libusb1-sys",
+    "aravis-sys",
+    "libgphoto2_sys",
+    "serialport",
+];
+
+fn tree(features: &[&str]) -> String {
+    let mut args = vec!["tree", "-p", "wedgelight", "-e", "normal,build", "--locked", "--prefix", "none"];
+    args.extend_from_slice(features);
+    cargo(&args)
+}
+
+#[test]
+fn without_default_features_no_system_library_is_needed() {
+    let lean = tree(&["--no-default-features"]);
+    for c in SYSTEM_BOUND {
+        assert!(
+            !lean.lines().any(|l| l.starts_with(&format!("{c} "))),
+            "{c} is in the build without default features"
+        );
+    }
+    // And each feature brings its own, so that the test above means something.
+    for (feature, brings) in [
+        ("uvc", "clang-sys"),
+        ("genicam", "aravis-sys"),
+        ("gphoto2", "libgphoto2_sys"),
+        ("usb", "libusb1-sys"),
+        ("serial", "libudev-sys"),
+    ] {
+        let one = tree(&["--no-default-features", "--features", feature]);
+        assert!(
+            one.lines().any(|l| l.starts_with(&format!("{brings} "))),
+            "feature {feature} does not bring {brings}"
+        );
+    }
+}
+
+#[test]
+fn the_hal_compiles_with_every_backend_left_out() {
+    // Its own target folder: the feature set differs from the workspace build's.
+    let target = workspace().join("target").join("hal-no-default-features");
+    let target = target.to_str().expect("utf-8 path");
+    cargo(&[
+        "check",
+        "-p",
+        "wedgelight-hal",
+        "--no-default-features",
+        "--tests",
+        "--locked",
+        "--target-dir",
+        target,
+    ]);
+}
