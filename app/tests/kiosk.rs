@@ -621,3 +621,54 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     assert_eq!(h.state().saved.screen, Screen::Preview);
     assert!(h.state().maps.as_ref().is_some_and(|m| m.full_resolution));
 }
+
+#[test]
+fn each_side_may_be_taken_with_another_camera_and_records_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    h.step();
+    let mut folders = Vec::new();
+    for (side, camera) in [("Obverse", CAMERA), ("Reverse", "mock:120x90")] {
+        // The hardware screen, then a calibration for this dome and camera.
+        assert_eq!(h.state().saved.screen, Screen::Hardware);
+        h.state_mut().saved.hardware.camera = camera.into();
+        click(&mut h, "Next: calibration");
+        click(&mut h, "Calibrate");
+        wait_until(&mut h, "calibration, then the Tablet screen", WAIT, |a| {
+            a.saved.screen == Screen::Tablet
+        });
+        h.step();
+        assert!(shows(&h, &format!("Camera for this side: {camera}")));
+        if folders.is_empty() {
+            fill_tablet(&mut h, "BM 12345", side);
+        } else {
+            // The next side of the same tablet keeps its number.
+            assert_eq!(h.state().saved.museum_number, "BM 12345");
+            click(&mut h, side);
+        }
+        click(&mut h, "Start capture");
+        wait_until(&mut h, "the full-resolution result", WAIT, |a| {
+            a.saved.results.is_some() && !a.busy()
+        });
+        folders.push(h.state().saved.capture.clone().expect("capture folder"));
+        wait_until(&mut h, "the relighting screen", WAIT, |a| {
+            a.saved.screen == Screen::Preview && a.preview.has_picture()
+        });
+        h.step();
+        click(&mut h, "Save & next");
+        click(&mut h, "Next side");
+        assert_eq!(h.state().saved.screen, Screen::Tablet);
+        click(&mut h, "Change camera");
+    }
+    let specs: Vec<(String, u32)> = folders
+        .iter()
+        .map(|f| {
+            let m = Manifest::read(f).expect("manifest");
+            (m.camera.spec, m.camera.width)
+        })
+        .collect();
+    assert_eq!(
+        specs,
+        vec![(CAMERA.to_owned(), 160), ("mock:120x90".to_owned(), 120)]
+    );
+}

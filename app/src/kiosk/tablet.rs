@@ -55,9 +55,19 @@ impl KioskApp {
                     .color(theme::ACCENT),
             ),
         };
+        // Sides may need another camera (a DSLR for the faces, a small
+        // machine-vision one for the edges): each capture folder's manifest
+        // records the camera it was taken with.
+        ui.label(
+            RichText::new(format!("Camera for this side: {}", self.saved.hardware.camera))
+                .color(theme::MUTED),
+        );
         ui.horizontal(|ui| {
             if theme::button(ui, "Back to calibration", true).clicked() {
                 self.go(Screen::Calibration);
+            }
+            if theme::button(ui, "Change camera", !self.busy()).clicked() {
+                self.go(Screen::Hardware);
             }
         });
         ui.add_space(12.0);
