@@ -200,10 +200,8 @@ fn samples(
         .map(|b| u16::from_le_bytes([b[0], b[1]]).min(max) << shift)
         .collect();
     Ok(FrameData::U16(match native.layout {
-        Layout::Bayer(p) => {
-            bayer::demosaic(&wide, width, height, p, max << shift)
-                .ok_or("the mosaic does not match the image size")?
-        }
+        Layout::Bayer(p) => bayer::demosaic(&wide, width, height, p, max << shift)
+            .ok_or("the mosaic does not match the image size")?,
         Layout::Mono | Layout::Rgb => wide,
     }))
 }
@@ -215,7 +213,11 @@ fn read_buffer(buffer: &aravis::Buffer) -> (BufferStatus, Vec<u8>, i32, i32, u64
     let complete = status == BufferStatus::Success
         && buffer.payload_type() == aravis::BufferPayloadType::Image;
     let (bytes, w, h) = if complete {
-        (buffer.image_data(), buffer.image_width(), buffer.image_height())
+        (
+            buffer.image_data(),
+            buffer.image_width(),
+            buffer.image_height(),
+        )
     } else {
         (Vec::new(), 0, 0)
     };
@@ -331,8 +333,14 @@ impl GenicamCamera {
                     (lo, hi)
                 }
             });
-        let vendor = camera.vendor_name().map(|s| s.to_string()).unwrap_or_default();
-        let model = camera.model_name().map(|s| s.to_string()).unwrap_or_default();
+        let vendor = camera
+            .vendor_name()
+            .map(|s| s.to_string())
+            .unwrap_or_default();
+        let model = camera
+            .model_name()
+            .map(|s| s.to_string())
+            .unwrap_or_default();
         let caps = CameraCapabilities {
             name: format!("{vendor} {model}").trim().to_owned(),
             width: width.max(0) as u32,
@@ -380,7 +388,10 @@ impl GenicamCamera {
     /// After a timeout: a camera that no longer answers a register read is gone.
     fn timeout_or_gone(&self, what: &str) -> DeviceError {
         match self.camera.region() {
-            Ok(_) => self.fail(ErrorKind::Timeout, format!("{what}: no frame arrived in time")),
+            Ok(_) => self.fail(
+                ErrorKind::Timeout,
+                format!("{what}: no frame arrived in time"),
+            ),
             Err(e) => self.fail(
                 ErrorKind::Disconnected,
                 format!("{what}: the camera stopped answering ({})", e.message()),
@@ -406,9 +417,14 @@ impl GenicamCamera {
         for _ in 0..STREAM_BUFFERS {
             stream.push_buffer(aravis::Buffer::new_allocate(payload as usize));
         }
-        self.camera
-            .start_acquisition()
-            .map_err(|e| err(ErrorKind::Disconnected, &dev, "starting the acquisition", &e))?;
+        self.camera.start_acquisition().map_err(|e| {
+            err(
+                ErrorKind::Disconnected,
+                &dev,
+                "starting the acquisition",
+                &e,
+            )
+        })?;
         self.streaming = Some(Streaming { stream });
         Ok(())
     }
@@ -442,7 +458,10 @@ impl GenicamCamera {
                 Ok(_) => err(ErrorKind::Io, &self.device, "triggering a frame", &e),
                 Err(_) => self.fail(
                     ErrorKind::Disconnected,
-                    format!("triggering a frame: the camera stopped answering ({})", e.message()),
+                    format!(
+                        "triggering a frame: the camera stopped answering ({})",
+                        e.message()
+                    ),
                 ),
             });
         }
@@ -493,7 +512,14 @@ impl Camera for GenicamCamera {
         };
         self.camera
             .set_pixel_format_from_string(&native.name)
-            .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the pixel format", &e))?;
+            .map_err(|e| {
+                err(
+                    ErrorKind::InvalidConfiguration,
+                    &dev,
+                    "setting the pixel format",
+                    &e,
+                )
+            })?;
         match settings.exposure_ms {
             Some(ms) => {
                 let Some((lo, hi)) = self.caps.exposure_ms_range else {
@@ -509,13 +535,25 @@ impl Camera for GenicamCamera {
                     ));
                 }
                 if self.camera.is_exposure_auto_available().unwrap_or(false) {
-                    self.camera
-                        .set_exposure_time_auto(Auto::Off)
-                        .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "switching off automatic exposure", &e))?;
+                    self.camera.set_exposure_time_auto(Auto::Off).map_err(|e| {
+                        err(
+                            ErrorKind::InvalidConfiguration,
+                            &dev,
+                            "switching off automatic exposure",
+                            &e,
+                        )
+                    })?;
                 }
                 self.camera
                     .set_exposure_time((ms * 1000.0).clamp(lo * 1000.0, hi * 1000.0))
-                    .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the exposure", &e))?;
+                    .map_err(|e| {
+                        err(
+                            ErrorKind::InvalidConfiguration,
+                            &dev,
+                            "setting the exposure",
+                            &e,
+                        )
+                    })?;
                 let kept = self
                     .camera
                     .exposure_time()
@@ -552,19 +590,37 @@ impl Camera for GenicamCamera {
                     ));
                 }
                 if self.camera.is_gain_auto_available().unwrap_or(false) {
-                    self.camera
-                        .set_gain_auto(Auto::Off)
-                        .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "switching off automatic gain", &e))?;
+                    self.camera.set_gain_auto(Auto::Off).map_err(|e| {
+                        err(
+                            ErrorKind::InvalidConfiguration,
+                            &dev,
+                            "switching off automatic gain",
+                            &e,
+                        )
+                    })?;
                 }
-                let raw = if self.gain_db { 20.0 * gain.log10() } else { gain };
-                self.camera
-                    .set_gain(raw)
-                    .map_err(|e| err(ErrorKind::InvalidConfiguration, &dev, "setting the gain", &e))?;
+                let raw = if self.gain_db {
+                    20.0 * gain.log10()
+                } else {
+                    gain
+                };
+                self.camera.set_gain(raw).map_err(|e| {
+                    err(
+                        ErrorKind::InvalidConfiguration,
+                        &dev,
+                        "setting the gain",
+                        &e,
+                    )
+                })?;
                 let kept = self
                     .camera
                     .gain()
                     .map_err(|e| err(ErrorKind::Io, &dev, "reading the gain back", &e))?;
-                self.applied.gain = if self.gain_db { 10f64.powf(kept / 20.0) } else { kept };
+                self.applied.gain = if self.gain_db {
+                    10f64.powf(kept / 20.0)
+                } else {
+                    kept
+                };
             }
         }
         // One frame per trigger, when the camera can be triggered by software.
@@ -591,8 +647,13 @@ impl Camera for GenicamCamera {
             ));
         }
         let (width, height) = (w.max(0) as u32, h.max(0) as u32);
-        let data = samples(&self.native, &bytes, width as usize, height as usize)
-            .map_err(|why| self.fail(ErrorKind::Corrupt, format!("frame {frame_id} is damaged: {why}")))?;
+        let data =
+            samples(&self.native, &bytes, width as usize, height as usize).map_err(|why| {
+                self.fail(
+                    ErrorKind::Corrupt,
+                    format!("frame {frame_id} is damaged: {why}"),
+                )
+            })?;
         let frame = Frame {
             width,
             height,
@@ -620,12 +681,21 @@ mod tests {
 
     #[test]
     fn formats_parse_and_the_deepest_is_preferred() {
-        let names: Vec<String> = ["Mono8", "Mono12", "Mono12Packed", "BayerRG8", "BayerRG12", "RGB8", "YUV422_8"]
-            .iter()
-            .map(|s| (*s).to_owned())
-            .collect();
+        let names: Vec<String> = [
+            "Mono8",
+            "Mono12",
+            "Mono12Packed",
+            "BayerRG8",
+            "BayerRG12",
+            "RGB8",
+            "YUV422_8",
+        ]
+        .iter()
+        .map(|s| (*s).to_owned())
+        .collect();
         let chosen = choose_natives(&names);
-        let view: Vec<(PixelFormat, &str)> = chosen.iter().map(|(f, n)| (*f, n.name.as_str())).collect();
+        let view: Vec<(PixelFormat, &str)> =
+            chosen.iter().map(|(f, n)| (*f, n.name.as_str())).collect();
         assert_eq!(
             view,
             vec![
@@ -642,7 +712,8 @@ mod tests {
     fn deep_samples_are_left_aligned_and_short_buffers_refused() {
         let mono12 = Native::parse("Mono12").expect("format");
         // 4095 (full scale) and 1, little-endian.
-        let FrameData::U16(v) = samples(&mono12, &[0xff, 0x0f, 0x01, 0x00], 2, 1).expect("ok") else {
+        let FrameData::U16(v) = samples(&mono12, &[0xff, 0x0f, 0x01, 0x00], 2, 1).expect("ok")
+        else {
             panic!("16-bit")
         };
         assert_eq!(v, vec![65520, 16]);
@@ -660,6 +731,10 @@ mod tests {
     fn no_camera_by_this_id_is_a_clean_error() {
         let e = GenicamCamera::open(Some("Wedgelight-No-Such-Camera")).expect_err("absent");
         assert_eq!(e.kind, ErrorKind::Disconnected);
-        assert!(e.to_string().starts_with("genicam:Wedgelight-No-Such-Camera: "), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("genicam:Wedgelight-No-Such-Camera: "),
+            "{e}"
+        );
     }
 }

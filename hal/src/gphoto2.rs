@@ -106,12 +106,19 @@ fn shutter_ms(choice: &str) -> Option<f64> {
 
 /// Parses an aperture choice (`5.6`, `f/5.6`, `F5.6`).
 fn f_number(choice: &str) -> Option<f64> {
-    let t = choice.trim().trim_start_matches(['f', 'F']).trim_start_matches('/');
+    let t = choice
+        .trim()
+        .trim_start_matches(['f', 'F'])
+        .trim_start_matches('/');
     t.parse::<f64>().ok().filter(|f| *f > 0.0)
 }
 
 /// The choice whose value is nearest `want` on a log scale.
-fn nearest<'a>(choices: &'a [String], want: f64, value: fn(&str) -> Option<f64>) -> Option<(&'a str, f64)> {
+fn nearest<'a>(
+    choices: &'a [String],
+    want: f64,
+    value: fn(&str) -> Option<f64>,
+) -> Option<(&'a str, f64)> {
     choices
         .iter()
         .filter_map(|c| value(c).map(|v| (c.as_str(), v)))
@@ -120,13 +127,10 @@ fn nearest<'a>(choices: &'a [String], want: f64, value: fn(&str) -> Option<f64>)
 
 /// The choice meaning RAW alone (not RAW + JPEG).
 fn raw_choice(choices: &[String]) -> Option<&str> {
-    choices
-        .iter()
-        .map(String::as_str)
-        .find(|c| {
-            let l = c.to_ascii_lowercase();
-            (l.contains("raw") || l.contains("nef") || l.contains("arw")) && !l.contains('+')
-        })
+    choices.iter().map(String::as_str).find(|c| {
+        let l = c.to_ascii_lowercase();
+        (l.contains("raw") || l.contains("nef") || l.contains("arw")) && !l.contains('+')
+    })
 }
 
 /// Linearises an 8-bit sRGB JPEG into left-aligned 16-bit samples.
@@ -137,7 +141,11 @@ fn jpeg_linear(bytes: &[u8]) -> Result<DecodedFile, String> {
     let lut: Vec<u16> = (0..256)
         .map(|c| {
             let v = f64::from(c) / 255.0;
-            let lin = if v <= 0.04045 { v / 12.92 } else { ((v + 0.055) / 1.055).powf(2.4) };
+            let lin = if v <= 0.04045 {
+                v / 12.92
+            } else {
+                ((v + 0.055) / 1.055).powf(2.4)
+            };
             (lin * 65535.0).round() as u16
         })
         .collect();
@@ -147,7 +155,12 @@ fn jpeg_linear(bytes: &[u8]) -> Result<DecodedFile, String> {
         height: h,
         format: PixelFormat::Rgb16,
         bits: 16,
-        data: FrameData::U16(img.into_raw().iter().map(|&c| lut[usize::from(c)]).collect()),
+        data: FrameData::U16(
+            img.into_raw()
+                .iter()
+                .map(|&c| lut[usize::from(c)])
+                .collect(),
+        ),
     })
 }
 
@@ -204,7 +217,8 @@ impl TetheredCamera {
                 let listed = bounded(context.list_cameras(), CONFIG_WAIT)
                     .ok_or_else(|| none_found("detection timed out".into()))?
                     .map_err(|e| none_found(e.to_string()))?;
-                let Some(desc) = listed.into_iter().find(|d| d.model.eq_ignore_ascii_case(m)) else {
+                let Some(desc) = listed.into_iter().find(|d| d.model.eq_ignore_ascii_case(m))
+                else {
                     return Err(none_found(format!("none named `{m}` is attached")));
                 };
                 bounded(context.get_camera(&desc), CONFIG_WAIT)
@@ -245,6 +259,7 @@ impl TetheredCamera {
             sequence: 0,
         };
         cam.learn_ranges();
+        cam.prepare_files()?;
         Ok(cam)
     }
 
@@ -267,8 +282,12 @@ impl TetheredCamera {
 
     /// Sets menu `key` to `choice` and writes it to the camera.
     fn set(&self, key: &str, w: &RadioWidget, choice: &str) -> Result<(), DeviceError> {
-        w.set_choice(choice)
-            .map_err(|e| self.fail(ErrorKind::InvalidConfiguration, format!("{key} = {choice}: {e}")))?;
+        w.set_choice(choice).map_err(|e| {
+            self.fail(
+                ErrorKind::InvalidConfiguration,
+                format!("{key} = {choice}: {e}"),
+            )
+        })?;
         match bounded(self.camera.set_config(w), CONFIG_WAIT) {
             None => Err(self.fail(ErrorKind::Timeout, format!("setting {key} timed out"))),
             Some(Err(e)) => Err(self.fail(gp_kind(&e), format!("setting {key} to {choice}: {e}"))),
@@ -278,7 +297,10 @@ impl TetheredCamera {
 
     fn learn_ranges(&mut self) {
         if let Some((_, w)) = self.radio(&SHUTTER_KEYS) {
-            let ms: Vec<f64> = Self::choices(&w).iter().filter_map(|c| shutter_ms(c)).collect();
+            let ms: Vec<f64> = Self::choices(&w)
+                .iter()
+                .filter_map(|c| shutter_ms(c))
+                .collect();
             if let (Some(lo), Some(hi)) = (
                 ms.iter().copied().reduce(f64::min),
                 ms.iter().copied().reduce(f64::max),
@@ -287,7 +309,10 @@ impl TetheredCamera {
             }
         }
         if let Some((_, w)) = self.radio(&ISO_KEYS) {
-            let isos: Vec<f64> = Self::choices(&w).iter().filter_map(|c| c.trim().parse().ok()).collect();
+            let isos: Vec<f64> = Self::choices(&w)
+                .iter()
+                .filter_map(|c| c.trim().parse().ok())
+                .collect();
             if let (Some(lo), Some(hi)) = (
                 isos.iter().copied().reduce(f64::min),
                 isos.iter().copied().reduce(f64::max),
@@ -296,6 +321,36 @@ impl TetheredCamera {
                 self.caps.gain_range = Some((1.0, hi / lo));
             }
         }
+    }
+
+    /// RAW files (when they can be decoded) into the camera's RAM, and one
+    /// frame to learn their size: a camera knows it only by taking one.
+    fn prepare_files(&mut self) -> Result<(), DeviceError> {
+        if let Some((key, w)) = self.radio(&["capturetarget"]) {
+            if let Some(ram) = Self::choices(&w)
+                .into_iter()
+                .find(|c| c.to_ascii_lowercase().contains("ram"))
+            {
+                self.set(&key, &w, &ram)?;
+            }
+        }
+        if self.files.is_some() {
+            if let Some((key, w)) = self.radio(&FORMAT_KEYS) {
+                if let Some(raw) = raw_choice(&Self::choices(&w)).map(str::to_owned) {
+                    self.set(&key, &w, &raw)?;
+                }
+            }
+        }
+        let probe = self.shoot()?;
+        self.caps.width = probe.width;
+        self.caps.height = probe.height;
+        self.caps.formats = vec![probe.format];
+        self.caps.sensor_bits = probe.bits;
+        self.applied.width = probe.width;
+        self.applied.height = probe.height;
+        self.applied.pixel_format = probe.format;
+        self.applied.bits = probe.bits;
+        Ok(())
     }
 
     /// One capture into the camera's RAM, downloaded, deleted there and decoded.
@@ -315,13 +370,17 @@ impl TetheredCamera {
         let (folder, name) = (path.folder().into_owned(), path.name().into_owned());
         let fs = self.camera.fs();
         let file = match bounded(fs.download(&folder, &name), wait) {
-            None => return Err(self.fail(ErrorKind::Timeout, format!("downloading {name} timed out"))),
+            None => {
+                return Err(self.fail(ErrorKind::Timeout, format!("downloading {name} timed out")))
+            }
             Some(Err(e)) => return Err(self.fail(gp_kind(&e), format!("downloading {name}: {e}"))),
             Some(Ok(f)) => f,
         };
         let bytes = match bounded(file.get_data(&self.context), wait) {
             None => return Err(self.fail(ErrorKind::Timeout, format!("reading {name} timed out"))),
-            Some(Err(e)) => return Err(self.fail(ErrorKind::Corrupt, format!("reading {name}: {e}"))),
+            Some(Err(e)) => {
+                return Err(self.fail(ErrorKind::Corrupt, format!("reading {name}: {e}")))
+            }
             Some(Ok(b)) => b,
         };
         // The card or RAM must not fill up over 256 frames.
@@ -347,16 +406,23 @@ impl Camera for TetheredCamera {
     }
 
     fn configure(&mut self, settings: &CameraSettings) -> Result<AppliedSettings, DeviceError> {
-        if let Some(f) = settings.pixel_format.filter(|f| *f != PixelFormat::Rgb16) {
+        let delivered = self.applied.pixel_format;
+        if let Some(f) = settings.pixel_format.filter(|f| *f != delivered) {
             return Err(self.fail(
                 ErrorKind::InvalidConfiguration,
-                format!("a tethered camera's frames are rgb16 (decoded RAW), not {}", f.name()),
+                format!(
+                    "this camera's decoded frames are {}, not {}",
+                    delivered.name(),
+                    f.name()
+                ),
             ));
         }
         // Manual exposure and focus for the whole capture.
         if let Some((key, w)) = self.radio(&MODE_KEYS) {
             let choices = Self::choices(&w);
-            let manual = choices.iter().find(|c| MANUAL_MODES.contains(&c.to_ascii_lowercase().as_str()));
+            let manual = choices
+                .iter()
+                .find(|c| MANUAL_MODES.contains(&c.to_ascii_lowercase().as_str()));
             let now_manual = MANUAL_MODES.contains(&w.choice().to_ascii_lowercase().as_str());
             match manual {
                 Some(m) if !now_manual && !w.readonly() => self.set(&key, &w, m)?,
@@ -364,7 +430,10 @@ impl Camera for TetheredCamera {
                 _ => {
                     return Err(self.fail(
                         ErrorKind::InvalidConfiguration,
-                        format!("the camera is in {} mode; turn its mode dial to M (manual)", w.choice()),
+                        format!(
+                            "the camera is in {} mode; turn its mode dial to M (manual)",
+                            w.choice()
+                        ),
                     ))
                 }
             }
@@ -378,23 +447,14 @@ impl Camera for TetheredCamera {
                 let _ = self.set(&key, &w, &mf);
             }
         }
-        if let Some((key, w)) = self.radio(&["capturetarget"]) {
-            if let Some(ram) = Self::choices(&w).into_iter().find(|c| c.to_ascii_lowercase().contains("ram")) {
-                self.set(&key, &w, &ram)?;
-            }
-        }
-        if self.files.is_some() {
-            if let Some((key, w)) = self.radio(&FORMAT_KEYS) {
-                if let Some(raw) = raw_choice(&Self::choices(&w)).map(str::to_owned) {
-                    self.set(&key, &w, &raw)?;
-                }
-            }
-        }
         match (settings.exposure_ms, self.radio(&SHUTTER_KEYS)) {
             (Some(ms), Some((key, w))) => {
                 let choices = Self::choices(&w);
                 let Some((choice, got)) = nearest(&choices, ms, shutter_ms) else {
-                    return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera lists no shutter speeds"));
+                    return Err(self.fail(
+                        ErrorKind::InvalidConfiguration,
+                        "the camera lists no shutter speeds",
+                    ));
                 };
                 if let Some((lo, hi)) = self.caps.exposure_ms_range {
                     if ms < lo * 0.99 || ms > hi * 1.01 {
@@ -409,7 +469,10 @@ impl Camera for TetheredCamera {
                 self.applied.auto_exposure = false;
             }
             (Some(_), None) => {
-                return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera has no shutter-speed setting"))
+                return Err(self.fail(
+                    ErrorKind::InvalidConfiguration,
+                    "the camera has no shutter-speed setting",
+                ))
             }
             (None, shutter) => {
                 // Manual mode: the shutter speed set on the camera stands.
@@ -425,7 +488,10 @@ impl Camera for TetheredCamera {
                 self.applied.gain = iso / base;
             }
         } else if (settings.gain - 1.0).abs() > 1e-9 {
-            return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera has no ISO setting; ask for gain 1"));
+            return Err(self.fail(
+                ErrorKind::InvalidConfiguration,
+                "the camera has no ISO setting; ask for gain 1",
+            ));
         }
         if let Some(want) = settings.f_number {
             let Some((key, w)) = self.radio(&APERTURE_KEYS) else {
@@ -436,20 +502,18 @@ impl Camera for TetheredCamera {
             };
             let choices = Self::choices(&w);
             let Some((choice, got)) = nearest(&choices, want, f_number) else {
-                return Err(self.fail(ErrorKind::InvalidConfiguration, "the camera lists no apertures"));
+                return Err(self.fail(
+                    ErrorKind::InvalidConfiguration,
+                    "the camera lists no apertures",
+                ));
             };
             self.set(&key, &w, choice)?;
             self.applied.f_number = Some(got);
         } else {
-            self.applied.f_number = self.radio(&APERTURE_KEYS).and_then(|(_, w)| f_number(&w.choice()));
+            self.applied.f_number = self
+                .radio(&APERTURE_KEYS)
+                .and_then(|(_, w)| f_number(&w.choice()));
         }
-        // The frame size is known once a frame is taken.
-        let probe = self.shoot()?;
-        self.caps.width = probe.width;
-        self.caps.height = probe.height;
-        self.applied.width = probe.width;
-        self.applied.height = probe.height;
-        self.applied.bits = probe.bits;
         Ok(self.applied)
     }
 
@@ -490,9 +554,18 @@ mod tests {
         assert_eq!(f_number("f/5.6"), Some(5.6));
         assert_eq!(f_number("8"), Some(8.0));
         assert_eq!(f_number("implicit auto"), None);
-        let choices: Vec<String> = ["bulb", "1/250", "1/125", "1/60"].iter().map(|s| (*s).to_owned()).collect();
-        assert_eq!(nearest(&choices, 10.0, shutter_ms).map(|c| c.0), Some("1/125"));
-        let formats: Vec<String> = ["Large Fine JPEG", "RAW + Large Fine JPEG", "RAW"].iter().map(|s| (*s).to_owned()).collect();
+        let choices: Vec<String> = ["bulb", "1/250", "1/125", "1/60"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        assert_eq!(
+            nearest(&choices, 10.0, shutter_ms).map(|c| c.0),
+            Some("1/125")
+        );
+        let formats: Vec<String> = ["Large Fine JPEG", "RAW + Large Fine JPEG", "RAW"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
         assert_eq!(raw_choice(&formats), Some("RAW"));
     }
 
@@ -513,10 +586,15 @@ mod tests {
         let img = image::RgbImage::from_pixel(4, 2, image::Rgb([128, 128, 128]));
         let mut bytes = Vec::new();
         image::DynamicImage::ImageRgb8(img)
-            .write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Jpeg)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Jpeg,
+            )
             .expect("encode");
         let d = jpeg_linear(&bytes).expect("decode");
-        let FrameData::U16(v) = d.data else { panic!("16-bit") };
+        let FrameData::U16(v) = d.data else {
+            panic!("16-bit")
+        };
         // sRGB 128 is 21.6 % linear.
         assert!((f64::from(v[0]) / 65535.0 - 0.216).abs() < 0.01, "{}", v[0]);
         assert!(jpeg_linear(b"not a jpeg").is_err());

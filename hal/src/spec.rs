@@ -265,7 +265,10 @@ impl FromStr for CameraSpec {
     type Err = SpecError;
 
     fn from_str(spec: &str) -> Result<Self, SpecError> {
-        for (prefix, what) in [("genicam:", "Aravis device id"), ("gphoto2:", "camera model")] {
+        for (prefix, what) in [
+            ("genicam:", "Aravis device id"),
+            ("gphoto2:", "camera model"),
+        ] {
             if let Some(name) = spec.strip_prefix(prefix) {
                 let name = name.trim();
                 if name.is_empty() {
@@ -425,9 +428,10 @@ impl CameraSpec {
                 ))
             }
             #[cfg(feature = "gphoto2")]
-            Self::Gphoto2(model) => {
-                Box::new(crate::gphoto2::TetheredCamera::open(model.as_deref(), files)?)
-            }
+            Self::Gphoto2(model) => Box::new(crate::gphoto2::TetheredCamera::open(
+                model.as_deref(),
+                files,
+            )?),
             #[cfg(not(feature = "gphoto2"))]
             Self::Gphoto2(model) => {
                 return Err(left_out(
@@ -457,12 +461,16 @@ pub fn discover() -> Discovered {
     #[cfg(feature = "uvc")]
     cameras.extend(crate::uvc::list_cameras());
     #[cfg(feature = "genicam")]
-    cameras.extend(crate::genicam::list_cameras().into_iter().map(|c| CameraInfo {
-        spec: c.spec,
-        backend: "genicam".into(),
-        name: format!("{} {}", c.vendor, c.model).trim().to_owned(),
-        description: format!("{} at {}", c.protocol, c.address),
-    }));
+    cameras.extend(
+        crate::genicam::list_cameras()
+            .into_iter()
+            .map(|c| CameraInfo {
+                spec: c.spec,
+                backend: "genicam".into(),
+                name: format!("{} {}", c.vendor, c.model).trim().to_owned(),
+                description: format!("{} at {}", c.protocol, c.address),
+            }),
+    );
     #[cfg(feature = "gphoto2")]
     cameras.extend(crate::gphoto2::list_cameras());
     Discovered {

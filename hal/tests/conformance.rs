@@ -274,7 +274,9 @@ mod fake_gv {
 #[cfg(feature = "genicam")]
 #[test]
 fn the_fake_gige_vision_camera_conforms() {
-    let _one = fake_gv::ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = fake_gv::ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
     let _fake = fake_gv::start(&[]);
     let bench = SimBench::new();
     let dirs = wedgelight_hal::geodesic::default_dome();
@@ -311,7 +313,10 @@ fn the_fake_gige_vision_camera_conforms() {
         let f = cam.capture(&CaptureRequest::default()).expect("frame");
         assert!(f.is_consistent() && f.format == format, "{format:?}");
         assert!(f.meta.camera_frame_id.is_some() && f.meta.camera_timestamp_ns.is_some());
-        assert!(f.mean_fraction() > 0.01, "{format:?}: the fake's pattern is not black");
+        assert!(
+            f.mean_fraction() > 0.01,
+            "{format:?}: the fake's pattern is not black"
+        );
     }
     // Frame ids advance: each frame is a new exposure.
     let a = cam.capture(&CaptureRequest::default()).expect("a");
@@ -330,7 +335,9 @@ fn the_fake_gige_vision_camera_conforms() {
 #[cfg(feature = "genicam")]
 #[test]
 fn a_fake_camera_that_dies_is_disconnected_and_lost_packets_are_corrupt_or_resent() {
-    let _one = fake_gv::ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let _one = fake_gv::ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
     let bench = SimBench::new();
     let dirs = wedgelight_hal::geodesic::default_dome();
     let open = || {

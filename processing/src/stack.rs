@@ -557,7 +557,12 @@ pub struct LinearImage {
 /// TIFF by their colour tags. A tethered camera's downloads come this way.
 pub fn decode_linear_u16(path: &Path) -> Result<LinearImage, StackError> {
     let paths = [path.to_path_buf()];
-    let survey = crate::transfer::survey(&paths, crate::transfer::TransferRequest::Auto, "", "the frame")?;
+    let survey = crate::transfer::survey(
+        &paths,
+        crate::transfer::TransferRequest::Auto,
+        "",
+        "the frame",
+    )?;
     let mut d = decode_file_as(path, &survey.decoding, 0, SampleDepth::U16)?;
     // A linear 8-bit file is kept at its depth by the decode; widen it.
     if let Planar::U8(v) = &d.pixels {

@@ -38,7 +38,16 @@ const SYSTEM_BOUND: [&str; 7] = [
 ];
 
 fn tree(features: &[&str]) -> String {
-    let mut args = vec!["tree", "-p", "wedgelight", "-e", "normal,build", "--locked", "--prefix", "none"];
+    let mut args = vec![
+        "tree",
+        "-p",
+        "wedgelight",
+        "-e",
+        "normal,build",
+        "--locked",
+        "--prefix",
+        "none",
+    ];
     args.extend_from_slice(features);
     cargo(&args)
 }

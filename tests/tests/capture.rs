@@ -253,7 +253,14 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
     assert!(done < 256, "the kill came too late to test anything");
     // A setting that disagrees with the manifest is named, with both values
     // and the fix, and nothing is lost.
-    let refused = run(&["capture", "--out", s(&cut), "--resume", "--exposure-ms", "7"]);
+    let refused = run(&[
+        "capture",
+        "--out",
+        s(&cut),
+        "--resume",
+        "--exposure-ms",
+        "7",
+    ]);
     assert_one_sentence_error(&refused, "--exposure-ms 7 differs from the 5");
     let why = String::from_utf8_lossy(&refused.stderr).into_owned();
     assert!(why.contains("leave --exposure-ms out"), "{why}");
@@ -279,7 +286,11 @@ fn sigkill_at_a_random_frame_resumes_to_the_uninterrupted_result() {
     assert_eq!(verified_frames(&cut), verified_frames(&whole5));
     let camera = Manifest::read(&cut).expect("manifest").camera;
     assert_eq!(
-        (camera.spec.as_str(), camera.exposure_ms_applied, camera.gain),
+        (
+            camera.spec.as_str(),
+            camera.exposure_ms_applied,
+            camera.gain
+        ),
         ("mock:96x72,realtime", Some(5.0), 2.0)
     );
     let leftovers: Vec<String> = std::fs::read_dir(&cut)

@@ -87,10 +87,23 @@ fn a_16_led_capture_through_the_fake_gige_vision_camera() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("cap");
     let devices = ok(&run(&["devices"]));
-    assert!(devices.contains("genicam  GigE Vision") && devices.contains("built in"), "{devices}");
+    assert!(
+        devices.contains("genicam  GigE Vision") && devices.contains("built in"),
+        "{devices}"
+    );
     let shown = ok(&run(&[
-        "capture", "--dome", "mock,leds=16", "--camera", SPEC, "--exposure-ms", "8", "--gain", "2",
-        "--out", s(&out), "-q",
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        SPEC,
+        "--exposure-ms",
+        "8",
+        "--gain",
+        "2",
+        "--out",
+        s(&out),
+        "-q",
     ]));
     assert!(shown.contains("16 frames"), "{shown}");
     let m = Manifest::read(&out).expect("manifest");
@@ -99,7 +112,10 @@ fn a_16_led_capture_through_the_fake_gige_vision_camera() {
         (c.spec.as_str(), c.name.as_str(), c.width, c.height),
         (SPEC, "Aravis Fake", 512, 512)
     );
-    assert_eq!((c.exposure_ms_applied, c.gain, c.auto_exposure), (Some(8.0), 2.0, false));
+    assert_eq!(
+        (c.exposure_ms_applied, c.gain, c.auto_exposure),
+        (Some(8.0), 2.0, false)
+    );
     assert_eq!((c.pixel_format.as_str(), c.bits), ("grey16", 16));
     let mut last_id = None;
     for f in &m.frames {
@@ -123,8 +139,15 @@ fn lost_packets_are_retaken_and_an_exposure_out_of_range_is_refused() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("cap");
     let run_out = run(&[
-        "capture", "--dome", "mock,leds=16", "--camera", SPEC, "--pixel-format", "grey8",
-        "--out", s(&out),
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        SPEC,
+        "--pixel-format",
+        "grey8",
+        "--out",
+        s(&out),
     ]);
     ok(&run_out);
     let stderr = String::from_utf8_lossy(&run_out.stderr);
@@ -139,11 +162,21 @@ fn lost_packets_are_retaken_and_an_exposure_out_of_range_is_refused() {
     }
     let refused_dir = dir.path().join("refused");
     let refused = run(&[
-        "capture", "--dome", "mock,leds=16", "--camera", SPEC, "--exposure-ms", "1e9",
-        "--out", s(&refused_dir),
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        SPEC,
+        "--exposure-ms",
+        "1e9",
+        "--out",
+        s(&refused_dir),
     ]);
     assert_one_sentence_error(&refused, "outside the camera's");
-    assert!(!refused_dir.exists(), "nothing is written for a refused setting");
+    assert!(
+        !refused_dir.exists(),
+        "nothing is written for a refused setting"
+    );
 }
 
 #[test]
@@ -155,8 +188,20 @@ fn a_killed_fake_camera_is_disconnected_mid_capture_and_resume_alone_finishes() 
     // 150 ms of settling per LED: the capture lasts long enough to cut.
     let child = Command::new(binary())
         .args([
-            "capture", "--dome", "mock,leds=16", "--camera", SPEC, "--exposure-ms", "4",
-            "--gain", "3", "--settle-ms", "150", "--out", s(&out), "-q",
+            "capture",
+            "--dome",
+            "mock,leds=16",
+            "--camera",
+            SPEC,
+            "--exposure-ms",
+            "4",
+            "--gain",
+            "3",
+            "--settle-ms",
+            "150",
+            "--out",
+            s(&out),
+            "-q",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -169,8 +214,14 @@ fn a_killed_fake_camera_is_disconnected_mid_capture_and_resume_alone_finishes() 
     drop(fake);
     let cut = child.wait_with_output().expect("capture ends");
     let stderr = String::from_utf8_lossy(&cut.stderr);
-    assert!(!cut.status.success(), "the capture outlived its camera: {stderr}");
-    assert!(stderr.contains("stopped answering") && stderr.contains("--resume"), "{stderr}");
+    assert!(
+        !cut.status.success(),
+        "the capture outlived its camera: {stderr}"
+    );
+    assert!(
+        stderr.contains("stopped answering") && stderr.contains("--resume"),
+        "{stderr}"
+    );
     let before = taken(&out);
     println!("cut after {before} of 16 frames");
     assert!((4..16).contains(&before), "{before}");
@@ -179,6 +230,9 @@ fn a_killed_fake_camera_is_disconnected_mid_capture_and_resume_alone_finishes() 
     assert!(resumed.contains(&format!("{before} kept")), "{resumed}");
     let m = Manifest::read(&out).expect("manifest");
     assert_eq!(taken(&out), 16);
-    assert_eq!((m.camera.exposure_ms_applied, m.camera.gain), (Some(4.0), 3.0));
+    assert_eq!(
+        (m.camera.exposure_ms_applied, m.camera.gain),
+        (Some(4.0), 3.0)
+    );
     assert_eq!(m.settle_ms, 150);
 }

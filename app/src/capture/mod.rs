@@ -82,22 +82,36 @@ pub fn camera_file_decoder() -> wedgelight_hal::FileDecoder {
         // The RAW decoder reads files: a private temporary one, removed after.
         let safe: String = name
             .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || c == '.' { c } else { '_' })
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '.' {
+                    c
+                } else {
+                    '_'
+                }
+            })
             .collect();
         let path = std::env::temp_dir().join(format!(
             "wedgelight-{}-{}-{safe}",
             std::process::id(),
             NEXT.fetch_add(1, Ordering::Relaxed)
         ));
-        std::fs::write(&path, bytes)
-            .map_err(|e| format!("cannot hold the downloaded {name} in {}: {e}", path.display()))?;
+        std::fs::write(&path, bytes).map_err(|e| {
+            format!(
+                "cannot hold the downloaded {name} in {}: {e}",
+                path.display()
+            )
+        })?;
         let decoded = wedgelight_processing::stack::decode_linear_u16(&path);
         let _ = std::fs::remove_file(&path);
         let img = decoded.map_err(|e| format!("the downloaded {name} does not decode ({e})"))?;
         let format = match img.channels {
             1 => wedgelight_hal::PixelFormat::Grey16,
             3 => wedgelight_hal::PixelFormat::Rgb16,
-            n => return Err(format!("the downloaded {name} has {n} channels, not 1 or 3")),
+            n => {
+                return Err(format!(
+                    "the downloaded {name} has {n} channels, not 1 or 3"
+                ))
+            }
         };
         Ok(wedgelight_hal::DecodedFile {
             width: img.width as u32,

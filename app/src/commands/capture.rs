@@ -114,7 +114,11 @@ fn agree<T: PartialEq + std::fmt::Display>(
 
 /// The session's devices and settings: from the flags for a new capture,
 /// from the manifest (checked against any flags given) for a resumed one.
-fn session_options(d: &DeviceArgs, out: &Path, subject: Subject) -> Result<SessionOptions, CliError> {
+fn session_options(
+    d: &DeviceArgs,
+    out: &Path,
+    subject: Subject,
+) -> Result<SessionOptions, CliError> {
     if let Some(ms) = d.exposure_ms.filter(|ms| !ms.is_finite() || *ms < 0.0) {
         return Err(CliError::usage(format!(
             "--exposure-ms {ms} is not a duration; give milliseconds, or 0 for automatic exposure"
@@ -138,9 +142,19 @@ fn session_options(d: &DeviceArgs, out: &Path, subject: Subject) -> Result<Sessi
         let c = &m.camera;
         let gain = c.gain_requested.unwrap_or(c.gain);
         let fmt = |f: Option<PixelFormat>| f.map(|f| f.name().to_owned());
-        agree("--exposure-ms", d.exposure_ms, c.exposure_ms_requested.unwrap_or(0.0), out)?;
+        agree(
+            "--exposure-ms",
+            d.exposure_ms,
+            c.exposure_ms_requested.unwrap_or(0.0),
+            out,
+        )?;
         agree("--gain", d.gain, gain, out)?;
-        agree("--pixel-format", fmt(d.pixel_format), c.pixel_format.clone(), out)?;
+        agree(
+            "--pixel-format",
+            fmt(d.pixel_format),
+            c.pixel_format.clone(),
+            out,
+        )?;
         if let Some(f) = c.f_number {
             agree("--f-number", d.f_number, f, out)?;
         }
@@ -179,7 +193,11 @@ fn session_options(d: &DeviceArgs, out: &Path, subject: Subject) -> Result<Sessi
 
 /// Runs a session with a progress bar; warnings go to stderr.
 fn run_session(d: &DeviceArgs, opts: &SessionOptions) -> Result<Summary, CliError> {
-    let mut devices = open_devices(&opts.dome_spec, &opts.camera_spec, hal_subject(opts.subject))?;
+    let mut devices = open_devices(
+        &opts.dome_spec,
+        &opts.camera_spec,
+        hal_subject(opts.subject),
+    )?;
     let bar = Bar::new(d.quiet);
     let stage = match opts.subject {
         Subject::Tablet => "capture",
@@ -344,7 +362,10 @@ pub fn devices(json: bool) -> Result<(), CliError> {
         let state = if b.compiled {
             "built in".to_owned()
         } else {
-            format!("left out (needs {}; build with --features {})", b.packages, b.name)
+            format!(
+                "left out (needs {}; build with --features {})",
+                b.packages, b.name
+            )
         };
         println!("  {:<8} {} — {state}", b.name, b.drives);
     }

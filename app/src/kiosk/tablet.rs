@@ -59,8 +59,11 @@ impl KioskApp {
         // machine-vision one for the edges): each capture folder's manifest
         // records the camera it was taken with.
         ui.label(
-            RichText::new(format!("Camera for this side: {}", self.saved.hardware.camera))
-                .color(theme::MUTED),
+            RichText::new(format!(
+                "Camera for this side: {}",
+                self.saved.hardware.camera
+            ))
+            .color(theme::MUTED),
         );
         ui.horizontal(|ui| {
             if theme::button(ui, "Back to calibration", true).clicked() {
