@@ -206,13 +206,24 @@ fn samples(
     }))
 }
 
-/// A buffer's status, image bytes, size, frame id and timestamp. The image
-/// is read only from a complete buffer (Aravis has none in another).
-fn read_buffer(buffer: &aravis::Buffer) -> (BufferStatus, Vec<u8>, i32, i32, u64, u64) {
+/// What one stream buffer held, copied out so the buffer can be requeued.
+#[derive(Debug)]
+struct Grabbed {
+    status: BufferStatus,
+    bytes: Vec<u8>,
+    width: i32,
+    height: i32,
+    frame_id: u64,
+    timestamp_ns: u64,
+}
+
+/// A buffer's contents. The image is read only from a complete buffer
+/// (Aravis holds none in another).
+fn read_buffer(buffer: &aravis::Buffer) -> Grabbed {
     let status = buffer.status();
     let complete = status == BufferStatus::Success
         && buffer.payload_type() == aravis::BufferPayloadType::Image;
-    let (bytes, w, h) = if complete {
+    let (bytes, width, height) = if complete {
         (
             buffer.image_data(),
             buffer.image_width(),
@@ -221,7 +232,14 @@ fn read_buffer(buffer: &aravis::Buffer) -> (BufferStatus, Vec<u8>, i32, i32, u64
     } else {
         (Vec::new(), 0, 0)
     };
-    (status, bytes, w, h, buffer.frame_id(), buffer.timestamp())
+    Grabbed {
+        status,
+        bytes,
+        width,
+        height,
+        frame_id: buffer.frame_id(),
+        timestamp_ns: buffer.timestamp(),
+    }
 }
 
 /// A stream with its acquisition running.
@@ -430,7 +448,7 @@ impl GenicamCamera {
     }
 
     /// One buffer, triggered now; its data copied out and the buffer requeued.
-    fn grab(&mut self) -> Result<(BufferStatus, Vec<u8>, i32, i32, u64, u64), DeviceError> {
+    fn grab(&mut self) -> Result<Grabbed, DeviceError> {
         let timeout_us = self.frame_timeout().as_micros() as u64;
         if !self.software_trigger {
             let dev = self.device.clone();
@@ -639,7 +657,14 @@ impl Camera for GenicamCamera {
     }
 
     fn capture(&mut self, request: &CaptureRequest) -> Result<Frame, DeviceError> {
-        let (status, bytes, w, h, frame_id, timestamp_ns) = self.grab()?;
+        let Grabbed {
+            status,
+            bytes,
+            width: w,
+            height: h,
+            frame_id,
+            timestamp_ns,
+        } = self.grab()?;
         if status != BufferStatus::Success {
             return Err(self.fail(
                 ErrorKind::Corrupt,

@@ -114,11 +114,7 @@ fn f_number(choice: &str) -> Option<f64> {
 }
 
 /// The choice whose value is nearest `want` on a log scale.
-fn nearest<'a>(
-    choices: &'a [String],
-    want: f64,
-    value: fn(&str) -> Option<f64>,
-) -> Option<(&'a str, f64)> {
+fn nearest(choices: &[String], want: f64, value: fn(&str) -> Option<f64>) -> Option<(&str, f64)> {
     choices
         .iter()
         .filter_map(|c| value(c).map(|v| (c.as_str(), v)))
