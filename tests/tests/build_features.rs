@@ -78,10 +78,29 @@ fn without_default_features_no_system_library_is_needed() {
 }
 
 #[test]
-fn the_hal_compiles_with_every_backend_left_out() {
+fn the_hal_without_backends_builds_and_says_which_were_left_out() {
     // Its own target folder: the feature set differs from the workspace build's.
     let target = workspace().join("target").join("hal-no-default-features");
     let target = target.to_str().expect("utf-8 path");
+    // Its unit tests include the specs of every backend, each of which
+    // must then open to "made without the ... backend".
+    let shown = cargo(&[
+        "test",
+        "-p",
+        "wedgelight-hal",
+        "--no-default-features",
+        "--lib",
+        "--locked",
+        "--target-dir",
+        target,
+        "--",
+        "spec::",
+    ]);
+    assert!(
+        shown.contains("backends_left_out_say_so_in_one_sentence ... ok"),
+        "{shown}"
+    );
+    // The conformance tests compile without the emulator and the fake camera.
     cargo(&[
         "check",
         "-p",
