@@ -672,3 +672,50 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
         vec![(CAMERA.to_owned(), 160), ("mock:120x90".to_owned(), 120)]
     );
 }
+
+/// The fake GigE Vision camera of Debian's aravis-tools on loopback.
+#[cfg(feature = "genicam")]
+struct FakeGv(std::process::Child);
+
+#[cfg(feature = "genicam")]
+impl Drop for FakeGv {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[cfg(feature = "genicam")]
+#[test]
+fn the_hardware_screen_lists_a_gige_vision_camera_and_takes_it() {
+    const SPEC: &str = "genicam:Aravis-Fake-WL03";
+    let _fake = FakeGv(
+        std::process::Command::new("arv-fake-gv-camera-0.8")
+            .args(["-i", "127.0.0.1", "-s", "WL03"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("arv-fake-gv-camera-0.8 (Debian package aravis-tools)"),
+    );
+    let t0 = Instant::now();
+    while !wedgelight_hal::genicam::list_cameras()
+        .iter()
+        .any(|c| format!("genicam:{}", c.id) == SPEC)
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the fake camera did not appear"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    wait_until(&mut h, "discovery", WAIT, |a| a.discovered.is_some());
+    h.step();
+    click(
+        &mut h,
+        "Camera: Aravis Fake (machine-vision camera, GigEVision at 127.0.0.1)",
+    );
+    assert_eq!(h.state().saved.hardware.camera, SPEC);
+    assert!(shows(&h, &format!("Camera: {SPEC}")));
+}

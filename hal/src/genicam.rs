@@ -51,7 +51,9 @@ pub struct GenicamInfo {
 /// The GenICam cameras present; empty when there are none.
 #[must_use]
 pub fn list_cameras() -> Vec<GenicamInfo> {
-    let Some(Some(aravis)) = Some(ARAVIS.get_or_init(|| Aravis::initialize().ok().map(Mutex::new)))
+    let Some(aravis) = ARAVIS
+        .get_or_init(|| Aravis::initialize().ok().map(Mutex::new))
+        .as_ref()
     else {
         return Vec::new();
     };
