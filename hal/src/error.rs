@@ -19,6 +19,8 @@ pub enum ErrorKind {
     InvalidConfiguration,
     /// The device sent damaged data (lost packets, a cut transfer): take it again.
     Corrupt,
+    /// This build cannot drive the device (its backend was left out).
+    Unsupported,
     /// The operating system failed to talk to the device.
     Io,
     Other,
@@ -40,6 +42,7 @@ impl ErrorKind {
             Self::Busy => "close the other program using the device, then retry",
             Self::InvalidConfiguration => "change the settings to ones the device supports",
             Self::Corrupt => "retry; if it keeps happening, check the cable and the network",
+            Self::Unsupported => "choose a device this build supports, or rebuild with its backend",
             Self::Io => "reconnect the device; check its permissions",
             Self::Other => "retry; if it keeps happening, reconnect the device",
         }
@@ -54,6 +57,7 @@ impl fmt::Display for ErrorKind {
             Self::Busy => "busy",
             Self::InvalidConfiguration => "invalid configuration",
             Self::Corrupt => "corrupt data",
+            Self::Unsupported => "unsupported",
             Self::Io => "I/O error",
             Self::Other => "other",
         })

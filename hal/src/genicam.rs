@@ -223,8 +223,12 @@ struct Grabbed {
 /// (Aravis holds none in another).
 fn read_buffer(buffer: &aravis::Buffer) -> Grabbed {
     let status = buffer.status();
+    // Chunk data (when chunk mode is on) travels beside the image.
     let complete = status == BufferStatus::Success
-        && buffer.payload_type() == aravis::BufferPayloadType::Image;
+        && matches!(
+            buffer.payload_type(),
+            aravis::BufferPayloadType::Image | aravis::BufferPayloadType::ExtendedChunkData
+        );
     let (bytes, width, height) = if complete {
         (
             buffer.image_data(),
@@ -258,8 +262,9 @@ pub struct GenicamCamera {
     natives: Vec<(PixelFormat, Native)>,
     native: Native,
     applied: AppliedSettings,
-    /// The camera's gain feature is in dB (SFNC); ours is a factor.
-    gain_db: bool,
+    /// The feature that sets the gain; `None` when only raw device units
+    /// (`GainRaw`) or nothing are offered, and the gain is left as it is.
+    gain_feature: Option<GainFeature>,
     software_trigger: bool,
     streaming: Option<Streaming>,
     sequence: u64,
@@ -278,14 +283,49 @@ fn err(kind: ErrorKind, device: &str, what: &str, e: &aravis::glib::Error) -> De
     DeviceError::new(kind, device, format!("{what}: {}", e.message()))
 }
 
-fn gain_unit_is_db(camera: &aravis::Camera) -> bool {
-    use aravis::glib::prelude::Cast;
-    camera
-        .device()
-        .and_then(|d| d.feature("Gain"))
-        .and_then(|node| node.dynamic_cast::<aravis::GcFloat>().ok())
-        .and_then(|f| f.unit())
-        .is_some_and(|u| u.trim().eq_ignore_ascii_case("db"))
+/// The float feature that sets the camera's gain: SFNC `Gain`, or the older
+/// `GainAbs`. Both are in dB unless the camera names another unit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct GainFeature {
+    name: &'static str,
+    db: bool,
+}
+
+impl GainFeature {
+    fn find(camera: &aravis::Camera) -> Option<Self> {
+        use aravis::glib::prelude::Cast;
+        let device = camera.device()?;
+        ["Gain", "GainAbs"].into_iter().find_map(|name| {
+            if !camera.is_feature_available(name).unwrap_or(false) {
+                return None;
+            }
+            let float = device
+                .feature(name)?
+                .dynamic_cast::<aravis::GcFloat>()
+                .ok()?;
+            let db = float
+                .unit()
+                .is_none_or(|u| u.trim().is_empty() || u.trim().eq_ignore_ascii_case("db"));
+            Some(Self { name, db })
+        })
+    }
+
+    /// Our factor (1 = unity) in the feature's units, and back.
+    fn to_camera(self, factor: f64) -> f64 {
+        if self.db {
+            20.0 * factor.log10()
+        } else {
+            factor
+        }
+    }
+
+    fn to_factor(self, value: f64) -> f64 {
+        if self.db {
+            10f64.powf(value / 20.0)
+        } else {
+            value
+        }
+    }
 }
 
 impl GenicamCamera {
@@ -301,19 +341,21 @@ impl GenicamCamera {
                 "no GenICam camera was found (check its cable or network, and that it is on this machine's subnet)",
             ));
         }
+        // Aravis's device list is global: no discovery may update it meanwhile.
+        let guard = ARAVIS
+            .get()
+            .and_then(Option::as_ref)
+            .map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
         let camera = aravis::Camera::new(id).map_err(|e| {
             DeviceError::new(
                 ErrorKind::Disconnected,
                 &device,
                 format!("no GenICam camera answers to this id ({})", e.message()),
             )
-        })?;
+        });
+        drop(guard);
+        let camera = camera?;
         let dev = device.as_str();
-        if camera.is_gv_device() {
-            // The largest packet the path carries: fewer packets a frame,
-            // so fewer to lose. Failing that, the camera's default stands.
-            let _ = camera.gv_auto_packet_size();
-        }
         let names: Vec<String> = camera
             .dup_available_pixel_formats_as_strings()
             .map_err(|e| err(ErrorKind::Io, dev, "listing pixel formats", &e))?
@@ -340,19 +382,11 @@ impl GenicamCamera {
             .then(|| camera.exposure_time_bounds().ok())
             .flatten()
             .map(|(lo, hi)| (lo / 1000.0, hi / 1000.0));
-        let gain_db = gain_unit_is_db(&camera);
-        let gain_range = camera
-            .is_gain_available()
-            .unwrap_or(false)
-            .then(|| camera.gain_bounds().ok())
-            .flatten()
-            .map(|(lo, hi)| {
-                if gain_db {
-                    (10f64.powf(lo / 20.0), 10f64.powf(hi / 20.0))
-                } else {
-                    (lo, hi)
-                }
-            });
+        let gain_feature = GainFeature::find(&camera);
+        let gain_range = gain_feature.and_then(|g| {
+            let (lo, hi) = camera.float_bounds(g.name).ok()?;
+            Some((g.to_factor(lo), g.to_factor(hi)))
+        });
         let vendor = camera
             .vendor_name()
             .map(|s| s.to_string())
@@ -387,7 +421,7 @@ impl GenicamCamera {
             natives,
             native: preferred,
             applied,
-            gain_db,
+            gain_feature,
             software_trigger: false,
             streaming: None,
             sequence: 0,
@@ -497,6 +531,10 @@ impl GenicamCamera {
 impl Drop for GenicamCamera {
     fn drop(&mut self) {
         self.stop();
+        // Other programs expect a free-running camera.
+        if self.software_trigger {
+            let _ = self.camera.clear_triggers();
+        }
     }
 }
 
@@ -594,15 +632,8 @@ impl Camera for GenicamCamera {
             }
         }
         let gain = settings.gain;
-        match self.caps.gain_range {
-            None if (gain - 1.0).abs() > 1e-9 => {
-                return Err(self.fail(
-                    ErrorKind::InvalidConfiguration,
-                    "the camera has no gain to set; ask for gain 1",
-                ))
-            }
-            None => self.applied.gain = 1.0,
-            Some((lo, hi)) => {
+        match (self.gain_feature, self.caps.gain_range) {
+            (Some(feature), Some((lo, hi))) => {
                 if !(gain.is_finite() && gain >= lo * 0.999 && gain <= hi * 1.001) {
                     return Err(self.fail(
                         ErrorKind::InvalidConfiguration,
@@ -619,12 +650,10 @@ impl Camera for GenicamCamera {
                         )
                     })?;
                 }
-                let raw = if self.gain_db {
-                    20.0 * gain.log10()
-                } else {
-                    gain
-                };
-                self.camera.set_gain(raw).map_err(|e| {
+                let value = feature
+                    .to_camera(gain)
+                    .clamp(feature.to_camera(lo), feature.to_camera(hi));
+                self.camera.set_float(feature.name, value).map_err(|e| {
                     err(
                         ErrorKind::InvalidConfiguration,
                         &dev,
@@ -634,18 +663,34 @@ impl Camera for GenicamCamera {
                 })?;
                 let kept = self
                     .camera
-                    .gain()
+                    .float(feature.name)
                     .map_err(|e| err(ErrorKind::Io, &dev, "reading the gain back", &e))?;
-                self.applied.gain = if self.gain_db {
-                    10f64.powf(kept / 20.0)
-                } else {
-                    kept
-                };
+                self.applied.gain = feature.to_factor(kept);
             }
+            _ if (gain - 1.0).abs() > 1e-9 => {
+                let why = if self.camera.is_feature_available("GainRaw").unwrap_or(false) {
+                    "the camera's gain is in raw device units (GainRaw), which this backend leaves as they are; ask for gain 1"
+                } else {
+                    "the camera has no gain to set; ask for gain 1"
+                };
+                return Err(self.fail(ErrorKind::InvalidConfiguration, why));
+            }
+            // Gain 1: the camera's own gain stands.
+            _ => self.applied.gain = 1.0,
         }
         // One frame per trigger, when the camera can be triggered by software.
-        self.software_trigger = self.camera.is_software_trigger_supported().is_ok()
+        // (`is_software_trigger_supported` asserts in debug builds when the
+        // camera simply lacks the feature; asking for the feature does not.)
+        self.software_trigger = self
+            .camera
+            .is_feature_available("TriggerSoftware")
+            .unwrap_or(false)
             && self.camera.set_trigger("Software").is_ok();
+        if !self.software_trigger {
+            // A half-applied trigger setup would leave it waiting for a
+            // hardware trigger: free-running single frames instead.
+            let _ = self.camera.clear_triggers();
+        }
         let (_, _, w, h) = self
             .camera
             .region()

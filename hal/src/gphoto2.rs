@@ -186,10 +186,11 @@ fn gp_kind(e: &gphoto2::Error) -> ErrorKind {
     use gphoto2::error::ErrorKind as K;
     match e.kind() {
         K::Timeout => ErrorKind::Timeout,
-        K::CameraBusy => ErrorKind::Busy,
-        K::IoUsbFind | K::IoUsbClaim | K::ModelNotFound => ErrorKind::Disconnected,
+        // Another program (a desktop's automounter) holds the camera.
+        K::CameraBusy | K::IoUsbClaim | K::IoLock => ErrorKind::Busy,
+        K::IoUsbFind | K::ModelNotFound | K::UnknownPort => ErrorKind::Disconnected,
         K::CorruptedData => ErrorKind::Corrupt,
-        K::Io | K::IoRead | K::IoWrite => ErrorKind::Io,
+        K::Io | K::IoRead | K::IoWrite | K::IoUsbClearHalt | K::IoUpdate => ErrorKind::Io,
         K::NotSupported | K::BadParameters => ErrorKind::InvalidConfiguration,
         _ => ErrorKind::Other,
     }
@@ -263,6 +264,33 @@ impl TetheredCamera {
         DeviceError::new(kind, &self.device, message)
     }
 
+    /// A libgphoto2 failure of `what`. An I/O error from a camera that is no
+    /// longer detected is a pulled cable or a camera switched off.
+    fn gp_fail(&self, what: &str, e: &gphoto2::Error) -> DeviceError {
+        let mut kind = gp_kind(e);
+        if kind == ErrorKind::Io {
+            let still_there = bounded(self.context.list_cameras(), CONFIG_WAIT)
+                .and_then(Result::ok)
+                .is_some_and(|mut l| l.any(|d| d.model == self.caps.name));
+            if !still_there {
+                kind = ErrorKind::Disconnected;
+            }
+        }
+        self.fail(kind, format!("{what}: {e}"))
+    }
+
+    /// A wait that ran out. libgphoto2 runs one call at a time, and the
+    /// late one still holds the camera: it must be reopened.
+    fn gone_quiet(&self, what: &str, waited: Duration) -> DeviceError {
+        self.fail(
+            ErrorKind::Disconnected,
+            format!(
+                "{what}: the camera did not answer within {} s; switch it off and on, then reconnect",
+                waited.as_secs()
+            ),
+        )
+    }
+
     /// The first of `keys` the camera has, as a menu.
     fn radio(&self, keys: &[&str]) -> Option<(String, RadioWidget)> {
         keys.iter().find_map(|k| {
@@ -285,8 +313,8 @@ impl TetheredCamera {
             )
         })?;
         match bounded(self.camera.set_config(w), CONFIG_WAIT) {
-            None => Err(self.fail(ErrorKind::Timeout, format!("setting {key} timed out"))),
-            Some(Err(e)) => Err(self.fail(gp_kind(&e), format!("setting {key} to {choice}: {e}"))),
+            None => Err(self.gone_quiet(&format!("setting {key}"), CONFIG_WAIT)),
+            Some(Err(e)) => Err(self.gp_fail(&format!("setting {key} to {choice}"), &e)),
             Some(Ok(())) => Ok(()),
         }
     }
@@ -354,26 +382,20 @@ impl TetheredCamera {
         let wait = CAPTURE_SLACK
             + Duration::from_secs_f64(self.applied.exposure_ms.unwrap_or(1000.0) / 1000.0);
         let path = match bounded(self.camera.capture_image(), wait) {
-            None => {
-                return Err(self.fail(
-                    ErrorKind::Timeout,
-                    format!("the camera took no picture within {} s", wait.as_secs()),
-                ))
-            }
-            Some(Err(e)) => return Err(self.fail(gp_kind(&e), format!("capturing: {e}"))),
+            None => return Err(self.gone_quiet("capturing", wait)),
+            Some(Err(e)) => return Err(self.gp_fail("capturing", &e)),
             Some(Ok(p)) => p,
         };
         let (folder, name) = (path.folder().into_owned(), path.name().into_owned());
         let fs = self.camera.fs();
         let file = match bounded(fs.download(&folder, &name), wait) {
-            None => {
-                return Err(self.fail(ErrorKind::Timeout, format!("downloading {name} timed out")))
-            }
-            Some(Err(e)) => return Err(self.fail(gp_kind(&e), format!("downloading {name}: {e}"))),
+            None => return Err(self.gone_quiet(&format!("downloading {name}"), wait)),
+            Some(Err(e)) => return Err(self.gp_fail(&format!("downloading {name}"), &e)),
             Some(Ok(f)) => f,
         };
         let bytes = match bounded(file.get_data(&self.context), wait) {
-            None => return Err(self.fail(ErrorKind::Timeout, format!("reading {name} timed out"))),
+            None => return Err(self.gone_quiet(&format!("reading {name}"), wait)),
+            // A transfer cut short: taking the frame again may mend it.
             Some(Err(e)) => {
                 return Err(self.fail(ErrorKind::Corrupt, format!("reading {name}: {e}")))
             }
@@ -388,7 +410,8 @@ impl TetheredCamera {
                 "{name} is a RAW file and this program has no RAW decoder; set the camera to JPEG"
             )),
         };
-        decoded.map_err(|why| self.fail(ErrorKind::Corrupt, why))
+        // A file that does not decode will not decode when taken again.
+        decoded.map_err(|why| self.fail(ErrorKind::InvalidConfiguration, why))
     }
 }
 
@@ -474,6 +497,25 @@ impl Camera for TetheredCamera {
                 // Manual mode: the shutter speed set on the camera stands.
                 self.applied.exposure_ms = shutter.and_then(|(_, w)| shutter_ms(&w.choice()));
                 self.applied.auto_exposure = false;
+            }
+        }
+        if !(settings.gain.is_finite() && settings.gain > 0.0) {
+            return Err(self.fail(
+                ErrorKind::InvalidConfiguration,
+                format!("gain {} is not a positive factor", settings.gain),
+            ));
+        }
+        if let Some((lo, hi)) = self.caps.gain_range {
+            if settings.gain < lo * 0.99 || settings.gain > hi * 1.01 {
+                return Err(self.fail(
+                    ErrorKind::InvalidConfiguration,
+                    format!(
+                        "gain {} is outside the camera's {lo} to {hi:.1} (ISO {} to {})",
+                        settings.gain,
+                        self.base_iso.unwrap_or(0.0) * lo,
+                        self.base_iso.unwrap_or(0.0) * hi
+                    ),
+                ));
             }
         }
         if let (Some(base), Some((key, w))) = (self.base_iso, self.radio(&ISO_KEYS)) {

@@ -288,6 +288,9 @@ pub struct SimCameraConfig {
     pub disconnect_after: Option<u64>,
     /// Sequence numbers of frames that come back truncated.
     pub corrupt_frames: Vec<u64>,
+    /// Sequence numbers of frames lost in transfer: a `Corrupt` error, as a
+    /// network camera gives for a frame that missed packets.
+    pub lost_frames: Vec<u64>,
 }
 
 impl Default for SimCameraConfig {
@@ -301,6 +304,7 @@ impl Default for SimCameraConfig {
             seed: 1,
             disconnect_after: None,
             corrupt_frames: Vec::new(),
+            lost_frames: Vec::new(),
         }
     }
 }
@@ -533,6 +537,16 @@ impl Camera for SimCamera {
             if let Some(ms) = applied.exposure_ms {
                 std::thread::sleep(Duration::from_secs_f64(ms / 1000.0));
             }
+        }
+        if self.config.lost_frames.contains(&self.sequence) {
+            self.sequence += 1;
+            return Err(Self::err(
+                ErrorKind::Corrupt,
+                format!(
+                    "frame {} arrived incomplete (lost packets)",
+                    self.sequence - 1
+                ),
+            ));
         }
         let (led, level) = lit.map_or((None, 0), |(l, v)| (Some(l), v));
         let mut data = self.expose(&signal, &applied, led, level);

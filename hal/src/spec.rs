@@ -11,7 +11,8 @@
 //! Options of the simulated dome: `leds=N`, `dead=I+J...` (LEDs that stay
 //! dark), `faulty=I+J...` (LEDs the dome reports faulty), `silent-after=N`
 //! (commands). Of the simulated camera: `bits=N`, `seed=N`, `realtime`,
-//! `disconnect-after=N` (frames), `corrupt=I+J...` (frame sequence numbers).
+//! `disconnect-after=N` (frames), `corrupt=I+J...` (frame sequence numbers
+//! that come back truncated), `lose=I+J...` (frames lost in transfer).
 
 use std::fmt;
 use std::str::FromStr;
@@ -122,10 +123,10 @@ fn left_out(device: &str, backend: &str) -> DeviceError {
         .find(|b| b.name == backend)
         .map_or("", |b| b.packages);
     DeviceError::new(
-        crate::error::ErrorKind::InvalidConfiguration,
+        crate::error::ErrorKind::Unsupported,
         device,
         format!(
-            "this build of Wedgelight was made without the {backend} backend; install {packages} and build with `--features {backend}`"
+            "this build of Wedgelight was made without the {backend} backend (it needs {packages} and `--features {backend}`)"
         ),
     )
 }
@@ -327,9 +328,12 @@ impl FromStr for CameraSpec {
                 "corrupt" => {
                     config.corrupt_frames = list(spec, k, v)?.into_iter().map(|i| i as u64).collect();
                 }
+                "lose" => {
+                    config.lost_frames = list(spec, k, v)?.into_iter().map(|i| i as u64).collect();
+                }
                 _ => {
                     return Err(SpecError(format!(
-                        "camera spec `{spec}`: unknown option `{k}` (known: bits, seed, realtime, disconnect-after, corrupt)"
+                        "camera spec `{spec}`: unknown option `{k}` (known: bits, seed, realtime, disconnect-after, corrupt, lose)"
                     )))
                 }
             }
@@ -349,6 +353,7 @@ impl DomeSpec {
     }
 
     /// Opens the dome; a simulated one joins `bench`.
+    #[cfg_attr(not(any(feature = "serial", feature = "usb")), allow(unused_variables))]
     pub fn open(&self, bench: &SimBench, options: ProtocolOptions) -> Result<DynDome, DeviceError> {
         Ok(match self {
             Self::Mock { leds, faults } => {

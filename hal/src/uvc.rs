@@ -232,7 +232,7 @@ impl Camera for UvcCamera {
             image::load_from_memory_with_format(buffer.buffer(), image::ImageFormat::Jpeg)
                 .map_err(|e| {
                     DeviceError::new(
-                        ErrorKind::Other,
+                        ErrorKind::Corrupt,
                         &dev,
                         format!("the camera sent a corrupt JPEG frame: {e}"),
                     )

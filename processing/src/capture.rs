@@ -114,6 +114,9 @@ pub struct CameraRecord {
     /// The aperture the camera reported (tethered cameras that set it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub f_number: Option<f64>,
+    /// The aperture asked for (`--f-number`); the camera takes the nearest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub f_number_requested: Option<f64>,
     /// The frames' transfer function as written (`linear` for every frame
     /// Wedgelight's cameras give), so that nothing is guessed for them;
     /// `None` in manifests written before it was recorded (also linear).
@@ -445,6 +448,7 @@ mod tests {
                 gain: 1.0,
                 gain_requested: None,
                 f_number: None,
+                f_number_requested: None,
                 transfer: Some("linear".into()),
             },
             &dirs,

@@ -384,6 +384,82 @@ fn a_corrupt_frame_is_taken_again() {
 }
 
 #[test]
+fn frames_lost_in_transfer_are_taken_again_and_too_many_stop_for_resume() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let whole = dir.path().join("whole");
+    ok(&run(&[
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        "mock:48x36",
+        "--out",
+        s(&whole),
+        "-q",
+    ]));
+    // Frame 0 is the dark frame; 5, 9 and 10 fall on LEDs (10 on a retake).
+    let cap = dir.path().join("cap");
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        "mock:48x36,lose=0+5+9+10",
+        "--out",
+        s(&cap),
+    ]);
+    ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.matches("arrived incomplete").count(), 4, "{stderr}");
+    assert!(
+        stderr.contains("taking the frame of the dark frame again"),
+        "{stderr}"
+    );
+    assert_eq!(verified_frames(&cap), verified_frames(&whole));
+    // Five losses in a row exhaust the tries: the capture stops, saying what
+    // to do, and a resume with nothing else finishes it.
+    let cut = dir.path().join("cut");
+    let out = run(&[
+        "capture",
+        "--dome",
+        "mock,leds=16",
+        "--camera",
+        "mock:48x36,lose=4+5+6+7+8",
+        "--out",
+        s(&cut),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("no good frame of LED 3 in 5 tries") && stderr.contains("--resume"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("3 of 16 frames are saved"), "{stderr}");
+    // The spec's faults would strike again: the same camera, without them.
+    ok(&run(&[
+        "capture",
+        "--out",
+        s(&cut),
+        "--resume",
+        "--camera",
+        "mock:48x36",
+        "-q",
+    ]));
+    let resumed = Manifest::read(&cut).expect("manifest");
+    assert_eq!(
+        resumed.camera.spec, "mock:48x36",
+        "the manifest names the camera in use now"
+    );
+    let frames = |d: &Path| {
+        verified_frames(d)
+            .into_iter()
+            .map(|f| (f.0, f.1))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(frames(&cut), frames(&whole));
+}
+
+#[test]
 fn a_silent_mock_dome_fails_with_a_timeout_and_keeps_its_frames() {
     let dir = tempfile::tempdir().expect("tmp");
     let cap = dir.path().join("cap");

@@ -376,8 +376,7 @@ fn prepare(
             out.display()
         ))
     };
-    const SAME_SETTINGS: &str =
-        "run `capture --out DIR --resume` without setting flags to take the capture's own";
+    const SAME_SETTINGS: &str = "resume without setting flags, to take the capture's own";
     if m.subject != opts.subject {
         return Err(refuse(
             format!(
@@ -441,44 +440,63 @@ fn prepare(
             &format!("give --pixel-format {}, or {SAME_SETTINGS}", c.pixel_format),
         ));
     }
+    // When the same request now gives another value, no flag helps: the
+    // camera itself was changed (its shutter dial, its own gain setting).
     let ms = |v: Option<f64>| v.map_or_else(|| "automatic".to_owned(), |v| format!("{v} ms"));
     if c.exposure_ms_applied != camera.exposure_ms_applied {
-        let flag = c
-            .exposure_ms_requested
-            .map_or_else(|| "0".to_owned(), |v| v.to_string());
+        let fix = if c.exposure_ms_requested == camera.exposure_ms_requested {
+            format!(
+                "set the camera back so that it applies {} (its exposure mode or shutter)",
+                ms(c.exposure_ms_applied)
+            )
+        } else {
+            let flag = c
+                .exposure_ms_requested
+                .map_or_else(|| "0".to_owned(), |v| v.to_string());
+            format!("give --exposure-ms {flag}, or {SAME_SETTINGS}")
+        };
         return Err(refuse(
             format!(
                 "it was exposed {}, and the camera now applies {}",
                 ms(c.exposure_ms_applied),
                 ms(camera.exposure_ms_applied)
             ),
-            &format!("give --exposure-ms {flag}, or {SAME_SETTINGS}"),
+            &fix,
         ));
     }
     if (c.gain - camera.gain).abs() > 1e-9 {
+        let asked = c.gain_requested.unwrap_or(c.gain);
+        let fix = if camera.gain_requested == Some(asked) {
+            format!(
+                "set the camera's own gain back so that it applies {}",
+                c.gain
+            )
+        } else {
+            format!("give --gain {asked}, or {SAME_SETTINGS}")
+        };
         return Err(refuse(
             format!(
                 "it was taken at gain {}, and the camera now applies gain {}",
                 c.gain, camera.gain
             ),
-            &format!(
-                "give --gain {}, or {SAME_SETTINGS}",
-                c.gain_requested.unwrap_or(c.gain)
-            ),
+            &fix,
         ));
     }
     if c.f_number != camera.f_number {
         let f = |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("f/{v}"));
+        let fix = match c.f_number_requested {
+            Some(v) if camera.f_number_requested != Some(v) => {
+                format!("give --f-number {v}, or {SAME_SETTINGS}")
+            }
+            _ => format!("set the lens back to {}", f(c.f_number)),
+        };
         return Err(refuse(
             format!(
                 "it was taken at aperture {}, and the lens is now at {}",
                 f(c.f_number),
                 f(camera.f_number)
             ),
-            &c.f_number.map_or_else(
-                || SAME_SETTINGS.to_owned(),
-                |v| format!("give --f-number {v}, or {SAME_SETTINGS}"),
-            ),
+            &fix,
         ));
     }
     if m.level != opts.level {
@@ -490,6 +508,9 @@ fn prepare(
             &format!("give --level {}, or {SAME_SETTINGS}", m.level),
         ));
     }
+    // The same devices: they may have been found at another port this time.
+    m.dome.spec.clone_from(&dome.spec);
+    m.camera.spec.clone_from(&camera.spec);
     // Re-verify every saved frame, in parallel; retake those that fail.
     let saved: Vec<usize> = m
         .frames
@@ -586,6 +607,7 @@ where
         gain: applied.gain,
         gain_requested: Some(opts.gain),
         f_number: applied.f_number,
+        f_number_requested: opts.f_number,
         // The HAL's cameras deliver sensor-linear samples.
         transfer: Some("linear".to_owned()),
     };
@@ -649,13 +671,22 @@ where
     } else {
         dome.all_off()
             .map_err(|e| device_error(&e, &out, kept, total))?;
-        camera
-            .capture(&CaptureRequest {
-                led: None,
-                level: 0,
-            })
-            .map_err(|e| device_error(&e, &out, kept, total))?
-            .mean_fraction()
+        let dark = CaptureRequest {
+            led: None,
+            level: 0,
+        };
+        take_frame(
+            camera,
+            &dark,
+            opts.frame_attempts,
+            &opts.camera_spec,
+            control,
+            &mut |w| {
+                events(Event::Warning(w));
+            },
+        )
+        .map_err(|e| device_error(&e, &out, kept, total))?
+        .mean_fraction()
     };
     let mut lit_signals: Vec<f64> = manifest
         .frames
@@ -748,58 +779,36 @@ where
         if opts.settle_ms > 0 {
             std::thread::sleep(Duration::from_millis(opts.settle_ms));
         }
-        let mut frame = None;
-        let mut last_corrupt = String::new();
-        for _ in 0..opts.frame_attempts.max(1) {
-            match camera.capture(&CaptureRequest {
-                led: Some(led),
-                level: opts.level,
-            }) {
-                Ok(f) if f.is_consistent() => {
-                    frame = Some(f);
-                    break;
-                }
-                Ok(f) => {
-                    last_corrupt = format!(
-                        "{} samples for {}x{} {}",
-                        f.data.len(),
-                        f.width,
-                        f.height,
-                        f.format.name()
-                    );
-                    events(Event::Warning(format!(
-                        "the camera sent a corrupt frame for LED {led}; taking it again"
-                    )));
-                }
-                // Lost packets, a late frame: the same LED is still lit.
-                Err(e) if e.kind.is_transient() => {
-                    last_corrupt = e.to_string();
-                    events(Event::Warning(format!(
-                        "{e}; taking the frame of LED {led} again"
-                    )));
-                }
-                Err(e) => {
-                    let _ = dome.all_off();
-                    outcome = Err(Stop::Device(e));
-                    break 'leds;
-                }
+        let request = CaptureRequest {
+            led: Some(led),
+            level: opts.level,
+        };
+        let frame = take_frame(
+            camera,
+            &request,
+            opts.frame_attempts,
+            &opts.camera_spec,
+            control,
+            &mut |w| {
+                events(Event::Warning(w));
+            },
+        );
+        let off = dome.all_off();
+        let frame = match frame {
+            Ok(f) => f,
+            Err(_) if control.is_aborted() => {
+                outcome = Err(Stop::Aborted);
+                break;
             }
-        }
-        if let Err(e) = dome.all_off() {
+            Err(e) => {
+                outcome = Err(Stop::Device(e));
+                break;
+            }
+        };
+        if let Err(e) = off {
             outcome = Err(Stop::Device(e));
             break;
         }
-        let Some(frame) = frame else {
-            outcome = Err(Stop::Device(DeviceError::new(
-                ErrorKind::Corrupt,
-                &opts.camera_spec,
-                format!(
-                    "the camera gave no good frame for LED {led} in {} tries (last: {last_corrupt})",
-                    opts.frame_attempts.max(1)
-                ),
-            )));
-            break;
-        };
         let mean_level = frame.mean_fraction();
         let signal = mean_level - dark_mean;
         let typical = median(&lit_signals);
@@ -904,6 +913,62 @@ where
             .collect(),
         warnings,
         elapsed_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// Takes one frame, again when the camera gives a short one or fails in a
+/// way that a retry may mend (lost packets, a late frame), up to `attempts`
+/// tries; no further try once the session is aborted. A failure keeps the
+/// kind of the last error; `warn` hears of each retake.
+pub fn take_frame<C>(
+    camera: &mut C,
+    request: &CaptureRequest,
+    attempts: u32,
+    device: &str,
+    control: &Control,
+    warn: &mut dyn FnMut(String),
+) -> Result<Frame, DeviceError>
+where
+    C: Camera<Error = DeviceError> + ?Sized,
+{
+    let what = request
+        .led
+        .map_or_else(|| "the dark frame".to_owned(), |l| format!("LED {l}"));
+    let attempts = attempts.max(1);
+    let mut last = None;
+    for _ in 0..attempts {
+        if control.is_aborted() {
+            break;
+        }
+        let e = match camera.capture(request) {
+            Ok(f) if f.is_consistent() => return Ok(f),
+            Ok(f) => DeviceError::new(
+                ErrorKind::Corrupt,
+                device,
+                format!(
+                    "the camera sent a short frame ({} samples for {}x{} {})",
+                    f.data.len(),
+                    f.width,
+                    f.height,
+                    f.format.name()
+                ),
+            ),
+            Err(e) if e.kind.is_transient() => e,
+            Err(e) => return Err(e),
+        };
+        warn(format!("{e}; taking the frame of {what} again"));
+        last = Some(e);
+    }
+    Err(match last {
+        Some(e) => DeviceError::new(
+            e.kind,
+            device,
+            format!(
+                "no good frame of {what} in {attempts} tries (the last: {})",
+                e.message
+            ),
+        ),
+        None => DeviceError::new(ErrorKind::Other, device, "the capture was aborted"),
     })
 }
 

@@ -124,6 +124,11 @@ fn session_options(
             "--exposure-ms {ms} is not a duration; give milliseconds, or 0 for automatic exposure"
         )));
     }
+    if let Some(g) = d.gain.filter(|g| !g.is_finite() || *g <= 0.0) {
+        return Err(CliError::usage(format!(
+            "--gain {g} is not a gain; give a factor above 0, such as 1 (unity)"
+        )));
+    }
     if let Some(f) = d.f_number.filter(|f| !f.is_finite() || *f <= 0.0) {
         return Err(CliError::usage(format!(
             "--f-number {f} is not an aperture; give an f-number such as 8"
@@ -155,7 +160,7 @@ fn session_options(
             c.pixel_format.clone(),
             out,
         )?;
-        if let Some(f) = c.f_number {
+        if let Some(f) = c.f_number_requested {
             agree("--f-number", d.f_number, f, out)?;
         }
         agree("--level", d.level, m.level, out)?;
@@ -165,7 +170,9 @@ fn session_options(
         opts.exposure_ms = c.exposure_ms_requested;
         opts.gain = gain;
         opts.pixel_format = PixelFormat::parse(&c.pixel_format);
-        opts.f_number = c.f_number.or(d.f_number);
+        // What was asked, not what the lens reported: a camera that only
+        // reports its aperture is not asked to set one.
+        opts.f_number = c.f_number_requested;
         opts.level = m.level;
         opts.settle_ms = m.settle_ms;
         return Ok(opts);
@@ -177,7 +184,7 @@ fn session_options(
             "a capture needs both".to_owned()
         };
         return Err(CliError::usage(format!(
-            "{why}; give --dome and --camera (see `wedgelight devices`), or --resume with the --out of an interrupted capture"
+            "{why}; give --dome and --camera (see `wedgelight devices`), or --resume to continue an interrupted one"
         )));
     };
     opts.exposure_ms = d.exposure_ms.filter(|&ms| ms > 0.0);

@@ -83,6 +83,9 @@ impl UserError {
                 "The device did not answer in time. Press Retry; if it happens again, switch the dome off and on."
             }
             Some(ErrorKind::Busy) => "Another program is using the device. Close it, then press Retry.",
+            Some(ErrorKind::Unsupported) => {
+                "This kiosk was built without the software for that device. Choose another on the Hardware screen."
+            }
             Some(ErrorKind::Corrupt) => {
                 "The camera kept sending damaged frames. Check its cable (or network link), then press Retry."
             }
