@@ -628,10 +628,15 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
     h.step();
     let mut folders = Vec::new();
-    for (side, camera) in [("Obverse", CAMERA), ("Reverse", "mock:120x90")] {
+    // The first side on the small camera the kiosk was started with; the
+    // second on the one chosen on the hardware screen after "Change camera".
+    for (side, camera) in [("Obverse", CAMERA), ("Reverse", "mock")] {
         // The hardware screen, then a calibration for this dome and camera.
         assert_eq!(h.state().saved.screen, Screen::Hardware);
-        h.state_mut().saved.hardware.camera = camera.into();
+        if camera == "mock" {
+            click(&mut h, "Simulated dome and camera (quick, 640x480)");
+        }
+        assert_eq!(h.state().saved.hardware.camera, camera);
         click(&mut h, "Next: calibration");
         click(&mut h, "Calibrate");
         wait_until(&mut h, "calibration, then the Tablet screen", WAIT, |a| {
@@ -669,7 +674,7 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
         .collect();
     assert_eq!(
         specs,
-        vec![(CAMERA.to_owned(), 160), ("mock:120x90".to_owned(), 120)]
+        vec![(CAMERA.to_owned(), 160), ("mock".to_owned(), 640)]
     );
 }
 

@@ -3,7 +3,9 @@
 //! `WEDGELIGHT_DOME` and `WEDGELIGHT_CAMERA` naming the devices (specs as
 //! on the command line; without them, whatever `discover()` finds).
 
+#[cfg(feature = "serial")]
 use std::io::{BufRead, BufReader};
+#[cfg(any(feature = "serial", feature = "genicam"))]
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
@@ -303,13 +305,12 @@ fn the_fake_gige_vision_camera_conforms() {
             .configure(&CameraSettings {
                 pixel_format: Some(format),
                 exposure_ms: Some(5.0),
-                gain: 2.0,
                 ..CameraSettings::default()
             })
             .expect("format");
         assert_eq!(a.pixel_format, format);
         assert!((a.exposure_ms.expect("applied") - 5.0).abs() < 0.01);
-        assert!((a.gain - 2.0).abs() < 0.01, "{a:?}");
+        assert_eq!(a.gain, 1.0, "{a:?}");
         let f = cam.capture(&CaptureRequest::default()).expect("frame");
         assert!(f.is_consistent() && f.format == format, "{format:?}");
         assert!(f.meta.camera_frame_id.is_some() && f.meta.camera_timestamp_ns.is_some());
@@ -330,6 +331,15 @@ fn the_fake_gige_vision_camera_conforms() {
         .expect_err("out of range");
     assert_eq!(e.kind, ErrorKind::InvalidConfiguration, "{e}");
     assert!(e.message.contains("outside"), "{e}");
+    // Its gain is only in raw device units: left as it is, and other gains refused.
+    let e = cam
+        .configure(&CameraSettings {
+            gain: 2.0,
+            ..CameraSettings::default()
+        })
+        .expect_err("raw gain");
+    assert_eq!(e.kind, ErrorKind::InvalidConfiguration, "{e}");
+    assert!(e.message.contains("GainRaw"), "{e}");
 }
 
 #[cfg(feature = "genicam")]

@@ -1,6 +1,8 @@
 //! The hardware backends are cargo features: a build without them needs
 //! none of their system libraries (libclang, libudev, libusb, Aravis,
-//! libgphoto2), and the hal's gates compile that way.
+//! libgphoto2), and the hal and the app compile that way. (That the lean
+//! binary runs the simulated bench was checked by hand: `cargo build
+//! --release -p wedgelight --no-default-features`, then `wedgelight demo`.)
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -100,13 +102,16 @@ fn the_hal_without_backends_builds_and_says_which_were_left_out() {
         shown.contains("backends_left_out_say_so_in_one_sentence ... ok"),
         "{shown}"
     );
-    // The conformance tests compile without the emulator and the fake camera.
+    // The conformance tests compile without the emulator and the fake
+    // camera, and the app, its kiosk and its tests without any backend.
     cargo(&[
         "check",
         "-p",
         "wedgelight-hal",
+        "-p",
+        "wedgelight",
         "--no-default-features",
-        "--tests",
+        "--all-targets",
         "--locked",
         "--target-dir",
         target,

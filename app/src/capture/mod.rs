@@ -76,33 +76,31 @@ pub fn open_devices(
 /// `processing`'s RAW path, JPEG by its colour tags) into linear 16-bit RGB.
 #[must_use]
 pub fn camera_file_decoder() -> wedgelight_hal::FileDecoder {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static NEXT: AtomicU64 = AtomicU64::new(0);
     std::sync::Arc::new(|bytes: &[u8], name: &str| {
-        // The RAW decoder reads files: a private temporary one, removed after.
-        let safe: String = name
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '.' {
-                    c
-                } else {
-                    '_'
-                }
+        // The RAW decoder reads files: a private temporary one (created
+        // anew, never through a link), removed when dropped. Its extension
+        // names the format.
+        let ext: String = std::path::Path::new(name)
+            .extension()
+            .map(|e| {
+                e.to_string_lossy()
+                    .chars()
+                    .filter(char::is_ascii_alphanumeric)
+                    .collect()
             })
-            .collect();
-        let path = std::env::temp_dir().join(format!(
-            "wedgelight-{}-{}-{safe}",
-            std::process::id(),
-            NEXT.fetch_add(1, Ordering::Relaxed)
-        ));
-        std::fs::write(&path, bytes).map_err(|e| {
-            format!(
-                "cannot hold the downloaded {name} in {}: {e}",
-                path.display()
-            )
-        })?;
-        let decoded = wedgelight_processing::stack::decode_linear_u16(&path);
-        let _ = std::fs::remove_file(&path);
+            .unwrap_or_default();
+        let held = (|| {
+            let mut f = tempfile::Builder::new()
+                .prefix("wedgelight-download-")
+                .suffix(&format!(".{ext}"))
+                .tempfile()?;
+            std::io::Write::write_all(&mut f, bytes)?;
+            std::io::Write::flush(&mut f)?;
+            Ok::<_, std::io::Error>(f)
+        })()
+        .map_err(|e| format!("cannot hold the downloaded {name} in a temporary file: {e}"))?;
+        let decoded = wedgelight_processing::stack::decode_linear_u16(held.path());
+        drop(held);
         let img = decoded.map_err(|e| format!("the downloaded {name} does not decode ({e})"))?;
         let format = match img.channels {
             1 => wedgelight_hal::PixelFormat::Grey16,

@@ -205,10 +205,17 @@ pub fn check_exposure(hw: &Hardware, tx: &Sender<JobEvent>) {
             })
             .map_err(dev)?;
         d.dome.light(top, 255).map_err(dev)?;
-        let frame = d.camera.capture(&CaptureRequest {
-            led: Some(top),
-            level: 255,
-        });
+        let frame = crate::capture::session::take_frame(
+            &mut d.camera,
+            &CaptureRequest {
+                led: Some(top),
+                level: 255,
+            },
+            3,
+            &hw.camera,
+            &crate::capture::session::Control::default(),
+            &mut |_| {},
+        );
         let off = d.dome.all_off();
         let frame = frame.map_err(dev)?;
         off.map_err(dev)?;
