@@ -95,6 +95,30 @@ pub fn wedgelight(args: &[&std::ffi::OsStr]) -> Output {
         .expect("run wedgelight")
 }
 
+/// Runs `wedgelight ARGS` given as plain strings.
+#[must_use]
+pub fn run_str(args: &[&str]) -> Output {
+    let os: Vec<&std::ffi::OsStr> = args.iter().map(std::ffi::OsStr::new).collect();
+    wedgelight(&os)
+}
+
+/// Asserts that a run succeeded, showing its output if not; returns stdout.
+pub fn ok(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A path as the `&str` an argument list wants.
+#[must_use]
+pub fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
 /// A small simulated capture: `capture/` and `white/` folders with their
 /// `.lp` files, plus the tablet for ground truth.
 #[derive(Debug)]

@@ -2,34 +2,14 @@
 //! processing of the capture folder against the virtual tablet's ground
 //! truth, and every fault the HAL issue names.
 
-use std::ffi::OsStr;
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use wedgelight::capture::bench::TabletScene;
 use wedgelight_processing::capture::{FrameState, Manifest};
 use wedgelight_processing::ps::angular_error_deg;
-use wedgelight_tests::{assert_one_sentence_error, binary, Emulator};
-
-fn run(args: &[&str]) -> Output {
-    let os: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
-    wedgelight_tests::wedgelight(&os)
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
+use wedgelight_tests::{assert_one_sentence_error, binary, ok, run_str as run, s, Emulator};
 
 /// Every ok frame verifies against its checksum; returns the LED → sha256 map.
 fn verified_frames(dir: &Path) -> Vec<(usize, FrameState, Option<String>)> {

@@ -7,14 +7,13 @@
 //! tests check the camera path (settings, frames, faults, resume), not
 //! photometric stereo, which the simulated bench checks.
 
-use std::ffi::OsStr;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use wedgelight_processing::capture::{FrameState, Manifest};
-use wedgelight_tests::{assert_one_sentence_error, binary};
+use wedgelight_tests::{assert_one_sentence_error, binary, ok, run_str as run, s};
 
 const SPEC: &str = "genicam:Aravis-Fake-WL02";
 
@@ -49,25 +48,6 @@ fn fake_camera(extra: &[&str]) -> FakeGv {
         std::thread::sleep(Duration::from_millis(100));
     }
     panic!("the fake GigE Vision camera did not appear on 127.0.0.1");
-}
-
-fn run(args: &[&str]) -> Output {
-    let os: Vec<&OsStr> = args.iter().map(OsStr::new).collect();
-    wedgelight_tests::wedgelight(&os)
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
 }
 
 /// Frames taken (in any state), from the manifest on disk.

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use wedgelight_processing::capture::Manifest;
-use wedgelight_tests::binary;
+use wedgelight_tests::{binary, ok};
 
 fn vcamera() -> Option<PathBuf> {
     let dir = std::env::var_os("WEDGELIGHT_VCAMERA").map_or_else(
@@ -42,16 +42,6 @@ fn run(vcam: &Path, cwd: &Path, args: &[&str]) -> Output {
         .env("IOLIBS", vcam.join("iolibs"))
         .output()
         .expect("wedgelight runs")
-}
-
-fn ok(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 fn srgb_to_linear(c: u8) -> f64 {
