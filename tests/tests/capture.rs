@@ -609,10 +609,28 @@ fn bad_specs_and_settings_are_one_sentence_errors() {
             ],
             "/nope.json",
         ),
+        (
+            vec![
+                "capture", "--dome", "mock", "--camera", "mock", "--gain", "0", "--out", o,
+            ],
+            "--gain 0",
+        ),
+        (
+            vec!["capture", "--out", o, "--resume"],
+            "holds no capture to resume",
+        ),
+        (vec!["capture", "--dome", "mock", "--out", o], "--camera"),
+        (
+            vec![
+                "capture", "--dome", "mock", "--camera", "genicam:", "--out", o,
+            ],
+            "genicam:first",
+        ),
     ] {
         let out = run(&args);
         assert_one_sentence_error(&out, needle);
     }
+    assert!(!out_dir.exists(), "a refused capture writes nothing");
 }
 
 #[test]

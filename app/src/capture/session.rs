@@ -71,7 +71,7 @@ impl Default for SessionOptions {
             dome_spec: "mock".into(),
             camera_spec: "mock".into(),
             metadata: std::collections::BTreeMap::new(),
-            frame_attempts: 3,
+            frame_attempts: 5,
         }
     }
 }
@@ -611,36 +611,44 @@ where
         // The HAL's cameras deliver sensor-linear samples.
         transfer: Some("linear".to_owned()),
     };
-    let (mut manifest, kept) = prepare(opts, &dome_rec, &camera_rec, &directions, events)?;
-
-    // The calibration travels with the capture.
-    if let Some(path) = &opts.calibration {
-        let cal = LightCalibration::load(path).map_err(|e| folder_err(e.to_string()))?;
-        let dirs: Vec<Vec3> = directions
-            .iter()
-            .map(|d| Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32))
-            .collect();
-        let matched = cal.match_lights(&dirs);
-        let used = matched.iter().flatten().count();
-        if used < cal.lights.len() {
-            return Err(folder_err(format!(
+    // A calibration to record is checked before anything is written: a
+    // wrong one must leave no folder behind.
+    let calibration = match &opts.calibration {
+        None => None,
+        Some(path) => {
+            let cal = LightCalibration::load(path).map_err(|e| folder_err(e.to_string()))?;
+            let dirs: Vec<Vec3> = directions
+                .iter()
+                .map(|d| Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32))
+                .collect();
+            let matched = cal.match_lights(&dirs);
+            let used = matched.iter().flatten().count();
+            if used < cal.lights.len() {
+                return Err(folder_err(format!(
                 "calibration {} has {} lights and only {used} match this dome's LEDs (within 1 degree); it belongs to another dome",
                 path.display(),
                 cal.lights.len()
             )));
-        }
-        let missing: Vec<usize> = matched
-            .iter()
-            .enumerate()
-            .filter(|(_, m)| m.is_none())
-            .map(|(i, _)| i)
-            .collect();
-        if !missing.is_empty() {
-            events(Event::Warning(format!(
+            }
+            let missing: Vec<usize> = matched
+                .iter()
+                .enumerate()
+                .filter(|(_, m)| m.is_none())
+                .map(|(i, _)| i)
+                .collect();
+            if !missing.is_empty() {
+                events(Event::Warning(format!(
                 "calibration {} has no entry for LEDs {missing:?} (they failed during calibration); processing will leave them out",
                 path.display()
             )));
+            }
+            Some(cal)
         }
+    };
+    let (mut manifest, kept) = prepare(opts, &dome_rec, &camera_rec, &directions, events)?;
+
+    // The calibration travels with the capture.
+    if let (Some(path), Some(cal)) = (&opts.calibration, &calibration) {
         let text = cal.to_json();
         let copy = out.join(capture::CALIBRATION_NAME);
         capture::write_atomic(&copy, text.as_bytes())

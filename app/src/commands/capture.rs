@@ -178,14 +178,14 @@ fn session_options(
         return Ok(opts);
     }
     let (Some(dome), Some(camera)) = (&d.dome, &d.camera) else {
-        let why = if d.resume {
-            format!("{} holds no capture to resume", out.display())
+        return Err(CliError::usage(if d.resume {
+            format!(
+                "{} holds no capture to resume; to start one there, give --dome and --camera (see `wedgelight devices`)",
+                out.display()
+            )
         } else {
-            "a capture needs both".to_owned()
-        };
-        return Err(CliError::usage(format!(
-            "{why}; give --dome and --camera (see `wedgelight devices`), or --resume to continue an interrupted one"
-        )));
+            "a capture needs --dome and --camera (see `wedgelight devices`), or --resume to continue an interrupted one".to_owned()
+        }));
     };
     opts.exposure_ms = d.exposure_ms.filter(|&ms| ms > 0.0);
     opts.gain = d.gain.unwrap_or(1.0);
