@@ -51,6 +51,28 @@ impl PixelFormat {
     }
 }
 
+/// How a camera's samples relate to light.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SampleTransfer {
+    /// Proportional to light, as sensors and decoded RAW give them.
+    #[default]
+    Linear,
+    /// sRGB-encoded, as webcams deliver their 8-bit frames.
+    Srgb,
+}
+
+impl SampleTransfer {
+    /// The name a capture manifest records (`linear`, `srgb`).
+    #[must_use]
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Linear => "linear",
+            Self::Srgb => "srgb",
+        }
+    }
+}
+
 /// What a camera can do, learnt when it is opened.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraCapabilities {
@@ -66,6 +88,9 @@ pub struct CameraCapabilities {
     pub exposure_ms_range: Option<(f64, f64)>,
     /// Range of analogue gain (1 = unity); `None` when fixed.
     pub gain_range: Option<(f64, f64)>,
+    /// How the samples relate to light.
+    #[serde(default)]
+    pub transfer: SampleTransfer,
 }
 
 /// What the host asks for.

@@ -403,6 +403,7 @@ impl GenicamCamera {
             sensor_bits: preferred.bits,
             exposure_ms_range,
             gain_range,
+            transfer: crate::camera::SampleTransfer::Linear,
         };
         let applied = AppliedSettings {
             exposure_ms: None,

@@ -234,6 +234,7 @@ impl TetheredCamera {
             sensor_bits: 16,
             exposure_ms_range: None,
             gain_range: None,
+            transfer: crate::camera::SampleTransfer::Linear,
         };
         let applied = AppliedSettings {
             exposure_ms: None,

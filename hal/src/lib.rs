@@ -37,7 +37,7 @@ pub mod uvc;
 
 pub use camera::{
     AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, DecodedFile,
-    FileDecoder, Frame, FrameData, FrameMeta, PixelFormat,
+    FileDecoder, Frame, FrameData, FrameMeta, PixelFormat, SampleTransfer,
 };
 pub use dome::{Dome, DomeIdentity, DomeStatus};
 pub use error::{DeviceError, Error, ErrorKind, ErrorType};

@@ -440,6 +440,7 @@ impl Camera for SimCamera {
             sensor_bits: self.config.sensor_bits,
             exposure_ms_range: Some(EXPOSURE_MS_RANGE),
             gain_range: Some(GAIN_RANGE),
+            transfer: crate::camera::SampleTransfer::Linear,
         })
     }
 

@@ -111,6 +111,7 @@ impl UvcCamera {
             sensor_bits: 8,
             exposure_ms_range,
             gain_range: None,
+            transfer: crate::camera::SampleTransfer::Srgb,
         };
         let applied = AppliedSettings {
             exposure_ms: None,

@@ -880,6 +880,23 @@ pub fn survey(
 /// reads it as linear. `fast` trades file size for speed (Sub filter, fast
 /// deflate), as a camera writer needs.
 pub fn linear_png_bytes(img: &image::DynamicImage, fast: bool) -> Result<Vec<u8>, String> {
+    png_bytes(img, fast, FrameTransfer::Linear)
+}
+
+/// The transfer a PNG of ours declares: linear (gAMA 1.0) or sRGB (the
+/// sRGB chunk), so that no reader has to guess.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameTransfer {
+    Linear,
+    Srgb,
+}
+
+/// PNG bytes of `img` that declare `transfer`; `fast` as in [`linear_png_bytes`].
+pub fn png_bytes(
+    img: &image::DynamicImage,
+    fast: bool,
+    transfer: FrameTransfer,
+) -> Result<Vec<u8>, String> {
     use image::DynamicImage as D;
     let (w, h) = (img.width(), img.height());
     let (color, depth, data): (png::ColorType, png::BitDepth, std::borrow::Cow<'_, [u8]>) =
@@ -913,7 +930,10 @@ pub fn linear_png_bytes(img: &image::DynamicImage, fast: bool) -> Result<Vec<u8>
         let mut enc = png::Encoder::new(&mut out, w, h);
         enc.set_color(color);
         enc.set_depth(depth);
-        enc.set_source_gamma(png::ScaledFloat::new(1.0));
+        match transfer {
+            FrameTransfer::Linear => enc.set_source_gamma(png::ScaledFloat::new(1.0)),
+            FrameTransfer::Srgb => enc.set_source_srgb(png::SrgbRenderingIntent::Perceptual),
+        }
         if fast {
             enc.set_compression(png::Compression::Fast);
             enc.set_filter(png::Filter::Sub);
@@ -1164,6 +1184,25 @@ mod tests {
             assert_eq!(c.transfer, Transfer::Linear, "{}", c.reason);
             assert_eq!(image::open(&p).unwrap(), img);
         }
+    }
+
+    #[test]
+    fn webcam_pngs_carry_the_srgb_chunk_and_read_back_as_srgb() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("w.png");
+        let img = image::DynamicImage::new_rgb8(5, 3);
+        std::fs::write(&p, png_bytes(&img, true, FrameTransfer::Srgb).unwrap()).unwrap();
+        let t = read_tags(&p).unwrap();
+        assert_eq!(t.file_gamma, None);
+        let c = decide(&t, TransferRequest::Auto, "");
+        assert_eq!(c.transfer, Transfer::Srgb, "{}", c.reason);
+        assert!(c.reason.contains("sRGB"), "{}", c.reason);
+        // Even at 16 bits, where an untagged file would be taken as linear.
+        let p16 = dir.path().join("w16.png");
+        let deep = image::DynamicImage::new_rgb16(2, 2);
+        std::fs::write(&p16, png_bytes(&deep, false, FrameTransfer::Srgb).unwrap()).unwrap();
+        let c = decide(&read_tags(&p16).unwrap(), TransferRequest::Auto, "");
+        assert_eq!(c.transfer, Transfer::Srgb, "{}", c.reason);
     }
 
     #[test]

@@ -210,7 +210,7 @@ enum Job {
 /// The writer's answer: LED saved, or the failure that stops the session.
 type Ack = Result<(usize, FrameState), String>;
 
-fn encode_png(frame: &Frame) -> Result<Vec<u8>, String> {
+fn encode_png(frame: &Frame, srgb: bool) -> Result<Vec<u8>, String> {
     let (w, h) = (frame.width, frame.height);
     let img = match (&frame.data, frame.format) {
         (FrameData::U8(v), PixelFormat::Rgb8) => {
@@ -229,9 +229,15 @@ fn encode_png(frame: &Frame) -> Result<Vec<u8>, String> {
     }
     .ok_or("the frame's samples do not match its size and format")?;
     // Fast compression: the writer must keep up with the camera. A gAMA of
-    // 1.0 tells every reader that the samples are linear.
-    wedgelight_processing::transfer::linear_png_bytes(&img, true)
-        .map_err(|e| format!("PNG encoding failed: {e}"))
+    // 1.0 (or the sRGB chunk, for a webcam) tells every reader what the
+    // samples are.
+    use wedgelight_processing::transfer::{png_bytes, FrameTransfer};
+    let transfer = if srgb {
+        FrameTransfer::Srgb
+    } else {
+        FrameTransfer::Linear
+    };
+    png_bytes(&img, true, transfer).map_err(|e| format!("PNG encoding failed: {e}"))
 }
 
 /// Saves frames and keeps the manifest; runs on its own thread so that
@@ -252,7 +258,8 @@ fn writer(
                     state,
                     note,
                 } => {
-                    let bytes = encode_png(&frame)?;
+                    let srgb = manifest.camera.transfer.as_deref() == Some("srgb");
+                    let bytes = encode_png(&frame, srgb)?;
                     let rec = &mut manifest.frames[led];
                     let path = dir.join(&rec.file);
                     capture::write_atomic(&path, &bytes)
@@ -608,8 +615,9 @@ where
         gain_requested: Some(opts.gain),
         f_number: applied.f_number,
         f_number_requested: opts.f_number,
-        // The HAL's cameras deliver sensor-linear samples.
-        transfer: Some("linear".to_owned()),
+        // Sensor-linear for most cameras; sRGB for webcams. Recorded, so
+        // that processing guesses nothing.
+        transfer: Some(caps.transfer.name().to_owned()),
     };
     // A calibration to record is checked before anything is written: a
     // wrong one must leave no folder behind.
