@@ -544,6 +544,18 @@ impl FullStack {
                 self.failed = true;
                 return;
             };
+            // The store takes samples as they are: frames that are not linear
+            // (a webcam's sRGB) are left to the read-back, which linearises.
+            use wedgelight_processing::transfer as tf;
+            let linear = tf::read_tags(path).is_ok_and(|tags| {
+                tf::decide(&tags, tf::TransferRequest::Auto, "")
+                    .transfer
+                    .is_linear()
+            });
+            if !linear {
+                self.failed = true;
+                return;
+            }
             let budget = bands::Budget {
                 limit_bytes: crate::pipeline::default_memory_limit(),
                 per_pixel_bytes: crate::pipeline::per_pixel_bytes(
