@@ -3,7 +3,7 @@
 //!
 //! The rule is bilinear: a pixel keeps its own photosite, and each other
 //! colour is the mean of that colour's photosites in its 3x3 neighbourhood
-//! (the same rule as `processing`'s RAW path, which `hal` may not call).
+//! (as `processing`'s RAW path does for Bayer sensors; `hal` may not call it).
 //! A full-scale photosite makes every value interpolated from it full
 //! scale, so that clipping stays visible to the solver.
 

@@ -195,6 +195,24 @@ pub struct FrameMeta {
     pub camera_timestamp_ns: Option<u64>,
 }
 
+impl FrameMeta {
+    /// The metadata of a frame taken now under `applied`, the `sequence`-th
+    /// since the camera was opened. A camera that numbers and stamps its
+    /// own frames sets the `camera_*` fields after.
+    #[must_use]
+    pub fn now(applied: &AppliedSettings, sequence: u64, led: Option<usize>) -> Self {
+        Self {
+            exposure_ms: applied.exposure_ms,
+            gain: applied.gain,
+            timestamp: SystemTime::now(),
+            sequence,
+            led,
+            camera_frame_id: None,
+            camera_timestamp_ns: None,
+        }
+    }
+}
+
 /// A captured frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {

@@ -2,8 +2,9 @@
 //! and USB3 Vision machine-vision cameras, through Aravis 0.8. No Aravis
 //! type appears in a public signature.
 //!
-//! - Exposure (`ExposureTime`, µs) and gain (`Gain`, in dB where the camera
-//!   says so) are set with their automatic modes off, and read back.
+//! - Exposure (`ExposureTime`, µs) and gain (`Gain` or `GainAbs`, in dB
+//!   unless the camera names another unit) are set with their automatic
+//!   modes off, and read back; a camera with only `GainRaw` keeps its gain.
 //! - Pixel formats: Mono8/10/12/14/16, RGB8 and the Bayer ones (8 to 16
 //!   bits), demosaiced here; deeper samples are left-aligned in 16 bits.
 //! - Each frame is a software trigger into a running stream of a few
@@ -15,7 +16,7 @@
 //!   read, `Timeout` otherwise.
 
 use std::sync::{Mutex, OnceLock};
-use std::time::{Duration, SystemTime};
+use std::time::Duration;
 
 use aravis::prelude::*;
 use aravis::{Aravis, Auto, BufferStatus, Stream};
@@ -734,13 +735,9 @@ impl Camera for GenicamCamera {
             bits: self.native.bits,
             data,
             meta: FrameMeta {
-                exposure_ms: self.applied.exposure_ms,
-                gain: self.applied.gain,
-                timestamp: SystemTime::now(),
-                sequence: self.sequence,
-                led: request.led,
                 camera_frame_id: Some(frame_id),
                 camera_timestamp_ns: Some(timestamp_ns),
+                ..FrameMeta::now(&self.applied, self.sequence, request.led)
             },
         };
         self.sequence += 1;

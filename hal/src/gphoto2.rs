@@ -21,7 +21,7 @@ use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Poll, Wake, Waker};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
 use gphoto2::widget::RadioWidget;
 use gphoto2::Context;
@@ -111,6 +111,21 @@ fn f_number(choice: &str) -> Option<f64> {
         .trim_start_matches(['f', 'F'])
         .trim_start_matches('/');
     t.parse::<f64>().ok().filter(|f| *f > 0.0)
+}
+
+/// Parses an ISO choice (`100`; not `Auto`).
+fn iso(choice: &str) -> Option<f64> {
+    choice.trim().parse::<f64>().ok().filter(|v| *v > 0.0)
+}
+
+/// The least and greatest value among the choices that have one.
+fn span(choices: &[String], value: fn(&str) -> Option<f64>) -> Option<(f64, f64)> {
+    choices
+        .iter()
+        .filter_map(|c| value(c))
+        .fold(None, |acc, v| {
+            Some(acc.map_or((v, v), |(lo, hi): (f64, f64)| (lo.min(v), hi.max(v))))
+        })
 }
 
 /// The choice whose value is nearest `want` on a log scale.
@@ -322,29 +337,14 @@ impl TetheredCamera {
 
     fn learn_ranges(&mut self) {
         if let Some((_, w)) = self.radio(&SHUTTER_KEYS) {
-            let ms: Vec<f64> = Self::choices(&w)
-                .iter()
-                .filter_map(|c| shutter_ms(c))
-                .collect();
-            if let (Some(lo), Some(hi)) = (
-                ms.iter().copied().reduce(f64::min),
-                ms.iter().copied().reduce(f64::max),
-            ) {
-                self.caps.exposure_ms_range = Some((lo, hi));
-            }
+            self.caps.exposure_ms_range = span(&Self::choices(&w), shutter_ms);
         }
-        if let Some((_, w)) = self.radio(&ISO_KEYS) {
-            let isos: Vec<f64> = Self::choices(&w)
-                .iter()
-                .filter_map(|c| c.trim().parse().ok())
-                .collect();
-            if let (Some(lo), Some(hi)) = (
-                isos.iter().copied().reduce(f64::min),
-                isos.iter().copied().reduce(f64::max),
-            ) {
-                self.base_iso = Some(lo);
-                self.caps.gain_range = Some((1.0, hi / lo));
-            }
+        if let Some((lo, hi)) = self
+            .radio(&ISO_KEYS)
+            .and_then(|(_, w)| span(&Self::choices(&w), iso))
+        {
+            self.base_iso = Some(lo);
+            self.caps.gain_range = Some((1.0, hi / lo));
         }
     }
 
@@ -521,10 +521,9 @@ impl Camera for TetheredCamera {
         }
         if let (Some(base), Some((key, w))) = (self.base_iso, self.radio(&ISO_KEYS)) {
             let choices = Self::choices(&w);
-            let parse_iso = |c: &str| c.trim().parse::<f64>().ok();
-            if let Some((choice, iso)) = nearest(&choices, base * settings.gain, parse_iso) {
+            if let Some((choice, got)) = nearest(&choices, base * settings.gain, iso) {
                 self.set(&key, &w, choice)?;
-                self.applied.gain = iso / base;
+                self.applied.gain = got / base;
             }
         } else if (settings.gain - 1.0).abs() > 1e-9 {
             return Err(self.fail(
@@ -564,15 +563,7 @@ impl Camera for TetheredCamera {
             format: d.format,
             bits: d.bits,
             data: d.data,
-            meta: FrameMeta {
-                exposure_ms: self.applied.exposure_ms,
-                gain: self.applied.gain,
-                timestamp: SystemTime::now(),
-                sequence: self.sequence,
-                led: request.led,
-                camera_frame_id: None,
-                camera_timestamp_ns: None,
-            },
+            meta: FrameMeta::now(&self.applied, self.sequence, request.led),
         };
         self.sequence += 1;
         Ok(frame)
@@ -593,6 +584,11 @@ mod tests {
         assert_eq!(f_number("f/5.6"), Some(5.6));
         assert_eq!(f_number("8"), Some(8.0));
         assert_eq!(f_number("implicit auto"), None);
+        let isos: Vec<String> = ["Auto", "200", "100", "6400"]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        assert_eq!(span(&isos, iso), Some((100.0, 6400.0)));
         let choices: Vec<String> = ["bulb", "1/250", "1/125", "1/60"]
             .iter()
             .map(|s| (*s).to_owned())

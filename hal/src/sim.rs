@@ -15,7 +15,7 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
-use std::time::{Duration, SystemTime};
+use std::time::Duration;
 
 use crate::camera::{
     AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, Frame, FrameData,
@@ -564,15 +564,7 @@ impl Camera for SimCamera {
             format: applied.pixel_format,
             bits: applied.bits,
             data,
-            meta: FrameMeta {
-                exposure_ms: applied.exposure_ms,
-                gain: applied.gain,
-                timestamp: SystemTime::now(),
-                sequence: self.sequence,
-                led: request.led,
-                camera_frame_id: None,
-                camera_timestamp_ns: None,
-            },
+            meta: FrameMeta::now(&applied, self.sequence, request.led),
         };
         self.sequence += 1;
         Ok(frame)

@@ -253,13 +253,9 @@ impl Camera for UvcCamera {
             bits: 8,
             data: FrameData::U8(rgb),
             meta: FrameMeta {
-                exposure_ms: self.applied.exposure_ms,
-                gain: self.applied.gain,
+                // When the frame arrived, not when it was decoded.
                 timestamp,
-                sequence: self.sequence,
-                led: request.led,
-                camera_frame_id: None,
-                camera_timestamp_ns: None,
+                ..FrameMeta::now(&self.applied, self.sequence, request.led)
             },
         };
         self.sequence += 1;
