@@ -22,6 +22,7 @@ pub mod progress;
 pub mod ps;
 pub mod ptm;
 pub mod ptm_file;
+pub mod pyramid;
 pub mod raw;
 pub mod relight;
 pub mod sim;
