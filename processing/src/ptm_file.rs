@@ -1,5 +1,5 @@
 //! HP PTM 1.2 files: the writer (RGB, LRGB, and JPEG_LRGB in its simple
-//! form) and the reader (RGB, LRGB, LUM, and the JPEG forms in full:
+//! form or in HP's full form with reference planes) and the reader (RGB, LRGB, LUM, and the JPEG forms in full:
 //! reference planes, inversion transforms, decode order, side information).
 //!
 //! Layout (DESIGN.md section 5): ASCII header lines `PTM_1.2`, the format
@@ -137,9 +137,39 @@ fn header_text(
     )
 }
 
+/// The decode-order line HP's PTMfitter writes for JPEG_LRGB with reference
+/// planes: each plane's position in the decoding sequence (planes 0 to 5 are
+/// a0 to a5, 6 to 8 are red, green and blue).
+pub const HP_DECODE_POSITIONS: [usize; 9] = [4, 8, 3, 0, 1, 7, 5, 2, 6];
+/// HP's reference line beside [`HP_DECODE_POSITIONS`]: a1 is coded against
+/// a5, a5 against a0, red and blue against green (-1: no reference).
+pub const HP_REFERENCES: [i64; 9] = [-1, 5, -1, -1, -1, 0, 7, -1, 7];
+
+/// How [`encode_with`] lays a file out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EncodeOptions {
+    /// JPEG_LRGB at this quality (1 to 100); `None`: the fit's raw layout.
+    pub jpeg_quality: Option<u8>,
+    /// JPEG only: HP's full form, with planes coded as differences from
+    /// reference planes in HP's decode order ([`HP_DECODE_POSITIONS`],
+    /// [`HP_REFERENCES`]); otherwise every plane stands alone in index order.
+    pub references: bool,
+}
+
 /// The file's bytes for `fit`. `jpeg_quality` asks for JPEG_LRGB (LRGB fits
-/// whose width is a multiple of 8).
+/// whose width is a multiple of 8), every plane standing alone.
 pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String> {
+    encode_with(
+        fit,
+        &EncodeOptions {
+            jpeg_quality,
+            references: false,
+        },
+    )
+}
+
+/// The file's bytes for `fit`, laid out as `options` asks.
+pub fn encode_with(fit: &PtmFit, options: &EncodeOptions) -> Result<Vec<u8>, String> {
     let (w, h) = (fit.width, fit.height);
     let pixels = w * h;
     let sets = match fit.format {
@@ -148,6 +178,9 @@ pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String>
     };
     if w == 0 || h == 0 || fit.coefficients.len() != 6 * sets * pixels {
         return Err("the fit's size and coefficients do not agree".into());
+    }
+    if options.references && options.jpeg_quality.is_none() {
+        return Err("reference planes belong to the JPEG form: they need a JPEG quality".into());
     }
     // One scale and bias per coefficient index, over every pixel (and channel).
     let mut scales = [1.0f32; 6];
@@ -168,7 +201,7 @@ pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String>
         }
         out
     };
-    match (fit.format, jpeg_quality) {
+    match (fit.format, options.jpeg_quality) {
         (PtmFormat::Rgb, Some(_)) => Err("JPEG PTMs are written as LRGB only".into()),
         (PtmFormat::Lrgb, Some(q)) => {
             if w % 8 != 0 {
@@ -182,20 +215,14 @@ pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String>
                 }
                 planes.push(out);
             }
-            let streams: Vec<Vec<u8>> = planes
-                .iter()
-                .map(|pl| {
-                    let mut bytes = Vec::new();
-                    let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(
-                        &mut bytes,
-                        q.clamp(1, 100),
-                    );
-                    enc.encode(pl, w as u32, h as u32, image::ExtendedColorType::L8)
-                        .map(|()| bytes)
-                        .map_err(|e| format!("JPEG encoding failed: {e}"))
-                })
-                .collect::<Result<_, _>>()?;
-            let n = streams.len();
+            let q = q.clamp(1, 100);
+            let (positions, refs) = if options.references {
+                (HP_DECODE_POSITIONS, HP_REFERENCES)
+            } else {
+                (std::array::from_fn(|i| i), [-1; 9])
+            };
+            let coded = jpeg_encode_planes(&planes, w, h, q, &positions, &refs)?;
+            let n = planes.len();
             let line = |v: &dyn Fn(usize) -> i64| {
                 (0..n)
                     .map(|i| v(i).to_string())
@@ -204,15 +231,16 @@ pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String>
             };
             let mut out = header_text(FileFormat::JpegLrgb, w, h, &scales, &biases).into_bytes();
             out.extend(format!("{q}\n").bytes());
-            out.extend(format!("{}\n", line(&|_| 0)).bytes()); // transforms
+            out.extend(format!("{}\n", line(&|i| coded[i].transform)).bytes());
             out.extend(format!("{}\n", line(&|_| 0)).bytes()); // motion x
             out.extend(format!("{}\n", line(&|_| 0)).bytes()); // motion y
-            out.extend(format!("{}\n", line(&|i| i as i64)).bytes()); // decode order
-            out.extend(format!("{}\n", line(&|_| -1)).bytes()); // reference planes
-            out.extend(format!("{}\n", line(&|i| streams[i].len() as i64)).bytes());
-            out.extend(format!("{}\n", line(&|_| 0)).bytes()); // side-info sizes
-            for s in &streams {
-                out.extend(s);
+            out.extend(format!("{}\n", line(&|i| positions[i] as i64)).bytes());
+            out.extend(format!("{}\n", line(&|i| refs[i])).bytes());
+            out.extend(format!("{}\n", line(&|i| coded[i].stream.len() as i64)).bytes());
+            out.extend(format!("{}\n", line(&|i| coded[i].side_info.len() as i64)).bytes());
+            for c in &coded {
+                out.extend(&c.stream);
+                out.extend(&c.side_info);
             }
             Ok(out)
         }
@@ -251,7 +279,19 @@ pub fn encode(fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<Vec<u8>, String>
 
 /// Writes `fit` to `path` (see [`encode`]).
 pub fn write(path: &Path, fit: &PtmFit, jpeg_quality: Option<u8>) -> Result<(), PtmFileError> {
-    let bytes = encode(fit, jpeg_quality).map_err(|m| invalid(path, m))?;
+    write_with(
+        path,
+        fit,
+        &EncodeOptions {
+            jpeg_quality,
+            references: false,
+        },
+    )
+}
+
+/// Writes `fit` to `path` laid out as `options` asks (see [`encode_with`]).
+pub fn write_with(path: &Path, fit: &PtmFit, options: &EncodeOptions) -> Result<(), PtmFileError> {
+    let bytes = encode_with(fit, options).map_err(|m| invalid(path, m))?;
     std::fs::write(path, bytes).map_err(|source| PtmFileError::Io {
         path: path.to_path_buf(),
         source,
@@ -503,6 +543,191 @@ fn raw_planes(format: FileFormat, body: &[u8], pixels: usize) -> Vec<Vec<u8>> {
     planes
 }
 
+/// One plane as written: its transform bits, JPEG stream and side information.
+struct CodedPlane {
+    transform: i64,
+    stream: Vec<u8>,
+    side_info: Vec<u8>,
+}
+
+fn jpeg_encode(plane: &[u8], w: usize, h: usize, quality: u8) -> Result<Vec<u8>, String> {
+    let mut bytes = Vec::new();
+    let (w32, h32) = (
+        u32::try_from(w).map_err(|_| format!("a width of {w} is too large for JPEG"))?,
+        u32::try_from(h).map_err(|_| format!("a height of {h} is too large for JPEG"))?,
+    );
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, quality)
+        .encode(plane, w32, h32, image::ExtendedColorType::L8)
+        .map(|()| bytes)
+        .map_err(|e| format!("JPEG encoding failed: {e}"))
+}
+
+/// A plane's greyscale JPEG stream as bytes, or why not (without the plane's name).
+fn jpeg_decode(stream: &[u8], w: usize, h: usize) -> Result<Vec<u8>, String> {
+    let img = image::load_from_memory_with_format(stream, image::ImageFormat::Jpeg)
+        .map_err(|e| format!("cannot be decoded ({e})"))?
+        .to_luma8();
+    if img.width() as usize != w || img.height() as usize != h {
+        return Err(format!("is {}x{}, not {w}x{h}", img.width(), img.height()));
+    }
+    Ok(img.into_raw())
+}
+
+/// What a residual of 128 stands for at a reference byte: the byte itself,
+/// or `255 - byte` when the plane's transform sets the invert bit.
+fn reference_base(reference: u8, invert: bool) -> i32 {
+    if invert {
+        255 - i32::from(reference)
+    } else {
+        i32::from(reference)
+    }
+}
+
+/// Residuals to values against a decoded reference plane, in place.
+fn add_reference(values: &mut [u8], reference: &[u8], invert: bool) {
+    for (v, &rv) in values.iter_mut().zip(reference) {
+        *v = (i32::from(*v) - 128 + reference_base(rv, invert)).clamp(0, 255) as u8;
+    }
+}
+
+/// Codes `planes` (disk order) as JPEG streams in the order `positions`
+/// gives, each against its reference in `refs`. Closed loop: a residual is
+/// taken against the reference as a reader decodes it (JPEG losses and side
+/// information included), so errors do not accumulate along the chain.
+/// Pixels whose residual falls outside a byte go in the side information,
+/// exactly.
+fn jpeg_encode_planes(
+    planes: &[Vec<u8>],
+    w: usize,
+    h: usize,
+    quality: u8,
+    positions: &[usize],
+    refs: &[i64],
+) -> Result<Vec<CodedPlane>, String> {
+    let n = planes.len();
+    let order: Vec<i64> = positions.iter().map(|&p| p as i64).collect();
+    let sequence = decode_sequence(&order, refs)?;
+    let referenced = |i: usize| refs.contains(&(i as i64));
+    let mut decoded: Vec<Option<Vec<u8>>> = vec![None; n];
+    let mut coded: Vec<Option<CodedPlane>> = (0..n).map(|_| None).collect();
+    for &i in &sequence {
+        let values = &planes[i];
+        let base = usize::try_from(refs[i])
+            .ok()
+            .and_then(|r| decoded.get(r).cloned().flatten());
+        let (plane, reconstructed) = match base {
+            None => {
+                let stream = jpeg_encode(values, w, h, quality)?;
+                let back = if referenced(i) {
+                    Some(jpeg_decode(&stream, w, h).map_err(|e| format!("our own JPEG {e}"))?)
+                } else {
+                    None
+                };
+                let plane = CodedPlane {
+                    transform: 0,
+                    stream,
+                    side_info: Vec::new(),
+                };
+                (plane, back)
+            }
+            Some(base) => {
+                // A plane that runs against its reference leaves smaller residuals inverted.
+                let cost = |invert: bool| -> u64 {
+                    values
+                        .iter()
+                        .zip(&base)
+                        .map(|(&v, &b)| {
+                            u64::from((i32::from(v) - reference_base(b, invert)).unsigned_abs())
+                        })
+                        .sum()
+                };
+                let invert = cost(true) < cost(false);
+                let residual: Vec<u8> = values
+                    .iter()
+                    .zip(&base)
+                    .map(|(&v, &b)| {
+                        (i32::from(v) - reference_base(b, invert) + 128).clamp(0, 255) as u8
+                    })
+                    .collect();
+                let stream = jpeg_encode(&residual, w, h, quality)?;
+                let mut back =
+                    jpeg_decode(&stream, w, h).map_err(|e| format!("our own JPEG {e}"))?;
+                add_reference(&mut back, &base, invert);
+                let mut side_info = Vec::new();
+                for (d, (&v, &b)) in values.iter().zip(&base).enumerate() {
+                    let r = i32::from(v) - reference_base(b, invert) + 128;
+                    if !(0..=255).contains(&r) {
+                        let index = u32::try_from(d).map_err(|_| {
+                            "the image has too many pixels for side information".to_owned()
+                        })?;
+                        side_info.extend(index.to_be_bytes());
+                        side_info.push(v);
+                        back[d] = v;
+                    }
+                }
+                let plane = CodedPlane {
+                    transform: i64::from(invert),
+                    stream,
+                    side_info,
+                };
+                (plane, Some(back))
+            }
+        };
+        decoded[i] = reconstructed;
+        coded[i] = Some(plane);
+    }
+    Ok(coded.into_iter().flatten().collect())
+}
+
+/// The order the planes decode in, from the decode-order line. HP's
+/// PTMfitter writes each plane's position in the sequence (`4 8 3 0 1 7 5 2 6`
+/// decodes plane 3 first); a writer that wrote the sequence itself is read
+/// that way when only that reading decodes every reference before its use.
+fn decode_sequence(order: &[i64], refs: &[i64]) -> Result<Vec<usize>, String> {
+    let n = order.len();
+    let listed: Vec<usize> = order
+        .iter()
+        .map(|&o| usize::try_from(o).ok().filter(|&o| o < n))
+        .collect::<Option<_>>()
+        .ok_or("the decode order names a plane that does not exist")?;
+    let mut seen = vec![false; n];
+    for &o in &listed {
+        if std::mem::replace(&mut seen[o], true) {
+            return Err("the decode order names a plane twice".into());
+        }
+    }
+    let reference = |i: usize| usize::try_from(refs.get(i).copied().unwrap_or(-1)).ok();
+    for i in 0..n {
+        if let Some(r) = reference(i).filter(|&r| r >= n) {
+            return Err(format!(
+                "plane {i} refers to plane {r}, which does not exist"
+            ));
+        }
+    }
+    let mut from_positions = vec![0; n];
+    for (plane, &position) in listed.iter().enumerate() {
+        from_positions[position] = plane;
+    }
+    // The first plane whose reference is not decoded before it.
+    let unmet = |sequence: &[usize]| -> Option<(usize, usize)> {
+        let mut done = vec![false; n];
+        for &i in sequence {
+            if let Some(r) = reference(i).filter(|&r| !done[r]) {
+                return Some((i, r));
+            }
+            done[i] = true;
+        }
+        None
+    };
+    match unmet(&from_positions) {
+        None => Ok(from_positions),
+        Some(_) if unmet(&listed).is_none() => Ok(listed),
+        Some((i, r)) => Err(format!(
+            "plane {i} refers to plane {r}, which is decoded after it whether the decode-order line gives each plane's position or the sequence itself"
+        )),
+    }
+}
+
 /// The JPEG forms: per-plane tables, then one greyscale JPEG per plane
 /// (in file order), decoded in decode order against reference planes.
 fn jpeg_planes(header: &PtmHeader, body: &[u8], path: &Path) -> Result<Vec<Vec<u8>>, PtmFileError> {
@@ -574,51 +799,20 @@ fn jpeg_planes(header: &PtmHeader, body: &[u8], path: &Path) -> Result<Vec<Vec<u
         side_info.push(&body[end..side_end]);
         pos = side_end;
     }
-    let mut seen = vec![false; n];
-    for &o in &order {
-        let o = usize::try_from(o)
-            .ok()
-            .filter(|&o| o < n)
-            .ok_or_else(|| invalid(path, "the decode order names a plane that does not exist"))?;
-        if std::mem::replace(&mut seen[o], true) {
-            return Err(invalid(path, "the decode order names a plane twice"));
-        }
-    }
+    let sequence = decode_sequence(&order, &refs).map_err(|m| invalid(path, m))?;
     let mut planes: Vec<Option<Vec<u8>>> = vec![None; n];
-    for &o in &order {
-        let i = o as usize;
-        let img = image::load_from_memory_with_format(streams[i], image::ImageFormat::Jpeg)
-            .map_err(|e| {
-                invalid(
-                    path,
-                    format!("the JPEG stream of plane {i} cannot be decoded ({e})"),
-                )
-            })?
-            .to_luma8();
-        if img.width() as usize != w || img.height() as usize != h {
-            return Err(invalid(
-                path,
-                format!("plane {i} is {}x{}, not {w}x{h}", img.width(), img.height()),
-            ));
-        }
-        let mut values = img.into_raw();
-        if refs[i] >= 0 {
-            let r = refs[i] as usize;
+    for &i in &sequence {
+        let mut values = jpeg_decode(streams[i], w, h)
+            .map_err(|e| invalid(path, format!("the JPEG stream of plane {i} {e}")))?;
+        if let Ok(r) = usize::try_from(refs[i]) {
+            // `decode_sequence` put plane r before plane i.
             let reference = planes.get(r).and_then(Option::as_ref).ok_or_else(|| {
                 invalid(
                     path,
                     format!("plane {i} refers to plane {r}, which is not decoded before it"),
                 )
             })?;
-            let invert = transforms[i] & 1 == 1;
-            for (v, &rv) in values.iter_mut().zip(reference) {
-                let base = if invert {
-                    255 - i32::from(rv)
-                } else {
-                    i32::from(rv)
-                };
-                *v = (i32::from(*v) - 128 + base).clamp(0, 255) as u8;
-            }
+            add_reference(&mut values, reference, transforms[i] & 1 == 1);
         }
         // Side information: exact values for pixels the lossy path got wrong.
         for rec in side_info[i].chunks_exact(5) {
@@ -749,6 +943,184 @@ mod tests {
         }
     }
 
+    /// 64x32 LRGB with smooth, correlated planes, as real fits have: a5 and
+    /// a1 follow a0, the colours follow each other; a bright patch where a5
+    /// runs far from a0 leaves residuals outside a byte (side information).
+    fn textured() -> PtmFit {
+        let (w, h) = (64, 32);
+        let mut coefficients = vec![0f32; w * h * 6];
+        let mut rgb = vec![[0f32; 3]; w * h];
+        for p in 0..w * h {
+            let (x, y) = ((p % w) as f32, (p / w) as f32);
+            let shade = 60.0 + 40.0 * (x / 9.0).sin() + 30.0 * (y / 6.0).cos();
+            let c = &mut coefficients[p * 6..p * 6 + 6];
+            c[0] = -0.4 * shade + 5.0 * (y / 3.0).sin();
+            c[1] = -0.5 * shade + 3.0 * (x / 4.0).cos();
+            c[2] = 8.0 * ((x + y) / 11.0).sin();
+            c[3] = 0.3 * shade - 20.0;
+            c[4] = -0.2 * shade + 10.0 * (x / 13.0).cos();
+            c[5] = if (40..48).contains(&(p % w)) && (8..16).contains(&(p / w)) {
+                250.0
+            } else {
+                shade + 50.0
+            };
+            let g = 120.0 + 60.0 * (x / 15.0).sin() * (y / 10.0).cos();
+            rgb[p] = [g * 0.9 + 20.0, g, g * 0.7 + 10.0];
+        }
+        PtmFit {
+            width: w,
+            height: h,
+            format: PtmFormat::Lrgb,
+            coefficients,
+            rgb,
+        }
+    }
+
+    /// The header lines after the JPEG quality: transforms, motion x and y,
+    /// decode order, references, sizes, side-info sizes.
+    fn jpeg_lines(bytes: &[u8]) -> Vec<String> {
+        let text = String::from_utf8_lossy(&bytes[..bytes.len().min(2000)]).into_owned();
+        text.lines().skip(7).take(7).map(str::to_owned).collect()
+    }
+
+    /// Per plane byte (quantised) mean and worst error of `back` against `fit`.
+    fn byte_errors(fit: &PtmFit, back: &PtmFit, scales: &[f32; 6]) -> (f64, f64) {
+        let (mut sum, mut worst, mut n) = (0.0f64, 0.0f64, 0usize);
+        for (i, (a, b)) in back.coefficients.iter().zip(&fit.coefficients).enumerate() {
+            // The original quantised to a whole number of scale steps.
+            let step = f64::from(scales[i % 6]);
+            let e = (f64::from(*a) - (f64::from(*b) / step).round() * step).abs() / step;
+            sum += e;
+            worst = worst.max(e);
+            n += 1;
+        }
+        for (a, b) in back.rgb.iter().zip(&fit.rgb) {
+            for c in 0..3 {
+                let e = f64::from((a[c] - b[c].round()).abs());
+                sum += e;
+                worst = worst.max(e);
+                n += 1;
+            }
+        }
+        (sum / n as f64, worst)
+    }
+
+    #[test]
+    fn decode_order_is_each_planes_position_or_else_the_sequence() {
+        let hp: Vec<i64> = HP_DECODE_POSITIONS.iter().map(|&p| p as i64).collect();
+        let hp_sequence = vec![3, 4, 7, 2, 0, 6, 8, 5, 1];
+        assert_eq!(
+            decode_sequence(&hp, &HP_REFERENCES),
+            Ok(hp_sequence.clone())
+        );
+        // A writer that wrote the sequence itself: only that reading holds.
+        let listed: Vec<i64> = hp_sequence.iter().map(|&p| p as i64).collect();
+        assert_eq!(decode_sequence(&listed, &HP_REFERENCES), Ok(hp_sequence));
+        // The identity is the same under both.
+        let identity: Vec<i64> = (0..9).collect();
+        assert_eq!(
+            decode_sequence(&identity, &[-1, 0, 1, 2, 3, 4, 5, 6, 7]),
+            Ok((0..9).collect())
+        );
+        // Plane 1 and plane 5 refer to each other: no reading decodes both.
+        let cycle = [-1, 5, -1, -1, -1, 1, 7, -1, 7];
+        let e = decode_sequence(&hp, &cycle).expect_err("cycle");
+        assert!(
+            e.starts_with("plane 5 refers to plane 1, which is decoded after it whether"),
+            "{e}"
+        );
+        let e = decode_sequence(&identity, &[-1, 9, -1, -1, -1, -1, -1, -1, -1]).expect_err("9");
+        assert!(
+            e.contains("plane 1 refers to plane 9, which does not exist"),
+            "{e}"
+        );
+        assert!(decode_sequence(&[0, 0, 1], &[-1; 3]).is_err());
+        assert!(decode_sequence(&[0, 3, 1], &[-1; 3]).is_err());
+    }
+
+    #[test]
+    fn the_full_form_decodes_within_jpeg_error_of_the_fit() {
+        let fit = textured();
+        let p = Path::new("full.ptm");
+        let simple = encode(&fit, Some(90)).expect("simple");
+        let full = encode_with(
+            &fit,
+            &EncodeOptions {
+                jpeg_quality: Some(90),
+                references: true,
+            },
+        )
+        .expect("full");
+        let lines = jpeg_lines(&full);
+        assert_eq!(lines[3], "4 8 3 0 1 7 5 2 6", "{lines:?}");
+        assert_eq!(lines[4], "-1 5 -1 -1 -1 0 7 -1 7", "{lines:?}");
+        // The bright patch puts pixels of a5 (against a0) in the side information.
+        let side: Vec<usize> = lines[6]
+            .split(' ')
+            .map(|t| t.parse().expect("size"))
+            .collect();
+        assert!(side[5] >= 5 * 64, "{side:?}");
+        let (h_simple, from_simple) = decode(&simple, p).expect("simple decodes");
+        let (h_full, from_full) = decode(&full, p).expect("full decodes");
+        assert_eq!(h_full.scales, h_simple.scales);
+        let (simple_mean, simple_worst) = byte_errors(&fit, &from_simple, &h_simple.scales);
+        let (full_mean, full_worst) = byte_errors(&fit, &from_full, &h_full.scales);
+        println!(
+            "quality 90, byte errors: simple form mean {simple_mean:.3} worst {simple_worst}, full form mean {full_mean:.3} worst {full_worst}; sizes {} and {} bytes",
+            simple.len(),
+            full.len()
+        );
+        assert!(
+            full_mean <= simple_mean * 1.5 + 0.25,
+            "{full_mean} vs {simple_mean}"
+        );
+        assert!(
+            full_worst <= simple_worst * 2.0 + 2.0,
+            "{full_worst} vs {simple_worst}"
+        );
+        // Inside the patch a5 is exact: the side information, not the JPEG.
+        let a5 = |f: &PtmFit, x: usize, y: usize| f.coefficients[(y * 64 + x) * 6 + 5];
+        for (x, y) in [(40, 8), (44, 12), (47, 15)] {
+            assert_eq!(a5(&from_full, x, y), a5(&fit, x, y).round());
+        }
+        // The same file with its order line as the sequence itself reads the same.
+        let as_sequence = full.replacen_bytes(b"\n4 8 3 0 1 7 5 2 6\n", b"\n3 4 7 2 0 6 8 5 1\n");
+        let (_, again) = decode(&as_sequence, p).expect("sequence reading");
+        assert_eq!(again.coefficients, from_full.coefficients);
+        assert_eq!(again.rgb, from_full.rgb);
+        assert!(
+            encode_with(
+                &fit,
+                &EncodeOptions {
+                    jpeg_quality: None,
+                    references: true
+                }
+            )
+            .is_err(),
+            "references without JPEG"
+        );
+    }
+
+    #[test]
+    fn references_wrong_under_both_readings_are_one_sentence() {
+        let full = encode_with(
+            &textured(),
+            &EncodeOptions {
+                jpeg_quality: Some(80),
+                references: true,
+            },
+        )
+        .expect("full");
+        let bad = full.replacen_bytes(b"\n-1 5 -1 -1 -1 0 7 -1 7\n", b"\n-1 5 -1 -1 -1 1 7 -1 7\n");
+        let e = decode(&bad, Path::new("bad.ptm"))
+            .expect_err("cycle")
+            .to_string();
+        assert_eq!(
+            e,
+            "PTM file bad.ptm: plane 5 refers to plane 1, which is decoded after it whether the decode-order line gives each plane's position or the sequence itself"
+        );
+    }
+
     trait Replace {
         fn replacen_bytes(&self, from: &[u8], to: &[u8]) -> Vec<u8>;
     }
@@ -774,6 +1146,42 @@ mod tests {
             let i = i % bytes.len();
             bytes[i] = b;
             let _ = decode(&bytes, Path::new("f.ptm"));
+        }
+
+        #[test]
+        fn decode_sequence_never_panics_and_honours_references(
+            order in proptest::collection::vec(-2i64..12, 0..12),
+            refs in proptest::collection::vec(-2i64..12, 0..12),
+        ) {
+            if let Ok(sequence) = decode_sequence(&order, &refs) {
+                let mut sorted = sequence.clone();
+                sorted.sort_unstable();
+                proptest::prop_assert_eq!(sorted, (0..order.len()).collect::<Vec<_>>());
+                for (at, &i) in sequence.iter().enumerate() {
+                    if let Some(r) = refs.get(i).and_then(|&r| usize::try_from(r).ok()) {
+                        proptest::prop_assert!(sequence[..at].contains(&r));
+                    }
+                }
+            }
+        }
+
+        #[test]
+        fn garbled_order_and_reference_lines_never_panic(
+            order in proptest::collection::vec(proptest::sample::select(b"0123456789-- x\n".to_vec()), 0..30),
+            refs in proptest::collection::vec(proptest::sample::select(b"0123456789-- x\n".to_vec()), 0..30),
+            cut in 0usize..4000,
+        ) {
+            let full = encode_with(
+                &textured(),
+                &EncodeOptions { jpeg_quality: Some(50), references: true },
+            )
+            .expect("full");
+            let garbled = full
+                .replacen_bytes(b"4 8 3 0 1 7 5 2 6", &order)
+                .replacen_bytes(b"-1 5 -1 -1 -1 0 7 -1 7", &refs);
+            let _ = decode(&garbled, Path::new("f.ptm"));
+            let _ = decode(&garbled[..cut.min(garbled.len())], Path::new("f.ptm"));
+            let _ = decode(&full[..cut.min(full.len())], Path::new("f.ptm"));
         }
     }
 }
