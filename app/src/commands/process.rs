@@ -47,6 +47,10 @@ pub struct ProcessArgs {
     /// Write the PTM as JPEG_LRGB at this quality (1 to 100; the width must be a multiple of 8).
     #[arg(long = "ptm-jpeg", value_parser = clap::value_parser!(u8).range(1..=100))]
     pub ptm_jpeg: Option<u8>,
+    /// With --ptm-jpeg: HP PTMfitter's full form, where a1, a5, red and blue
+    /// are coded as differences from reference planes in HP's decode order.
+    #[arg(long = "ptm-references")]
+    pub ptm_references: bool,
     /// Also fit a hemispherical-harmonics RTI: writes tablet.rti (RTIBuilder's HSH format).
     #[arg(long)]
     pub rti: bool,
@@ -116,6 +120,7 @@ impl ProcessArgs {
             ptm: self.ptm,
             ptm_format: self.ptm_format,
             ptm_jpeg: self.ptm_jpeg,
+            ptm_references: self.ptm_references,
             rti: self.rti,
             depth: self.depth,
             depth_solver: self.depth_solver.clone(),

@@ -63,6 +63,8 @@ pub struct Options {
     pub ptm: bool,
     pub ptm_format: PtmFormat,
     pub ptm_jpeg: Option<u8>,
+    /// `--ptm-references`: the JPEG PTM in HP's full form, with reference planes.
+    pub ptm_references: bool,
     pub rti: bool,
     pub depth: bool,
     /// `auto`, `poisson` or `masked`.
@@ -159,6 +161,11 @@ pub fn run_with_stack(
     if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
         return Err(CliError::usage(
             "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
+        ));
+    }
+    if opts.ptm_references && opts.ptm_jpeg.is_none() {
+        return Err(CliError::usage(
+            "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
         ));
     }
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.

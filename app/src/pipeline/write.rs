@@ -26,7 +26,11 @@ pub(crate) fn encode_ptm(
     result: &PsResult,
     fit_s: f64,
 ) -> Result<EncodedPtm, CliError> {
-    let bytes = wedgelight_processing::ptm_file::encode(fit, opts.ptm_jpeg)
+    let layout = wedgelight_processing::ptm_file::EncodeOptions {
+        jpeg_quality: opts.ptm_jpeg,
+        references: opts.ptm_references,
+    };
+    let bytes = wedgelight_processing::ptm_file::encode_with(fit, &layout)
         .map_err(|m| CliError::new(format!("tablet.ptm cannot be written: {m}")))?;
     let normals = fit.normals();
     let (mean, median, n) = compare_normals(&normals, &result.normals);
