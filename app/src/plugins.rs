@@ -16,7 +16,8 @@ use crate::CliError;
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct PluginArgs {
     /// A folder of plugins, searched before $WEDGELIGHT_PLUGINS and the
-    /// executable's folder (repeatable).
+    /// executable's folder (repeatable). Every shared library in it is
+    /// tried, whatever its name; `wedgelight plugins` lists each refused.
     #[arg(long = "plugins", value_name = "DIR")]
     pub plugin_dirs: Vec<PathBuf>,
 }

@@ -578,3 +578,107 @@ fn the_annotation_store_keeps_records_history_and_unicode() {
             .expect_err("not a db");
     assert!(e.contains("not.sqlite"), "{e}");
 }
+
+/// A shared library of the system that is no plugin, if this machine has one.
+fn system_library() -> Option<PathBuf> {
+    [
+        "/usr/lib/x86_64-linux-gnu/libz.so.1",
+        "/lib/x86_64-linux-gnu/libz.so.1",
+        "/usr/lib/aarch64-linux-gnu/libz.so.1",
+        "/usr/lib64/libz.so.1",
+        "/usr/lib/libz.dylib",
+    ]
+    .into_iter()
+    .map(PathBuf::from)
+    .find(|p| p.is_file())
+}
+
+#[test]
+fn a_plugins_folder_tries_every_library_whatever_its_name_and_reports_each_refusal() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let library = |stem: &str| {
+        dir.path().join(format!(
+            "{}{stem}{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        ))
+    };
+    // A working plugin under a name without `wedgelight_plugin`.
+    let shading = library("shading");
+    std::fs::copy(built("wedgelight_plugin_example"), &shading).expect("copy plugin");
+    // Libraries that are no plugin: one of ours without the entry, and the system's zlib.
+    let no_entry = library("helpers");
+    std::fs::copy(built("wedgelight_testplugin_no_entry"), &no_entry).expect("copy");
+    let zlib = library("z");
+    let system = system_library();
+    if let Some(z) = &system {
+        std::fs::copy(z, &zlib).expect("copy zlib");
+    }
+    std::fs::write(dir.path().join("README.txt"), b"not a library\n").expect("write");
+
+    let out = run(&[
+        os("plugins"),
+        os("--plugins"),
+        dir.path().as_os_str(),
+        os("--json"),
+    ]);
+    assert!(out.status.success());
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let shade = doc["plugins"]
+        .as_array()
+        .expect("plugins")
+        .iter()
+        .find(|p| p["id"] == "example-shade")
+        .unwrap_or_else(|| panic!("example-shade loads: {doc}"));
+    assert_eq!(shade["path"], shading.display().to_string(), "{doc}");
+    assert_eq!(shade["origin"], "--plugins");
+    let reason = |p: &Path| -> String {
+        doc["refused"]
+            .as_array()
+            .expect("refused")
+            .iter()
+            .find(|r| r["path"] == p.display().to_string())
+            .and_then(|r| r["reason"].as_str())
+            .unwrap_or_else(|| panic!("{} not refused: {doc}", p.display()))
+            .to_owned()
+    };
+    let mut foreign = vec![no_entry.clone()];
+    foreign.extend(system.as_ref().map(|_| zlib.clone()));
+    for f in &foreign {
+        let r = reason(f);
+        assert!(
+            r.contains("wedgelight_plugin_entry") && r.contains("not a Wedgelight plugin"),
+            "{}: {r}",
+            f.display()
+        );
+    }
+    assert!(
+        !doc.to_string().contains("README.txt"),
+        "only shared libraries are tried: {doc}"
+    );
+
+    // The listing a user reads names each refused library and its reason.
+    let out = run(&[os("plugins"), os("--plugins"), dir.path().as_os_str()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains("Refused:"), "{text}");
+    for f in &foreign {
+        let line = format!(
+            "  {}: it has no `wedgelight_plugin_entry` entry symbol",
+            f.display()
+        );
+        assert!(text.contains(&line), "{line:?} in {text}");
+    }
+
+    // The same folder on the default search path keeps the name filter:
+    // nothing in it is tried.
+    let out = std::process::Command::new(binary())
+        .args(["plugins", "--json"])
+        .env("WEDGELIGHT_PLUGINS", dir.path())
+        .output()
+        .expect("run wedgelight");
+    assert!(out.status.success());
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let listed = doc["plugins"].to_string() + &doc["refused"].to_string();
+    let folder = dir.path().display().to_string();
+    assert!(!listed.contains(&folder), "{doc}");
+}

@@ -9,7 +9,7 @@ use crate::{FilterRequest, FitRequest, Kind, SolveBuffers, SolveRequest};
 /// Where a plugin folder came from, in search order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Origin {
-    /// `--plugins DIR`.
+    /// `--plugins DIR`: every shared library in it is tried, whatever its name.
     Flag,
     /// `$WEDGELIGHT_PLUGINS`.
     Environment,
@@ -119,14 +119,19 @@ pub struct PluginHost {
     pub searched: Vec<(PathBuf, Origin)>,
 }
 
-/// Whether a file name looks like a plugin library of this platform.
-fn is_candidate(path: &Path) -> bool {
+/// Whether a file is one to try loading from a folder of this origin: a
+/// shared library of this platform and, on the default search path, named
+/// `*wedgelight_plugin*`, so that a library folder (the executable's, or one
+/// in `$WEDGELIGHT_PLUGINS`) is not loaded wholesale. A `--plugins` folder is
+/// the user's own: every library in it is tried, and each refusal reported.
+fn is_candidate(path: &Path, origin: Origin) -> bool {
     let ext_ok = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case(std::env::consts::DLL_EXTENSION));
-    let name_ok = path
-        .file_name()
-        .is_some_and(|n| n.to_string_lossy().contains("wedgelight_plugin"));
+    let name_ok = origin == Origin::Flag
+        || path
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().contains("wedgelight_plugin"));
     ext_ok && name_ok && path.is_file()
 }
 
@@ -156,9 +161,11 @@ impl PluginHost {
         dirs
     }
 
-    /// Loads every plugin in `dirs`, in order. A file that fails is refused
-    /// with its reason and the rest still load; of two plugins with one id,
-    /// the first wins and the other is refused.
+    /// Loads every plugin in `dirs`, in order: every shared library of a
+    /// `--plugins` folder, and elsewhere those named `*wedgelight_plugin*`.
+    /// A file that fails is refused with its reason and the
+    /// rest still load; of two plugins with one id, the first wins and the
+    /// other is refused.
     #[must_use]
     pub fn load(dirs: &[(PathBuf, Origin)]) -> Self {
         let mut host = Self {
@@ -179,7 +186,7 @@ impl PluginHost {
             let mut files: Vec<PathBuf> = entries
                 .flatten()
                 .map(|e| e.path())
-                .filter(|p| is_candidate(p))
+                .filter(|p| is_candidate(p, *origin))
                 .collect();
             files.sort();
             for path in files {
@@ -257,5 +264,56 @@ impl PluginHost {
             .filter(|p| p.kind == kind)
             .map(|p| p.id.as_str())
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fresh folder under the system's temporary folder, removed on drop.
+    struct Folder(PathBuf);
+    impl Drop for Folder {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+
+    fn library_name(stem: &str) -> String {
+        format!(
+            "{}{stem}{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        )
+    }
+
+    #[test]
+    fn a_plugins_folder_tries_every_library_and_the_search_path_only_plugins() {
+        let dir = Folder(
+            std::env::temp_dir().join(format!("wedgelight-host-test-{}", std::process::id())),
+        );
+        std::fs::create_dir_all(&dir.0).expect("folder");
+        let foreign = dir.0.join(library_name("foo"));
+        let named = dir.0.join(library_name("wedgelight_plugin_fake"));
+        let notes = dir.0.join("notes.txt");
+        for f in [&foreign, &named, &notes] {
+            std::fs::write(f, b"not a library\n").expect("write");
+        }
+        assert!(is_candidate(&foreign, Origin::Flag));
+        assert!(is_candidate(&named, Origin::Flag));
+        assert!(!is_candidate(&notes, Origin::Flag), "not a shared library");
+        for origin in [Origin::Environment, Origin::BesideExecutable] {
+            assert!(!is_candidate(&foreign, origin), "{origin:?}");
+            assert!(is_candidate(&named, origin), "{origin:?}");
+        }
+        let refused = |origin| -> Vec<PathBuf> {
+            PluginHost::load(&[(dir.0.clone(), origin)])
+                .refused
+                .into_iter()
+                .map(|r| r.path)
+                .collect()
+        };
+        assert_eq!(refused(Origin::Flag), vec![foreign, named.clone()]);
+        assert_eq!(refused(Origin::Environment), vec![named]);
     }
 }
