@@ -944,7 +944,7 @@ mod tests {
     }
 
     /// 64x32 LRGB with smooth, correlated planes, as real fits have: a5 and
-    /// a1 follow a0, the colours follow each other; a bright patch where a5
+    /// a1 follow a0, red follows green and blue runs against it; a bright patch where a5
     /// runs far from a0 leaves residuals outside a byte (side information).
     fn textured() -> PtmFit {
         let (w, h) = (64, 32);
@@ -965,7 +965,7 @@ mod tests {
                 shade + 50.0
             };
             let g = 120.0 + 60.0 * (x / 15.0).sin() * (y / 10.0).cos();
-            rgb[p] = [g * 0.9 + 20.0, g, g * 0.7 + 10.0];
+            rgb[p] = [g * 0.9 + 20.0, g, 250.0 - g * 0.8];
         }
         PtmFit {
             width: w,
@@ -1054,6 +1054,8 @@ mod tests {
         let lines = jpeg_lines(&full);
         assert_eq!(lines[3], "4 8 3 0 1 7 5 2 6", "{lines:?}");
         assert_eq!(lines[4], "-1 5 -1 -1 -1 0 7 -1 7", "{lines:?}");
+        // Blue runs against green: it is coded inverted (255 - reference); red is not.
+        assert_eq!(lines[0], "0 0 0 0 0 0 0 0 1", "{lines:?}");
         // The bright patch puts pixels of a5 (against a0) in the side information.
         let side: Vec<usize> = lines[6]
             .split(' ')
