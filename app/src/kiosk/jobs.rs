@@ -679,3 +679,25 @@ pub fn export(args: &crate::commands::relight::RelightArgs, tx: &Sender<JobEvent
         Err(e) => failed(tx, e.to_string(), None),
     }
 }
+
+/// Every side of the tablet in one picture, as `wedgelight fatcross` makes it.
+pub fn fatcross(args: &crate::commands::fatcross::FatcrossArgs, tx: &Sender<JobEvent>) {
+    if let Some(parent) = args.out.parent() {
+        if let Err(e) = std::fs::create_dir_all(parent) {
+            return failed(
+                tx,
+                format!("the folder {} cannot be made: {e}", parent.display()),
+                None,
+            );
+        }
+    }
+    let mut warn = |w: String| {
+        let _ = tx.send(JobEvent::Warning(w));
+    };
+    match crate::commands::fatcross::make(args, &mut warn) {
+        Ok(outcome) => {
+            let _ = tx.send(JobEvent::Exported(outcome.out));
+        }
+        Err(e) => failed(tx, e.to_string(), None),
+    }
+}

@@ -2,12 +2,17 @@
 //! reading signs that run across the edges.
 
 use std::collections::HashMap;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use egui::{Color32, RichText};
-use wedgelight_processing::relight::StyleOptions;
+use wedgelight_processing::fatcross::Side;
+use wedgelight_processing::relight::{Style, StyleOptions};
 
-use super::jobs::JobEvent;
+use crate::commands::fatcross::FatcrossArgs;
+use crate::commands::relight::ViewSpec;
+
+use super::jobs::{self, Job, JobEvent};
 use super::live::Maps;
 use super::render::{Renderer, ViewRequest};
 use super::theme;
@@ -21,6 +26,10 @@ pub struct SidesUi {
     loading: bool,
     /// The setup and style last rendered, to notice changes.
     rendered: Option<(String, String)>,
+    /// The fatcross being saved, on its own worker.
+    fatcross: Option<Job>,
+    /// The last fatcross saved.
+    pub fatcross_saved: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for SidesUi {
@@ -32,8 +41,14 @@ impl std::fmt::Debug for SidesUi {
 }
 
 impl SidesUi {
+    /// Forgets the pictures (to load them afresh); a fatcross being saved
+    /// goes on and still reports.
     pub fn reset(&mut self) {
-        *self = Self::default();
+        let fatcross = self.fatcross.take();
+        *self = Self {
+            fatcross,
+            ..Self::default()
+        };
     }
 
     pub fn loaded(&mut self, index: usize, maps: Arc<Maps>) {
@@ -193,6 +208,12 @@ impl KioskApp {
                     }
                 }
             });
+        self.poll_fatcross(ui.ctx());
+        let sides: Vec<(Side, PathBuf)> = records
+            .iter()
+            .filter_map(|r| Side::from_name(&r.side).map(|s| (s, r.results.clone())))
+            .collect();
+        let has_obverse = sides.iter().any(|(s, _)| *s == Side::Obverse);
         ui.horizontal(|ui| {
             if theme::primary(ui, "Back to relighting", true).clicked() {
                 self.go(Screen::Preview);
@@ -200,6 +221,79 @@ impl KioskApp {
             if theme::button(ui, "Next side", !self.busy()).clicked() {
                 self.next_side();
             }
+            let saving = self.sides.fatcross.is_some();
+            if theme::button(ui, "Save fatcross", has_obverse && !saving).clicked() {
+                self.save_fatcross(&sides);
+            }
+            if saving {
+                ui.label("Saving the fatcross…");
+            } else if !has_obverse && !records.is_empty() {
+                ui.label(
+                    RichText::new("A fatcross is laid out around the obverse: capture it first.")
+                        .color(theme::MUTED),
+                );
+            }
         });
+    }
+
+    /// Every side of this tablet in one picture under the current lights
+    /// and style, rendered on a worker into the tablet's folder.
+    fn save_fatcross(&mut self, sides: &[(Side, PathBuf)]) {
+        let style_name = self.style_name();
+        let style = match Style::parse(&style_name) {
+            Ok(s) => s,
+            Err(e) => {
+                self.error = Some(super::UserError::new(e.to_string(), None));
+                return;
+            }
+        };
+        let view = ViewSpec {
+            setup: self.saved.setup.clone(),
+            style_name,
+            style,
+            options: StyleOptions::default(),
+        };
+        // The tablet's folder, which holds a folder per side.
+        let side_dir = self.saved.side_dir(&self.dir);
+        let tablet_dir = side_dir.parent().map_or(side_dir.clone(), PathBuf::from);
+        let stamp = wedgelight_processing::time::now_rfc3339().replace([':', '-'], "");
+        let out = tablet_dir.join(format!("fatcross-{stamp}.png"));
+        let number = self.saved.museum_number.trim();
+        let number = (!number.is_empty()).then(|| number.to_owned());
+        let Some(args) = FatcrossArgs::for_sides(sides, &view, number, out) else {
+            return;
+        };
+        self.sides.fatcross = self.spawn("fatcross", move |tx, _| jobs::fatcross(&args, tx));
+    }
+
+    /// The fatcross worker's news; never waits.
+    fn poll_fatcross(&mut self, ctx: &egui::Context) {
+        let Some(job) = &mut self.sides.fatcross else {
+            return;
+        };
+        let events = job.drain();
+        let finished = job.is_finished();
+        for e in events {
+            match e {
+                JobEvent::Exported(path) => {
+                    self.notice = Some(format!(
+                        "Saved the fatcross of {} to {}.",
+                        self.saved.museum_number,
+                        path.display()
+                    ));
+                    self.sides.fatcross_saved = Some(path);
+                }
+                JobEvent::Warning(w) => self.warnings.push(w),
+                JobEvent::Failed { message, kind, .. } => {
+                    self.error = Some(super::UserError::new(message, kind));
+                }
+                _ => {}
+            }
+        }
+        if finished {
+            self.sides.fatcross = None;
+        } else {
+            ctx.request_repaint_after(std::time::Duration::from_millis(100));
+        }
     }
 }
