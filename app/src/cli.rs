@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
-use crate::commands::{bench, capture, db, demo, plugins, process, ptm, relight};
+use crate::commands::{
+    bench, capture, db, demo, fatcross, plugins, process, ptm, publish, relight, serve,
+};
 use crate::CliError;
 
 #[derive(Debug, Parser)]
@@ -103,6 +105,12 @@ pub enum Command {
     Process(process::ProcessArgs),
     /// A relit view of a result folder at full resolution, in any style.
     Relight(relight::RelightArgs),
+    /// Every side of a tablet in one picture (the CDLI fatcross), relit under the same lights.
+    Fatcross(fatcross::FatcrossArgs),
+    /// The tablet's web edition: Deep Zoom pyramids, a WebGL2 relighting viewer, W3C annotations.
+    Publish(publish::PublishArgs),
+    /// Serves a published site on localhost for a quick look.
+    Serve(serve::ServeArgs),
     /// PTM files: `ptm info FILE`, `ptm render FILE --light u,v --out IMAGE`.
     #[command(subcommand)]
     Ptm(ptm::PtmCommand),
@@ -249,6 +257,9 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             );
             Ok(())
         }
+        Some(Command::Fatcross(args)) => fatcross::run(&args).map(|_| ()),
+        Some(Command::Publish(args)) => publish::run(&args).map(|_| ()),
+        Some(Command::Serve(args)) => serve::run(&args),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;
             for w in &outcome.report.warnings {

@@ -14,6 +14,7 @@ pub mod kiosk;
 pub mod outputs;
 pub mod pipeline;
 pub mod plugins;
+pub mod publish;
 pub mod term;
 pub mod w3c;
 

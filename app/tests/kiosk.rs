@@ -724,3 +724,85 @@ fn the_hardware_screen_lists_a_gige_vision_camera_and_takes_it() {
     assert_eq!(h.state().saved.hardware.camera, SPEC);
     assert!(shows(&h, &format!("Camera: {SPEC}")));
 }
+
+#[test]
+fn the_sides_screen_saves_a_fatcross_of_the_tablet() {
+    use wedgelight::kiosk::state::SideRecord;
+    use wedgelight_processing::sim::{TabletSpec, VirtualTablet};
+    let dir = tempfile::tempdir().expect("tmp");
+    let number = "BM 12345";
+    let tablet = dir.path().join("tablets").join("BM_12345");
+    // Three sides with results, as the kiosk leaves them; it reopens on the
+    // sides screen where it was.
+    let mut sides = Vec::new();
+    for (side, w, h) in [("obverse", 80, 60), ("reverse", 76, 58), ("top", 72, 16)] {
+        let results = tablet.join(side).join("results-1");
+        std::fs::create_dir_all(&results).expect("results");
+        let t = VirtualTablet::generate(&TabletSpec {
+            width: w,
+            height: h,
+            seed: 3,
+            lines: 1,
+        });
+        let normals: Vec<[f32; 3]> = t.normals.iter().map(|n| [n.x, n.y, n.z]).collect();
+        wedgelight_processing::maps::write_exr_rgb(&results.join("normals.exr"), w, h, &normals)
+            .expect("normals");
+        wedgelight_processing::maps::write_exr_rgb(&results.join("albedo.exr"), w, h, &t.albedo)
+            .expect("albedo");
+        let report = serde_json::json!({ "width": w, "height": h, "mm_per_pixel": 0.5 });
+        std::fs::write(results.join("report.json"), report.to_string()).expect("report");
+        sides.push(SideRecord {
+            museum_number: number.into(),
+            side: side.into(),
+            capture: tablet.join(side).join("capture-1"),
+            results,
+        });
+    }
+    let saved = Saved {
+        screen: Screen::Sides,
+        museum_number: number.into(),
+        side: "top".into(),
+        results: sides.last().map(|s| s.results.clone()),
+        capture_complete: true,
+        sides,
+        style: "wet".into(),
+        ..Saved::default()
+    };
+    saved.store(dir.path()).expect("state");
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    wait_until(&mut h, "the three sides' pictures", WAIT, |a| {
+        a.sides.shown() == 3
+    });
+    check_touch_sizes(&h, "Sides");
+    click(&mut h, "Save fatcross");
+    wait_until(&mut h, "the saved fatcross", WAIT, |a| {
+        a.sides.fatcross_saved.is_some()
+    });
+    let path = h.state().sides.fatcross_saved.clone().expect("saved");
+    assert_eq!(files_with_extension(&tablet, "png"), vec![path.clone()]);
+    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    let img = image::open(&path).expect("fatcross PNG");
+    assert!(
+        img.width() >= 80 && img.height() >= 60 + 16 + 58,
+        "{}x{}",
+        img.width(),
+        img.height()
+    );
+    let sidecar: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(wedgelight::commands::relight::sidecar_path(&path))
+            .expect("sidecar"),
+    )
+    .expect("json");
+    assert_eq!(sidecar["style"], "wet");
+    assert_eq!(sidecar["museum_number"], number);
+    assert_eq!(
+        sidecar["layout"]["placements"].as_array().map(Vec::len),
+        Some(3)
+    );
+    h.step();
+    assert!(
+        shows(&h, "Saved the fatcross of BM 12345"),
+        "{}",
+        describe(h.state())
+    );
+}

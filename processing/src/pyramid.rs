@@ -277,7 +277,7 @@ impl<P: Reduce> PyramidBuilder<P> {
         state.received += 1;
         // The level below gets a row from every pair (or a last lone row).
         let down = if level > 0 {
-            if y % 2 == 0 && y + 1 < state.height {
+            if y.is_multiple_of(2) && y + 1 < state.height {
                 state.pending = Some(row.clone());
                 None
             } else {
@@ -465,9 +465,10 @@ mod tests {
     #[test]
     fn normals_average_the_defined_and_renormalise() {
         let s = std::f32::consts::FRAC_1_SQRT_2;
-        let n = Option::<[f32; 3]>::reduce(&[Some([s, 0.0, s]), None, Some([-s, 0.0, s])]);
+        let n =
+            <Option<[f32; 3]> as Reduce>::reduce(&[Some([s, 0.0, s]), None, Some([-s, 0.0, s])]);
         assert_eq!(n, Some([0.0, 0.0, 1.0]));
-        assert_eq!(Option::<[f32; 3]>::reduce(&[None, None]), None);
+        assert_eq!(<Option<[f32; 3]> as Reduce>::reduce(&[None, None]), None);
     }
 
     #[test]

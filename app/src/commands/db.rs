@@ -770,3 +770,28 @@ fn show_annotation(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliEr
     }
     Ok(())
 }
+
+/// A side record and its annotations.
+pub(crate) type SideAnnotations = (Value, Vec<Value>);
+
+/// A tablet (by museum number or id) with each side's annotations, for `publish`.
+pub(crate) fn tablet_sides(
+    host: &PluginHost,
+    db: &Path,
+    tablet: &str,
+) -> Result<(Value, Vec<SideAnnotations>), CliError> {
+    if !db.is_file() {
+        return Err(CliError::new(format!(
+            "annotation database {} does not exist",
+            db.display()
+        )));
+    }
+    let store = Store::open(host, db)?;
+    let t = store.tablet(tablet)?;
+    let mut out = Vec::new();
+    for side in store.records("list_sides", json!({ "tablet_id": t["id"] }))? {
+        let annotations = store.records("list_annotations", json!({ "side_id": side["id"] }))?;
+        out.push((side, annotations));
+    }
+    Ok((t, out))
+}

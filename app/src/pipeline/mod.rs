@@ -537,6 +537,7 @@ pub fn run_with_stack(
         lights: light_count,
         width: w,
         height: h,
+        mm_per_pixel: mm,
         channels: info.channels,
         bit_depth: source_info.depth.bits(),
         lights_model: light_model,

@@ -88,6 +88,9 @@ pub struct Report {
     pub lights: usize,
     pub width: usize,
     pub height: usize,
+    /// The scale of the images (`--mm-per-pixel`, else the capture
+    /// manifest's `mm-per-pixel`), whether or not depth ran; `fatcross` reads it.
+    pub mm_per_pixel: Option<f64>,
     pub channels: usize,
     /// Bits per sample of the frames as stored on disk.
     pub bit_depth: u32,

@@ -1,0 +1,456 @@
+//! The web edition of a tablet: a static site that any web server, or a USB
+//! stick, can carry.
+//!
+//! ```text
+//! SITE/index.html, viewer.js, viewer.css   the viewer (ours: WebGL2, no build step)
+//! SITE/tablet.json                          sides, sizes, scales, default lights
+//! SITE/annotations.json                     W3C AnnotationPage of the tablet
+//! SITE/SIDE/albedo.dzi, albedo_files/       Deep Zoom pyramid of albedo.png (PNG tiles)
+//! SITE/SIDE/normals.dzi, normals_files/     Deep Zoom pyramid of the normals (packed PNG tiles)
+//! SITE/SIDE/relight-ptm/, relight-hsh/      Relight's web format (info.json + planes) for OpenLIME
+//! ```
+//!
+//! The site is built in a folder beside SITE and moved into place whole, so
+//! a failed publish leaves an earlier site as it was.
+
+pub mod tiles;
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use serde_json::Value;
+use wedgelight_processing::relight::{LightSetup, StyleOptions};
+
+use crate::CliError;
+
+/// The viewer's files, compiled in so that the binary alone can publish.
+const INDEX_HTML: &str = include_str!("web/index.html");
+const VIEWER_JS: &str = include_str!("web/viewer.js");
+const VIEWER_CSS: &str = include_str!("web/viewer.css");
+
+/// One side to publish: its name on the site and its result folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SideInput {
+    pub name: String,
+    pub results: PathBuf,
+}
+
+/// What `publish` is asked to do.
+#[derive(Debug, Clone)]
+pub struct PublishOptions {
+    pub sides: Vec<SideInput>,
+    pub out: PathBuf,
+    pub title: Option<String>,
+    pub museum_number: Option<String>,
+    /// W3C annotations (one per item, already mapped to the sides' sources).
+    pub annotations: Vec<Value>,
+    pub force: bool,
+    /// Also write Relight's web format of the PTM and HSH fits, where the
+    /// result has them.
+    pub relight_web: bool,
+}
+
+/// A side as `tablet.json` describes it to the viewer.
+#[derive(Debug, Clone, Serialize)]
+pub struct SiteSide {
+    pub name: String,
+    /// The folder under SITE.
+    pub path: String,
+    /// What its annotations' `target.source` is.
+    pub source: String,
+    pub width: usize,
+    pub height: usize,
+    pub tile_size: usize,
+    pub overlap: usize,
+    pub levels: usize,
+    pub albedo: String,
+    pub normals: String,
+    /// `albedo.png` holds sRGB(albedo * this); the viewer divides it out.
+    pub albedo_scale: f32,
+    /// |mean curvature| (1/pixel) at the ends of the curvature colour map.
+    pub curvature_scale: f32,
+    pub mm_per_pixel: Option<f64>,
+    /// Relight web format folders (info.json inside), by type.
+    pub relight: serde_json::Map<String, Value>,
+}
+
+#[derive(Debug, Serialize)]
+struct SiteManifest<'a> {
+    format: &'static str,
+    version: u32,
+    title: &'a str,
+    museum_number: Option<&'a str>,
+    generator: String,
+    created: String,
+    sides: &'a [SiteSide],
+    annotations: &'static str,
+    setup: LightSetup,
+    options: StyleOptions,
+}
+
+/// What was published, for the summary line.
+#[derive(Debug, Clone)]
+pub struct Published {
+    pub out: PathBuf,
+    pub sides: Vec<SiteSide>,
+    pub tiles: usize,
+    pub bytes: u64,
+    pub annotations: usize,
+}
+
+/// A folder-safe, URL-safe name: lower-case letters, digits, `-` and `_`.
+#[must_use]
+pub fn slug(name: &str) -> String {
+    let s: String = name
+        .trim()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
+        .collect();
+    let s = s.trim_matches('-').to_owned();
+    if s.is_empty() {
+        "side".into()
+    } else {
+        s
+    }
+}
+
+fn read_report(results: &Path) -> Result<Value, CliError> {
+    let path = results.join("report.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        CliError::new(format!(
+            "{} cannot be read ({e}): {} is not a finished `wedgelight process` result folder",
+            path.display(),
+            results.display()
+        ))
+    })?;
+    serde_json::from_str(&text)
+        .map_err(|e| CliError::new(format!("{} is not valid JSON: {e}", path.display())))
+}
+
+/// The scale between `albedo.png` and the albedo: recorded in the report,
+/// else worked out again from `albedo.exr` (results made before it was).
+fn albedo_scale(results: &Path, report: &Value) -> Result<f32, CliError> {
+    if let Some(s) = report.get("albedo_png_scale").and_then(Value::as_f64) {
+        if s > 0.0 && s.is_finite() {
+            return Ok(s as f32);
+        }
+    }
+    let (_, _, albedo) = wedgelight_processing::maps::read_exr_rgb(&results.join("albedo.exr"))
+        .map_err(|e| CliError::new(e.to_string()))?;
+    Ok(wedgelight_processing::maps::albedo_display_scale(&albedo))
+}
+
+/// mm per pixel of a result, where it is known.
+#[must_use]
+pub fn mm_per_pixel(report: &Value) -> Option<f64> {
+    [
+        report.get("mm_per_pixel"),
+        report.get("depth").and_then(|d| d.get("mm_per_pixel")),
+    ]
+    .into_iter()
+    .flatten()
+    .find_map(Value::as_f64)
+    .filter(|v| *v > 0.0 && v.is_finite())
+}
+
+/// The capture's metadata (museum number, side), through the report's `input`.
+#[must_use]
+pub fn capture_metadata(report: &Value) -> serde_json::Map<String, Value> {
+    report
+        .get("input")
+        .and_then(Value::as_str)
+        .map(|dir| Path::new(dir).join("manifest.json"))
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .and_then(|m| m.get("metadata").and_then(Value::as_object).cloned())
+        .unwrap_or_default()
+}
+
+/// Checks every input before anything is written: the maps are there.
+fn check_side(side: &SideInput) -> Result<(), CliError> {
+    if !side.results.is_dir() {
+        return Err(CliError::new(format!(
+            "result folder {} does not exist",
+            side.results.display()
+        )));
+    }
+    for name in ["normals.png", "albedo.png"] {
+        if !side.results.join(name).is_file() {
+            return Err(CliError::new(format!(
+                "{} has no {name}: publish needs a `wedgelight process` result folder with normals.png and albedo.png",
+                side.results.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// A site folder may be written: it is missing or empty, or `force` is given.
+fn check_out(out: &Path, force: bool) -> Result<(), CliError> {
+    if out.exists() && !out.is_dir() {
+        return Err(CliError::usage(format!(
+            "--out {} is a file, not a folder",
+            out.display()
+        )));
+    }
+    let non_empty = std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some());
+    if non_empty && !force {
+        return Err(CliError::usage(format!(
+            "--out {} is not empty; give --force to replace what is there, or choose an empty folder",
+            out.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Builds the site in `SITE.partial-PID` beside SITE, then swaps it in.
+pub fn publish(
+    opts: &PublishOptions,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Published, CliError> {
+    if opts.sides.is_empty() {
+        return Err(CliError::usage("publish needs at least one result folder"));
+    }
+    let mut slugs = std::collections::HashSet::new();
+    for side in &opts.sides {
+        check_side(side)?;
+        if !slugs.insert(slug(&side.name)) {
+            return Err(CliError::usage(format!(
+                "two sides are named {:?}; name them as NAME=FOLDER (obverse=..., reverse=...)",
+                side.name
+            )));
+        }
+    }
+    check_out(&opts.out, opts.force)?;
+    let parent = opts
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or_else(|| Path::new("."));
+    std::fs::create_dir_all(parent)
+        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", parent.display())))?;
+    let leaf = opts
+        .out
+        .file_name()
+        .map_or_else(|| "site".into(), |n| n.to_string_lossy().into_owned());
+    let staging = parent.join(format!(".{leaf}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&staging);
+    let result = build(opts, &staging, progress);
+    match result {
+        Ok(mut published) => {
+            swap_in(&staging, &opts.out)?;
+            published.out.clone_from(&opts.out);
+            Ok(published)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&staging);
+            Err(e)
+        }
+    }
+}
+
+/// Moves the finished site into place; an old one goes only after.
+fn swap_in(staging: &Path, out: &Path) -> Result<(), CliError> {
+    let moved = |e: std::io::Error| {
+        CliError::new(format!(
+            "the site was built in {} but cannot be moved to {}: {e}",
+            staging.display(),
+            out.display()
+        ))
+    };
+    if out.exists() {
+        let old = staging.with_extension("old");
+        let _ = std::fs::remove_dir_all(&old);
+        std::fs::rename(out, &old).map_err(moved)?;
+        if let Err(e) = std::fs::rename(staging, out) {
+            let _ = std::fs::rename(&old, out);
+            return Err(moved(e));
+        }
+        let _ = std::fs::remove_dir_all(&old);
+    } else {
+        std::fs::rename(staging, out).map_err(moved)?;
+    }
+    Ok(())
+}
+
+/// Relight's web format (`info.json` + planes, what OpenLIME reads) of the
+/// result's `tablet.ptm` and `tablet.rti`, in `relight-ptm/` and `relight-hsh/`.
+fn relight_web(
+    results: &Path,
+    side_dir: &Path,
+    mm: Option<f64>,
+    progress: &mut dyn FnMut(&str),
+    name: &str,
+) -> Result<serde_json::Map<String, Value>, CliError> {
+    use wedgelight_processing::relight_web::{self as web, RelightWeb, DEFAULT_JPEG_QUALITY};
+    let mut out = serde_json::Map::new();
+    fn with_mm(w: RelightWeb<'_>, mm: Option<f64>) -> RelightWeb<'_> {
+        match mm {
+            Some(mm) => w.with_pixel_size_mm(mm),
+            None => w,
+        }
+    }
+    let ptm = results.join("tablet.ptm");
+    if ptm.is_file() {
+        progress(&format!("{name}: the PTM in Relight's web format"));
+        let (_, fit) = wedgelight_processing::ptm_file::read(&ptm)
+            .map_err(|e| CliError::new(e.to_string()))?;
+        let w = RelightWeb::from_ptm(&fit, DEFAULT_JPEG_QUALITY)
+            .map_err(|e| CliError::new(format!("{}: {e}", ptm.display())))?;
+        web::write(&side_dir.join("relight-ptm"), &with_mm(w, mm))
+            .map_err(|e| CliError::new(e.to_string()))?;
+        out.insert("ptm".into(), Value::from("relight-ptm/info.json"));
+    }
+    let rti = results.join("tablet.rti");
+    if rti.is_file() {
+        progress(&format!("{name}: the HSH fit in Relight's web format"));
+        let bytes = std::fs::read(&rti)
+            .map_err(|e| CliError::new(format!("{} cannot be read: {e}", rti.display())))?;
+        let fit = wedgelight_processing::hsh::decode(&bytes)
+            .map_err(|e| CliError::new(format!("{}: {e}", rti.display())))?;
+        let w = RelightWeb::from_hsh(&fit, DEFAULT_JPEG_QUALITY)
+            .map_err(|e| CliError::new(format!("{}: {e}", rti.display())))?;
+        web::write(&side_dir.join("relight-hsh"), &with_mm(w, mm))
+            .map_err(|e| CliError::new(e.to_string()))?;
+        out.insert("hsh".into(), Value::from("relight-hsh/info.json"));
+    }
+    Ok(out)
+}
+
+fn write_text(path: &Path, text: &str) -> Result<(), CliError> {
+    std::fs::write(path, text)
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+}
+
+fn build(
+    opts: &PublishOptions,
+    dir: &Path,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Published, CliError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", dir.display())))?;
+    let mut sides = Vec::new();
+    let (mut tiles, mut bytes) = (0usize, 0u64);
+    let mut museum_number = opts.museum_number.clone();
+    for side in &opts.sides {
+        let report = read_report(&side.results)?;
+        let meta = capture_metadata(&report);
+        if museum_number.is_none() {
+            museum_number = meta
+                .get("museum-number")
+                .and_then(Value::as_str)
+                .filter(|s| !s.trim().is_empty())
+                .map(str::to_owned);
+        }
+        let path = slug(&side.name);
+        let side_dir = dir.join(&path);
+        std::fs::create_dir_all(&side_dir)
+            .map_err(|e| CliError::new(format!("{} cannot be made: {e}", side_dir.display())))?;
+        progress(&format!("{}: tiling the albedo", side.name));
+        let a = tiles::tile_albedo(&side.results.join("albedo.png"), &side_dir, "albedo")?;
+        progress(&format!("{}: tiling the normals", side.name));
+        let n = tiles::tile_normals(&side.results.join("normals.png"), &side_dir, "normals")?;
+        if (a.width, a.height) != (n.width, n.height) {
+            return Err(CliError::new(format!(
+                "{} is {}x{} but its normals.png is {}x{}; they come from different runs",
+                side.results.join("albedo.png").display(),
+                a.width,
+                a.height,
+                n.width,
+                n.height
+            )));
+        }
+        tiles += a.tiles + n.tiles;
+        bytes += a.bytes + n.bytes;
+        let relight = if opts.relight_web {
+            relight_web(
+                &side.results,
+                &side_dir,
+                mm_per_pixel(&report),
+                progress,
+                &side.name,
+            )?
+        } else {
+            serde_json::Map::new()
+        };
+        sides.push(SiteSide {
+            name: side.name.clone(),
+            source: format!("{path}/albedo.dzi"),
+            path,
+            width: a.width,
+            height: a.height,
+            tile_size: tiles::TILE_SIZE,
+            overlap: tiles::OVERLAP,
+            levels: a.levels,
+            albedo: "albedo.dzi".into(),
+            normals: "normals.dzi".into(),
+            albedo_scale: albedo_scale(&side.results, &report)?,
+            curvature_scale: n.curvature_scale,
+            mm_per_pixel: mm_per_pixel(&report),
+            relight,
+        });
+    }
+    let title = opts
+        .title
+        .clone()
+        .or_else(|| museum_number.clone())
+        .unwrap_or_else(|| "Virtual tablet".into());
+    let manifest = SiteManifest {
+        format: "wedgelight-site",
+        version: 1,
+        title: &title,
+        museum_number: museum_number.as_deref(),
+        generator: format!("wedgelight {}", env!("CARGO_PKG_VERSION")),
+        created: wedgelight_processing::time::now_rfc3339(),
+        sides: &sides,
+        annotations: "annotations.json",
+        setup: LightSetup::default(),
+        options: StyleOptions::default(),
+    };
+    let json = serde_json::to_string_pretty(&manifest)
+        .map_err(|e| CliError::new(format!("tablet.json cannot be made: {e}")))?;
+    write_text(&dir.join("tablet.json"), &(json + "\n"))?;
+    let page = crate::w3c::page(opts.annotations.clone());
+    let text = serde_json::to_string_pretty(&page)
+        .map_err(|e| CliError::new(format!("annotations.json cannot be made: {e}")))?;
+    write_text(&dir.join("annotations.json"), &(text + "\n"))?;
+    let html = INDEX_HTML.replace("{{TITLE}}", &html_escape(&title));
+    write_text(&dir.join("index.html"), &html)?;
+    write_text(&dir.join("viewer.js"), VIEWER_JS)?;
+    write_text(&dir.join("viewer.css"), VIEWER_CSS)?;
+    Ok(Published {
+        out: dir.to_path_buf(),
+        sides,
+        tiles,
+        bytes,
+        annotations: opts.annotations.len(),
+    })
+}
+
+#[must_use]
+pub fn html_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slugs_are_safe_in_paths_and_urls() {
+        assert_eq!(slug("Obverse"), "obverse");
+        assert_eq!(slug("left edge"), "left-edge");
+        assert_eq!(slug("../x"), "x");
+        assert_eq!(slug("   "), "side");
+        assert_eq!(html_escape("<a&\"b\">"), "&lt;a&amp;&quot;b&quot;&gt;");
+    }
+}
