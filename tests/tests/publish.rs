@@ -525,3 +525,41 @@ fn serve_keeps_to_its_folder() {
     }
     assert!(get("/missing.png").starts_with("HTTP/1.1 404"));
 }
+
+/// A synthetic 24 MP side (6000x4000) is tiled holding a few tile rows, not
+/// the maps: run with `--ignored`, ideally on a release build, for the
+/// numbers in README.md.
+#[test]
+#[ignore = "24 MP: minutes in a debug build"]
+fn a_24_megapixel_side_is_tiled_in_little_memory() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let res = dir.path().join("results");
+    std::fs::create_dir_all(&res).expect("mkdir");
+    let (w, h) = (6000u32, 4000u32);
+    let albedo = image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, ((x + y) % 239) as u8])
+    });
+    albedo.save(res.join("albedo.png")).expect("albedo");
+    drop(albedo);
+    let normals = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_fn(w, h, |x, y| {
+        let (nx, ny) = (
+            (x as f32 * 0.01).sin() * 0.4,
+            (y as f32 * 0.013).cos() * 0.4,
+        );
+        let nz = (1.0 - nx * nx - ny * ny).sqrt();
+        image::Rgb([nx, ny, nz].map(|c| ((c + 1.0) * 0.5 * 65535.0).round() as u16))
+    });
+    normals.save(res.join("normals.png")).expect("normals");
+    drop(normals);
+    std::fs::write(res.join("report.json"), r#"{"albedo_png_scale": 1.0}"#).expect("report");
+    let site = dir.path().join("site");
+    let said = ok(&run_str(&["publish", s(&res), "--out", s(&site)]));
+    eprintln!("{said}");
+    let peak_mb: u64 = said
+        .split("peak memory ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .expect("the summary names the peak memory");
+    assert!(peak_mb < 400, "24 MP tiled in {peak_mb} MB");
+}
