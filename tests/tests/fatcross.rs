@@ -57,10 +57,42 @@ fn quick_side(dir: &Path, width: usize, height: usize, mm: Option<f64>) -> PathB
     dir.to_path_buf()
 }
 
-fn relit(results: &Path, out: &Path) -> RgbImage {
-    let mut args = vec!["relight", s(results), "--out", s(out)];
-    args.extend(VIEW);
-    ok(&run_str(&args));
+/// The relit view of `side` as the fatcross lights it: the left and right
+/// edges, turned on the page, get the lights turned into their own frame
+/// (left: (x, y) -> (y, -x); right: (x, y) -> (-y, x)), so that the page is
+/// lit from one direction.
+fn relit_turned(results: &Path, out: &Path, side: &str) -> RgbImage {
+    let mut args: Vec<String> = vec![
+        "relight".into(),
+        s(results).into(),
+        "--out".into(),
+        s(out).into(),
+    ];
+    let mut it = VIEW.iter();
+    while let Some(flag) = it.next() {
+        let value = it.next().expect("flag value");
+        args.push((*flag).into());
+        if *flag != "--light" {
+            args.push((*value).into());
+            continue;
+        }
+        let (dir, rest) = value
+            .split_once(':')
+            .map_or((*value, None), |(d, r)| (d, Some(r)));
+        let v: Vec<f32> = dir.split(',').map(|c| c.parse().expect("number")).collect();
+        let turned = match side {
+            "left" => [v[1], -v[0], v[2]],
+            "right" => [-v[1], v[0], v[2]],
+            _ => [v[0], v[1], v[2]],
+        };
+        let mut light = format!("{},{},{}", turned[0], turned[1], turned[2]);
+        if let Some(r) = rest {
+            light = format!("{light}:{r}");
+        }
+        args.push(light);
+    }
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&run_str(&refs));
     image::open(out).expect("relit view").to_rgb8()
 }
 
@@ -157,7 +189,7 @@ fn six_sides_are_placed_and_turned_as_documented_exactly_as_relight_renders_them
 
     let mut found = std::collections::HashMap::new();
     for (name, _, results) in &sides {
-        let view = relit(results, &dir.path().join(format!("{name}.png")));
+        let view = relit_turned(results, &dir.path().join(format!("{name}.png")), name);
         // The documented turns: left 90° counter-clockwise, right 90° clockwise.
         let turned = match *name {
             "left" => image::imageops::rotate270(&view),

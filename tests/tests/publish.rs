@@ -459,16 +459,56 @@ fn publish_and_serve_refuse_bad_input() {
     let out = run_str(&["publish", s(&bare), "--out", s(&site), "--force"]);
     assert_one_sentence_error(&out, "normals.png");
     assert!(site.join("keep.txt").is_file());
-    // --force replaces it whole.
-    ok(&run_str(&[
+    // --force replaces only a site: this folder is someone's own.
+    let out = run_str(&[
         "publish",
         &side,
         "--out",
         s(&site),
         "--force",
         "--no-relight-web",
+    ]);
+    assert_one_sentence_error(&out, "holds no site");
+    assert!(site.join("keep.txt").is_file());
+    // Nor may a site go into (or around) a result folder.
+    let out = run_str(&[
+        "publish",
+        &side,
+        "--out",
+        s(&res.join("web")),
+        "--no-relight-web",
+    ]);
+    assert_one_sentence_error(&out, "hold one another");
+    assert!(!res.join("web").exists());
+    // An earlier site is replaced whole by --force, and only once the new one is done.
+    let fresh = dir.path().join("fresh");
+    ok(&run_str(&[
+        "publish",
+        &side,
+        "--out",
+        s(&fresh),
+        "--no-relight-web",
     ]));
-    assert!(!site.join("keep.txt").exists() && site.join("index.html").is_file());
+    std::fs::write(fresh.join("stale.txt"), "old").expect("write");
+    ok(&run_str(&[
+        "publish",
+        &side,
+        "--out",
+        s(&fresh),
+        "--force",
+        "--no-relight-web",
+    ]));
+    assert!(!fresh.join("stale.txt").exists() && fresh.join("index.html").is_file());
+    // `--out .` works from inside an empty folder.
+    let here = dir.path().join("here");
+    std::fs::create_dir_all(&here).expect("mkdir");
+    let run = std::process::Command::new(binary())
+        .current_dir(&here)
+        .args(["publish", &side, "--out", ".", "--no-relight-web"])
+        .output()
+        .expect("runs");
+    ok(&run);
+    assert!(here.join("tablet.json").is_file());
     let leftovers: Vec<_> = std::fs::read_dir(dir.path())
         .expect("ls")
         .flatten()
@@ -533,7 +573,9 @@ fn serve_keeps_to_its_folder() {
 #[ignore = "24 MP: minutes in a debug build"]
 fn a_24_megapixel_side_is_tiled_in_little_memory() {
     let dir = tempfile::tempdir().expect("tmp");
-    let res = dir.path().join("results");
+    // WEDGELIGHT_24MP_DIR keeps the synthetic side there, to time a release build on it.
+    let res = std::env::var_os("WEDGELIGHT_24MP_DIR")
+        .map_or_else(|| dir.path().join("results"), PathBuf::from);
     std::fs::create_dir_all(&res).expect("mkdir");
     let (w, h) = (6000u32, 4000u32);
     let albedo = image::RgbImage::from_fn(w, h, |x, y| {

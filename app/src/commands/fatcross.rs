@@ -452,7 +452,7 @@ pub fn make(args: &FatcrossArgs, warn: &mut dyn FnMut(String)) -> Result<Outcome
             continue;
         };
         let img = renderer
-            .render_folder_rgb8(&info.results, &view)
+            .render_folder_rgb8(&info.results, &turned_view(&view, p.rotation))
             .map_err(|e| CliError::new(format!("the {}: {e}", info.side)))?;
         if (img.width() as usize, img.height() as usize) != (info.width, info.height) {
             return Err(CliError::new(format!(
@@ -558,4 +558,24 @@ pub fn run(args: &FatcrossArgs) -> Result<PathBuf, CliError> {
         outcome.sidecar.display()
     );
     Ok(outcome.sidecar)
+}
+
+/// The view for a side that is turned on the canvas: its lights turned the
+/// other way, into the side's own frame, so that every side of the picture
+/// is lit from the same direction on the page (shadows of the left and
+/// right edges fall as the obverse's do).
+#[must_use]
+pub fn turned_view(view: &ViewSpec, rotation: fatcross::Rotation) -> ViewSpec {
+    let mut v = view.clone();
+    for l in &mut v.setup.lights {
+        let [x, y, z] = l.direction;
+        l.direction = match rotation {
+            fatcross::Rotation::None => [x, y, z],
+            // Turned counter-clockwise on the page: a light from the page's
+            // left comes from the side's top.
+            fatcross::Rotation::CounterClockwise => [y, -x, z],
+            fatcross::Rotation::Clockwise => [-y, x, z],
+        };
+    }
+    v
 }

@@ -112,7 +112,20 @@ fn annotations(
         match by_folder.or_else(by_source).or_else(by_name) {
             Some(s) => {
                 let source = format!("{}/albedo.dzi", publish::slug(&s.name));
-                items.extend(records.iter().map(|a| crate::w3c::to_w3c(a, &source)));
+                // The region as the database holds it, beside the selector as
+                // imported: the viewer draws that, whatever the SVG's spelling.
+                items.extend(records.iter().map(|a| {
+                    let mut item = crate::w3c::to_w3c(a, &source);
+                    if let (Some(region), Some(obj)) = (a.get("region"), item.as_object_mut()) {
+                        let ours = obj
+                            .entry("wedgelight")
+                            .or_insert_with(|| Value::Object(serde_json::Map::new()));
+                        if let Some(ours) = ours.as_object_mut() {
+                            ours.insert("region".into(), region.clone());
+                        }
+                    }
+                    item
+                }));
             }
             None => unplaced += records.len(),
         }

@@ -191,18 +191,70 @@ fn check_side(side: &SideInput) -> Result<(), CliError> {
     Ok(())
 }
 
-/// A site folder may be written: it is missing or empty, or `force` is given.
-fn check_out(out: &Path, force: bool) -> Result<(), CliError> {
+/// `path` made absolute, with `.` and `..` worked out (through the real
+/// folders where they exist), so that `--out .` has a parent and a name.
+fn absolute(path: &Path) -> Result<PathBuf, CliError> {
+    if let Ok(p) = std::fs::canonicalize(path) {
+        return Ok(p);
+    }
+    let abs = std::path::absolute(path)
+        .map_err(|e| CliError::new(format!("{} cannot be resolved: {e}", path.display())))?;
+    // A path that does not exist yet: resolve its deepest existing folder.
+    let mut existing = abs.as_path();
+    let mut rest = Vec::new();
+    while !existing.exists() {
+        match (existing.parent(), existing.file_name()) {
+            (Some(p), Some(n)) => {
+                rest.push(n.to_owned());
+                existing = p;
+            }
+            _ => break,
+        }
+    }
+    let mut out = std::fs::canonicalize(existing).unwrap_or_else(|_| existing.to_path_buf());
+    for n in rest.iter().rev() {
+        out.push(n);
+    }
+    Ok(out)
+}
+
+/// Whether `dir` holds a site that `publish` wrote (its `tablet.json`).
+fn is_site(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("tablet.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .is_some_and(|v| v.get("format").and_then(Value::as_str) == Some("wedgelight-site"))
+}
+
+/// A site folder may be written: it is missing or empty, or it holds an
+/// earlier site and `force` is given. It never holds an input.
+fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliError> {
     if out.exists() && !out.is_dir() {
         return Err(CliError::usage(format!(
             "--out {} is a file, not a folder",
             out.display()
         )));
     }
+    for side in sides {
+        let results = absolute(&side.results)?;
+        if results.starts_with(out) || out.starts_with(&results) {
+            return Err(CliError::usage(format!(
+                "--out {} and the result folder {} hold one another; publish into a folder of its own",
+                out.display(),
+                side.results.display()
+            )));
+        }
+    }
     let non_empty = std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some());
     if non_empty && !force {
         return Err(CliError::usage(format!(
-            "--out {} is not empty; give --force to replace what is there, or choose an empty folder",
+            "--out {} is not empty; give --force to replace the site there, or choose an empty folder",
+            out.display()
+        )));
+    }
+    if non_empty && !is_site(out) {
+        return Err(CliError::usage(format!(
+            "--out {} is not empty and holds no site that publish wrote (no tablet.json); --force replaces only a site, so choose an empty folder",
             out.display()
         )));
     }
@@ -227,24 +279,29 @@ pub fn publish(
             )));
         }
     }
-    check_out(&opts.out, opts.force)?;
-    let parent = opts
-        .out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or_else(|| Path::new("."));
+    let out = absolute(&opts.out)?;
+    check_out(&out, &opts.sides, opts.force)?;
+    let (Some(parent), Some(leaf)) = (out.parent(), out.file_name()) else {
+        return Err(CliError::usage(format!(
+            "--out {} is the root of the file system; choose a folder",
+            opts.out.display()
+        )));
+    };
     std::fs::create_dir_all(parent)
         .map_err(|e| CliError::new(format!("{} cannot be made: {e}", parent.display())))?;
-    let leaf = opts
-        .out
-        .file_name()
-        .map_or_else(|| "site".into(), |n| n.to_string_lossy().into_owned());
-    let staging = parent.join(format!(".{leaf}.partial-{}", std::process::id()));
+    let staging = parent.join(format!(
+        ".{}.partial-{}",
+        leaf.to_string_lossy(),
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&staging);
     let result = build(opts, &staging, progress);
     match result {
         Ok(mut published) => {
-            swap_in(&staging, &opts.out)?;
+            if let Err(e) = swap_in(&staging, &out) {
+                let _ = std::fs::remove_dir_all(&staging);
+                return Err(e);
+            }
             published.out.clone_from(&opts.out);
             Ok(published)
         }
@@ -259,8 +316,7 @@ pub fn publish(
 fn swap_in(staging: &Path, out: &Path) -> Result<(), CliError> {
     let moved = |e: std::io::Error| {
         CliError::new(format!(
-            "the site was built in {} but cannot be moved to {}: {e}",
-            staging.display(),
+            "the new site could not be moved into {} ({e}); what was there is unchanged",
             out.display()
         ))
     };

@@ -331,6 +331,12 @@ fn curvature_row(
 /// normal tiles, and finds the curvature style's colour scale on the way.
 pub fn tile_normals(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled, CliError> {
     let mut rows = RowReader::open(png_path)?;
+    if rows.channels < 3 {
+        return Err(CliError::new(format!(
+            "{} is a grey image, not a normal map (RGB = (n + 1) / 2)",
+            png_path.display()
+        )));
+    }
     let (w, h) = (rows.width, rows.height);
     let g = PyramidGeometry::new(w, h, TILE_SIZE, OVERLAP)
         .map_err(|e| CliError::new(format!("{}: {e}", png_path.display())))?;

@@ -114,6 +114,7 @@
       state.view = { cx: x, cy: y, zoom };
     }
     state.ui = p.get('ui') !== '0';
+    state.selected = Math.max(0, Math.min(state.selected, state.lights.length - 1));
     state.snapshot = p.get('snapshot') === '1';
   }
 
@@ -126,7 +127,8 @@
     }
     p.push('style=' + encodeURIComponent(state.style));
     for (const l of state.lights) p.push('light=' + lightText(l));
-    if (state.ambient.some((c) => c > 0)) p.push('ambient=' + state.ambient.map((c) => fmt(c, 3)).join(','));
+    const base = (site.setup && site.setup.ambient) || [0, 0, 0];
+    if (state.ambient.some((c, i) => c !== base[i])) p.push('ambient=' + state.ambient.map((c) => fmt(c, 3)).join(','));
     if (!state.ui) p.push('ui=0');
     return p.join('&');
   }
@@ -173,6 +175,7 @@ uniform int u_flags;
 uniform vec4 u_a;
 uniform vec4 u_b;
 uniform float u_albScale;
+uniform vec2 u_size;
 out vec4 o;
 const float PI = 3.14159265358979;
 
@@ -220,6 +223,8 @@ float torranceSparrow(vec3 n, vec3 l, float nl, float roughness) {
 void main() {
   vec2 screen = vec2(gl_FragCoord.x, u_vp.y - gl_FragCoord.y);
   vec2 full = (u_toLocal * vec3(screen, 1.0)).xy;
+  // A coarse level's last texel reaches past the side's edge.
+  if (full.x < 0.0 || full.y < 0.0 || full.x >= u_size.x || full.y >= u_size.y) discard;
   vec2 t = full * u_lscale - u_origin - 0.5;
   ivec2 tn = clamp(ivec2(floor(t + 0.5)), ivec2(0), u_tex - 1);
   bool okc;
@@ -388,29 +393,34 @@ void main() {
       const url = (kind) => `${s.path}/${kind}_files/${level}/${col}_${row}.png`;
       t = { state: 'loading', used: frameNo };
       cache.set(key, t);
-      Promise.all([texture(url('albedo')), texture(url('normals'))]).then(([a, n]) => {
-        t.alb = a.tex;
-        t.nrm = n.tex;
-        t.size = a.size;
-        t.state = 'ready';
-        requestDraw();
-      }).catch((e) => {
-        t.state = 'failed';
-        failed++;
-        showMessage(`Some tiles could not be loaded (${e.message}).`);
+      Promise.allSettled([texture(url('albedo')), texture(url('normals'))]).then(([a, n]) => {
+        if (a.status === 'fulfilled' && n.status === 'fulfilled') {
+          t.alb = a.value.tex;
+          t.nrm = n.value.tex;
+          t.size = a.value.size;
+          t.state = 'ready';
+        } else {
+          for (const r of [a, n]) if (r.status === 'fulfilled') gl.deleteTexture(r.value.tex);
+          t.state = 'failed';
+          failed++;
+          const why = [a, n].find((r) => r.status === 'rejected').reason;
+          showMessage(`Some tiles could not be loaded (${why.message}).`);
+        }
         requestDraw();
       });
-      evict();
     }
     t.used = frameNo;
     return t;
   }
 
-  function evict() {
-    if (cache.size <= CACHE_TILES) return;
-    const old = [...cache.entries()].filter(([, t]) => t.state !== 'loading' && t.used < frameNo)
+  // After a frame: the least recently drawn tiles go, never one this frame
+  // used, and the cache always holds at least twice what a frame needs.
+  function evict(usedNow) {
+    const limit = Math.max(CACHE_TILES, 2 * usedNow);
+    if (cache.size <= limit) return;
+    const old = [...cache.entries()].filter(([, t]) => t.state === 'ready' && t.used < frameNo)
       .sort((a, b) => a[1].used - b[1].used);
-    for (const [key, t] of old.slice(0, cache.size - CACHE_TILES)) {
+    for (const [key, t] of old.slice(0, cache.size - limit)) {
       if (t.alb) gl.deleteTexture(t.alb);
       if (t.nrm) gl.deleteTexture(t.nrm);
       cache.delete(key);
@@ -564,6 +574,7 @@ void main() {
     gl.uniformMatrix3fv(uniforms.u_toLocal, false, mat3(inv));
     gl.uniformMatrix2fv(uniforms.u_rot, false, new Float32Array(p.rot));
     gl.uniform1f(uniforms.u_albScale, s.albedo_scale > 0 ? s.albedo_scale : 1);
+    gl.uniform2f(uniforms.u_size, s.width, s.height);
     const curv = s.curvature_scale > 0 ? s.curvature_scale : 1;
     const opt = site.options || {};
     gl.uniform4f(uniforms.u_b, opt.curvature_scale > 0 ? opt.curvature_scale : curv,
@@ -636,6 +647,9 @@ void main() {
     const ps = placements();
     for (const p of ps) complete = drawSide(p, dpr) && complete;
     drawOverlay(ps);
+    let usedNow = 0;
+    for (const t of cache.values()) if (t.used === frameNo) usedNow++;
+    evict(usedNow);
     document.body.dataset.state = complete ? 'ready' : 'loading';
     // `snapshot=1`: the finished frame as a PNG data URL in the page, for
     // tests that read the page back (the canvas itself, not a screenshot).
@@ -659,7 +673,7 @@ void main() {
         const m = value.match(/xywh=(?:pixel:)?\s*([-\d.]+),([-\d.]+),([-\d.]+),([-\d.]+)/);
         if (m) return { box: m.slice(1, 5).map(Number) };
       } else if (sel.type === 'SvgSelector') {
-        const poly = value.match(/points\s*=\s*"([^"]*)"/);
+        const poly = value.match(/points\s*=\s*["']([^"']*)["']/);
         if (poly) {
           const v = poly[1].trim().split(/[\s,]+/).map(Number);
           const pts = [];
@@ -668,12 +682,19 @@ void main() {
         }
         const rect = value.match(/<rect[^>]*>/);
         if (rect) {
-          const at = (n) => Number((rect[0].match(new RegExp(`\\b${n}\\s*=\\s*"([-\\d.]+)"`)) || [])[1]);
+          const at = (n) => Number((rect[0].match(new RegExp(`(?:^|\\s)${n}\\s*=\\s*["']([-\\d.]+)`)) || [])[1]);
           const b = ['x', 'y', 'width', 'height'].map(at);
           if (b.every(Number.isFinite)) return { box: b };
         }
       }
     }
+    return null;
+  }
+
+  function ownRegion(r) {
+    if (!r) return null;
+    if (Array.isArray(r.box) && r.box.length === 4 && r.box.every(Number.isFinite)) return { box: r.box };
+    if (Array.isArray(r.polygon) && r.polygon.length >= 3 && r.polygon.every((q) => Array.isArray(q) && q.length === 2 && q.every(Number.isFinite))) return { polygon: r.polygon };
     return null;
   }
 
@@ -693,7 +714,9 @@ void main() {
         if (!t) continue;
         const source = typeof t === 'string' ? t.split('#')[0] : t.source;
         const side = site.sides.findIndex((s) => s.source === source || s.path + '/albedo.dzi' === source);
-        const region = typeof t === 'string' ? regionOf({ type: 'FragmentSelector', value: t.split('#')[1] || '' }) : regionOf(t.selector);
+        // publish puts the database's own region beside the selector.
+        const own = a.wedgelight && a.wedgelight.region;
+        const region = ownRegion(own) || (typeof t === 'string' ? regionOf({ type: 'FragmentSelector', value: t.split('#')[1] || '' }) : regionOf(t.selector));
         if (side >= 0 && region) annotations.push({ side, region, text: bodyText(a) });
       }
     }
@@ -731,7 +754,6 @@ void main() {
           'data-annotation': String(i),
         }, layer);
         svg('title', {}, shape).textContent = a.text;
-        shape.addEventListener('click', () => selectAnnotation(i));
         if (a.text) {
           const top = screen.reduce((m, q) => (q[1] < m[1] ? q : m), screen[0]);
           const label = svg('text', { x: top[0].toFixed(1), y: (top[1] - 5).toFixed(1) }, layer);
@@ -916,7 +938,9 @@ void main() {
       changed();
     });
     $('exaggeration').addEventListener('input', (e) => {
-      state.style = 'exaggerated:' + e.target.value;
+      // Only the relief changes: `+curvature` and the like stay.
+      const parts = state.style.split('+').map((s) => (s.trim().startsWith('exaggerated') ? 'exaggerated:' + e.target.value : s));
+      state.style = parts.some((s) => s.startsWith('exaggerated')) ? parts.join('+') : 'exaggerated:' + e.target.value;
       $('exaggeration-value').textContent = e.target.value;
       changed(false);
     });
@@ -961,18 +985,21 @@ void main() {
       changed();
     });
     dial.addEventListener('pointermove', (e) => { if (!dragging) return; const [x, y] = dialPoint(e); setLightFrom(state.selected, x, y); changed(false); });
-    dial.addEventListener('pointerup', () => { dragging = false; });
+    for (const end of ['pointerup', 'pointercancel', 'lostpointercapture']) dial.addEventListener(end, () => { dragging = false; });
   }
 
   // Pan with a drag, zoom with the wheel or two fingers, light with Shift-drag.
   function wireStage() {
     const canvas = $('view');
+    const stage = $('stage');
     const pointers = new Map();
     let pinch = null;
+    let moved = 0;
     const local = (e) => { const r = canvas.getBoundingClientRect(); return [e.clientX - r.left, e.clientY - r.top]; };
-    canvas.addEventListener('pointerdown', (e) => {
-      canvas.setPointerCapture(e.pointerId);
+    stage.addEventListener('pointerdown', (e) => {
+      stage.setPointerCapture(e.pointerId);
       pointers.set(e.pointerId, local(e));
+      moved = 0;
       canvas.classList.add('dragging');
       if (state.all && pointers.size === 1) {
         const [x, y] = local(e);
@@ -983,11 +1010,12 @@ void main() {
         }
       }
     });
-    canvas.addEventListener('pointermove', (e) => {
+    stage.addEventListener('pointermove', (e) => {
       if (!pointers.has(e.pointerId)) return;
       const prev = pointers.get(e.pointerId);
       const now = local(e);
       pointers.set(e.pointerId, now);
+      moved += Math.hypot(now[0] - prev[0], now[1] - prev[1]);
       if (state.all) return;
       const [vw, vh] = stageSize();
       if (e.shiftKey && state.lights.length) {
@@ -996,6 +1024,7 @@ void main() {
         changed(false);
         return;
       }
+      if (!state.view) state.view = fitView(site.sides[state.side]);
       const v = state.view;
       if (pointers.size === 2) {
         const [a, b] = [...pointers.values()];
@@ -1008,20 +1037,43 @@ void main() {
       v.cy -= (now[1] - prev[1]) / v.zoom;
       changed(false);
     });
-    const up = (e) => { pointers.delete(e.pointerId); pinch = null; if (!pointers.size) canvas.classList.remove('dragging'); };
-    canvas.addEventListener('pointerup', up);
-    canvas.addEventListener('pointercancel', up);
-    canvas.addEventListener('wheel', (e) => {
+    const up = (e) => {
+      const at = pointers.get(e.pointerId);
+      pointers.delete(e.pointerId);
+      pinch = null;
+      if (!pointers.size) canvas.classList.remove('dragging');
+      // A click (no drag) on an annotation selects it.
+      if (e.type === 'pointerup' && at && moved < 4 && !state.all && state.showAnnotations) {
+        const p = singlePlacement();
+        const [u, v] = apply(invert(p.m), at[0], at[1]);
+        const hit = annotations.findIndex((a) => a.side === state.side && inside(a.region, u, v));
+        if (hit >= 0) selectAnnotation(hit);
+      }
+    };
+    stage.addEventListener('pointerup', up);
+    stage.addEventListener('pointercancel', up);
+    stage.addEventListener('wheel', (e) => {
       e.preventDefault();
       if (state.all) return;
       const [x, y] = local(e);
       zoomAt(x, y, Math.exp(-e.deltaY * 0.0015));
     }, { passive: false });
-    canvas.addEventListener('dblclick', (e) => { if (!state.all) { const [x, y] = local(e); zoomAt(x, y, 2); } });
+    stage.addEventListener('dblclick', (e) => { if (!state.all) { const [x, y] = local(e); zoomAt(x, y, 2); } });
     new ResizeObserver(() => requestDraw()).observe($('stage'));
   }
 
+  function inside(r, x, y) {
+    if (r.box) return x >= r.box[0] && y >= r.box[1] && x <= r.box[0] + r.box[2] && y <= r.box[1] + r.box[3];
+    let hit = false;
+    const p = r.polygon;
+    for (let i = 0, j = p.length - 1; i < p.length; j = i++) {
+      if ((p[i][1] > y) !== (p[j][1] > y) && x < (p[j][0] - p[i][0]) * (y - p[i][1]) / (p[j][1] - p[i][1]) + p[i][0]) hit = !hit;
+    }
+    return hit;
+  }
+
   function zoomAt(x, y, factor) {
+    if (!state.view) state.view = fitView(site.sides[state.side]);
     const v = state.view;
     const [vw, vh] = stageSize();
     const s = site.sides[state.side];
