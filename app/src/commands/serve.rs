@@ -1,9 +1,16 @@
 //! `wedgelight serve SITE [--port N]`: the web edition on localhost for a
 //! quick look (pages that fetch tiles cannot run from file://).
+//!
+//! A small HTTP/1.1 server of the standard library's sockets: GET and HEAD
+//! of files, one request per connection, a thread per connection. (tiny_http
+//! 0.12 was tried first: its connection pool now and then left a browser's
+//! request unread for the 300 s until another connection closed.)
 
-use std::net::{IpAddr, SocketAddr};
+use std::io::{Read, Write};
+use std::net::{IpAddr, SocketAddr, TcpListener, TcpStream};
 use std::path::{Component, Path, PathBuf};
 use std::sync::Arc;
+use std::time::Duration;
 
 use crate::CliError;
 
@@ -102,36 +109,79 @@ fn content_type(path: &Path) -> &'static str {
     }
 }
 
-fn header(name: &str, value: &str) -> Option<tiny_http::Header> {
-    tiny_http::Header::from_bytes(name.as_bytes(), value.as_bytes()).ok()
+/// The longest request head read (request line and headers).
+const MAX_HEAD_BYTES: usize = 16 * 1024;
+
+/// Reads a request's head; `None` when the client sent no whole head.
+fn read_head(stream: &mut TcpStream) -> Option<String> {
+    let mut head = Vec::with_capacity(1024);
+    let mut buf = [0u8; 2048];
+    while !head.windows(4).any(|w| w == b"\r\n\r\n") {
+        if head.len() > MAX_HEAD_BYTES {
+            return None;
+        }
+        let n = stream.read(&mut buf).ok()?;
+        if n == 0 {
+            return None;
+        }
+        head.extend_from_slice(&buf[..n]);
+    }
+    String::from_utf8(head).ok()
 }
 
-fn answer(root: &Path, request: tiny_http::Request) {
-    use tiny_http::{Method, Response};
-    let status = |code: u16, text: &str| Response::from_string(text).with_status_code(code);
-    let reply = match request.method() {
-        Method::Get | Method::Head => match resolve(root, request.url()) {
-            Ok(path) => match std::fs::File::open(&path) {
-                Ok(file) => {
-                    let mut r = Response::from_file(file);
-                    if let Some(h) = header("Content-Type", content_type(&path)) {
-                        r = r.with_header(h);
-                    }
-                    if let Some(h) = header("Cache-Control", "no-cache") {
-                        r = r.with_header(h);
-                    }
-                    request.respond(r)
-                }
-                Err(_) => request.respond(status(404, "not found\n")),
-            },
-            Err(Refusal::BadRequest) => request.respond(status(400, "bad request\n")),
-            Err(Refusal::Forbidden) => request.respond(status(403, "forbidden\n")),
-            Err(Refusal::NotFound) => request.respond(status(404, "not found\n")),
-        },
-        _ => request.respond(status(405, "only GET and HEAD\n")),
+fn respond(
+    stream: &mut TcpStream,
+    code: u16,
+    reason: &str,
+    kind: &str,
+    len: u64,
+) -> std::io::Result<()> {
+    // One request per connection: nothing is left waiting on a kept-alive socket.
+    write!(
+        stream,
+        "HTTP/1.1 {code} {reason}\r\nContent-Type: {kind}\r\nContent-Length: {len}\r\nCache-Control: no-cache\r\nX-Content-Type-Options: nosniff\r\nConnection: close\r\n\r\n"
+    )
+}
+
+/// Answers one connection: GET or HEAD of a file under `root`.
+fn answer(root: &Path, mut stream: TcpStream) {
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(30)));
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(60)));
+    let plain = "text/plain; charset=utf-8";
+    let Some(head) = read_head(&mut stream) else {
+        let _ = respond(&mut stream, 400, "Bad Request", plain, 0);
+        return;
     };
-    // A browser that went away mid-answer is no error of ours.
-    let _ = reply;
+    let mut parts = head.lines().next().unwrap_or("").split_whitespace();
+    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let head_only = method == "HEAD";
+    let status = |stream: &mut TcpStream, code: u16, reason: &str| {
+        let body = format!("{reason}\n");
+        if respond(stream, code, reason, plain, body.len() as u64).is_ok() && !head_only {
+            let _ = stream.write_all(body.as_bytes());
+        }
+    };
+    if method != "GET" && !head_only {
+        status(&mut stream, 405, "Method Not Allowed");
+        return;
+    }
+    match resolve(root, target) {
+        Ok(path) => match std::fs::File::open(&path) {
+            Ok(mut file) => {
+                let len = file.metadata().map(|m| m.len()).unwrap_or(0);
+                if respond(&mut stream, 200, "OK", content_type(&path), len).is_ok() && !head_only {
+                    // A browser that went away mid-answer is no error of ours.
+                    let _ = std::io::copy(&mut file, &mut stream);
+                }
+            }
+            Err(_) => status(&mut stream, 404, "Not Found"),
+        },
+        Err(Refusal::BadRequest) => status(&mut stream, 400, "Bad Request"),
+        Err(Refusal::Forbidden) => status(&mut stream, 403, "Forbidden"),
+        Err(Refusal::NotFound) => status(&mut stream, 404, "Not Found"),
+    }
+    let _ = stream.flush();
+    let _ = stream.shutdown(std::net::Shutdown::Write);
 }
 
 pub fn run(args: &ServeArgs) -> Result<(), CliError> {
@@ -155,9 +205,9 @@ pub fn run(args: &ServeArgs) -> Result<(), CliError> {
         );
     }
     let addr = SocketAddr::new(args.bind, args.port);
-    let server = tiny_http::Server::http(addr)
+    let listener = TcpListener::bind(addr)
         .map_err(|e| CliError::new(format!("cannot listen on {addr}: {e}")))?;
-    let bound = server.server_addr().to_ip().unwrap_or(addr);
+    let bound = listener.local_addr().unwrap_or(addr);
     let host = match bound.ip() {
         IpAddr::V6(ip) => format!("[{ip}]"),
         IpAddr::V4(ip) => ip.to_string(),
@@ -170,25 +220,16 @@ pub fn run(args: &ServeArgs) -> Result<(), CliError> {
     if !bound.ip().is_loopback() {
         eprintln!("warning: {bound} is reachable from other machines");
     }
-    use std::io::Write as _;
     let _ = std::io::stdout().flush();
-    let server = Arc::new(server);
-    // A browser asks for many tiles at once: a few workers answer them.
-    let workers: Vec<_> = (0..4)
-        .map(|i| {
-            let (server, root) = (Arc::clone(&server), root.clone());
-            std::thread::Builder::new()
-                .name(format!("wedgelight-serve-{i}"))
-                .spawn(move || {
-                    while let Ok(request) = server.recv() {
-                        answer(&root, request);
-                    }
-                })
-        })
-        .collect::<Result<_, _>>()
-        .map_err(|e| CliError::new(format!("cannot start the server's threads: {e}")))?;
-    for w in workers {
-        let _ = w.join();
+    let root = Arc::new(root);
+    // A thread per connection: a browser opens a handful at once, and none
+    // waits behind another.
+    for stream in listener.incoming() {
+        let Ok(stream) = stream else { continue };
+        let root = Arc::clone(&root);
+        let _ = std::thread::Builder::new()
+            .name("wedgelight-serve".into())
+            .spawn(move || answer(&root, stream));
     }
     Ok(())
 }
