@@ -277,3 +277,73 @@ pub fn assert_one_sentence_error(out: &Output, needle: &str) {
         "stderr {stderr:?} does not mention {needle:?}"
     );
 }
+
+/// The web edition's tests: `wedgelight serve` and headless Chromium.
+pub mod web {
+    use std::io::BufRead as _;
+    use std::path::{Path, PathBuf};
+    use std::process::{Child, Command, Stdio};
+
+    /// `wedgelight serve` on a free loopback port; stopped when dropped.
+    #[derive(Debug)]
+    pub struct Server {
+        child: Child,
+        /// `http://127.0.0.1:PORT/`.
+        pub url: String,
+    }
+
+    impl Server {
+        #[must_use]
+        pub fn start(site: &Path) -> Self {
+            let mut child = Command::new(super::binary())
+                .args(["serve", super::s(site), "--port", "0"])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("wedgelight serve starts");
+            let mut line = String::new();
+            std::io::BufReader::new(child.stdout.take().expect("stdout"))
+                .read_line(&mut line)
+                .expect("serve prints its address");
+            let url = line
+                .split_whitespace()
+                .find(|w| w.starts_with("http://"))
+                .unwrap_or_else(|| panic!("no address in {line:?}"))
+                .to_owned();
+            assert!(
+                url.starts_with("http://127.0.0.1:"),
+                "loopback by default: {url}"
+            );
+            Self { child, url }
+        }
+    }
+
+    impl Drop for Server {
+        fn drop(&mut self) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+
+    /// Chromium, or `None` (the test is skipped) unless
+    /// WEDGELIGHT_REQUIRE_CHROMIUM=1, as CI sets it.
+    #[must_use]
+    pub fn chromium() -> Option<PathBuf> {
+        let found = std::env::var_os("WEDGELIGHT_CHROMIUM")
+            .map(PathBuf::from)
+            .or_else(|| {
+                ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
+                    .into_iter()
+                    .map(PathBuf::from)
+                    .find(|p| p.is_file())
+            });
+        if found.is_none() {
+            assert!(
+                std::env::var("WEDGELIGHT_REQUIRE_CHROMIUM").as_deref() != Ok("1"),
+                "WEDGELIGHT_REQUIRE_CHROMIUM=1 but chromium is not installed"
+            );
+            eprintln!("skipped: chromium is not installed");
+        }
+        found
+    }
+}

@@ -2,12 +2,12 @@
 //! browser (Debian's headless Chromium, WebGL2 through SwiftShader) against
 //! `wedgelight relight`, and its pyramids against the result's own maps.
 
-use std::io::BufRead as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::OnceLock;
 
 use wedgelight_processing::stack::SampleDepth;
+use wedgelight_tests::web::{chromium, Server};
 use wedgelight_tests::{assert_one_sentence_error, binary, ok, run_str, s, Fixture};
 
 /// The capture's size: two tiles of 256 across and down, so that tile
@@ -31,65 +31,6 @@ fn publish(out: &Path, extra: &[&str]) -> String {
     let mut args = vec!["publish", side.as_str(), "--out", s(out)];
     args.extend(extra);
     ok(&run_str(&args))
-}
-
-/// `wedgelight serve` on a free port; stopped when dropped.
-struct Server {
-    child: Child,
-    url: String,
-}
-
-impl Server {
-    fn start(site: &Path) -> Self {
-        let mut child = Command::new(binary())
-            .args(["serve", s(site), "--port", "0"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("wedgelight serve starts");
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().expect("stdout"))
-            .read_line(&mut line)
-            .expect("serve prints its address");
-        let url = line
-            .split_whitespace()
-            .find(|w| w.starts_with("http://"))
-            .unwrap_or_else(|| panic!("no address in {line:?}"))
-            .to_owned();
-        assert!(
-            url.starts_with("http://127.0.0.1:"),
-            "loopback by default: {url}"
-        );
-        Self { child, url }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// Chromium, or `None` (the test is skipped) unless
-/// WEDGELIGHT_REQUIRE_CHROMIUM=1, as CI sets it.
-fn chromium() -> Option<PathBuf> {
-    let found = std::env::var_os("WEDGELIGHT_CHROMIUM")
-        .map(PathBuf::from)
-        .or_else(|| {
-            ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
-                .into_iter()
-                .map(PathBuf::from)
-                .find(|p| p.is_file())
-        });
-    if found.is_none() {
-        assert!(
-            std::env::var("WEDGELIGHT_REQUIRE_CHROMIUM").as_deref() != Ok("1"),
-            "WEDGELIGHT_REQUIRE_CHROMIUM=1 but chromium is not installed"
-        );
-        eprintln!("skipped: chromium is not installed");
-    }
-    found
 }
 
 /// What a headless Chromium run left: the console's lines, and the DOM or

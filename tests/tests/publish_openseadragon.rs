@@ -9,13 +9,13 @@
 //! `openseadragon.min.js`. Without it the test is skipped, unless
 //! WEDGELIGHT_REQUIRE_OPENSEADRAGON=1.
 
-use std::io::BufRead as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
 use serde_json::Value;
 use wedgelight_processing::stack::SampleDepth;
-use wedgelight_tests::{binary, ok, run_str, s, Fixture};
+use wedgelight_tests::web::{chromium, Server};
+use wedgelight_tests::{ok, run_str, s, Fixture};
 
 /// Two tiles of 256 across and down at the full level.
 const W: u32 = 320;
@@ -110,61 +110,6 @@ fn openseadragon() -> Option<PathBuf> {
     );
     eprintln!("skipped: OpenSeadragon is not installed (npm install --prefix target/openseadragon --no-save --no-audit --no-fund openseadragon@6.1.1)");
     None
-}
-
-/// Chromium, or `None` (the test is skipped) unless
-/// WEDGELIGHT_REQUIRE_CHROMIUM=1.
-fn chromium() -> Option<PathBuf> {
-    let found = std::env::var_os("WEDGELIGHT_CHROMIUM")
-        .map(PathBuf::from)
-        .or_else(|| {
-            ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
-                .into_iter()
-                .map(PathBuf::from)
-                .find(|p| p.is_file())
-        });
-    if found.is_none() {
-        assert!(
-            std::env::var("WEDGELIGHT_REQUIRE_CHROMIUM").as_deref() != Ok("1"),
-            "WEDGELIGHT_REQUIRE_CHROMIUM=1 but chromium is not installed"
-        );
-        eprintln!("skipped: chromium is not installed");
-    }
-    found
-}
-
-/// `wedgelight serve` on a free port; stopped when dropped.
-struct Server {
-    child: Child,
-    url: String,
-}
-
-impl Server {
-    fn start(site: &Path) -> Self {
-        let mut child = Command::new(binary())
-            .args(["serve", s(site), "--port", "0"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("wedgelight serve starts");
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().expect("stdout"))
-            .read_line(&mut line)
-            .expect("serve prints its address");
-        let url = line
-            .split_whitespace()
-            .find(|w| w.starts_with("http://127.0.0.1:"))
-            .unwrap_or_else(|| panic!("no loopback address in {line:?}"))
-            .to_owned();
-        Self { child, url }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
 }
 
 /// Headless Chromium on `url`: the DOM it ended with (or a screenshot, to
