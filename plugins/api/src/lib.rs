@@ -22,6 +22,7 @@
 
 pub mod abi;
 mod host;
+pub mod store;
 
 pub use abi::{CallError, CancelFn, ProgressFn, Status};
 pub use host::{LoadedPlugin, Origin, PluginHost, Refusal};
