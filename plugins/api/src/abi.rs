@@ -647,10 +647,43 @@ fn call(
     }
 }
 
-/// A library the host opened and checked. Never unloaded.
+/// Runs `f` with a [`Context`] whose progress and cancel reach these
+/// callbacks, as a call from the host would: a plugin's trait can be driven
+/// in this process without loading its library (a plugin crate's own unit
+/// tests do this). What `f` returns is returned as is.
+pub fn in_process<R>(
+    progress: Option<ProgressFn<'_>>,
+    cancelled: Option<CancelFn<'_>>,
+    f: impl FnOnce(&Context<'_>) -> R,
+) -> R {
+    let mut state = CallState {
+        progress,
+        cancelled,
+        error: None,
+        result: None,
+    };
+    let host = HostCall {
+        ctx: std::ptr::addr_of_mut!(state).cast::<c_void>(),
+        progress: host_progress,
+        cancelled: host_cancelled,
+        set_error: host_set_error,
+        set_result: host_set_result,
+    };
+    let ctx = PluginCtx { host: &host };
+    f(&Context { inner: &ctx })
+}
+
+/// A library the host opened: the handle, kept by the host's registry for
+/// the life of the process (never unloaded, so its declarations and code
+/// stay valid), and what reading it gave.
 #[derive(Debug)]
 pub(crate) struct OpenedLibrary {
-    decl: &'static LibraryDecl,
+    /// Held, never dropped: dropping it would unload the code that every
+    /// `DeclaredPlugin` of this library points into.
+    _library: libloading::Library,
+    /// The plugins it declares (each, or why it is refused), or why the
+    /// whole library is refused.
+    pub(crate) outcome: Result<Vec<Result<DeclaredPlugin, String>>, String>,
 }
 
 /// A plugin declaration as the host reads it.
@@ -667,22 +700,30 @@ pub(crate) struct DeclaredPlugin {
     pub store: Option<StoreFn>,
 }
 
-/// Opens `path`, finds the entry, checks the ABI version and size, runs
-/// `init`, and reads the declarations. Every refusal is one sentence.
-pub(crate) fn open_library(
-    path: &Path,
-) -> Result<(OpenedLibrary, Vec<Result<DeclaredPlugin, String>>), String> {
+/// Opens `path` (`Err`: it is no loadable library, and nothing stayed
+/// loaded); then finds the entry, checks the ABI version and size, runs
+/// `init`, and reads the declarations. Every refusal is one sentence. Called
+/// once per library and process by the host's registry, so `init` runs once.
+pub(crate) fn open_library(path: &Path) -> Result<OpenedLibrary, String> {
     // SAFETY: loading a library runs its initialisers; a plugin is trusted
     // code by installation, and this is the one place that loads it.
-    let lib = unsafe { libloading::Library::new(path) }
+    let library = unsafe { libloading::Library::new(path) }
         .map_err(|e| format!("it is not a loadable library ({e})"))?;
-    // Never unloaded: declarations and code stay valid for the process.
-    let lib: &'static libloading::Library = Box::leak(Box::new(lib));
+    let outcome = read_library(&library);
+    Ok(OpenedLibrary {
+        _library: library,
+        outcome,
+    })
+}
+
+/// The entry, the checks, `init` and the declarations of a loaded library.
+/// The returned declarations point into `lib`, which the caller keeps loaded.
+fn read_library(lib: &libloading::Library) -> Result<Vec<Result<DeclaredPlugin, String>>, String> {
     // SAFETY: the symbol, if present, has the entry's signature by the ABI's definition.
-    let entry: libloading::Symbol<'static, EntryFn> = unsafe { lib.get(ENTRY_SYMBOL.as_bytes()) }
+    let entry: libloading::Symbol<'_, EntryFn> = unsafe { lib.get(ENTRY_SYMBOL.as_bytes()) }
         .map_err(|_| {
-        format!("it has no `{ENTRY_SYMBOL}` entry symbol, so it is not a Wedgelight plugin")
-    })?;
+            format!("it has no `{ENTRY_SYMBOL}` entry symbol, so it is not a Wedgelight plugin")
+        })?;
     let raw = entry();
     if raw.is_null() {
         return Err("its entry returned nothing".into());
@@ -706,7 +747,8 @@ pub(crate) fn open_library(
             crate::ABI_VERSION
         ));
     }
-    // SAFETY: version and size match this ABI's `LibraryDecl`, which is static in the library.
+    // SAFETY: version and size match this ABI's `LibraryDecl`, which is
+    // static in the library, and the library is never unloaded.
     let decl: &'static LibraryDecl = unsafe { &*raw };
     let init = decl.init;
     call(None, None, |host| init(host)).map_err(|e| match e.status {
@@ -766,13 +808,7 @@ pub(crate) fn open_library(
             })
         })
         .collect();
-    Ok((OpenedLibrary { decl }, plugins))
-}
-
-impl OpenedLibrary {
-    pub(crate) fn abi_version(&self) -> u32 {
-        self.decl.abi_version
-    }
+    Ok(plugins)
 }
 
 fn stack_desc(s: &StackRef<'_>) -> StackDesc {

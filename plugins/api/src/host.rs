@@ -2,8 +2,10 @@
 //! why, and safe calls into the ones that loaded.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Mutex, PoisonError};
+use std::time::SystemTime;
 
-use crate::abi::{self, CallError, CancelFn, DeclaredPlugin, ProgressFn};
+use crate::abi::{self, CallError, CancelFn, DeclaredPlugin, OpenedLibrary, ProgressFn};
 use crate::{FilterRequest, FitRequest, Kind, SolveBuffers, SolveRequest};
 
 /// Where a plugin folder came from, in search order.
@@ -117,6 +119,30 @@ pub struct PluginHost {
     pub refused: Vec<Refusal>,
     /// The folders searched, in order.
     pub searched: Vec<(PathBuf, Origin)>,
+    /// Libraries whose file changed on disk after this process loaded them:
+    /// the version loaded first stays in use (a library is loaded, and its
+    /// `init` run, once per process), until the process is restarted.
+    pub changed_on_disk: Vec<PathBuf>,
+}
+
+/// A library this process has opened, by its canonical path.
+#[derive(Debug)]
+struct OpenedFile {
+    canonical: PathBuf,
+    /// Size and modification time of the file when it was opened.
+    stamp: Option<(u64, SystemTime)>,
+    library: OpenedLibrary,
+}
+
+/// Every library opened by this process, whichever `PluginHost` opened it:
+/// a second load of the same file reads its declarations from here instead
+/// of loading it and running its `init` again. Entries are never removed
+/// (libraries are never unloaded).
+static OPENED: Mutex<Vec<OpenedFile>> = Mutex::new(Vec::new());
+
+fn stamp(path: &Path) -> Option<(u64, SystemTime)> {
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.len(), m.modified().ok()?))
 }
 
 /// Whether a file is one to try loading from a folder of this origin: a
@@ -208,18 +234,58 @@ impl PluginHost {
         Self::load(&Self::search_path(flag_dirs))
     }
 
+    /// Looks in the same folders again: a library added since is loaded
+    /// (its `init` runs), one removed is no longer listed, and one already
+    /// loaded by this process keeps its plugins without being loaded again
+    /// (if its file changed, it is named in `changed_on_disk`). A file that
+    /// was no loadable library is tried again.
+    #[must_use]
+    pub fn reload(&self) -> Self {
+        Self::load(&self.searched)
+    }
+
     fn load_file(&mut self, path: &Path, origin: Origin) {
-        match abi::open_library(path) {
+        let canonical = path.canonicalize().unwrap_or_else(|_| path.to_path_buf());
+        // Held while opening, so that two threads loading the same file
+        // cannot both run its `init`.
+        let mut opened = OPENED.lock().unwrap_or_else(PoisonError::into_inner);
+        let index = match opened.iter().position(|r| r.canonical == canonical) {
+            Some(i) => {
+                if opened[i].stamp != stamp(&canonical) {
+                    self.changed_on_disk.push(path.to_path_buf());
+                }
+                i
+            }
+            None => match abi::open_library(path) {
+                // Nothing stayed loaded: a later load may try the file again.
+                Err(reason) => {
+                    self.refused.push(Refusal {
+                        path: path.to_path_buf(),
+                        reason,
+                    });
+                    return;
+                }
+                Ok(library) => {
+                    opened.push(OpenedFile {
+                        stamp: stamp(&canonical),
+                        canonical,
+                        library,
+                    });
+                    opened.len() - 1
+                }
+            },
+        };
+        match &opened[index].library.outcome {
             Err(reason) => self.refused.push(Refusal {
                 path: path.to_path_buf(),
-                reason,
+                reason: reason.clone(),
             }),
-            Ok((lib, decls)) => {
+            Ok(decls) => {
                 for d in decls {
                     match d {
                         Err(reason) => self.refused.push(Refusal {
                             path: path.to_path_buf(),
-                            reason,
+                            reason: reason.clone(),
                         }),
                         Ok(decl) => {
                             if let Some(first) = self.plugins.iter().find(|p| p.id == decl.id) {
@@ -240,8 +306,8 @@ impl PluginHost {
                                 description: decl.description.clone(),
                                 path: path.to_path_buf(),
                                 origin,
-                                abi_version: lib.abi_version(),
-                                decl,
+                                abi_version: crate::ABI_VERSION,
+                                decl: decl.clone(),
                             });
                         }
                     }

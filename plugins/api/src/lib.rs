@@ -24,7 +24,7 @@ pub mod abi;
 mod host;
 pub mod store;
 
-pub use abi::{CallError, CancelFn, ProgressFn, Status};
+pub use abi::{in_process, CallError, CancelFn, ProgressFn, Status};
 pub use host::{LoadedPlugin, Origin, PluginHost, Refusal};
 
 /// Version of the plugin ABI this host speaks; bumped on any layout change.

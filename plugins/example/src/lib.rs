@@ -49,3 +49,33 @@ fn parse_light(json: &str) -> Option<[f32; 3]> {
 export_plugins! {
     filter "example-shade", "Example: the albedo shaded under one light" => Shade,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shades_under_the_given_light_and_blackens_undefined_pixels() {
+        let normals = [0.0, 0.0, 1.0, 0.6, 0.0, 0.8, f32::NAN, f32::NAN, f32::NAN];
+        let albedo = [0.5, 0.25, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+        let req = FilterRequest {
+            width: 3,
+            height: 1,
+            normals: &normals,
+            albedo: &albedo,
+            params_json: r#"{"version":1,"light":[1,0,0]}"#,
+        };
+        let mut rgb = [9.0f32; 9];
+        wedgelight_plugin_api::in_process(None, None, |ctx| Shade.apply(&req, ctx, &mut rgb))
+            .expect("apply");
+        assert_eq!(rgb, [0.0, 0.0, 0.0, 0.6, 0.6, 0.6, 0.0, 0.0, 0.0]);
+        let zero = FilterRequest {
+            params_json: r#"{"light":[0,0,0]}"#,
+            ..req
+        };
+        let e =
+            wedgelight_plugin_api::in_process(None, None, |ctx| Shade.apply(&zero, ctx, &mut rgb))
+                .expect_err("zero light");
+        assert_eq!(e.message, "the light direction is zero");
+    }
+}
