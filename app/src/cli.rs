@@ -252,7 +252,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             println!(
                 "Wrote {} ({} style); light setup in {}.",
                 args.out.display(),
-                args.style,
+                args.view.style,
                 side.display()
             );
             Ok(())

@@ -10,6 +10,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::task::{Context, Poll, Wake, Waker};
 
+use wedgelight_processing::maps::MapsRef;
 use wedgelight_processing::relight::{curvature_map, LightSetup, Style, StyleOptions, MAX_LIGHTS};
 use wgpu::util::DeviceExt;
 
@@ -159,85 +160,19 @@ impl GpuRelighter {
     /// Renders the view (linear RGB), as `processing::relight::render` does.
     pub fn render(
         &self,
-        normals: &[[f32; 3]],
-        albedo: &[[f32; 3]],
-        width: usize,
-        height: usize,
+        maps: MapsRef<'_>,
         setup: &LightSetup,
         style: &Style,
         options: &StyleOptions,
     ) -> Result<Vec<[f32; 3]>, String> {
+        let MapsRef {
+            width,
+            height,
+            normals,
+            albedo,
+        } = maps;
         let pixels = width * height;
-        if normals.len() != pixels || albedo.len() != pixels {
-            return Err("the maps do not match the image size".into());
-        }
-        if setup.lights.len() > MAX_LIGHTS {
-            return Err(format!("at most {MAX_LIGHTS} lights"));
-        }
-        if style.unsharp {
-            return Err("unsharp masking runs on the CPU renderer".into());
-        }
-        let mut p = Params {
-            dirs: [[0.0; 4]; MAX_LIGHTS],
-            colours: [[0.0; 4]; MAX_LIGHTS],
-            ambient: [setup.ambient[0], setup.ambient[1], setup.ambient[2], 0.0],
-            dims: [width as u32, height as u32, setup.lights.len() as u32, 0],
-            a: [
-                style.exaggeration,
-                options.roughness,
-                options.strength,
-                options.shaded_albedo,
-            ],
-            b: [
-                1.0,
-                options.enhancement_kd,
-                options.enhancement_ks,
-                options.enhancement_exponent,
-            ],
-        };
-        for (i, l) in setup.lights.iter().enumerate() {
-            let n = (l.direction.iter().map(|v| v * v).sum::<f32>()).sqrt();
-            if !(n > 0.0) || !n.is_finite() {
-                return Err(format!("light {i} has no direction"));
-            }
-            p.dirs[i] = [
-                l.direction[0] / n,
-                l.direction[1] / n,
-                l.direction[2] / n,
-                0.0,
-            ];
-            p.colours[i] = [
-                l.colour[0] * l.intensity,
-                l.colour[1] * l.intensity,
-                l.colour[2] * l.intensity,
-                0.0,
-            ];
-        }
-        let mut flags = 0;
-        if style.uniform_albedo {
-            flags |= FLAG_UNIFORM;
-        }
-        if style.specular {
-            flags |= FLAG_SPECULAR;
-        }
-        if style.normals {
-            flags |= FLAG_NORMALS;
-        }
-        if style.enhancement {
-            flags |= FLAG_ENHANCEMENT;
-        }
-        if style.shading {
-            flags |= FLAG_SHADING;
-        }
-        let curvature = if style.curvature {
-            flags |= FLAG_CURVATURE;
-            let (h, scale) = curvature_map(normals, width, height, options);
-            p.b[0] = scale;
-            h
-        } else {
-            vec![0.0]
-        };
-        p.dims[3] = flags;
+        let (p, curvature) = frame_params(maps, setup, style, options)?;
         // Undefined (NaN) pixels go up as zero vectors: shaders may not keep NaN.
         let pack = |m: &[[f32; 3]]| -> Vec<f32> {
             m.iter()
@@ -350,4 +285,91 @@ impl GpuRelighter {
         readback.unmap();
         Ok(floats.chunks_exact(4).map(|c| [c[0], c[1], c[2]]).collect())
     }
+}
+
+/// The frame's uniform parameters and, for `curvature`, the mean-curvature
+/// map the shader reads (the CPU computes it once per normal map).
+fn frame_params(
+    maps: MapsRef<'_>,
+    setup: &LightSetup,
+    style: &Style,
+    options: &StyleOptions,
+) -> Result<(Params, Vec<f32>), String> {
+    let MapsRef {
+        width,
+        height,
+        normals,
+        ..
+    } = maps;
+    if !maps.sizes_match() {
+        return Err("the maps do not match the image size".into());
+    }
+    if setup.lights.len() > MAX_LIGHTS {
+        return Err(format!("at most {MAX_LIGHTS} lights"));
+    }
+    if style.unsharp {
+        return Err("unsharp masking runs on the CPU renderer".into());
+    }
+    let mut p = Params {
+        dirs: [[0.0; 4]; MAX_LIGHTS],
+        colours: [[0.0; 4]; MAX_LIGHTS],
+        ambient: [setup.ambient[0], setup.ambient[1], setup.ambient[2], 0.0],
+        dims: [width as u32, height as u32, setup.lights.len() as u32, 0],
+        a: [
+            style.exaggeration,
+            options.roughness,
+            options.strength,
+            options.shaded_albedo,
+        ],
+        b: [
+            1.0,
+            options.enhancement_kd,
+            options.enhancement_ks,
+            options.enhancement_exponent,
+        ],
+    };
+    for (i, l) in setup.lights.iter().enumerate() {
+        let n = (l.direction.iter().map(|v| v * v).sum::<f32>()).sqrt();
+        if !(n > 0.0) || !n.is_finite() {
+            return Err(format!("light {i} has no direction"));
+        }
+        p.dirs[i] = [
+            l.direction[0] / n,
+            l.direction[1] / n,
+            l.direction[2] / n,
+            0.0,
+        ];
+        p.colours[i] = [
+            l.colour[0] * l.intensity,
+            l.colour[1] * l.intensity,
+            l.colour[2] * l.intensity,
+            0.0,
+        ];
+    }
+    let mut flags = 0;
+    if style.uniform_albedo {
+        flags |= FLAG_UNIFORM;
+    }
+    if style.specular {
+        flags |= FLAG_SPECULAR;
+    }
+    if style.normals {
+        flags |= FLAG_NORMALS;
+    }
+    if style.enhancement {
+        flags |= FLAG_ENHANCEMENT;
+    }
+    if style.shading {
+        flags |= FLAG_SHADING;
+    }
+    let curvature = if style.curvature {
+        flags |= FLAG_CURVATURE;
+        let (h, scale) = curvature_map(normals, width, height, options);
+        p.b[0] = scale;
+        h
+    } else {
+        vec![0.0]
+    };
+    p.dims[3] = flags;
+    Ok((p, curvature))
 }

@@ -4,11 +4,13 @@
 //! exactly what the CLI uses. Errors a user can cause end in one plain
 //! sentence on stderr and a non-zero status; never a panic or a backtrace.
 
+pub mod calibration;
 pub mod capture;
 pub mod cli;
 pub mod commands;
 pub mod csv;
 pub mod error;
+pub mod fatcross;
 pub mod gpu;
 pub mod kiosk;
 pub mod outputs;
@@ -16,6 +18,7 @@ pub mod pipeline;
 pub mod plugins;
 pub mod publish;
 pub mod term;
+pub mod view;
 pub mod w3c;
 
 use std::process::ExitCode;

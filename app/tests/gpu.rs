@@ -66,9 +66,20 @@ fn gpu_matches_cpu_within_one_level() {
         "wet+normals",
     ] {
         let s = Style::parse(style).expect("style");
-        let cpu = relight::render(&normals, &albedo, 96, 72, &setup, &s, &options).expect("cpu");
+        let cpu = relight::render(
+            wedgelight_processing::maps::MapsRef::new(&normals, &albedo, 96, 72),
+            &setup,
+            &s,
+            &options,
+        )
+        .expect("cpu");
         let got = gpu
-            .render(&normals, &albedo, 96, 72, &setup, &s, &options)
+            .render(
+                wedgelight_processing::maps::MapsRef::new(&normals, &albedo, 96, 72),
+                &setup,
+                &s,
+                &options,
+            )
             .expect("gpu");
         let worst = cpu
             .iter()

@@ -12,13 +12,12 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::dome::NearGeometry;
+use crate::falloff;
 use crate::geometry::{angle_deg, Vec3};
-use crate::ps::falloff_eval;
 use crate::stack::ImageStack;
 
 /// File format tag written into every calibration file.
@@ -199,16 +198,14 @@ impl LightCalibration {
             .into_par_iter()
             .map(|j| {
                 let model = options.near.map(|g| near_sheet_model(g, j, w, h));
-                analyse_image(
-                    &sheet.image(j),
-                    model.as_deref(),
-                    w,
-                    h,
-                    ch,
-                    sat,
-                    full,
-                    options,
-                )
+                let image = SheetImage {
+                    samples: &sheet.image(j),
+                    model: model.as_deref(),
+                    width: w,
+                    height: h,
+                    channels: ch,
+                };
+                analyse_image(&image, sat, full, options)
             })
             .collect();
         Self::from_analysis(&analysed, directions, dome, source, [w, h], options.near)
@@ -221,7 +218,6 @@ impl LightCalibration {
     /// images that reach that level decoded and analysed again.
     ///
     /// `decoding` undoes each image's transfer function (see [`crate::transfer`]).
-    #[allow(clippy::too_many_arguments)]
     pub fn from_white_sheet_files(
         paths: &[PathBuf],
         directions: &[Vec3],
@@ -248,23 +244,15 @@ impl LightCalibration {
         let analyse = |j: usize, sat: f32| -> Result<(SheetLight, f32, u64), WhiteSheetError> {
             let (img, max, count) = crate::stack::load_f32(&paths[j], &info, decoding, j)?;
             progress.advance("white sheet", 1, paths.len());
-            Ok((
-                analyse_image(
-                    &img,
-                    options
-                        .near
-                        .map(|g| near_sheet_model(g, j, w, h))
-                        .as_deref(),
-                    w,
-                    h,
-                    ch,
-                    sat,
-                    full,
-                    options,
-                ),
-                max,
-                count,
-            ))
+            let model = options.near.map(|g| near_sheet_model(g, j, w, h));
+            let image = SheetImage {
+                samples: &img,
+                model: model.as_deref(),
+                width: w,
+                height: h,
+                channels: ch,
+            };
+            Ok((analyse_image(&image, sat, full, options), max, count))
         };
         let mut analysed: Vec<(SheetLight, f32, u64)> = (0..paths.len())
             .into_par_iter()
@@ -397,24 +385,10 @@ impl LightCalibration {
         if rows.start == 0 && rows.end == height {
             return self.clone();
         }
-        // Whole-image v = a * band v + b (both run 1 at the top edge to -1 at the bottom).
-        let h = height.max(1) as f64;
-        let hb = rows.len() as f64;
-        let a = hb / h;
-        let b = 1.0 - (2.0 * rows.start as f64 + hb) / h;
         let mut out = self.clone();
         for l in &mut out.lights {
             if let Some(c) = &mut l.falloff {
-                let [c0, c1, c2, c3, c4, c5] = c.map(f64::from);
-                *c = [
-                    c0 + c2 * b + c5 * b * b,
-                    c1 + c4 * b,
-                    c2 * a + 2.0 * c5 * a * b,
-                    c3,
-                    c4 * a,
-                    c5 * a * a,
-                ]
-                .map(|x| x as f32);
+                *c = falloff::for_rows(c, rows.clone(), height);
             }
         }
         out
@@ -548,19 +522,33 @@ fn normalise(lights: &mut [CalibratedLight]) {
     }
 }
 
-/// `model`: per pixel, what the near-light model predicts relative to the
-/// centre; the samples are divided by it (saturation is judged on the raw ones).
-#[allow(clippy::too_many_arguments)]
+/// One white-sheet image as [`analyse_image`] reads it.
+struct SheetImage<'a> {
+    /// Interleaved samples, `width * height * channels`.
+    samples: &'a [f32],
+    /// Per pixel, what the near-light model predicts relative to the
+    /// centre; the samples are divided by it (saturation is judged on the
+    /// raw ones).
+    model: Option<&'a [f32]>,
+    width: usize,
+    height: usize,
+    channels: usize,
+}
+
+/// `sat` is the saturation level, `full` the full scale of the samples.
 fn analyse_image(
-    img: &[f32],
-    model: Option<&[f32]>,
-    w: usize,
-    h: usize,
-    ch: usize,
+    image: &SheetImage<'_>,
     sat: f32,
     full: f32,
     opt: &WhiteSheetOptions,
 ) -> SheetLight {
+    let SheetImage {
+        samples: img,
+        model,
+        width: w,
+        height: h,
+        channels: ch,
+    } = *image;
     let step = (w.max(h) / opt.grid.max(1)).max(1);
     let (gw, gh) = (w.div_ceil(step), h.div_ceil(step));
     // Per block: sum per channel, usable pixel count.
@@ -611,12 +599,12 @@ fn analyse_image(
     if opt.falloff && blocks.len() >= 12 {
         // Fit, drop blocks far off the field (dust, a fold, a shadow), refit.
         for _ in 0..3 {
-            let Some(c) = fit_quadratic(&blocks, &keep, |m| grey(m)) else {
+            let Some(c) = falloff::fit(&blocks, &keep, |m| grey(m)) else {
                 break;
             };
             let resid: Vec<f64> = blocks
                 .iter()
-                .map(|(u, v, m)| grey(m) - f64::from(falloff_eval(&c, *u, *v)))
+                .map(|(u, v, m)| grey(m) - f64::from(falloff::eval(&c, *u, *v)))
                 .collect();
             let mut abs: Vec<f64> = resid
                 .iter()
@@ -636,7 +624,7 @@ fn analyse_image(
             // Normalise the field to mean 1 over the image.
             let mean: f64 = blocks
                 .iter()
-                .map(|(u, v, _)| f64::from(falloff_eval(&c, *u, *v)))
+                .map(|(u, v, _)| f64::from(falloff::eval(&c, *u, *v)))
                 .sum::<f64>()
                 / blocks.len() as f64;
             if mean > 0.0 {
@@ -645,7 +633,7 @@ fn analyse_image(
                 let (mut s2, mut n) = (0.0, 0usize);
                 for ((u, v, m), k) in blocks.iter().zip(&keep) {
                     if *k {
-                        let r = grey(m) / mean - f64::from(falloff_eval(&c, *u, *v));
+                        let r = grey(m) / mean - f64::from(falloff::eval(&c, *u, *v));
                         s2 += r * r;
                         n += 1;
                     }
@@ -661,7 +649,7 @@ fn analyse_image(
     let (mut acc, mut n) = ([0.0f64; 3], 0usize);
     for ((u, v, m), k) in blocks.iter().zip(&keep) {
         if *k {
-            let f = falloff.map_or(1.0, |c| f64::from(falloff_eval(&c, *u, *v)).max(1e-6));
+            let f = falloff.map_or(1.0, |c| f64::from(falloff::eval(&c, *u, *v)).max(1e-6));
             for c in 0..3 {
                 acc[c] += m[c] / f;
             }
@@ -684,31 +672,6 @@ fn analyse_image(
         },
         unevenness,
     }
-}
-
-/// Least-squares quadratic in (u, v) through the kept blocks.
-fn fit_quadratic(
-    blocks: &[(f32, f32, [f64; 3])],
-    keep: &[bool],
-    value: impl Fn(&[f64; 3]) -> f64,
-) -> Option<[f32; 6]> {
-    let rows: Vec<_> = blocks
-        .iter()
-        .zip(keep)
-        .filter(|(_, k)| **k)
-        .map(|(b, _)| b)
-        .collect();
-    if rows.len() < 6 {
-        return None;
-    }
-    let a = DMatrix::from_fn(rows.len(), 6, |r, c| {
-        let (u, v) = (f64::from(rows[r].0), f64::from(rows[r].1));
-        [1.0, u, v, u * u, u * v, v * v][c]
-    });
-    let b = DVector::from_iterator(rows.len(), rows.iter().map(|r| value(&r.2)));
-    let x = a.svd(true, true).solve(&b, 1e-12).ok()?;
-    let out = [x[0], x[1], x[2], x[3], x[4], x[5]].map(|v| v as f32);
-    out.iter().all(|v| v.is_finite()).then_some(out)
 }
 
 fn sheet_warnings(lights: &[SheetLight]) -> Vec<String> {
@@ -858,11 +821,11 @@ mod tests {
             let width = 5;
             for (k, y) in rows.enumerate() {
                 for x in 0..width {
-                    let (u, v) = crate::ps::falloff_coords(y * width + x, width, height);
-                    let (ub, vb) = crate::ps::falloff_coords(k * width + x, width, len);
+                    let (u, v) = falloff::coords(y * width + x, width, height);
+                    let (ub, vb) = falloff::coords(k * width + x, width, len);
                     prop_assert!((u - ub).abs() < 1e-6);
-                    let whole = falloff_eval(&c, u, v);
-                    let there = falloff_eval(&bc, ub, vb);
+                    let whole = falloff::eval(&c, u, v);
+                    let there = falloff::eval(&bc, ub, vb);
                     prop_assert!((whole - there).abs() < 1e-5, "{} vs {}", whole, there);
                 }
             }

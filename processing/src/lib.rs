@@ -13,6 +13,7 @@ pub mod calibration;
 pub mod capture;
 pub mod depth;
 pub mod dome;
+pub mod falloff;
 pub mod fatcross;
 pub mod geometry;
 pub mod hsh;

@@ -5,6 +5,8 @@
 //! - Albedo: linear float32 EXR; 8-bit sRGB PNG for viewing, scaled so that
 //!   the brightest 0.5 % of the tablet saturates.
 //! - Masks: 8-bit grey PNG, non-zero = inside.
+//!
+//! [`Maps`] and [`MapsRef`] carry a normal and an albedo map with their size.
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +26,84 @@ pub enum MapError {
     },
     #[error("{path} cannot be read: {message}")]
     Read { path: PathBuf, message: String },
+}
+
+/// The normal and albedo maps of one image, owned: what photometric stereo
+/// makes and what relighting and meshing read.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Maps {
+    pub width: usize,
+    pub height: usize,
+    /// Unit normals, image frame, row-major from the top row; NaN where undefined.
+    pub normals: Vec<[f32; 3]>,
+    /// Linear albedo per channel, row-major from the top row.
+    pub albedo: Vec<[f32; 3]>,
+}
+
+impl Maps {
+    /// The maps, borrowed.
+    #[must_use]
+    pub fn view(&self) -> MapsRef<'_> {
+        MapsRef {
+            width: self.width,
+            height: self.height,
+            normals: &self.normals,
+            albedo: &self.albedo,
+        }
+    }
+}
+
+/// The normal and albedo maps of one image (or of a band of its rows),
+/// borrowed. Nothing checks that the lengths are `width * height` here;
+/// the functions that read them do, and say so.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapsRef<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// Unit normals, image frame, row-major from the top row; NaN where undefined.
+    pub normals: &'a [[f32; 3]],
+    /// Linear albedo per channel, row-major from the top row.
+    pub albedo: &'a [[f32; 3]],
+}
+
+impl<'a> MapsRef<'a> {
+    #[must_use]
+    pub fn new(
+        normals: &'a [[f32; 3]],
+        albedo: &'a [[f32; 3]],
+        width: usize,
+        height: usize,
+    ) -> Self {
+        Self {
+            width,
+            height,
+            normals,
+            albedo,
+        }
+    }
+
+    /// Whether both maps hold exactly `width * height` pixels.
+    #[must_use]
+    pub fn sizes_match(&self) -> bool {
+        let pixels = self.width * self.height;
+        self.normals.len() == pixels && self.albedo.len() == pixels
+    }
+
+    /// Rows `rows` as maps of their own (a band). `None` where the rows or
+    /// the maps' lengths do not fit the image.
+    #[must_use]
+    pub fn rows(&self, rows: std::ops::Range<usize>) -> Option<MapsRef<'a>> {
+        if rows.start > rows.end || rows.end > self.height || !self.sizes_match() {
+            return None;
+        }
+        let (p0, p1) = (rows.start * self.width, rows.end * self.width);
+        Some(MapsRef {
+            width: self.width,
+            height: rows.len(),
+            normals: &self.normals[p0..p1],
+            albedo: &self.albedo[p0..p1],
+        })
+    }
 }
 
 fn write_err(path: &Path, e: impl std::fmt::Display) -> MapError {
@@ -248,6 +328,24 @@ fn final_format(path: &Path) -> Option<image::ImageFormat> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_band_of_rows_is_those_rows_and_bad_ranges_are_refused() {
+        let maps = Maps {
+            width: 2,
+            height: 3,
+            normals: (0..6).map(|p| [p as f32, 0.0, 1.0]).collect(),
+            albedo: (0..6).map(|p| [0.0, p as f32, 0.0]).collect(),
+        };
+        let band = maps.view().rows(1..3).expect("rows 1 and 2");
+        assert_eq!((band.width, band.height), (2, 2));
+        assert_eq!(band.normals[0][0], 2.0);
+        assert_eq!(band.albedo[3][1], 5.0);
+        assert!(band.sizes_match());
+        assert!(maps.view().rows(2..4).is_none(), "past the last row");
+        let short = MapsRef::new(&maps.normals[..5], &maps.albedo, 2, 3);
+        assert!(!short.sizes_match() && short.rows(0..1).is_none());
+    }
 
     #[test]
     fn normal_png_encoding_round_trips() {

@@ -11,6 +11,8 @@ use std::io::Write;
 
 use rayon::prelude::*;
 
+use crate::maps::MapsRef;
+
 /// Vertices and faces.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mesh {
@@ -23,21 +25,35 @@ pub struct Mesh {
     pub unit: String,
 }
 
-/// Builds the mesh. `depth` is NaN where undefined; `units_per_pixel`
-/// scales x and y (z is already in the same unit); `albedo_scale` is the
-/// display scale of the albedo (as for albedo.png).
+/// How a mesh is sampled and scaled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshOptions<'a> {
+    /// Every `step`-th pixel becomes a vertex, in x and in y (0 counts as 1).
+    pub step: usize,
+    /// Scales x and y; z is already in the same unit.
+    pub units_per_pixel: f32,
+    /// The display scale of the albedo (as for albedo.png).
+    pub albedo_scale: f32,
+    /// Unit of the positions, for the file's comment.
+    pub unit: &'a str,
+}
+
+/// Builds the mesh. `depth` is NaN where undefined, one value per pixel of
+/// `maps`.
 #[must_use]
-pub fn from_depth(
-    depth: &[f32],
-    normals: &[[f32; 3]],
-    albedo: &[[f32; 3]],
-    width: usize,
-    height: usize,
-    step: usize,
-    units_per_pixel: f32,
-    albedo_scale: f32,
-    unit: &str,
-) -> Mesh {
+pub fn from_depth(depth: &[f32], maps: MapsRef<'_>, options: &MeshOptions<'_>) -> Mesh {
+    let MapsRef {
+        width,
+        height,
+        normals,
+        albedo,
+    } = maps;
+    let MeshOptions {
+        step,
+        units_per_pixel,
+        albedo_scale,
+        unit,
+    } = *options;
     let step = step.max(1);
     let (gw, gh) = (width.div_ceil(step), height.div_ceil(step));
     let at =
@@ -152,7 +168,16 @@ mod tests {
         let depth = [0.0, 1.0, 2.0, 3.0, f32::NAN, 5.0];
         let normals = [[0.0, 0.0, 1.0]; 6];
         let albedo = [[0.5; 3]; 6];
-        from_depth(&depth, &normals, &albedo, 3, 2, 1, 2.0, 1.0, "mm")
+        from_depth(
+            &depth,
+            MapsRef::new(&normals, &albedo, 3, 2),
+            &MeshOptions {
+                step: 1,
+                units_per_pixel: 2.0,
+                albedo_scale: 1.0,
+                unit: "mm",
+            },
+        )
     }
 
     #[test]

@@ -215,6 +215,12 @@ pub struct PsStats {
 }
 
 impl PsResult {
+    /// The normal and albedo maps, borrowed with their size.
+    #[must_use]
+    pub fn maps(&self) -> crate::maps::MapsRef<'_> {
+        crate::maps::MapsRef::new(&self.normals, &self.albedo, self.width, self.height)
+    }
+
     #[must_use]
     pub fn is_defined(&self, pixel: usize) -> bool {
         !self.normals[pixel][0].is_nan()
@@ -580,23 +586,6 @@ struct Ctx<'a> {
     cfa: Option<CfaField<'a>>,
 }
 
-/// Normalised image coordinates of pixel `p` for the fall-off polynomial:
-/// u right, v up, both in [-1, 1] across the image.
-#[must_use]
-#[inline(always)]
-pub fn falloff_coords(p: usize, width: usize, height: usize) -> (f32, f32) {
-    let (x, y) = (p % width, p / width);
-    let u = (x as f32 + 0.5) / width as f32 * 2.0 - 1.0;
-    let v = 1.0 - (y as f32 + 0.5) / height as f32 * 2.0;
-    (u, v)
-}
-
-/// Evaluates a fall-off polynomial `c0 + c1 u + c2 v + c3 u^2 + c4 uv + c5 v^2`.
-#[must_use]
-pub fn falloff_eval(c: &[f32], u: f32, v: f32) -> f32 {
-    c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v
-}
-
 /// Solves the 3x3 normal equations `A g = b` (A symmetric: xx xy xz yy yz zz).
 #[inline(always)]
 fn solve3(a: [f64; 6], b: [f64; 3]) -> Option<[f64; 3]> {
@@ -935,7 +924,7 @@ impl Ctx<'_> {
             }
         }
         // Packed: divide by the fall-off field, average the channels.
-        let (u, v) = falloff_coords(p, self.width, self.height);
+        let (u, v) = crate::falloff::coords(p, self.width, self.height);
         let mono = [1.0, u, v, u * u, u * v, v * v].map(Lanes::splat);
         let third = Lanes::splat(1.0 / C as f32);
         if li.falloff.is_empty() {

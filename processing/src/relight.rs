@@ -24,6 +24,8 @@ use std::borrow::Cow;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::maps::MapsRef;
+
 /// Most lights a setup may hold.
 pub const MAX_LIGHTS: usize = 4;
 
@@ -425,15 +427,18 @@ struct Frame<'a> {
 
 impl<'a> Frame<'a> {
     fn new(
-        normals: &'a [[f32; 3]],
-        albedo: &'a [[f32; 3]],
-        width: usize,
-        height: usize,
+        maps: MapsRef<'a>,
         setup: &'a LightSetup,
         style: &'a Style,
         options: &'a StyleOptions,
         out_pixels: usize,
     ) -> Result<Self, RelightError> {
+        let MapsRef {
+            width,
+            height,
+            normals,
+            albedo,
+        } = maps;
         let pixels = width * height;
         if normals.len() != pixels || albedo.len() != pixels || out_pixels != pixels {
             return Err(RelightError::SizeMismatch {
@@ -565,25 +570,13 @@ impl<'a> Frame<'a> {
 /// Renders the view into `out` (`width * height`, linear RGB). Undefined
 /// pixels (NaN normals) come out black.
 pub fn render_into(
-    normals: &[[f32; 3]],
-    albedo: &[[f32; 3]],
-    width: usize,
-    height: usize,
+    maps: MapsRef<'_>,
     setup: &LightSetup,
     style: &Style,
     options: &StyleOptions,
     out: &mut [[f32; 3]],
 ) -> Result<(), RelightError> {
-    let frame = Frame::new(
-        normals,
-        albedo,
-        width,
-        height,
-        setup,
-        style,
-        options,
-        out.len(),
-    )?;
+    let frame = Frame::new(maps, setup, style, options, out.len())?;
     out.par_chunks_mut(BLOCK * BLOCKS_PER_TASK)
         .enumerate()
         .for_each(|(c, chunk)| {
@@ -599,10 +592,7 @@ pub fn render_into(
 /// without a linear frame in memory. The encoding is a table of
 /// [`SRGB_TABLE_SIZE`] entries, within one level of [`crate::maps::srgb8`].
 pub fn render_rgba8_into(
-    normals: &[[f32; 3]],
-    albedo: &[[f32; 3]],
-    width: usize,
-    height: usize,
+    maps: MapsRef<'_>,
     setup: &LightSetup,
     style: &Style,
     options: &StyleOptions,
@@ -610,21 +600,12 @@ pub fn render_rgba8_into(
 ) -> Result<(), RelightError> {
     if !out.len().is_multiple_of(4) {
         return Err(RelightError::SizeMismatch {
-            normals: normals.len(),
-            albedo: albedo.len(),
-            expected: width * height,
+            normals: maps.normals.len(),
+            albedo: maps.albedo.len(),
+            expected: maps.width * maps.height,
         });
     }
-    let frame = Frame::new(
-        normals,
-        albedo,
-        width,
-        height,
-        setup,
-        style,
-        options,
-        out.len() / 4,
-    )?;
+    let frame = Frame::new(maps, setup, style, options, out.len() / 4)?;
     let table = srgb_table();
     out.par_chunks_mut(4 * BLOCK * BLOCKS_PER_TASK)
         .enumerate()
@@ -803,18 +784,13 @@ fn exp_nonpositive(x: f32) -> f32 {
 
 /// Renders the view (see [`render_into`]).
 pub fn render(
-    normals: &[[f32; 3]],
-    albedo: &[[f32; 3]],
-    width: usize,
-    height: usize,
+    maps: MapsRef<'_>,
     setup: &LightSetup,
     style: &Style,
     options: &StyleOptions,
 ) -> Result<Vec<[f32; 3]>, RelightError> {
-    let mut out = vec![[0.0; 3]; width * height];
-    render_into(
-        normals, albedo, width, height, setup, style, options, &mut out,
-    )?;
+    let mut out = vec![[0.0; 3]; maps.width * maps.height];
+    render_into(maps, setup, style, options, &mut out)?;
     Ok(out)
 }
 
@@ -857,7 +833,13 @@ mod band_tests {
             "unsharp+curvature",
         ] {
             let style = Style::parse(name).unwrap();
-            let whole = render(&normals, &albedo, w, h, &setup, &style, &options).unwrap();
+            let whole = render(
+                MapsRef::new(&normals, &albedo, w, h),
+                &setup,
+                &style,
+                &options,
+            )
+            .unwrap();
             let (fixed, halo) = band_options(&normals, w, h, &style, &options);
             for rows in [1, 4, 10] {
                 let mut y = 0;
@@ -865,10 +847,12 @@ mod band_tests {
                     let end = (y + rows).min(h);
                     let (r0, r1) = (y.saturating_sub(halo), (end + halo).min(h));
                     let band = render(
-                        &normals[r0 * w..r1 * w],
-                        &albedo[r0 * w..r1 * w],
-                        w,
-                        r1 - r0,
+                        MapsRef::new(
+                            &normals[r0 * w..r1 * w],
+                            &albedo[r0 * w..r1 * w],
+                            w,
+                            r1 - r0,
+                        ),
                         &setup,
                         &style,
                         &fixed,
@@ -920,10 +904,7 @@ mod tests {
         let mut setup = one_light([0.6, 0.0, 0.8]);
         setup.ambient = [0.1, 0.1, 0.1];
         let out = render(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &setup,
             &Style::parse("dry").expect("style"),
             &StyleOptions::default(),
@@ -955,10 +936,7 @@ mod tests {
     #[test]
     fn light_behind_the_surface_gives_only_ambient() {
         let out = render(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &one_light([-0.6, 0.0, -0.8]),
             &Style::parse("dry").expect("s"),
             &StyleOptions::default(),
@@ -978,10 +956,7 @@ mod tests {
             ambient: [0.0; 3],
         };
         let out = render(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &setup,
             &Style::parse("shaded").expect("s"),
             &StyleOptions::default(),
@@ -1004,10 +979,7 @@ mod tests {
             ambient: [0.0; 3],
         };
         let out = render(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &setup,
             &Style::parse("exaggerated:4").expect("s"),
             &StyleOptions::default(),
@@ -1105,7 +1077,8 @@ mod tests {
         };
         for name in ["wet", "dry", "exaggerated:3", "shaded+wet"] {
             let style = Style::parse(name).expect("style");
-            let out = render(&normals, &albedo, w, h, &setup, &style, &opts).expect("render");
+            let out = render(MapsRef::new(&normals, &albedo, w, h), &setup, &style, &opts)
+                .expect("render");
             for p in 0..w * h {
                 let expected = match normalize(normals[p]) {
                     None => [0.0; 3],
@@ -1147,8 +1120,14 @@ mod tests {
             }
             // The 8-bit path is the same frame, encoded within one level.
             let mut rgba = vec![0u8; 4 * w * h];
-            render_rgba8_into(&normals, &albedo, w, h, &setup, &style, &opts, &mut rgba)
-                .expect("rgba");
+            render_rgba8_into(
+                MapsRef::new(&normals, &albedo, w, h),
+                &setup,
+                &style,
+                &opts,
+                &mut rgba,
+            )
+            .expect("rgba");
             for p in 0..w * h {
                 for k in 0..3 {
                     let exact = crate::maps::srgb8(out[p][k]);
@@ -1168,10 +1147,7 @@ mod tests {
         let style = Style::parse("normals").expect("style");
         let mut short = vec![0u8; 7];
         assert!(render_rgba8_into(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &LightSetup::default(),
             &style,
             &StyleOptions::default(),
@@ -1180,10 +1156,7 @@ mod tests {
         .is_err());
         let mut rgba = vec![0u8; 8];
         render_rgba8_into(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &LightSetup::default(),
             &style,
             &StyleOptions::default(),
@@ -1210,10 +1183,7 @@ mod tests {
             ..StyleOptions::default()
         };
         let out = render(
-            &N[..1],
-            &A[..1],
-            1,
-            1,
+            MapsRef::new(&N[..1], &A[..1], 1, 1),
             &setup,
             &Style::parse("wet").expect("s"),
             &opts,
@@ -1232,10 +1202,7 @@ mod tests {
     #[test]
     fn normals_style_maps_to_half_plus_half() {
         let out = render(
-            &N,
-            &A,
-            2,
-            1,
+            MapsRef::new(&N, &A, 2, 1),
             &LightSetup::default(),
             &Style::parse("normals").expect("s"),
             &StyleOptions::default(),
@@ -1263,10 +1230,7 @@ mod tests {
         let albedo = vec![[1.0; 3]; w * h];
         let style = Style::parse("curvature").expect("s");
         let dome = render(
-            &sphere(1.0),
-            &albedo,
-            w,
-            h,
+            MapsRef::new(&sphere(1.0), &albedo, w, h),
             &LightSetup::default(),
             &style,
             &StyleOptions {
@@ -1276,10 +1240,7 @@ mod tests {
         )
         .expect("r");
         let pit = render(
-            &sphere(-1.0),
-            &albedo,
-            w,
-            h,
+            MapsRef::new(&sphere(-1.0), &albedo, w, h),
             &LightSetup::default(),
             &style,
             &StyleOptions {
@@ -1306,10 +1267,7 @@ mod tests {
     fn undefined_pixels_are_black_and_sizes_are_checked() {
         let n = [[f32::NAN; 3]];
         let out = render(
-            &n,
-            &A[..1],
-            1,
-            1,
+            MapsRef::new(&n, &A[..1], 1, 1),
             &LightSetup::default(),
             &Style::parse("dry").expect("s"),
             &StyleOptions::default(),
@@ -1317,10 +1275,7 @@ mod tests {
         .expect("r");
         assert_eq!(out[0], [0.0; 3]);
         assert!(render(
-            &N,
-            &A[..1],
-            2,
-            1,
+            MapsRef::new(&N, &A[..1], 2, 1),
             &LightSetup::default(),
             &Style::parse("dry").expect("s"),
             &StyleOptions::default()
@@ -1332,10 +1287,7 @@ mod tests {
         };
         assert_eq!(
             render(
-                &N,
-                &A,
-                2,
-                1,
+                MapsRef::new(&N, &A, 2, 1),
                 &five,
                 &Style::parse("dry").expect("s"),
                 &StyleOptions::default()

@@ -449,10 +449,7 @@ fn the_npr_plugin_renders_what_processing_renders() {
         let via =
             wedgelight::plugins::filter(plugin, &normals, &albedo, w, h, params).expect("filter");
         let direct = relight::render(
-            &normals,
-            &albedo,
-            w,
-            h,
+            wedgelight_processing::maps::MapsRef::new(&normals, &albedo, w, h),
             &LightSetup::default(),
             &Style::parse(style).expect("style"),
             &StyleOptions::default(),

@@ -324,10 +324,7 @@ fn a_view_larger_than_one_band_equals_the_whole_view_rendered_at_once() {
         };
         let parsed = wedgelight_processing::relight::Style::parse(style).expect("style");
         let whole = wedgelight_processing::relight::render(
-            &normals,
-            &albedo,
-            w,
-            h,
+            wedgelight_processing::maps::MapsRef::new(&normals, &albedo, w, h),
             &setup,
             &parsed,
             &Default::default(),

@@ -697,10 +697,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
         s.lights[0].direction = [-0.6 * a.cos(), 0.5 + 0.1 * a.sin(), 0.62];
         let t = Instant::now();
         relight::render_rgba8_into(
-            &normals,
-            &albedo,
-            args.width,
-            args.height,
+            wedgelight_processing::maps::MapsRef::new(&normals, &albedo, args.width, args.height),
             &s,
             &style,
             &options,
@@ -720,10 +717,12 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
                 let t = Instant::now();
                 let r = gpu
                     .render(
-                        &normals,
-                        &albedo,
-                        args.width,
-                        args.height,
+                        wedgelight_processing::maps::MapsRef::new(
+                            &normals,
+                            &albedo,
+                            args.width,
+                            args.height,
+                        ),
                         &setup,
                         &style,
                         &options,

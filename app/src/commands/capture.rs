@@ -3,9 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use wedgelight_hal::PixelFormat;
-use wedgelight_processing::calibration::{LightCalibration, WhiteSheetOptions};
+use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::capture::{self, Manifest, Subject};
-use wedgelight_processing::Progress;
 
 use crate::capture::session::{self, Control, Event, SessionOptions, Summary};
 use crate::capture::{hal_subject, open_devices};
@@ -267,65 +266,9 @@ pub fn default_frames_dir(out: &Path) -> PathBuf {
     out.with_file_name(format!("{stem}.white"))
 }
 
-/// The calibration of a complete white-sheet capture folder.
-pub fn calibration_from_folder(
-    dir: &Path,
-    falloff: bool,
-    quiet: bool,
-) -> Result<LightCalibration, CliError> {
-    let manifest = Manifest::read(dir)?;
-    let lights = manifest.light_file(dir);
-    let bar = Bar::new(quiet);
-    let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
-    let progress = Progress::new(&callback);
-    let dome = wedgelight_processing::calibration::DomeIdentity {
-        model: manifest.dome.model.clone(),
-        firmware: manifest.dome.firmware.clone(),
-        led_count: manifest.dome.led_count,
-    };
-    // Under the near-light model when the dome and camera recorded where
-    // the LEDs are (the usable ones, in the light file's order).
-    let near = manifest
-        .dome
-        .geometry
-        .as_ref()
-        .and_then(|g| g.subset(&manifest.usable_leds()));
-    let options = WhiteSheetOptions {
-        falloff,
-        near: near.as_ref(),
-        ..WhiteSheetOptions::default()
-    };
-    // Image by image: a white sheet of any size fits.
-    let mut cal = LightCalibration::from_white_sheet_files(
-        &lights.images(),
-        &lights.directions(),
-        dome,
-        &dir.display().to_string(),
-        &options,
-        // Our own dome's white sheet: linear frames, as the capture wrote them.
-        &wedgelight_processing::transfer::Decoding::as_stored(),
-        &progress,
-    )
-    .map_err(|e| match e {
-        wedgelight_processing::calibration::WhiteSheetError::Image(e) => CliError::from(e),
-        other => CliError::new(format!("white-sheet capture {}: {other}", dir.display())),
-    })?;
-    bar.finish();
-    let (_, dark, faulty, _) = manifest.counts();
-    if dark + faulty > 0 {
-        cal.warnings.push(format!(
-            "{} LEDs gave no frame during calibration and have no entry: LEDs {:?}",
-            dark + faulty,
-            manifest
-                .frames
-                .iter()
-                .filter(|f| f.state != capture::FrameState::Ok)
-                .map(|f| f.led)
-                .collect::<Vec<_>>()
-        ));
-    }
-    Ok(cal)
-}
+/// The calibration of a complete white-sheet capture folder (see
+/// [`crate::calibration::from_folder`]).
+pub use crate::calibration::from_folder as calibration_from_folder;
 
 pub fn calibrate(args: &CalibrateArgs) -> Result<LightCalibration, CliError> {
     if args.out.is_dir() {

@@ -411,16 +411,18 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         let args = super::relight::RelightArgs {
             results: results.clone(),
             out: relit_dir.join(name),
-            lights: lights
-                .iter()
-                .map(|l| super::relight::parse_light(l).map_err(CliError::usage))
-                .collect::<Result<_, _>>()?,
-            ambient: None,
-            style: style.to_owned(),
-            preset: preset.map(str::to_owned),
+            view: super::relight::ViewArgs {
+                lights: lights
+                    .iter()
+                    .map(|l| super::relight::parse_light(l).map_err(CliError::usage))
+                    .collect::<Result<_, _>>()?,
+                ambient: None,
+                style: style.to_owned(),
+                preset: preset.map(str::to_owned),
+                roughness: 0.3,
+                strength: 1.0,
+            },
             save_preset: None,
-            roughness: 0.3,
-            strength: 1.0,
             linear: false,
             gpu: false,
             plugins: crate::plugins::PluginArgs::default(),

@@ -344,7 +344,7 @@ pub fn calibrate(
         total: 1,
         eta_s: None,
     });
-    let cal = match crate::commands::capture::calibration_from_folder(frames, true, true) {
+    let cal = match crate::calibration::from_folder(frames, true, true) {
         Ok(c) => c,
         Err(e) => return failed(tx, e.to_string(), None),
     };
@@ -671,18 +671,18 @@ pub fn process(
 }
 
 /// A view at full resolution, as `wedgelight relight` renders it.
-pub fn export(args: &crate::commands::relight::RelightArgs, tx: &Sender<JobEvent>) {
-    match crate::commands::relight::run(args) {
+pub fn export(request: &crate::view::ExportRequest, tx: &Sender<JobEvent>) {
+    match crate::view::export(request) {
         Ok(_) => {
-            let _ = tx.send(JobEvent::Exported(args.out.clone()));
+            let _ = tx.send(JobEvent::Exported(request.out.clone()));
         }
         Err(e) => failed(tx, e.to_string(), None),
     }
 }
 
 /// Every side of the tablet in one picture, as `wedgelight fatcross` makes it.
-pub fn fatcross(args: &crate::commands::fatcross::FatcrossArgs, tx: &Sender<JobEvent>) {
-    if let Some(parent) = args.out.parent() {
+pub fn fatcross(request: &crate::fatcross::FatcrossRequest, tx: &Sender<JobEvent>) {
+    if let Some(parent) = request.out.parent() {
         if let Err(e) = std::fs::create_dir_all(parent) {
             return failed(
                 tx,
@@ -694,7 +694,7 @@ pub fn fatcross(args: &crate::commands::fatcross::FatcrossArgs, tx: &Sender<JobE
     let mut warn = |w: String| {
         let _ = tx.send(JobEvent::Warning(w));
     };
-    match crate::commands::fatcross::make(args, &mut warn) {
+    match crate::fatcross::make(request, &mut warn) {
         Ok(outcome) => {
             let _ = tx.send(JobEvent::Exported(outcome.out));
         }

@@ -677,26 +677,23 @@ impl KioskApp {
         };
         let stamp = wedgelight_processing::time::now_rfc3339().replace([':', '-'], "");
         let out = results.join("exports").join(format!("view-{stamp}.png"));
-        let options = StyleOptions::default();
-        let args = crate::commands::relight::RelightArgs {
-            results,
-            out: out.clone(),
-            lights: self.saved.setup.lights.clone(),
-            ambient: Some(self.saved.setup.ambient),
-            style: self.style_name(),
-            preset: None,
-            save_preset: None,
-            roughness: options.roughness,
-            strength: options.strength,
-            linear: false,
-            gpu: false,
-            plugins: crate::plugins::PluginArgs::default(),
+        let view = match crate::view::ViewSpec::new(
+            self.saved.setup.clone(),
+            &self.style_name(),
+            StyleOptions::default(),
+        ) {
+            Ok(v) => v,
+            Err(e) => {
+                self.error = Some(super::UserError::new(e.to_string(), None));
+                return;
+            }
         };
+        let request = crate::view::ExportRequest::new(results, out.clone(), view);
         self.side_job = self.spawn("export", move |tx, _| {
             if let Some(parent) = out.parent() {
                 let _ = std::fs::create_dir_all(parent);
             }
-            jobs::export(&args, tx);
+            jobs::export(&request, tx);
         });
     }
 

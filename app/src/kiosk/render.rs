@@ -137,10 +137,7 @@ pub fn render_view(req: &ViewRequest) -> Result<egui::ColorImage, String> {
     let m = &req.maps;
     let mut rgba = vec![0u8; 4 * m.width * m.height];
     relight::render_rgba8_into(
-        &m.normals,
-        &m.albedo,
-        m.width,
-        m.height,
+        wedgelight_processing::maps::MapsRef::new(&m.normals, &m.albedo, m.width, m.height),
         &req.setup,
         &style,
         &req.options,
@@ -161,10 +158,7 @@ pub fn render_view_gpu(
     let style = Style::parse(&req.style).map_err(|e| e.to_string())?;
     let m = &req.maps;
     let linear = gpu.render(
-        &m.normals,
-        &m.albedo,
-        m.width,
-        m.height,
+        wedgelight_processing::maps::MapsRef::new(&m.normals, &m.albedo, m.width, m.height),
         &req.setup,
         &style,
         &req.options,

@@ -7,10 +7,10 @@ use std::sync::Arc;
 
 use egui::{Color32, RichText};
 use wedgelight_processing::fatcross::Side;
-use wedgelight_processing::relight::{Style, StyleOptions};
+use wedgelight_processing::relight::StyleOptions;
 
-use crate::commands::fatcross::FatcrossArgs;
-use crate::commands::relight::ViewSpec;
+use crate::fatcross::FatcrossRequest;
+use crate::view::ViewSpec;
 
 use super::jobs::{self, Job, JobEvent};
 use super::live::Maps;
@@ -239,19 +239,16 @@ impl KioskApp {
     /// Every side of this tablet in one picture under the current lights
     /// and style, rendered on a worker into the tablet's folder.
     fn save_fatcross(&mut self, sides: &[(Side, PathBuf)]) {
-        let style_name = self.style_name();
-        let style = match Style::parse(&style_name) {
-            Ok(s) => s,
+        let view = match ViewSpec::new(
+            self.saved.setup.clone(),
+            &self.style_name(),
+            StyleOptions::default(),
+        ) {
+            Ok(v) => v,
             Err(e) => {
                 self.error = Some(super::UserError::new(e.to_string(), None));
                 return;
             }
-        };
-        let view = ViewSpec {
-            setup: self.saved.setup.clone(),
-            style_name,
-            style,
-            options: StyleOptions::default(),
         };
         // The tablet's folder, which holds a folder per side.
         let side_dir = self.saved.side_dir(&self.dir);
@@ -260,10 +257,10 @@ impl KioskApp {
         let out = tablet_dir.join(format!("fatcross-{stamp}.png"));
         let number = self.saved.museum_number.trim();
         let number = (!number.is_empty()).then(|| number.to_owned());
-        let Some(args) = FatcrossArgs::for_sides(sides, &view, number, out) else {
+        let Some(request) = FatcrossRequest::new(sides, view, number, out) else {
             return;
         };
-        self.sides.fatcross = self.spawn("fatcross", move |tx, _| jobs::fatcross(&args, tx));
+        self.sides.fatcross = self.spawn("fatcross", move |tx, _| jobs::fatcross(&request, tx));
     }
 
     /// The fatcross worker's news; never waits.

@@ -82,14 +82,13 @@ pub(crate) fn run(
     let mesh = opts.mesh.then(|| {
         wedgelight_processing::mesh::from_depth(
             &z,
-            &result.normals,
-            &result.albedo,
-            w,
-            h,
-            step,
-            scale,
-            maps::albedo_display_scale(&result.albedo),
-            unit,
+            result.maps(),
+            &wedgelight_processing::mesh::MeshOptions {
+                step,
+                units_per_pixel: scale,
+                albedo_scale: maps::albedo_display_scale(&result.albedo),
+                unit,
+            },
         )
     });
     let summary = DepthSummary {
