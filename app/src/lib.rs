@@ -17,6 +17,7 @@ pub mod outputs;
 pub mod pipeline;
 pub mod plugins;
 pub mod publish;
+pub mod store;
 pub mod term;
 pub mod view;
 pub mod w3c;

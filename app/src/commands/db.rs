@@ -10,9 +10,13 @@ use std::path::{Path, PathBuf};
 
 use clap::{Subcommand, ValueEnum};
 use serde_json::{json, Map, Value};
-use wedgelight_plugin_api::{Kind, LoadedPlugin, PluginHost};
+use wedgelight_plugin_api::store::{
+    AnnotationQuery, HistoryEntry, Import, ImportAnnotation, Table, TabletQuery,
+};
+use wedgelight_plugin_api::PluginHost;
 
 use crate::plugins::PluginArgs;
+use crate::store::{record_id, Store, StoreError};
 use crate::{csv, w3c, CliError};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -126,106 +130,68 @@ pub const TABLET_COLUMNS: [&str; 13] = [
 /// Columns 9..12: `dimensions_mm` `[height, width, thickness]`.
 const DIMENSION_COLUMNS: std::ops::Range<usize> = 9..12;
 
-/// The database, through the annotation store plugin.
-struct Store<'h> {
-    plugin: &'h LoadedPlugin,
-    db: String,
-}
-
-impl Drop for Store<'_> {
-    /// Closing checkpoints the WAL: the database file alone then holds all.
-    fn drop(&mut self) {
-        let _ = self.ask("close", json!({}));
+impl From<StoreError> for CliError {
+    fn from(e: StoreError) -> Self {
+        Self::new(e.to_string())
     }
 }
 
-impl<'h> Store<'h> {
-    fn open(host: &'h PluginHost, db: &Path) -> Result<Self, CliError> {
-        let plugin = host
-            .find(Kind::AnnotationStore, "annotations")
-            .ok_or_else(|| {
-                let searched: Vec<String> = host
-                    .searched
-                    .iter()
-                    .map(|(d, _)| d.display().to_string())
-                    .collect();
-                CliError::new(format!(
-                    "the annotation store plugin `annotations` was not found in {}; build the workspace or give --plugins DIR",
-                    searched.join(", ")
-                ))
-            })?;
-        let db = db
-            .to_str()
-            .ok_or_else(|| {
-                CliError::new(format!("database path {} is not valid UTF-8", db.display()))
-            })?
-            .to_owned();
-        let store = Self { plugin, db };
-        store.ask("open", json!({}))?;
-        Ok(store)
-    }
+/// The database `db`, opened (made or upgraded) through the annotation store plugin.
+fn open_store<'h>(host: &'h PluginHost, db: &Path) -> Result<Store<'h>, CliError> {
+    let plugin = Store::plugin(host).ok_or_else(|| {
+        let searched: Vec<String> = host
+            .searched
+            .iter()
+            .map(|(d, _)| d.display().to_string())
+            .collect();
+        CliError::new(format!(
+            "the annotation store plugin `annotations` was not found in {}; build the workspace or give --plugins DIR",
+            searched.join(", ")
+        ))
+    })?;
+    let db = db
+        .to_str()
+        .ok_or_else(|| CliError::new(format!("database path {} is not valid UTF-8", db.display())))?
+        .to_owned();
+    let store = Store::new(plugin, db);
+    store.open()?;
+    Ok(store)
+}
 
-    fn ask(&self, op: &str, fields: Value) -> Result<Value, CliError> {
-        let mut req = match fields {
-            Value::Object(m) => m,
-            _ => Map::new(),
-        };
-        req.insert(
-            "version".into(),
-            Value::from(wedgelight_plugin_api::JSON_VERSION),
-        );
-        req.insert("db".into(), Value::from(self.db.as_str()));
-        req.insert("op".into(), Value::from(op));
-        let answer = self
-            .plugin
-            .request(&Value::Object(req).to_string())
-            .map_err(|e| CliError::new(e.message))?;
-        serde_json::from_str(&answer).map_err(|e| {
-            CliError::new(format!(
-                "the annotation store plugin ({}) answered with JSON that is not valid: {e}",
-                self.plugin.path.display()
-            ))
-        })
+/// A tablet by museum number, or else by id.
+fn tablet(store: &Store<'_>, key: &str) -> Result<Value, CliError> {
+    let found = store.find_tablets(TabletQuery {
+        museum_number: Some(key.to_owned()),
+        ..TabletQuery::default()
+    })?;
+    if let Some(t) = found.into_iter().next() {
+        return Ok(t);
     }
-
-    fn records(&self, op: &str, fields: Value) -> Result<Vec<Value>, CliError> {
-        Ok(
-            match self.ask(op, fields)?.get_mut("records").map(Value::take) {
-                Some(Value::Array(a)) => a,
-                _ => Vec::new(),
-            },
-        )
-    }
-
-    /// A tablet by museum number, or else by id.
-    fn tablet(&self, key: &str) -> Result<Value, CliError> {
-        let found = self.records("find_tablets", json!({ "museum_number": key }))?;
-        if let Some(t) = found.into_iter().next() {
+    if let Ok(id) = key.parse::<i64>() {
+        if let Some(t) = store.get(Table::Tablets, id)? {
             return Ok(t);
         }
-        if let Ok(id) = key.parse::<i64>() {
-            if let Some(t) = self.get("tablets", id)? {
-                return Ok(t);
-            }
-        }
-        Err(CliError::new(format!(
-            "{} has no tablet with museum number or id {key:?}",
-            self.db
-        )))
     }
+    Err(CliError::new(format!(
+        "{} has no tablet with museum number or id {key:?}",
+        store.db()
+    )))
+}
 
-    fn get(&self, table: &str, id: i64) -> Result<Option<Value>, CliError> {
-        let mut a = self.ask("get", json!({ "table": table, "id": id }))?;
-        Ok(a.get_mut("record")
-            .map(Value::take)
-            .filter(|r| !r.is_null()))
-    }
+/// A record's id, which every record the store gives has.
+fn id_of(store: &Store<'_>, record: &Value, what: &str) -> Result<i64, CliError> {
+    record_id(record).ok_or_else(|| {
+        CliError::new(format!(
+            "annotation database {}: a {what} record has no id",
+            store.db()
+        ))
+    })
 }
 
 /// Runs one `db` command.
 pub fn run(args: &DbArgs) -> Result<(), CliError> {
     let host = args.plugins.host();
-    let store = Store::open(&host, &args.db)?;
+    let store = open_store(&host, &args.db)?;
     match &args.command {
         DbCommand::Import {
             file,
@@ -245,16 +211,13 @@ pub fn run(args: &DbArgs) -> Result<(), CliError> {
             p_number,
             json,
         } => {
-            let mut filters = Map::new();
-            let mut put = |k: &str, v: Option<Value>| {
-                if let Some(v) = v {
-                    filters.insert(k.into(), v);
-                }
+            let filters = AnnotationQuery {
+                side_id: *side,
+                text: text.clone(),
+                museum_number: museum_number.clone(),
+                p_number: p_number.clone(),
+                w3c_id: None,
             };
-            put("side_id", side.map(Value::from));
-            put("text", text.clone().map(Value::from));
-            put("museum_number", museum_number.clone().map(Value::from));
-            put("p_number", p_number.clone().map(Value::from));
             list(&store, *what, filters, *json)
         }
         DbCommand::Show { what, key, json } => match what {
@@ -307,7 +270,7 @@ fn import(
             continue;
         }
         match w3c::from_w3c(item) {
-            Ok(a) => good.push(json!({ "source": a.source, "record": a.record })),
+            Ok(a) => good.push(ImportAnnotation::new(a.source, a.record)),
             Err(e) => bad.push(format!("{label}: {e}")),
         }
     }
@@ -318,23 +281,29 @@ fn import(
         };
         return Err(CliError::new(format!("{name}: {first}{more}; {none}")));
     }
-    let mut req = json!({ "annotations": good, "author": author });
-    if let Some(key) = tablet {
-        req["tablet_id"] = store.tablet(key)?["id"].clone();
-    }
+    let tablet_id = match tablet {
+        Some(key) => record_id(&self::tablet(store, key)?),
+        None => None,
+    };
+    let req = Import {
+        annotations: good,
+        tablet_id,
+        author: author.map(str::to_owned),
+        ..Import::default()
+    };
     let answer = store
-        .ask("import", req)
-        .map_err(|e| CliError::new(format!("{name}: {}; {none}", e.message())))?;
-    let c = |table: &str, action: &str| answer["counts"][table][action].as_u64().unwrap_or(0);
+        .import(req)
+        .map_err(|e| CliError::new(format!("{name}: {e}; {none}")))?;
+    let annotations = answer.counts(Table::Annotations);
     println!(
         "Imported {} annotations from {name} into {}: {} new, {} updated, {} unchanged; {} new sides, {} new tablets.",
         items.len(),
-        store.db,
-        c("annotations", "inserted"),
-        c("annotations", "updated"),
-        c("annotations", "unchanged"),
-        c("sides", "inserted"),
-        c("tablets", "inserted"),
+        store.db(),
+        annotations.inserted,
+        annotations.updated,
+        annotations.unchanged,
+        answer.counts(Table::Sides).inserted,
+        answer.counts(Table::Tablets).inserted,
     );
     Ok(())
 }
@@ -348,14 +317,14 @@ fn side_source(side: &Value) -> String {
 }
 
 fn export(store: &Store<'_>, out: &Path) -> Result<(), CliError> {
-    let dump = store.ask("dump", json!({}))?;
-    let empty = Vec::new();
-    let list = |key: &str| dump[key].as_array().unwrap_or(&empty);
-    let sources: HashMap<i64, String> = list("sides")
+    let dump = store.dump()?;
+    let sources: HashMap<i64, String> = dump
+        .sides
         .iter()
         .filter_map(|s| Some((s["id"].as_i64()?, side_source(s))))
         .collect();
-    let items: Vec<Value> = list("annotations")
+    let items: Vec<Value> = dump
+        .annotations
         .iter()
         .map(|a| {
             let source = a["side_id"]
@@ -503,26 +472,29 @@ fn import_tablets(store: &Store<'_>, file: &Path, author: Option<&str>) -> Resul
         }
         tablets.push(t);
     }
+    let count = tablets.len();
+    let req = Import {
+        tablets,
+        author: author.map(str::to_owned),
+        merge: true,
+        ..Import::default()
+    };
     let answer = store
-        .ask(
-            "import",
-            json!({ "tablets": tablets, "author": author, "merge": true }),
-        )
-        .map_err(|e| CliError::new(format!("{name}: {}; {none}", e.message())))?;
-    let c = |action: &str| answer["counts"]["tablets"][action].as_u64().unwrap_or(0);
+        .import(req)
+        .map_err(|e| CliError::new(format!("{name}: {e}; {none}")))?;
+    let c = answer.counts(Table::Tablets);
     println!(
-        "Imported {} tablets from {name} into {}: {} new, {} updated, {} unchanged.",
-        tablets.len(),
-        store.db,
-        c("inserted"),
-        c("updated"),
-        c("unchanged")
+        "Imported {count} tablets from {name} into {}: {} new, {} updated, {} unchanged.",
+        store.db(),
+        c.inserted,
+        c.updated,
+        c.unchanged
     );
     Ok(())
 }
 
 fn export_tablets(store: &Store<'_>, out: &Path) -> Result<(), CliError> {
-    let tablets = store.records("find_tablets", json!({}))?;
+    let tablets = store.find_tablets(TabletQuery::default())?;
     let mut text = String::new();
     csv::write_row(&mut text, &TABLET_COLUMNS);
     for t in &tablets {
@@ -598,25 +570,29 @@ fn print_json(v: &Value) -> Result<(), CliError> {
 fn list(
     store: &Store<'_>,
     what: ListWhat,
-    mut filters: Map<String, Value>,
+    filters: AnnotationQuery,
     json: bool,
 ) -> Result<(), CliError> {
     let records = match what {
-        ListWhat::Annotations => store.records("list_annotations", Value::Object(filters))?,
+        ListWhat::Annotations => store.list_annotations(filters)?,
         ListWhat::Tablets | ListWhat::Sides => {
-            if filters.contains_key("side_id") {
+            if filters.side_id.is_some() {
                 return Err(CliError::usage(
                     "--side filters annotations; use `list annotations --side ID`",
                 ));
             }
-            let tablets = store.records("find_tablets", Value::Object(filters.clone()))?;
+            let tablets = store.find_tablets(TabletQuery {
+                museum_number: filters.museum_number,
+                p_number: filters.p_number,
+                text: filters.text,
+                collection_number: None,
+            })?;
             if what == ListWhat::Tablets {
                 tablets
             } else {
-                filters.clear();
                 let mut sides = Vec::new();
                 for t in &tablets {
-                    sides.extend(store.records("list_sides", json!({ "tablet_id": t["id"] }))?);
+                    sides.extend(store.list_sides(record_id(t))?);
                 }
                 sides
             }
@@ -653,11 +629,12 @@ fn list(
 }
 
 fn show_tablet(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliError> {
-    let tablet = store.tablet(key)?;
+    let tablet = self::tablet(store, key)?;
     let mut sides = Vec::new();
-    for side in store.records("list_sides", json!({ "tablet_id": tablet["id"] }))? {
-        let captures = store.records("list_captures", json!({ "side_id": side["id"] }))?;
-        let annotations = store.records("list_annotations", json!({ "side_id": side["id"] }))?;
+    for side in store.list_sides(record_id(&tablet))? {
+        let side_id = id_of(store, &side, "side")?;
+        let captures = store.list_captures(side_id)?;
+        let annotations = store.side_annotations(side_id)?;
         sides.push(json!({ "side": side, "captures": captures, "annotations": annotations }));
     }
     if json {
@@ -707,22 +684,24 @@ fn show_tablet(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliError>
 }
 
 fn show_annotation(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliError> {
-    let by_w3c = store.records("list_annotations", json!({ "w3c_id": key }))?;
+    let by_w3c = store.list_annotations(AnnotationQuery {
+        w3c_id: Some(key.to_owned()),
+        ..AnnotationQuery::default()
+    })?;
     let found = match by_w3c.into_iter().next() {
         Some(a) => Some(a),
         None => match key.parse::<i64>() {
-            Ok(id) => store.get("annotations", id)?,
+            Ok(id) => store.get(Table::Annotations, id)?,
             Err(_) => None,
         },
     };
     let a = found.ok_or_else(|| {
         CliError::new(format!(
             "{} has no annotation with id or W3C id {key:?}",
-            store.db
+            store.db()
         ))
     })?;
-    let history = store.ask("history", json!({ "table": "annotations", "id": a["id"] }))?;
-    let entries = history["entries"].as_array().cloned().unwrap_or_default();
+    let entries = store.history(Table::Annotations, id_of(store, &a, "annotation")?)?;
     if json {
         return print_json(&json!({ "annotation": a, "history": entries }));
     }
@@ -750,25 +729,34 @@ fn show_annotation(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliEr
     }
     println!("History:");
     for e in &entries {
-        let text = |v: &Value| {
-            v.pointer("/body/text")
-                .and_then(Value::as_str)
-                .map(one_line)
-                .unwrap_or_default()
-        };
-        let change = match (&e["old"], &e["new"]) {
-            (Value::Null, new) => format!("{:?}", text(new)),
-            (old, Value::Null) => format!("{:?} deleted", text(old)),
-            (old, new) => format!("{:?} -> {:?}", text(old), text(new)),
-        };
-        println!(
-            "  {} {} by {}: {change}",
-            field(e, "at"),
-            field(e, "action"),
-            field(e, "author")
-        );
+        println!("  {}", history_line(e));
     }
     Ok(())
+}
+
+/// One edit: when, what, by whom, and the text before and after.
+fn history_line(e: &HistoryEntry) -> String {
+    let text = |v: Option<&Value>| {
+        v.and_then(|v| v.pointer("/body/text"))
+            .and_then(Value::as_str)
+            .map(one_line)
+            .unwrap_or_default()
+    };
+    let change = match (e.old.as_ref(), e.new.as_ref()) {
+        (None, new) => format!("{:?}", text(new)),
+        (old, None) => format!("{:?} deleted", text(old)),
+        (old, new) => format!("{:?} -> {:?}", text(old), text(new)),
+    };
+    let dash = |s: &str| match s {
+        "" => "-".to_owned(),
+        s => one_line(s),
+    };
+    format!(
+        "{} {} by {}: {change}",
+        dash(&e.at),
+        dash(&e.action),
+        dash(e.author.as_deref().unwrap_or(""))
+    )
 }
 
 /// A side record and its annotations.
@@ -786,11 +774,11 @@ pub(crate) fn tablet_sides(
             db.display()
         )));
     }
-    let store = Store::open(host, db)?;
-    let t = store.tablet(tablet)?;
+    let store = open_store(host, db)?;
+    let t = self::tablet(&store, tablet)?;
     let mut out = Vec::new();
-    for side in store.records("list_sides", json!({ "tablet_id": t["id"] }))? {
-        let annotations = store.records("list_annotations", json!({ "side_id": side["id"] }))?;
+    for side in store.list_sides(record_id(&t))? {
+        let annotations = store.side_annotations(id_of(&store, &side, "side")?)?;
         out.push((side, annotations));
     }
     Ok((t, out))

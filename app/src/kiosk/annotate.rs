@@ -10,7 +10,9 @@ use std::sync::mpsc::{self, Receiver, Sender};
 
 use egui::{pos2, vec2, Color32, Rect, RichText, Sense, Stroke};
 use serde_json::{json, Value};
-use wedgelight_plugin_api::Kind;
+use wedgelight_plugin_api::store::{Table, TabletQuery};
+
+use crate::store::{record_id, Store, StoreError};
 
 use super::theme;
 use super::{KioskApp, Screen};
@@ -81,121 +83,96 @@ impl Db {
 
 fn serve(path: &std::path::Path, rx: &Receiver<DbRequest>, tx: &Sender<DbAnswer>) {
     let host = crate::plugins::PluginArgs::default().host();
-    let Some(plugin) = host.find(Kind::AnnotationStore, "annotations") else {
+    let Some(plugin) = Store::plugin(&host) else {
         let _ = tx.send(DbAnswer::Failed(
             "the annotation store plugin `annotations` was not found beside the kiosk; annotations cannot be saved".into(),
         ));
         return;
     };
-    let db = path.display().to_string();
-    let ask = |op: &str, mut fields: Value| -> Result<Value, String> {
-        fields["version"] = Value::from(wedgelight_plugin_api::JSON_VERSION);
-        fields["db"] = Value::from(db.as_str());
-        fields["op"] = Value::from(op);
-        let answer = plugin.request(&fields.to_string()).map_err(|e| e.message)?;
-        serde_json::from_str(&answer)
-            .map_err(|e| format!("the annotation store answered with invalid JSON: {e}"))
-    };
-    let records = |v: &Value| {
-        v.get("records")
-            .and_then(Value::as_array)
-            .cloned()
-            .unwrap_or_default()
-    };
-    let tablet_id = |museum: &str, create: bool| -> Result<Option<i64>, String> {
-        let found = ask("find_tablets", json!({ "museum_number": museum }))?;
-        if let Some(id) = records(&found)
-            .first()
-            .and_then(|t| t.get("id"))
-            .and_then(Value::as_i64)
-        {
-            return Ok(Some(id));
-        }
-        if !create {
-            return Ok(None);
-        }
-        let made = ask(
-            "put_tablet",
-            json!({ "tablet": { "museum_number": museum }, "author": "kiosk" }),
-        )?;
-        Ok(made.get("id").and_then(Value::as_i64))
-    };
-    let side_annotations = |side_id: i64| -> Result<Vec<Value>, String> {
-        Ok(records(&ask(
-            "list_annotations",
-            json!({ "side_id": side_id }),
-        )?))
-    };
+    // Dropped when the UI hangs up: closing checkpoints the WAL.
+    let store = Store::new(plugin, path.display().to_string());
     for req in rx {
-        let answer = (|| -> Result<DbAnswer, String> {
-            match req {
-                DbRequest::OpenSide {
-                    museum_number,
-                    side,
-                    source,
-                    results,
-                } => {
-                    let tid =
-                        tablet_id(&museum_number, true)?.ok_or("the tablet could not be stored")?;
-                    let sides = records(&ask("list_sides", json!({ "tablet_id": tid }))?);
-                    let existing = sides
-                        .iter()
-                        .find(|s| s.get("side").and_then(Value::as_str) == Some(side.as_str()))
-                        .and_then(|s| s.get("id"))
-                        .and_then(Value::as_i64);
-                    let side_id = match existing {
-                        Some(id) => id,
-                        None => ask(
-                            "put_side",
-                            json!({ "side": { "tablet_id": tid, "side": side, "source": source, "results": results }, "author": "kiosk" }),
-                        )?
-                        .get("id")
-                        .and_then(Value::as_i64)
-                        .ok_or("the side could not be stored")?,
-                    };
-                    Ok(DbAnswer::Side {
-                        side_id,
-                        annotations: side_annotations(side_id)?,
-                    })
-                }
-                DbRequest::Put {
-                    side_id,
-                    annotation,
-                    author,
-                } => {
-                    ask(
-                        "put_annotation",
-                        json!({ "annotation": annotation, "author": author }),
-                    )?;
-                    Ok(DbAnswer::Side {
-                        side_id,
-                        annotations: side_annotations(side_id)?,
-                    })
-                }
-                DbRequest::AllSides { museum_number } => {
-                    let mut all = Vec::new();
-                    if let Some(tid) = tablet_id(&museum_number, false)? {
-                        for s in records(&ask("list_sides", json!({ "tablet_id": tid }))?) {
-                            let name = s
-                                .get("side")
-                                .and_then(Value::as_str)
-                                .unwrap_or("?")
-                                .to_owned();
-                            if let Some(id) = s.get("id").and_then(Value::as_i64) {
-                                all.push((name, side_annotations(id)?));
-                            }
-                        }
-                    }
-                    Ok(DbAnswer::AllSides(all))
-                }
+        let answer = answer(&store, req).map_err(|e| match e {
+            StoreError::Refused(said) => said,
+            StoreError::Json { error, .. } => {
+                format!("the annotation store answered with invalid JSON: {error}")
             }
-        })();
-        let sent = tx.send(answer.unwrap_or_else(DbAnswer::Failed));
-        if sent.is_err() {
+        });
+        if tx.send(answer.unwrap_or_else(DbAnswer::Failed)).is_err() {
             break;
         }
     }
-    let _ = ask("close", json!({}));
+}
+
+fn answer(store: &Store<'_>, req: DbRequest) -> Result<DbAnswer, StoreError> {
+    match req {
+        DbRequest::OpenSide {
+            museum_number,
+            side,
+            source,
+            results,
+        } => {
+            let tid = match find_tablet(store, &museum_number)? {
+                Some(id) => id,
+                None => {
+                    let record = json!({ "museum_number": museum_number });
+                    store.put(Table::Tablets, record, Some("kiosk"))?.id
+                }
+            };
+            let existing = store
+                .list_sides(Some(tid))?
+                .iter()
+                .find(|s| s.get("side").and_then(Value::as_str) == Some(side.as_str()))
+                .and_then(record_id);
+            let side_id = match existing {
+                Some(id) => id,
+                None => {
+                    let record = json!({ "tablet_id": tid, "side": side, "source": source, "results": results });
+                    store.put(Table::Sides, record, Some("kiosk"))?.id
+                }
+            };
+            Ok(DbAnswer::Side {
+                side_id,
+                annotations: store.side_annotations(side_id)?,
+            })
+        }
+        DbRequest::Put {
+            side_id,
+            annotation,
+            author,
+        } => {
+            store.put(Table::Annotations, annotation, Some(&author))?;
+            Ok(DbAnswer::Side {
+                side_id,
+                annotations: store.side_annotations(side_id)?,
+            })
+        }
+        DbRequest::AllSides { museum_number } => {
+            let mut all = Vec::new();
+            if let Some(tid) = find_tablet(store, &museum_number)? {
+                for s in store.list_sides(Some(tid))? {
+                    let name = s
+                        .get("side")
+                        .and_then(Value::as_str)
+                        .unwrap_or("?")
+                        .to_owned();
+                    if let Some(id) = record_id(&s) {
+                        all.push((name, store.side_annotations(id)?));
+                    }
+                }
+            }
+            Ok(DbAnswer::AllSides(all))
+        }
+    }
+}
+
+/// The id of the tablet with this museum number, if there is one.
+fn find_tablet(store: &Store<'_>, museum: &str) -> Result<Option<i64>, StoreError> {
+    let found = store.find_tablets(TabletQuery {
+        museum_number: Some(museum.to_owned()),
+        ..TabletQuery::default()
+    })?;
+    Ok(found.first().and_then(record_id))
 }
 
 /// The kinds of text, as (button, record kind).
