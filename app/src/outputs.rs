@@ -68,10 +68,6 @@ impl Staged {
             let inner = inner.strip_prefix(&prefix).unwrap_or(&inner).to_owned();
             return Err(CliError::new(format!("{prefix}{inner}")));
         }
-        // Flush to disk: a capture kit loses power.
-        if let Ok(f) = std::fs::File::open(&tmp) {
-            let _ = f.sync_all();
-        }
         self.files.push((tmp, final_path));
         Ok(())
     }
@@ -102,7 +98,8 @@ impl Staged {
         }
         let mut done = Vec::new();
         for (tmp, fin) in &self.files {
-            std::fs::rename(tmp, fin)
+            // Synced, renamed, the folder synced: a capture kit loses power.
+            wedgelight_processing::capture::replace_atomic(tmp, fin)
                 .map_err(|e| CliError::new(format!("{} cannot be written: {e}", fin.display())))?;
             done.push(fin.clone());
         }

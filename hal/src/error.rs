@@ -47,6 +47,34 @@ impl ErrorKind {
             Self::Other => "retry; if it keeps happening, reconnect the device",
         }
     }
+
+    /// What to tell a person at the kiosk, who has no manual: the same
+    /// advice as [`advice`](Self::advice), in whole sentences naming the
+    /// kiosk's buttons and screens.
+    #[must_use]
+    pub fn kiosk_advice(self) -> &'static str {
+        match self {
+            Self::Disconnected => {
+                "Reconnect the dome and the camera (check both cables), then press Resume capture. Nothing already saved is lost."
+            }
+            Self::Timeout => {
+                "The device did not answer in time. Press Retry; if it happens again, switch the dome off and on."
+            }
+            Self::Busy => "Another program is using the device. Close it, then press Retry.",
+            Self::Unsupported => {
+                "This kiosk was built without the software for that device. Choose another on the Hardware screen."
+            }
+            Self::Corrupt => {
+                "The camera kept sending damaged frames. Check its cable (or network link), then press Retry."
+            }
+            Self::InvalidConfiguration => {
+                "The settings do not suit this device. Go back to Hardware or Calibration and change them."
+            }
+            Self::Io | Self::Other => {
+                "Press Retry. If it happens again, restart the kiosk: it reopens where it was."
+            }
+        }
+    }
 }
 
 impl fmt::Display for ErrorKind {
@@ -146,6 +174,26 @@ impl Error for DeviceError {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_kind_has_both_sentences_of_advice() {
+        use ErrorKind as K;
+        let all = [
+            K::Disconnected,
+            K::Timeout,
+            K::Busy,
+            K::InvalidConfiguration,
+            K::Corrupt,
+            K::Unsupported,
+            K::Io,
+            K::Other,
+        ];
+        for k in all {
+            assert!(!k.advice().is_empty(), "{k}");
+            assert!(k.kiosk_advice().ends_with('.'), "{k}");
+        }
+        assert!(K::Disconnected.kiosk_advice().contains("Resume capture"));
+    }
 
     #[test]
     fn transient_kinds() {

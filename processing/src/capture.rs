@@ -194,19 +194,40 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new
-/// one, never a torn one: temporary file, sync, rename, sync the folder.
+/// one, never a torn one: `.NAME.tmp` beside it, sync, rename, sync the
+/// folder. The one atomic writer of the workspace; writers that need a
+/// path of their own write the temporary themselves and finish with
+/// [`replace_atomic`].
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = atomic_tmp_path(path);
+    let written = std::fs::File::create(&tmp)
+        .and_then(|mut f| f.write_all(bytes))
+        .and_then(|()| replace_atomic(&tmp, path));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
+/// The temporary [`write_atomic`] writes before renaming it over `path`.
+#[must_use]
+pub fn atomic_tmp_path(path: &Path) -> PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp"));
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)?;
+    path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Puts the complete file `tmp` in place of `path` durably: syncs its
+/// contents, renames it, then syncs the folder so that the rename survives
+/// a power cut (where the platform allows syncing a folder).
+pub fn replace_atomic(tmp: &Path, path: &Path) -> std::io::Result<()> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(tmp)?
+        .sync_all()?;
+    std::fs::rename(tmp, path)?;
     if let Some(dir) = path.parent() {
         // Make the rename itself durable; not every filesystem allows this.
         if let Ok(d) = std::fs::File::open(if dir.as_os_str().is_empty() {

@@ -232,16 +232,11 @@ fn read_text(file: &Path) -> Result<String, CliError> {
         .map_err(|e| CliError::new(format!("{} cannot be read: {e}", file.display())))
 }
 
-/// Writes `FILE.tmp`, then renames it: a reader never sees half a file.
+/// Replaces `path` whole through the shared atomic writer: a reader never
+/// sees half a file, and a power cut leaves the old one or the new one.
 fn write_atomic(path: &Path, text: &str) -> Result<(), CliError> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let written = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, path));
-    written.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        CliError::new(format!("{} cannot be written: {e}", path.display()))
-    })
+    wedgelight_processing::capture::write_atomic(path, text.as_bytes())
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
 }
 
 fn import(
