@@ -341,9 +341,7 @@ fn clean_temporaries(dir: &Path) {
 /// saved frame, marking for retake any that does not verify.
 fn prepare(
     opts: &SessionOptions,
-    dome: &DomeRecord,
-    camera: &CameraRecord,
-    directions: &[[f64; 3]],
+    devices: &Devices,
     events: &mut dyn FnMut(Event),
 ) -> Result<(Manifest, usize), SessionError> {
     let out = &opts.out;
@@ -355,159 +353,19 @@ fn prepare(
         )));
     }
     if !has_manifest {
-        if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
-            return Err(folder_err(format!(
-                "{} exists and is not a capture folder; choose an empty or new --out",
-                out.display()
-            )));
-        }
-        std::fs::create_dir_all(out)
-            .map_err(|e| folder_err(format!("cannot create {}: {e}", out.display())))?;
-        let manifest = Manifest::new(
-            opts.subject,
-            dome.clone(),
-            camera.clone(),
-            directions,
-            opts.level,
-            opts.settle_ms,
-        );
-        return Ok((manifest, 0));
+        return new_capture(opts, devices).map(|m| (m, 0));
     }
     clean_temporaries(out);
     let mut m = Manifest::read(out).map_err(|e| folder_err(e.to_string()))?;
-    // Each difference is named with how to match it: the devices, or the
-    // settings (which `--resume` alone takes from the manifest).
-    let refuse = |what: String, fix: &str| {
-        folder_err(format!(
-            "cannot resume the capture in {}: {what}; {fix}",
-            out.display()
-        ))
+    let resume = Resume {
+        out,
+        manifest: &m,
+        opts,
     };
-    const SAME_SETTINGS: &str = "resume without setting flags, to take the capture's own";
-    if m.subject != opts.subject {
-        return Err(refuse(
-            format!(
-                "it is a {:?} capture, not a {:?} one",
-                m.subject, opts.subject
-            ),
-            "resume it with the command that began it (capture or calibrate)",
-        ));
-    }
-    if m.dome.led_count != dome.led_count || m.dome.model != dome.model {
-        return Err(refuse(
-            format!(
-                "it was taken with the dome {} ({} LEDs), and the dome now is {} ({} LEDs)",
-                m.dome.model, m.dome.led_count, dome.model, dome.led_count
-            ),
-            &format!("connect the dome it was taken with ({})", m.dome.spec),
-        ));
-    }
-    for (f, d) in m.frames.iter().zip(directions) {
-        let a = Vec3::new(
-            f.direction[0] as f32,
-            f.direction[1] as f32,
-            f.direction[2] as f32,
-        );
-        let b = Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32);
-        if wedgelight_processing::geometry::angle_deg(a, b) > 0.5 {
-            return Err(refuse(
-                format!("the dome reports another direction for LED {}", f.led),
-                &format!(
-                    "connect the dome it was taken with ({}), or recalibrate its geometry",
-                    m.dome.spec
-                ),
-            ));
-        }
-    }
-    let c = &m.camera;
-    if c.name != camera.name {
-        return Err(refuse(
-            format!(
-                "it was taken with the camera {} ({}), and the camera now is {}",
-                c.name, c.spec, camera.name
-            ),
-            &format!("connect the camera it was taken with ({})", c.spec),
-        ));
-    }
-    if (c.width, c.height) != (camera.width, camera.height) {
-        return Err(refuse(
-            format!(
-                "its frames are {}x{}, and the camera now gives {}x{}",
-                c.width, c.height, camera.width, camera.height
-            ),
-            "set the camera back to the resolution the capture began with",
-        ));
-    }
-    if (c.pixel_format.as_str(), c.bits) != (camera.pixel_format.as_str(), camera.bits) {
-        return Err(refuse(
-            format!(
-                "its frames are {} ({} bits), and the camera now gives {} ({} bits)",
-                c.pixel_format, c.bits, camera.pixel_format, camera.bits
-            ),
-            &format!("give --pixel-format {}, or {SAME_SETTINGS}", c.pixel_format),
-        ));
-    }
-    // When the same request now gives another value, no flag helps: the
-    // camera itself was changed (its shutter dial, its own gain setting).
-    let ms = |v: Option<f64>| v.map_or_else(|| "automatic".to_owned(), |v| format!("{v} ms"));
-    if c.exposure_ms_applied != camera.exposure_ms_applied {
-        let fix = if c.exposure_ms_requested == camera.exposure_ms_requested {
-            format!(
-                "set the camera back so that it applies {} (its exposure mode or shutter)",
-                ms(c.exposure_ms_applied)
-            )
-        } else {
-            let flag = c
-                .exposure_ms_requested
-                .map_or_else(|| "0".to_owned(), |v| v.to_string());
-            format!("give --exposure-ms {flag}, or {SAME_SETTINGS}")
-        };
-        return Err(refuse(
-            format!(
-                "it was exposed {}, and the camera now applies {}",
-                ms(c.exposure_ms_applied),
-                ms(camera.exposure_ms_applied)
-            ),
-            &fix,
-        ));
-    }
-    if (c.gain - camera.gain).abs() > 1e-9 {
-        let asked = c.gain_requested.unwrap_or(c.gain);
-        let fix = if camera.gain_requested == Some(asked) {
-            format!(
-                "set the camera's own gain back so that it applies {}",
-                c.gain
-            )
-        } else {
-            format!("give --gain {asked}, or {SAME_SETTINGS}")
-        };
-        return Err(refuse(
-            format!(
-                "it was taken at gain {}, and the camera now applies gain {}",
-                c.gain, camera.gain
-            ),
-            &fix,
-        ));
-    }
-    if c.f_number != camera.f_number {
-        let f = |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("f/{v}"));
-        let fix = match c.f_number_requested {
-            Some(v) if camera.f_number_requested != Some(v) => {
-                format!("give --f-number {v}, or {SAME_SETTINGS}")
-            }
-            _ => format!("set the lens back to {}", f(c.f_number)),
-        };
-        return Err(refuse(
-            format!(
-                "it was taken at aperture {}, and the lens is now at {}",
-                f(c.f_number),
-                f(camera.f_number)
-            ),
-            &fix,
-        ));
-    }
+    resume.check_dome(&devices.dome, &devices.directions)?;
+    resume.check_camera(&devices.camera)?;
     if m.level != opts.level {
-        return Err(refuse(
+        return Err(resume.refuse(
             format!(
                 "its LEDs were driven at level {}, not {}",
                 m.level, opts.level
@@ -516,9 +374,196 @@ fn prepare(
         ));
     }
     // The same devices: they may have been found at another port this time.
-    m.dome.spec.clone_from(&dome.spec);
-    m.camera.spec.clone_from(&camera.spec);
-    // Re-verify every saved frame, in parallel; retake those that fail.
+    m.dome.spec.clone_from(&devices.dome.spec);
+    m.camera.spec.clone_from(&devices.camera.spec);
+    let kept = reverify(&mut m, out, events);
+    Ok((m, kept))
+}
+
+/// A fresh manifest in a new or empty folder, every frame pending.
+fn new_capture(opts: &SessionOptions, devices: &Devices) -> Result<Manifest, SessionError> {
+    let out = &opts.out;
+    if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
+        return Err(folder_err(format!(
+            "{} exists and is not a capture folder; choose an empty or new --out",
+            out.display()
+        )));
+    }
+    std::fs::create_dir_all(out)
+        .map_err(|e| folder_err(format!("cannot create {}: {e}", out.display())))?;
+    Ok(Manifest::new(
+        opts.subject,
+        devices.dome.clone(),
+        devices.camera.clone(),
+        &devices.directions,
+        opts.level,
+        opts.settle_ms,
+    ))
+}
+
+/// How to resume with the capture's own settings, named in refusals.
+const SAME_SETTINGS: &str = "resume without setting flags, to take the capture's own";
+
+/// A capture to resume, checked against the devices and settings of now.
+/// Each difference is named with how to match it: the devices, or the
+/// settings (which `--resume` alone takes from the manifest).
+struct Resume<'a> {
+    out: &'a Path,
+    manifest: &'a Manifest,
+    opts: &'a SessionOptions,
+}
+
+impl Resume<'_> {
+    fn refuse(&self, what: String, fix: &str) -> SessionError {
+        folder_err(format!(
+            "cannot resume the capture in {}: {what}; {fix}",
+            self.out.display()
+        ))
+    }
+
+    /// The subject, the dome and its LEDs' directions.
+    fn check_dome(&self, dome: &DomeRecord, directions: &[[f64; 3]]) -> Result<(), SessionError> {
+        let m = self.manifest;
+        if m.subject != self.opts.subject {
+            return Err(self.refuse(
+                format!(
+                    "it is a {:?} capture, not a {:?} one",
+                    m.subject, self.opts.subject
+                ),
+                "resume it with the command that began it (capture or calibrate)",
+            ));
+        }
+        if m.dome.led_count != dome.led_count || m.dome.model != dome.model {
+            return Err(self.refuse(
+                format!(
+                    "it was taken with the dome {} ({} LEDs), and the dome now is {} ({} LEDs)",
+                    m.dome.model, m.dome.led_count, dome.model, dome.led_count
+                ),
+                &format!("connect the dome it was taken with ({})", m.dome.spec),
+            ));
+        }
+        for (f, d) in m.frames.iter().zip(directions) {
+            let a = Vec3::new(
+                f.direction[0] as f32,
+                f.direction[1] as f32,
+                f.direction[2] as f32,
+            );
+            let b = Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32);
+            if wedgelight_processing::geometry::angle_deg(a, b) > 0.5 {
+                return Err(self.refuse(
+                    format!("the dome reports another direction for LED {}", f.led),
+                    &format!(
+                        "connect the dome it was taken with ({}), or recalibrate its geometry",
+                        m.dome.spec
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The camera, its frames' size and format, exposure, gain and aperture.
+    fn check_camera(&self, camera: &CameraRecord) -> Result<(), SessionError> {
+        let c = &self.manifest.camera;
+        if c.name != camera.name {
+            return Err(self.refuse(
+                format!(
+                    "it was taken with the camera {} ({}), and the camera now is {}",
+                    c.name, c.spec, camera.name
+                ),
+                &format!("connect the camera it was taken with ({})", c.spec),
+            ));
+        }
+        if (c.width, c.height) != (camera.width, camera.height) {
+            return Err(self.refuse(
+                format!(
+                    "its frames are {}x{}, and the camera now gives {}x{}",
+                    c.width, c.height, camera.width, camera.height
+                ),
+                "set the camera back to the resolution the capture began with",
+            ));
+        }
+        if (c.pixel_format.as_str(), c.bits) != (camera.pixel_format.as_str(), camera.bits) {
+            return Err(self.refuse(
+                format!(
+                    "its frames are {} ({} bits), and the camera now gives {} ({} bits)",
+                    c.pixel_format, c.bits, camera.pixel_format, camera.bits
+                ),
+                &format!("give --pixel-format {}, or {SAME_SETTINGS}", c.pixel_format),
+            ));
+        }
+        self.check_exposure(camera)
+    }
+
+    /// Exposure, gain and aperture. When the same request now gives another
+    /// value, no flag helps: the camera itself was changed (its shutter
+    /// dial, its own gain setting).
+    fn check_exposure(&self, camera: &CameraRecord) -> Result<(), SessionError> {
+        let c = &self.manifest.camera;
+        let ms = |v: Option<f64>| v.map_or_else(|| "automatic".to_owned(), |v| format!("{v} ms"));
+        if c.exposure_ms_applied != camera.exposure_ms_applied {
+            let fix = if c.exposure_ms_requested == camera.exposure_ms_requested {
+                format!(
+                    "set the camera back so that it applies {} (its exposure mode or shutter)",
+                    ms(c.exposure_ms_applied)
+                )
+            } else {
+                let flag = c
+                    .exposure_ms_requested
+                    .map_or_else(|| "0".to_owned(), |v| v.to_string());
+                format!("give --exposure-ms {flag}, or {SAME_SETTINGS}")
+            };
+            return Err(self.refuse(
+                format!(
+                    "it was exposed {}, and the camera now applies {}",
+                    ms(c.exposure_ms_applied),
+                    ms(camera.exposure_ms_applied)
+                ),
+                &fix,
+            ));
+        }
+        if (c.gain - camera.gain).abs() > 1e-9 {
+            let asked = c.gain_requested.unwrap_or(c.gain);
+            let fix = if camera.gain_requested == Some(asked) {
+                format!(
+                    "set the camera's own gain back so that it applies {}",
+                    c.gain
+                )
+            } else {
+                format!("give --gain {asked}, or {SAME_SETTINGS}")
+            };
+            return Err(self.refuse(
+                format!(
+                    "it was taken at gain {}, and the camera now applies gain {}",
+                    c.gain, camera.gain
+                ),
+                &fix,
+            ));
+        }
+        if c.f_number != camera.f_number {
+            let f = |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("f/{v}"));
+            let fix = match c.f_number_requested {
+                Some(v) if camera.f_number_requested != Some(v) => {
+                    format!("give --f-number {v}, or {SAME_SETTINGS}")
+                }
+                _ => format!("set the lens back to {}", f(c.f_number)),
+            };
+            return Err(self.refuse(
+                format!(
+                    "it was taken at aperture {}, and the lens is now at {}",
+                    f(c.f_number),
+                    f(camera.f_number)
+                ),
+                &fix,
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Re-verifies every saved frame, in parallel, and marks those that fail
+/// for retaking; returns how many frames are kept.
+fn reverify(m: &mut Manifest, out: &Path, events: &mut dyn FnMut(Event)) -> usize {
     let saved: Vec<usize> = m
         .frames
         .iter()
@@ -544,7 +589,151 @@ fn prepare(
     if kept < m.frames.len() {
         m.state = CaptureState::InProgress;
     }
-    Ok((m, kept))
+    kept
+}
+
+/// The devices as the manifest records them, read once at the start.
+struct Devices {
+    directions: Vec<[f64; 3]>,
+    dome: DomeRecord,
+    camera: CameraRecord,
+}
+
+impl Devices {
+    /// Asks the dome and the camera who they are, and configures the camera.
+    fn open<C, D>(camera: &mut C, dome: &mut D, opts: &SessionOptions) -> Result<Self, SessionError>
+    where
+        C: Camera<Error = DeviceError> + ?Sized,
+        D: Dome<Error = DeviceError> + ?Sized,
+    {
+        let setup = |e: DeviceError| device_error(&e, &opts.out, 0, 0);
+        let identity = dome.identity().map_err(setup)?;
+        let directions = dome.directions().map_err(setup)?;
+        let caps = camera.capabilities().map_err(setup)?;
+        let applied = camera
+            .configure(&CameraSettings {
+                exposure_ms: opts.exposure_ms,
+                gain: opts.gain,
+                pixel_format: opts.pixel_format,
+                f_number: opts.f_number,
+            })
+            .map_err(|e| SessionError {
+                kind: Some(e.kind),
+                aborted: false,
+                message: format!("{e}"),
+            })?;
+        // Near-light geometry, when the dome knows where its LEDs are and the
+        // camera the width of its field.
+        let geometry = match (
+            dome.positions_mm().map_err(setup)?,
+            camera.field_width_mm().map_err(setup)?,
+        ) {
+            (Some(p), Some(w)) if p.len() == identity.led_count && w > 0.0 => {
+                Some(wedgelight_processing::dome::NearGeometry {
+                    leds_mm: p
+                        .iter()
+                        .map(|q| Vec3::new(q[0] as f32, q[1] as f32, q[2] as f32))
+                        .collect(),
+                    image_width_mm: w,
+                })
+            }
+            _ => None,
+        };
+        let dome = DomeRecord {
+            spec: opts.dome_spec.clone(),
+            model: identity.model.clone(),
+            firmware: identity.firmware.clone(),
+            led_count: identity.led_count,
+            geometry,
+        };
+        let camera = CameraRecord {
+            spec: opts.camera_spec.clone(),
+            name: caps.name.clone(),
+            width: applied.width,
+            height: applied.height,
+            pixel_format: applied.pixel_format.name().to_owned(),
+            bits: applied.bits,
+            exposure_ms_requested: opts.exposure_ms,
+            exposure_ms_applied: applied.exposure_ms,
+            auto_exposure: applied.auto_exposure,
+            gain: applied.gain,
+            gain_requested: Some(opts.gain),
+            f_number: applied.f_number,
+            f_number_requested: opts.f_number,
+            // Sensor-linear for most cameras; sRGB for webcams. Recorded, so
+            // that processing guesses nothing.
+            transfer: Some(caps.transfer.name().to_owned()),
+        };
+        Ok(Self {
+            directions,
+            dome,
+            camera,
+        })
+    }
+}
+
+/// The calibration to record with the capture, checked against the dome's
+/// LEDs before anything is written: a wrong one must leave no folder behind.
+fn check_calibration(
+    opts: &SessionOptions,
+    directions: &[[f64; 3]],
+    events: &mut dyn FnMut(Event),
+) -> Result<Option<LightCalibration>, SessionError> {
+    let Some(path) = &opts.calibration else {
+        return Ok(None);
+    };
+    let cal = LightCalibration::load(path).map_err(|e| folder_err(e.to_string()))?;
+    let dirs: Vec<Vec3> = directions
+        .iter()
+        .map(|d| Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32))
+        .collect();
+    let matched = cal.match_lights(&dirs);
+    let used = matched.iter().flatten().count();
+    if used < cal.lights.len() {
+        return Err(folder_err(format!(
+            "calibration {} has {} lights and only {used} match this dome's LEDs (within 1 degree); it belongs to another dome",
+            path.display(),
+            cal.lights.len()
+        )));
+    }
+    let missing: Vec<usize> = matched
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| m.is_none())
+        .map(|(i, _)| i)
+        .collect();
+    if !missing.is_empty() {
+        events(Event::Warning(format!(
+            "calibration {} has no entry for LEDs {missing:?} (they failed during calibration); processing will leave them out",
+            path.display()
+        )));
+    }
+    Ok(Some(cal))
+}
+
+/// Copies the calibration into the capture (it travels with it), adds the
+/// metadata, and saves the manifest before the first frame.
+fn record_start(
+    manifest: &mut Manifest,
+    opts: &SessionOptions,
+    calibration: Option<&LightCalibration>,
+) -> Result<(), SessionError> {
+    let out = &opts.out;
+    if let (Some(path), Some(cal)) = (&opts.calibration, calibration) {
+        let text = cal.to_json();
+        let copy = out.join(capture::CALIBRATION_NAME);
+        capture::write_atomic(&copy, text.as_bytes())
+            .map_err(|e| folder_err(format!("cannot write {}: {e}", copy.display())))?;
+        manifest.calibration = Some(CalibrationRecord {
+            source: path.display().to_string(),
+            file: capture::CALIBRATION_NAME.into(),
+            sha256: capture::sha256_hex(text.as_bytes()),
+        });
+    }
+    manifest.metadata.extend(opts.metadata.clone());
+    manifest
+        .write(out)
+        .map_err(|e| folder_err(format!("cannot save the manifest: {e}")))
 }
 
 /// Runs a capture session against any dome and camera.
@@ -560,118 +749,10 @@ where
     D: Dome<Error = DeviceError> + ?Sized,
 {
     let t0 = Instant::now();
-    let out = opts.out.clone();
-    let setup = |e: DeviceError| device_error(&e, &out, 0, 0);
-    let identity = dome.identity().map_err(setup)?;
-    let directions = dome.directions().map_err(setup)?;
-    let caps = camera.capabilities().map_err(setup)?;
-    let applied = camera
-        .configure(&CameraSettings {
-            exposure_ms: opts.exposure_ms,
-            gain: opts.gain,
-            pixel_format: opts.pixel_format,
-            f_number: opts.f_number,
-        })
-        .map_err(|e| SessionError {
-            kind: Some(e.kind),
-            aborted: false,
-            message: format!("{e}"),
-        })?;
-    // Near-light geometry, when the dome knows where its LEDs are and the
-    // camera the width of its field.
-    let geometry = match (
-        dome.positions_mm().map_err(setup)?,
-        camera.field_width_mm().map_err(setup)?,
-    ) {
-        (Some(p), Some(w)) if p.len() == identity.led_count && w > 0.0 => {
-            Some(wedgelight_processing::dome::NearGeometry {
-                leds_mm: p
-                    .iter()
-                    .map(|q| Vec3::new(q[0] as f32, q[1] as f32, q[2] as f32))
-                    .collect(),
-                image_width_mm: w,
-            })
-        }
-        _ => None,
-    };
-    let dome_rec = DomeRecord {
-        spec: opts.dome_spec.clone(),
-        model: identity.model.clone(),
-        firmware: identity.firmware.clone(),
-        led_count: identity.led_count,
-        geometry,
-    };
-    let camera_rec = CameraRecord {
-        spec: opts.camera_spec.clone(),
-        name: caps.name.clone(),
-        width: applied.width,
-        height: applied.height,
-        pixel_format: applied.pixel_format.name().to_owned(),
-        bits: applied.bits,
-        exposure_ms_requested: opts.exposure_ms,
-        exposure_ms_applied: applied.exposure_ms,
-        auto_exposure: applied.auto_exposure,
-        gain: applied.gain,
-        gain_requested: Some(opts.gain),
-        f_number: applied.f_number,
-        f_number_requested: opts.f_number,
-        // Sensor-linear for most cameras; sRGB for webcams. Recorded, so
-        // that processing guesses nothing.
-        transfer: Some(caps.transfer.name().to_owned()),
-    };
-    // A calibration to record is checked before anything is written: a
-    // wrong one must leave no folder behind.
-    let calibration = match &opts.calibration {
-        None => None,
-        Some(path) => {
-            let cal = LightCalibration::load(path).map_err(|e| folder_err(e.to_string()))?;
-            let dirs: Vec<Vec3> = directions
-                .iter()
-                .map(|d| Vec3::new(d[0] as f32, d[1] as f32, d[2] as f32))
-                .collect();
-            let matched = cal.match_lights(&dirs);
-            let used = matched.iter().flatten().count();
-            if used < cal.lights.len() {
-                return Err(folder_err(format!(
-                "calibration {} has {} lights and only {used} match this dome's LEDs (within 1 degree); it belongs to another dome",
-                path.display(),
-                cal.lights.len()
-            )));
-            }
-            let missing: Vec<usize> = matched
-                .iter()
-                .enumerate()
-                .filter(|(_, m)| m.is_none())
-                .map(|(i, _)| i)
-                .collect();
-            if !missing.is_empty() {
-                events(Event::Warning(format!(
-                "calibration {} has no entry for LEDs {missing:?} (they failed during calibration); processing will leave them out",
-                path.display()
-            )));
-            }
-            Some(cal)
-        }
-    };
-    let (mut manifest, kept) = prepare(opts, &dome_rec, &camera_rec, &directions, events)?;
-
-    // The calibration travels with the capture.
-    if let (Some(path), Some(cal)) = (&opts.calibration, &calibration) {
-        let text = cal.to_json();
-        let copy = out.join(capture::CALIBRATION_NAME);
-        capture::write_atomic(&copy, text.as_bytes())
-            .map_err(|e| folder_err(format!("cannot write {}: {e}", copy.display())))?;
-        manifest.calibration = Some(CalibrationRecord {
-            source: path.display().to_string(),
-            file: capture::CALIBRATION_NAME.into(),
-            sha256: capture::sha256_hex(text.as_bytes()),
-        });
-    }
-    manifest.metadata.extend(opts.metadata.clone());
-    manifest
-        .write(&out)
-        .map_err(|e| folder_err(format!("cannot save the manifest: {e}")))?;
-
+    let devices = Devices::open(camera, dome, opts)?;
+    let calibration = check_calibration(opts, &devices.directions, events)?;
+    let (mut manifest, kept) = prepare(opts, &devices, events)?;
+    record_start(&mut manifest, opts, calibration.as_ref())?;
     let total = manifest.frames.len();
     let pending: Vec<usize> = manifest
         .frames
@@ -680,131 +761,244 @@ where
         .map(|f| f.led)
         .collect();
     events(Event::Started { total, done: kept });
-
+    let mut leds = LedLoop {
+        opts,
+        control,
+        tally: Tally {
+            total,
+            kept,
+            done: kept,
+            taken: 0,
+            sent: 0,
+            t_loop: Instant::now(),
+        },
+        dark_mean: 0.0,
+        lit_signals: Vec::new(),
+        warnings: Vec::new(),
+    };
     // A dark frame first: the reference for spotting LEDs that give no light.
-    let dark_mean = if pending.is_empty() {
-        0.0
-    } else {
-        dome.all_off()
-            .map_err(|e| device_error(&e, &out, kept, total))?;
+    if !pending.is_empty() {
+        leds.dark_mean = leds
+            .dark_frame(camera, dome, events)
+            .map_err(|e| device_error(&e, &opts.out, kept, total))?;
+    }
+    leds.lit_signals = manifest
+        .frames
+        .iter()
+        .filter(|f| f.state == FrameState::Ok)
+        .filter_map(|f| f.mean_level.map(|m| m - leds.dark_mean))
+        .collect();
+    let writer = FrameWriter::start(&opts.out, manifest)?;
+    leds.tally.t_loop = Instant::now();
+    let outcome = leds.run(camera, dome, &writer, &pending, events);
+    let manifest = leds.finish(writer, outcome, events)?;
+    complete(manifest, leds, t0)
+}
+
+/// Frames counted as the writer acknowledges them.
+struct Tally {
+    total: usize,
+    /// Frames kept from before (verified).
+    kept: usize,
+    /// Complete, of `total`.
+    done: usize,
+    /// Saved in this run.
+    taken: usize,
+    /// Handed to the writer in this run.
+    sent: usize,
+    /// When the LED loop began, for the ETA.
+    t_loop: Instant,
+}
+
+impl Tally {
+    /// Counts one acknowledgement of the writer and reports the frame saved.
+    fn ack(&mut self, ack: Ack, events: &mut dyn FnMut(Event)) -> Result<(), SessionError> {
+        let (led, state) = ack.map_err(folder_err)?;
+        self.done += 1;
+        self.taken += 1;
+        let per_frame = self.t_loop.elapsed().as_secs_f64() / self.taken as f64;
+        let eta_s = Some(per_frame * (self.total - self.done) as f64);
+        events(Event::Saved {
+            led,
+            state,
+            done: self.done,
+            total: self.total,
+            eta_s,
+        });
+        Ok(())
+    }
+}
+
+/// The writer thread and its two queues: frames in (bounded, so that a
+/// slow disk holds the capture back rather than filling memory), answers out.
+struct FrameWriter {
+    jobs: mpsc::SyncSender<Job>,
+    acks: mpsc::Receiver<Ack>,
+    thread: std::thread::JoinHandle<Manifest>,
+}
+
+impl FrameWriter {
+    fn start(out: &Path, manifest: Manifest) -> Result<Self, SessionError> {
+        let (job_tx, job_rx) = mpsc::sync_channel::<Job>(4);
+        let (ack_tx, ack_rx) = mpsc::channel::<Ack>();
+        let dir = out.to_path_buf();
+        let thread = std::thread::Builder::new()
+            .name("capture-writer".into())
+            .spawn(move || writer(&dir, manifest, job_rx, ack_tx))
+            .map_err(|e| folder_err(format!("cannot start the frame writer: {e}")))?;
+        Ok(Self {
+            jobs: job_tx,
+            acks: ack_rx,
+            thread,
+        })
+    }
+}
+
+/// The LED loop's state between its steps.
+struct LedLoop<'a> {
+    opts: &'a SessionOptions,
+    control: &'a Control,
+    tally: Tally,
+    /// Mean of the dark frame, fraction of full scale.
+    dark_mean: f64,
+    /// Signals above the dark frame of the lit frames so far.
+    lit_signals: Vec<f64>,
+    warnings: Vec<String>,
+}
+
+/// What one LED's turn came to.
+enum Turn {
+    /// Handed to the writer.
+    Sent,
+    /// The writer has stopped (it failed; its answer says why).
+    WriterGone,
+}
+
+impl LedLoop<'_> {
+    /// The dark frame's mean level, with every LED off.
+    fn dark_frame<C, D>(
+        &self,
+        camera: &mut C,
+        dome: &mut D,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<f64, DeviceError>
+    where
+        C: Camera<Error = DeviceError> + ?Sized,
+        D: Dome<Error = DeviceError> + ?Sized,
+    {
+        dome.all_off()?;
         let dark = CaptureRequest {
             led: None,
             level: 0,
         };
-        take_frame(
+        let frame = take_frame(
             camera,
             &dark,
-            opts.frame_attempts,
-            &opts.camera_spec,
-            control,
+            self.opts.frame_attempts,
+            &self.opts.camera_spec,
+            self.control,
             &mut |w| {
                 events(Event::Warning(w));
             },
-        )
-        .map_err(|e| device_error(&e, &out, kept, total))?
-        .mean_fraction()
-    };
-    let mut lit_signals: Vec<f64> = manifest
-        .frames
-        .iter()
-        .filter(|f| f.state == FrameState::Ok)
-        .filter_map(|f| f.mean_level.map(|m| m - dark_mean))
-        .collect();
+        )?;
+        Ok(frame.mean_fraction())
+    }
 
-    let (job_tx, job_rx) = mpsc::sync_channel::<Job>(4);
-    let (ack_tx, ack_rx) = mpsc::channel::<Ack>();
-    let dir = out.clone();
-    let writer_thread = std::thread::Builder::new()
-        .name("capture-writer".into())
-        .spawn(move || writer(&dir, manifest, job_rx, ack_tx))
-        .map_err(|e| folder_err(format!("cannot start the frame writer: {e}")))?;
-
-    let mut done = kept;
-    let mut taken = 0usize;
-    let mut sent = 0usize;
-    let t_loop = Instant::now();
-    let mut outcome: Result<(), Stop> = Ok(());
-    let mut warnings = Vec::new();
-    let handle_ack = |ack: Ack,
-                      done: &mut usize,
-                      taken: &mut usize,
-                      events: &mut dyn FnMut(Event)|
-     -> Result<(), SessionError> {
-        let (led, state) = ack.map_err(folder_err)?;
-        *done += 1;
-        *taken += 1;
-        let per_frame = t_loop.elapsed().as_secs_f64() / *taken as f64;
-        let eta_s = Some(per_frame * (total - *done) as f64);
-        events(Event::Saved {
-            led,
-            state,
-            done: *done,
-            total,
-            eta_s,
-        });
+    /// Every pending LED in turn, until one fails, the writer stops or the
+    /// session is aborted.
+    fn run<C, D>(
+        &mut self,
+        camera: &mut C,
+        dome: &mut D,
+        writer: &FrameWriter,
+        pending: &[usize],
+        events: &mut dyn FnMut(Event),
+    ) -> Result<(), Stop>
+    where
+        C: Camera<Error = DeviceError> + ?Sized,
+        D: Dome<Error = DeviceError> + ?Sized,
+    {
+        for &led in pending {
+            // Acknowledge what the writer has finished.
+            while let Ok(ack) = writer.acks.try_recv() {
+                self.tally.ack(ack, events).map_err(Stop::Session)?;
+            }
+            if self.control.is_paused() {
+                self.pause(writer, events).map_err(Stop::Session)?;
+            }
+            if self.control.is_aborted() {
+                return Err(Stop::Aborted);
+            }
+            match self.one_led(camera, dome, writer, led, events)? {
+                Turn::Sent => self.tally.sent += 1,
+                Turn::WriterGone => break,
+            }
+        }
         Ok(())
-    };
+    }
 
-    'leds: for &led in &pending {
-        // Acknowledge what the writer has finished.
-        while let Ok(ack) = ack_rx.try_recv() {
-            if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
-                outcome = Err(Stop::Session(e));
-                break 'leds;
-            }
+    /// Paused means everything taken so far is saved: waits for the writer,
+    /// then for the resume (or an abort).
+    fn pause(
+        &mut self,
+        writer: &FrameWriter,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<(), SessionError> {
+        while self.tally.taken < self.tally.sent {
+            let Ok(ack) = writer.acks.recv() else { break };
+            self.tally.ack(ack, events)?;
         }
-        if control.is_paused() {
-            // Paused means everything taken so far is saved.
-            while taken < sent {
-                let Ok(ack) = ack_rx.recv() else { break };
-                if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
-                    outcome = Err(Stop::Session(e));
-                    break 'leds;
-                }
-            }
-            events(Event::Paused);
-            while control.is_paused() && !control.is_aborted() {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            events(Event::Resumed);
+        events(Event::Paused);
+        while self.control.is_paused() && !self.control.is_aborted() {
+            std::thread::sleep(Duration::from_millis(20));
         }
-        if control.is_aborted() {
-            outcome = Err(Stop::Aborted);
-            break;
-        }
-        match dome.light(led, opts.level) {
+        events(Event::Resumed);
+        Ok(())
+    }
+
+    /// Light, settle, capture, switch off, and hand the frame to the writer.
+    fn one_led<C, D>(
+        &mut self,
+        camera: &mut C,
+        dome: &mut D,
+        writer: &FrameWriter,
+        led: usize,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<Turn, Stop>
+    where
+        C: Camera<Error = DeviceError> + ?Sized,
+        D: Dome<Error = DeviceError> + ?Sized,
+    {
+        match dome.light(led, self.opts.level) {
             Ok(()) => {}
             Err(e) if e.led_fault.is_some() => {
                 let note = e.message.clone();
-                warnings.push(format!("LED {led} is faulty and was skipped ({note})"));
+                self.warnings
+                    .push(format!("LED {led} is faulty and was skipped ({note})"));
                 events(Event::Warning(format!(
                     "LED {led} is faulty and was skipped"
                 )));
-                if job_tx.send(Job::Faulty { led, note }).is_err() {
-                    break;
-                }
-                sent += 1;
-                continue;
+                return Ok(match writer.jobs.send(Job::Faulty { led, note }) {
+                    Ok(()) => Turn::Sent,
+                    Err(_) => Turn::WriterGone,
+                });
             }
-            Err(e) => {
-                outcome = Err(Stop::Device(e));
-                break;
-            }
+            Err(e) => return Err(Stop::Device(e)),
         }
         events(Event::Lit { led });
-        if opts.settle_ms > 0 {
-            std::thread::sleep(Duration::from_millis(opts.settle_ms));
+        if self.opts.settle_ms > 0 {
+            std::thread::sleep(Duration::from_millis(self.opts.settle_ms));
         }
         let request = CaptureRequest {
             led: Some(led),
-            level: opts.level,
+            level: self.opts.level,
         };
         let frame = take_frame(
             camera,
             &request,
-            opts.frame_attempts,
-            &opts.camera_spec,
-            control,
+            self.opts.frame_attempts,
+            &self.opts.camera_spec,
+            self.control,
             &mut |w| {
                 events(Event::Warning(w));
             },
@@ -812,28 +1006,29 @@ where
         let off = dome.all_off();
         let frame = match frame {
             Ok(f) => f,
-            Err(_) if control.is_aborted() => {
-                outcome = Err(Stop::Aborted);
-                break;
-            }
-            Err(e) => {
-                outcome = Err(Stop::Device(e));
-                break;
-            }
+            Err(_) if self.control.is_aborted() => return Err(Stop::Aborted),
+            Err(e) => return Err(Stop::Device(e)),
         };
-        if let Err(e) = off {
-            outcome = Err(Stop::Device(e));
-            break;
-        }
+        off.map_err(Stop::Device)?;
+        let job = self.judge(led, frame, events);
+        Ok(match writer.jobs.send(job) {
+            Ok(()) => Turn::Sent,
+            Err(_) => Turn::WriterGone,
+        })
+    }
+
+    /// Ok, or dark when the LED gave no light: its signal above the dark
+    /// frame against the typical lit frame's.
+    fn judge(&mut self, led: usize, frame: Frame, events: &mut dyn FnMut(Event)) -> Job {
         let mean_level = frame.mean_fraction();
-        let signal = mean_level - dark_mean;
-        let typical = median(&lit_signals);
+        let signal = mean_level - self.dark_mean;
+        let typical = median(&self.lit_signals);
         let is_dark = match typical {
-            Some(t) if lit_signals.len() >= 3 => signal < DARK_SHARE * t,
+            Some(t) if self.lit_signals.len() >= 3 => signal < DARK_SHARE * t,
             _ => signal < DARK_FLOOR,
         };
         let (state, note) = if is_dark {
-            warnings.push(format!("LED {led} gave no light (its frame is as dark as the dark frame); it is left out of processing"));
+            self.warnings.push(format!("LED {led} gave no light (its frame is as dark as the dark frame); it is left out of processing"));
             events(Event::Warning(format!("LED {led} gave no light")));
             (
                 FrameState::Dark,
@@ -842,55 +1037,71 @@ where
                 )),
             )
         } else {
-            lit_signals.push(signal);
+            self.lit_signals.push(signal);
             (FrameState::Ok, None)
         };
-        if job_tx
-            .send(Job::Frame {
-                led,
-                frame,
-                mean_level,
-                state,
-                note,
-            })
-            .is_err()
-        {
-            break;
+        Job::Frame {
+            led,
+            frame,
+            mean_level,
+            state,
+            note,
         }
-        sent += 1;
     }
-    drop(job_tx);
-    // The writer finishes what it was given, even after a failure.
-    let joined = writer_thread.join();
-    for ack in ack_rx.try_iter() {
-        if let Err(e) = handle_ack(ack, &mut done, &mut taken, events) {
-            if outcome.is_ok() {
-                outcome = Err(Stop::Session(e));
+
+    /// Lets the writer finish what it was given (even after a failure),
+    /// counts its last answers, and turns how the loop stopped into the
+    /// session's error.
+    fn finish(
+        &mut self,
+        writer: FrameWriter,
+        mut outcome: Result<(), Stop>,
+        events: &mut dyn FnMut(Event),
+    ) -> Result<Manifest, SessionError> {
+        let FrameWriter { jobs, acks, thread } = writer;
+        drop(jobs);
+        let joined = thread.join();
+        for ack in acks.try_iter() {
+            if let Err(e) = self.tally.ack(ack, events) {
+                if outcome.is_ok() {
+                    outcome = Err(Stop::Session(e));
+                }
             }
         }
-    }
-    let Ok(mut manifest) = joined else {
-        return Err(folder_err(format!(
-            "the frame writer failed; the frames saved so far in {} are intact; run the same command with --resume",
-            out.display()
-        )));
-    };
-    // Counted now that the writer has saved everything it was handed.
-    match outcome {
-        Ok(()) => {}
-        Err(Stop::Device(e)) => return Err(device_error(&e, &out, done, total)),
-        Err(Stop::Session(e)) => return Err(e),
-        Err(Stop::Aborted) => {
-            return Err(SessionError {
+        let out = &self.opts.out;
+        let Ok(manifest) = joined else {
+            return Err(folder_err(format!(
+                "the frame writer failed; the frames saved so far in {} are intact; run the same command with --resume",
+                out.display()
+            )));
+        };
+        // Counted now that the writer has saved everything it was handed.
+        let (done, total) = (self.tally.done, self.tally.total);
+        match outcome {
+            Ok(()) => Ok(manifest),
+            Err(Stop::Device(e)) => Err(device_error(&e, out, done, total)),
+            Err(Stop::Session(e)) => Err(e),
+            Err(Stop::Aborted) => Err(SessionError {
                 kind: None,
                 aborted: true,
                 message: format!(
                     "the capture was aborted; {done} of {total} frames are saved in {}; run the same command with --resume to finish it",
                     out.display()
                 ),
-            })
+            }),
         }
     }
+}
+
+/// Marks a capture with every frame taken complete and writes its light
+/// file; refuses one with frames still missing.
+fn complete(
+    mut manifest: Manifest,
+    leds: LedLoop<'_>,
+    t0: Instant,
+) -> Result<Summary, SessionError> {
+    let out = &leds.opts.out;
+    let mut warnings = leds.warnings;
     let (ok, _, _, left) = manifest.counts();
     if left > 0 {
         return Err(folder_err(format!(
@@ -900,33 +1111,31 @@ where
     }
     manifest.state = CaptureState::Complete;
     manifest
-        .write_lp(&out)
+        .write_lp(out)
         .map_err(|e| folder_err(e.to_string()))?;
     manifest
-        .write(&out)
+        .write(out)
         .map_err(|e| folder_err(format!("cannot save the manifest: {e}")))?;
     if ok < 3 {
         warnings.push(format!(
             "only {ok} LEDs gave usable frames; photometric stereo needs at least 3"
         ));
     }
+    let leds_in = |state: FrameState| -> Vec<usize> {
+        manifest
+            .frames
+            .iter()
+            .filter(|f| f.state == state)
+            .map(|f| f.led)
+            .collect()
+    };
     Ok(Summary {
         folder: out.clone(),
-        total,
-        taken,
-        kept,
-        dark_leds: manifest
-            .frames
-            .iter()
-            .filter(|f| f.state == FrameState::Dark)
-            .map(|f| f.led)
-            .collect(),
-        faulty_leds: manifest
-            .frames
-            .iter()
-            .filter(|f| f.state == FrameState::Faulty)
-            .map(|f| f.led)
-            .collect(),
+        total: leds.tally.total,
+        taken: leds.tally.taken,
+        kept: leds.tally.kept,
+        dark_leds: leds_in(FrameState::Dark),
+        faulty_leds: leds_in(FrameState::Faulty),
         warnings,
         elapsed_s: t0.elapsed().as_secs_f64(),
     })

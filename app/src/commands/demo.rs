@@ -222,7 +222,7 @@ fn write_ground_truth(dir: &Path, t: &VirtualTablet, lights: &[SimLight]) -> Res
     let rgb: Vec<[f32; 3]> = lights.iter().map(|l| l.rgb).collect();
     let text = wedgelight_processing::calibration::intensities_text(&rgb);
     let p = dir.join("light_intensities.txt");
-    std::fs::write(&p, text)
+    wedgelight_processing::capture::write_atomic(&p, text.as_bytes())
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))
 }
 
@@ -241,56 +241,48 @@ fn clear_previous(dir: &Path) -> Result<(), CliError> {
         .map_err(|e| CliError::new(format!("cannot clear {}: {e}", dir.display())))
 }
 
-pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
-    if args.lights < 3 {
-        return Err(CliError::usage("the demo needs at least 3 lights"));
-    }
-    if args.width < 16 || args.height < 16 {
-        return Err(CliError::usage(
-            "the demo needs images of at least 16x16 pixels",
-        ));
-    }
-    let say = |s: String| {
-        if !args.quiet {
-            eprintln!("{s}");
-        }
-    };
-    let out = &args.out;
-    let dome_spec = if args.lights == 256 {
-        "mock".to_owned()
-    } else {
-        format!("mock,leds={}", args.lights)
-    };
-    let camera_spec = format!("mock:{}x{},seed={}", args.width, args.height, args.seed);
-    let pixel_format = match args.depth {
-        SampleDepth::U8 => PixelFormat::Rgb8,
-        _ => PixelFormat::Rgb16,
-    };
-    say(format!(
-        "Simulated bench: dome `{dome_spec}` ({} LEDs), camera `{camera_spec}` ({}).",
-        args.lights,
-        pixel_format.name()
-    ));
-    let white_dir = out.join("white");
-    let capture_dir = out.join("capture");
-    let truth_dir = out.join("ground_truth");
-    let cal_path = out.join("calibration.json");
-    clear_previous(&white_dir)?;
-    clear_previous(&capture_dir)?;
-    std::fs::create_dir_all(out)
-        .map_err(|e| CliError::new(format!("folder {} cannot be created: {e}", out.display())))?;
+/// The simulated bench the demo captures with: the devices' specs.
+struct Bench {
+    dome_spec: String,
+    camera_spec: String,
+    pixel_format: PixelFormat,
+}
 
-    let session_args = |dir: &Path, subject: Subject| SessionOptions {
-        out: dir.to_path_buf(),
-        subject,
-        pixel_format: Some(pixel_format),
-        dome_spec: dome_spec.clone(),
-        camera_spec: camera_spec.clone(),
-        ..SessionOptions::default()
-    };
-    let bar = Bar::new(args.quiet);
-    let run_session = |opts: &SessionOptions, stage: &str| -> Result<(), CliError> {
-        let mut devices = open_devices(&dome_spec, &camera_spec, hal_subject(opts.subject))?;
+impl Bench {
+    fn new(args: &DemoArgs) -> Self {
+        Self {
+            dome_spec: if args.lights == 256 {
+                "mock".to_owned()
+            } else {
+                format!("mock,leds={}", args.lights)
+            },
+            camera_spec: format!("mock:{}x{},seed={}", args.width, args.height, args.seed),
+            pixel_format: match args.depth {
+                SampleDepth::U8 => PixelFormat::Rgb8,
+                _ => PixelFormat::Rgb16,
+            },
+        }
+    }
+
+    /// A session of `subject` into `dir` on this bench.
+    fn session(&self, dir: &Path, subject: Subject) -> SessionOptions {
+        SessionOptions {
+            out: dir.to_path_buf(),
+            subject,
+            pixel_format: Some(self.pixel_format),
+            dome_spec: self.dome_spec.clone(),
+            camera_spec: self.camera_spec.clone(),
+            ..SessionOptions::default()
+        }
+    }
+
+    /// Runs one capture session, its progress on `bar` under `stage`.
+    fn capture(&self, opts: &SessionOptions, stage: &str, bar: &Bar) -> Result<(), CliError> {
+        let mut devices = open_devices(
+            &self.dome_spec,
+            &self.camera_spec,
+            hal_subject(opts.subject),
+        )?;
         let mut events = |e: Event| match e {
             Event::Started { total, done } | Event::Saved { done, total, .. } => {
                 bar.update(stage, done, total)
@@ -307,57 +299,157 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         )?;
         bar.finish();
         Ok(())
+    }
+}
+
+/// Where the demo puts each part, inside `--out`.
+struct Folders {
+    white: PathBuf,
+    capture: PathBuf,
+    truth: PathBuf,
+    calibration: PathBuf,
+    results: PathBuf,
+    results_l2: PathBuf,
+    relit: PathBuf,
+    accuracy: PathBuf,
+}
+
+impl Folders {
+    fn new(out: &Path) -> Self {
+        Self {
+            white: out.join("white"),
+            capture: out.join("capture"),
+            truth: out.join("ground_truth"),
+            calibration: out.join("calibration.json"),
+            results: out.join("results"),
+            results_l2: out.join("results-ps-l2"),
+            relit: out.join("relit"),
+            accuracy: out.join("accuracy.json"),
+        }
+    }
+}
+
+/// The demo's two results, from the robust and the least-squares solver.
+struct Processed {
+    robust: pipeline::Outcome,
+    l2: pipeline::Outcome,
+}
+
+pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
+    if args.lights < 3 {
+        return Err(CliError::usage("the demo needs at least 3 lights"));
+    }
+    if args.width < 16 || args.height < 16 {
+        return Err(CliError::usage(
+            "the demo needs images of at least 16x16 pixels",
+        ));
+    }
+    let say = |s: String| {
+        if !args.quiet {
+            eprintln!("{s}");
+        }
     };
-
-    say("1. White-sheet calibration: the sheet under every LED...".to_owned());
-    run_session(
-        &session_args(&white_dir, Subject::WhiteSheet),
-        "white sheet",
-    )?;
-    let cal = super::capture::calibration_from_folder(&white_dir, true, args.quiet)?;
-    wedgelight_processing::capture::write_atomic(&cal_path, cal.to_json().as_bytes())
-        .map_err(|e| CliError::new(format!("cannot write {}: {e}", cal_path.display())))?;
+    let bench = Bench::new(args);
     say(format!(
-        "   calibration of {} LEDs: {}",
-        cal.lights.len(),
-        cal_path.display()
+        "Simulated bench: dome `{}` ({} LEDs), camera `{}` ({}).",
+        bench.dome_spec,
+        args.lights,
+        bench.camera_spec,
+        bench.pixel_format.name()
     ));
-
+    let folders = Folders::new(&args.out);
+    clear_previous(&folders.white)?;
+    clear_previous(&folders.capture)?;
+    std::fs::create_dir_all(&args.out).map_err(|e| {
+        CliError::new(format!(
+            "folder {} cannot be created: {e}",
+            args.out.display()
+        ))
+    })?;
+    let bar = Bar::new(args.quiet);
+    say("1. White-sheet calibration: the sheet under every LED...".to_owned());
+    let lights = calibrate(&bench, &folders, &bar, args.quiet)?;
+    say(format!(
+        "   calibration of {lights} LEDs: {}",
+        folders.calibration.display()
+    ));
     say("2. Capture: the tablet under every LED...".to_owned());
-    let mut capture_opts = session_args(&capture_dir, Subject::Tablet);
-    capture_opts.calibration = Some(cal_path.clone());
+    capture_tablet(&bench, &folders, &bar)?;
+    say(format!("   capture folder: {}", folders.capture.display()));
+    let scene = ground_truth(&folders, args)?;
+    let processed = process(&folders, args.quiet, &say)?;
+    let report = accuracy_report(&folders, &processed, &scene.tablet);
+    let relit = relight_views(&folders)?;
+    let json = serde_json::to_string_pretty(&report).unwrap_or_default();
+    wedgelight_processing::capture::write_atomic(&folders.accuracy, json.as_bytes()).map_err(
+        |e| {
+            CliError::new(format!(
+                "{} cannot be written: {e}",
+                folders.accuracy.display()
+            ))
+        },
+    )?;
+    print_summary(&report, &processed, &relit, &folders.accuracy);
+    Ok(report)
+}
+
+/// Step 1: the white sheet under every LED, and the calibration made from
+/// it; returns how many LEDs it calibrates.
+fn calibrate(bench: &Bench, folders: &Folders, bar: &Bar, quiet: bool) -> Result<usize, CliError> {
+    bench.capture(
+        &bench.session(&folders.white, Subject::WhiteSheet),
+        "white sheet",
+        bar,
+    )?;
+    let cal = super::capture::calibration_from_folder(&folders.white, true, quiet)?;
+    let cal_path = &folders.calibration;
+    wedgelight_processing::capture::write_atomic(cal_path, cal.to_json().as_bytes())
+        .map_err(|e| CliError::new(format!("cannot write {}: {e}", cal_path.display())))?;
+    Ok(cal.lights.len())
+}
+
+/// Step 2: the tablet under every LED, with the calibration recorded.
+fn capture_tablet(bench: &Bench, folders: &Folders, bar: &Bar) -> Result<(), CliError> {
+    let mut capture_opts = bench.session(&folders.capture, Subject::Tablet);
+    capture_opts.calibration = Some(folders.calibration.clone());
     capture_opts
         .metadata
         .insert("museum-number".into(), "SIM 1 (simulated tablet)".into());
     capture_opts
         .metadata
         .insert("side".into(), "obverse".into());
-    run_session(&capture_opts, "capture")?;
-    say(format!("   capture folder: {}", capture_dir.display()));
+    bench.capture(&capture_opts, "capture", bar)
+}
 
-    // Ground truth: the very scene the simulated camera photographed.
-    let manifest = Manifest::read(&capture_dir)?;
+/// Ground truth: the very scene the simulated camera photographed.
+fn ground_truth(folders: &Folders, args: &DemoArgs) -> Result<TabletScene, CliError> {
+    let manifest = Manifest::read(&folders.capture)?;
     let directions: Vec<[f64; 3]> = manifest.frames.iter().map(|f| f.direction).collect();
     let scene = TabletScene::new(args.width as u32, args.height as u32, &directions);
-    write_ground_truth(&truth_dir, &scene.tablet, &scene.lights)?;
+    write_ground_truth(&folders.truth, &scene.tablet, &scene.lights)?;
+    Ok(scene)
+}
 
-    let results = out.join("results");
-    let l2_results = out.join("results-ps-l2");
+/// Step 3: the capture folder processed with ps-robust, then ps-l2.
+fn process(folders: &Folders, quiet: bool, say: &dyn Fn(String)) -> Result<Processed, CliError> {
     let run_one = |dir: &Path, solver: &str| {
         pipeline::run(&Options {
-            input: capture_dir.clone(),
+            input: folders.capture.clone(),
             out: dir.to_path_buf(),
             solver: Some(solver.to_owned()),
-            quiet: args.quiet,
+            quiet,
             ..Options::default()
         })
     };
     say("3. Processing the capture folder (ps-robust)...".to_owned());
-    let robust = run_one(&results, "ps-robust")?;
+    let robust = run_one(&folders.results, "ps-robust")?;
     say("   and again with plain least squares (ps-l2) for comparison...".to_owned());
-    let l2 = run_one(&l2_results, "ps-l2")?;
+    let l2 = run_one(&folders.results_l2, "ps-l2")?;
+    Ok(Processed { robust, l2 })
+}
 
-    let tablet = &scene.tablet;
+/// Both results' angular error against the tablet's true normals.
+fn accuracy_report(folders: &Folders, processed: &Processed, tablet: &VirtualTablet) -> DemoReport {
     let acc = |r: &pipeline::Outcome| {
         let (mean_deg, max_deg, pixels) = angular_error_deg(
             &r.result.normals,
@@ -370,19 +462,23 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
             pixels,
         }
     };
-    let report = DemoReport {
-        robust: acc(&robust),
-        least_squares: acc(&l2),
-        capture: capture_dir.display().to_string(),
-        white: white_dir.display().to_string(),
-        calibration: cal_path.display().to_string(),
-        results: results.display().to_string(),
-        results_least_squares: l2_results.display().to_string(),
-        ground_truth: truth_dir.display().to_string(),
-    };
-    // A few relit views, the way `wedgelight relight` makes them.
-    let relit_dir = out.join("relit");
-    std::fs::create_dir_all(&relit_dir).map_err(|e| {
+    DemoReport {
+        robust: acc(&processed.robust),
+        least_squares: acc(&processed.l2),
+        capture: folders.capture.display().to_string(),
+        white: folders.white.display().to_string(),
+        calibration: folders.calibration.display().to_string(),
+        results: folders.results.display().to_string(),
+        results_least_squares: folders.results_l2.display().to_string(),
+        ground_truth: folders.truth.display().to_string(),
+    }
+}
+
+/// A few relit views of the robust result, the way `wedgelight relight`
+/// makes them; returns their files.
+fn relight_views(folders: &Folders) -> Result<Vec<PathBuf>, CliError> {
+    let relit_dir = &folders.relit;
+    std::fs::create_dir_all(relit_dir).map_err(|e| {
         CliError::new(format!(
             "folder {} cannot be created: {e}",
             relit_dir.display()
@@ -409,7 +505,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     let mut relit = Vec::new();
     for (name, style, preset, lights) in views {
         let args = super::relight::RelightArgs {
-            results: results.clone(),
+            results: folders.results.clone(),
             out: relit_dir.join(name),
             view: super::relight::ViewArgs {
                 lights: lights
@@ -430,12 +526,12 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         super::relight::run(&args)?;
         relit.push(args.out);
     }
+    Ok(relit)
+}
 
-    let json = serde_json::to_string_pretty(&report).unwrap_or_default();
-    let acc_path = out.join("accuracy.json");
-    std::fs::write(&acc_path, json)
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", acc_path.display())))?;
-
+/// What the demo made, and how accurate it was, on stdout.
+fn print_summary(report: &DemoReport, processed: &Processed, relit: &[PathBuf], acc_path: &Path) {
+    let robust = &processed.robust;
     println!("Wedgelight demo finished.");
     println!("  white sheet (frames, .lp, manifest): {}", report.white);
     println!(
@@ -466,9 +562,8 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
         robust.report.timings.total_s
     );
     println!("  relit views (and their light setups, IMAGE.json):");
-    for r in &relit {
+    for r in relit {
         println!("    {}", r.display());
     }
     println!("  accuracy report: {}", acc_path.display());
-    Ok(report)
 }

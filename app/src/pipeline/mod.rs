@@ -11,18 +11,22 @@ pub mod report;
 mod solve;
 mod write;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use wedgelight_plugin_api::Kind;
+use wedgelight_plugin_api::{Kind, LoadedPlugin, PluginHost};
 use wedgelight_processing::bands::{self, Budget, Layout};
+use wedgelight_processing::calibration::LightCalibration;
+use wedgelight_processing::dome::NearGeometry;
+use wedgelight_processing::lp::LightFile;
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
 use wedgelight_processing::ptm::PtmFormat;
+use wedgelight_processing::raw::CfaPattern;
 use wedgelight_processing::stack::{self, StackError};
-use wedgelight_processing::transfer::{self, TransferRequest};
-use wedgelight_processing::Progress;
+use wedgelight_processing::transfer::{self, DisplayEncoder, TransferRequest, TransferSummary};
+use wedgelight_processing::{Progress, Vec3};
 
 pub use input::resolve_lp;
 pub use report::{compare_normals, peak_memory_bytes, Report};
@@ -158,57 +162,26 @@ pub fn run_with_stack(
     preloaded: Option<bands::BandStore>,
 ) -> Result<Outcome, CliError> {
     let t_start = Instant::now();
-    if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
-        return Err(CliError::usage(
-            "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
-        ));
-    }
-    if opts.ptm_references && opts.ptm_jpeg.is_none() {
-        return Err(CliError::usage(
-            "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
-        ));
-    }
+    check_ptm_flags(opts)?;
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
-    let solver_id = opts
-        .solver
-        .clone()
-        .unwrap_or_else(|| SolverId::Robust.id().to_owned());
     let host = opts.plugins.host();
-    let plugin = host.find(Kind::Solver, &solver_id);
-    let builtin = SolverId::from_id(&solver_id);
-    if plugin.is_none() && builtin.is_none() {
-        return Err(unknown_solver(&host, &solver_id));
-    }
-    let solver = builtin.unwrap_or(SolverId::Robust);
-    let given = [&opts.white, &opts.calibration, &opts.light_intensities]
-        .iter()
-        .filter(|o| o.is_some())
-        .count();
-    if given > 1 {
-        return Err(CliError::usage(
-            "--white, --calibration and --light-intensities each give the light calibration; use only one",
-        ));
-    }
-
-    // Lights.
-    let input::Input {
-        path: lp_path,
-        lights,
-        capture,
-    } = input::resolve_input(&opts.input)?;
-    let mut lights = lights;
-    // The light model: near point sources where the geometry is known.
-    let near = input::near_geometry(
-        opts.dome_geometry.as_deref(),
-        lights.entries.len(),
-        capture.as_ref(),
-    )?;
+    let plugins = Plugins::find(opts, &host)?;
+    check_calibration_flags(opts)?;
+    let mut input = Inputs::read(opts)?;
     // Check the destination before the long part, not after it.
     let mut staged = Staged::new(&opts.out)?;
     let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
     // A killed earlier run may have left its band store behind.
     bands::remove_stale(&scratch_dir);
-    let read_lights_s = t_start.elapsed().as_secs_f64();
+    let mut timings = Timings {
+        read_lights_s: t_start.elapsed().as_secs_f64(),
+        calibrate_s: 0.0,
+        decode_s: 0.0,
+        solve_s: 0.0,
+        ptm_s: None,
+        write_s: 0.0,
+        total_s: 0.0,
+    };
 
     let bar = crate::term::Bar::new(opts.quiet);
     let callback = |stage: &str, done: usize, total: usize| {
@@ -218,273 +191,72 @@ pub fn run_with_stack(
         }
     };
     let progress = Progress::new(&callback);
-    let mut warnings = Vec::new();
-    if let Some(c) = &capture {
-        for e in &c.excluded {
-            warnings.push(format!("LED {} is left out: {}", e.led, e.reason));
-        }
-    }
+    let mut warnings = input.excluded_warnings();
 
-    // Calibration (under the same light model).
     let t_cal = Instant::now();
-    let calibrated = calibrate::run(
-        opts,
-        &mut lights,
-        capture.as_ref(),
-        near.as_ref().map(|(g, _)| g),
-        &mut warnings,
-        &progress,
-    )?;
-    // Lights the calibration dropped leave the geometry too.
-    let near = match (&calibrated.kept, near) {
-        (Some(kept), Some((g, from))) => g.subset(kept).map(|g| (g, from)),
-        (_, near) => near,
-    };
-    let near = near::reconcile(
-        near,
-        calibrated.calibration.as_ref(),
-        opts.dome_geometry.is_some(),
-        &mut warnings,
-    );
-    let calibration = calibrated.calibration;
-    let directions = lights.directions();
-    let calibrate_s = t_cal.elapsed().as_secs_f64();
+    let lit = calibrate_lights(opts, &mut input, &mut warnings, &progress)?;
+    timings.calibrate_s = t_cal.elapsed().as_secs_f64();
 
-    // Decode: each frame's transfer undone, in memory or into bands within the budget.
     let t_decode = Instant::now();
-    let paths = lights.images();
-    let first = paths.first().ok_or(StackError::Empty)?;
-    let (request, forced_by) =
-        input::frames_transfer(opts.input_transfer, capture.as_ref(), &lp_path)?;
-    let mut survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
-    survey.decoding = survey.decoding.with_raw_half(opts.raw_half);
-    warnings.extend(survey.warnings.iter().cloned());
-    // The frames as stored, and for demosaiced RAW frames the filter
-    // pattern, each pixel's normal then coming from its own photosite (one
-    // decode of the first RAW frame gives both).
-    let (source_info, cfa) = if wedgelight_processing::raw::is_raw(first) {
-        wedgelight_processing::raw::probe(first, opts.raw_half)?
-    } else {
-        (stack::probe(first)?, None)
+    let decode = DecodeRequest {
+        opts,
+        input: &input,
+        lit: &lit,
+        scratch_dir: &scratch_dir,
     };
-    let info = stack::ImageInfo {
-        depth: survey.decoding.storage(source_info.depth),
-        ..source_info
-    };
-    let display = survey
-        .decoding
-        .display_encoder(source_info.depth, info.channels);
-    if directions.len() < 3 {
-        return Err(CliError::new(format!(
-            "light file {} lists only {} lights, and photometric stereo needs at least 3",
-            lp_path.display(),
-            directions.len()
-        )));
-    }
-    if opts.ptm && opts.ptm_jpeg.is_some() && !info.width.is_multiple_of(8) {
-        return Err(CliError::usage(format!(
-            "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
-            info.width
-        )));
-    }
-    let limit = opts.memory_limit_bytes.unwrap_or_else(default_memory_limit);
-    let budget = Budget {
-        limit_bytes: limit,
-        per_pixel_bytes: per_pixel_bytes(opts)
-            + if near.is_some() {
-                // A pass's whole PsResult beside the last one (30 bytes a
-                // pixel), the heights (4) and the Poisson solver's arrays (32).
-                30 + 4 + 32
-            } else {
-                0
-            },
-        force_bands: false,
-    };
-    let preloaded = preloaded
-        .filter(|s| s.plan().info == info)
-        .and_then(|s| s.slots_of(&paths).and_then(|slots| s.select(&slots)));
-    let (layout, source, preloaded) = match preloaded {
-        Some(store) => (
-            Layout::Banded(*store.plan()),
-            bands::Source::Banded(store),
-            true,
-        ),
-        None => {
-            let layout = bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
-            let source = bands::load(&paths, layout, &scratch_dir, &survey.decoding, &progress)
-                .map_err(|e| match e {
-                    bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(format!(
-                        "the images of light file {}: {e}",
-                        lp_path.display()
-                    )),
-                    other => other.into(),
-                })?;
-            (layout, source, false)
-        }
-    };
-    let decode_s = t_decode.elapsed().as_secs_f64();
-    let (w, h) = (info.width, info.height);
-    if let Some([cw, ch]) = calibration.as_ref().and_then(|c| c.image_size) {
-        if cw * h != ch * w {
-            warnings.push(format!(
-                "the calibration was made on {cw}x{ch} images but these are {w}x{h}: its fall-off field is stretched to fit"
-            ));
-        }
-    }
+    let decoded = decode.run(preloaded, &mut warnings, &progress)?;
+    timings.decode_s = t_decode.elapsed().as_secs_f64();
+    decoded.check_calibration_size(lit.calibration.as_ref(), &mut warnings);
     let mask = match &opts.mask {
-        Some(path) => Some(maps::read_mask(path, w, h)?),
+        Some(path) => Some(maps::read_mask(
+            path,
+            decoded.info.width,
+            decoded.info.height,
+        )?),
         None => None,
     };
 
     // Solve, and fit the PTM and HSH in the same pass over the bands.
     let t_solve = Instant::now();
-    let mut options = PsOptions {
-        solver,
-        ..PsOptions::default()
+    let options = plugins.ps_options(opts);
+    let lp_name = input.lp_path.display().to_string();
+    let pass = solve::Pass {
+        source: &decoded.source,
+        directions: &lit.directions,
+        calibration: lit.calibration.as_ref(),
+        mask: mask.as_deref(),
+        solver: plugins.choice(&host, &mut warnings),
+        options: &options,
+        cfa: decoded.cfa.as_ref(),
+        lp_name: &lp_name,
     };
-    if opts.precise {
-        options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
-    }
-    let choice = match plugin {
-        Some(p) => solve::SolverChoice::Plugin(p),
-        None => {
-            warnings.push(format!(
-                "solver plugin {solver_id} was not found (searched {}); the built-in solver was used",
-                host.searched
-                    .iter()
-                    .map(|(d, _)| d.display().to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ));
-            solve::SolverChoice::Builtin
-        }
-    };
-    let ptm_plugin = host.find(Kind::PtmFitter, "ptm");
-    let hsh_plugin = host.find(Kind::PtmFitter, "hsh");
-    if opts.ptm && ptm_plugin.is_none() {
-        warnings
-            .push("the PTM fitter plugin was not found; the built-in fitter was used".to_owned());
-    }
-    if opts.rti && hsh_plugin.is_none() {
-        warnings
-            .push("the HSH fitter plugin was not found; the built-in fitter was used".to_owned());
-    }
-    let fit_request = solve::FitRequest {
-        ptm: opts.ptm.then_some((opts.ptm_format, ptm_plugin)),
-        hsh: opts.rti.then_some(hsh_plugin),
-        display: display.as_ref(),
-    };
-    let lp_name = lp_path.display().to_string();
-    if let (Some((_, from)), solve::SolverChoice::Plugin(p)) = (&near, &choice) {
-        warnings.push(format!(
-            "near lights ({from}) are solved by the built-in {solver_id} solver; the solver plugin {} takes distant lights only",
-            p.path.display()
-        ));
-    } else if let (Some(_), solve::SolverChoice::Plugin(p)) = (&cfa, &choice) {
-        warnings.push(format!(
-            "demosaiced RAW frames are solved by the built-in {solver_id} solver, from each pixel's own photosite; the solver plugin {} takes full RGB only",
-            p.path.display()
-        ));
-    }
-    let (mut result, fits) = solve::run(
-        &source,
-        &directions,
-        calibration.as_ref(),
-        mask.as_deref(),
-        choice,
-        &options,
+    let fit_request = plugins.fit_request(opts, decoded.display.as_ref(), &mut warnings);
+    plugins.warn_built_in_takes_over(&pass, lit.near.as_ref(), &mut warnings);
+    let (result, fits) = solve::run(
+        &pass,
         &fit_request,
-        near.as_ref().map(|(g, _)| solve::Near {
+        lit.near.as_ref().map(|(g, _)| solve::Near {
             geometry: g,
             heights_mm: None,
         }),
-        cfa.as_ref(),
-        &lp_name,
         &progress,
     )?;
     // Near lights: the surface's height changes each LED's direction and
     // distance. Integrate, re-solve at those heights, until the normals settle.
-    let light_model = match &near {
-        None => LightModel::directional(),
-        Some((g, from)) => {
-            let no_fits = solve::FitRequest {
-                ptm: None,
-                hsh: None,
-                display: None,
-            };
-            let mut model = LightModel {
-                model: "near".to_owned(),
-                source: Some(from.clone()),
-                image_width_mm: Some(g.image_width_mm),
-                passes: 1,
-                normal_change_deg: Vec::new(),
-            };
-            let mm = g.mm_per_px(w);
-            for _ in 1..NEAR_MAX_PASSES {
-                let heights = near::surface_heights_mm(&result, mm)?;
-                let (next, _) = solve::run(
-                    &source,
-                    &directions,
-                    calibration.as_ref(),
-                    mask.as_deref(),
-                    choice,
-                    &options,
-                    &no_fits,
-                    Some(solve::Near {
-                        geometry: g,
-                        heights_mm: Some(&heights),
-                    }),
-                    cfa.as_ref(),
-                    &lp_name,
-                    &Progress::none(),
-                )?;
-                let change = near::mean_change_deg(&result.normals, &next.normals);
-                result = next;
-                model.passes += 1;
-                model.normal_change_deg.push(change);
-                if change < NEAR_SETTLED_DEG {
-                    break;
-                }
-            }
-            model
-        }
+    let (result, light_model) = match &lit.near {
+        None => (result, LightModel::directional()),
+        Some((g, from)) => settle_near(&pass, result, g, from)?,
     };
-    let solve_s = t_solve.elapsed().as_secs_f64();
-    let memory = MemorySummary {
-        limit_bytes: limit,
-        layout: match layout {
-            Layout::InMemory => "in-memory",
-            Layout::Banded(_) => "banded",
-        }
-        .to_owned(),
-        bands: source.band_count(),
-        rows_per_band: match layout {
-            Layout::InMemory => h,
-            Layout::Banded(p) => p.rows_per_band,
-        },
-        band_bytes: match layout {
-            Layout::InMemory => source.stack_bytes(),
-            Layout::Banded(p) => p.band_bytes(0),
-        },
-        scratch_bytes: match &source {
-            bands::Source::Banded(s) => s.scratch_bytes(),
-            bands::Source::Memory(_) => 0,
-        },
-        scratch_dir: match &source {
-            bands::Source::Banded(s) => s.scratch_path().parent().map(|d| d.display().to_string()),
-            bands::Source::Memory(_) => None,
-        },
-        frames_preloaded: preloaded,
-    };
-    let stack_bytes = source.stack_bytes();
-    let light_count = source.len();
+    timings.solve_s = t_solve.elapsed().as_secs_f64();
+    let memory = decoded.memory_summary();
+    let (stack_bytes, light_count) = (decoded.source.stack_bytes(), decoded.source.len());
     // The band store is done with: remove it before the long writes.
-    drop(source);
+    let decoded = decoded.without_source();
     bar.finish();
     if result.stats.solved == 0 {
         return Err(CliError::new(format!(
             "no pixel of the capture in {} could be solved: every pixel had fewer than three usable lights (over- or under-exposed, or a wrong mask)",
-            lp_path.display()
+            input.lp_path.display()
         )));
     }
     warnings.extend(report::solution_warnings(&result.stats, light_count));
@@ -495,14 +267,14 @@ pub fn run_with_stack(
         Some(fit) => Some(write::encode_ptm(
             &fit,
             opts,
-            ptm_plugin,
+            plugins.ptm,
             &result,
             fits.ptm_fit_s,
         )?),
         None => None,
     };
     // The fit runs inside the solve pass (band by band); add the file's encoding.
-    let ptm_s = ptm
+    timings.ptm_s = ptm
         .as_ref()
         .map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
     let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
@@ -510,7 +282,7 @@ pub fn run_with_stack(
     // Depth and mesh, from the float normals.
     let mm = opts
         .mm_per_pixel
-        .or(capture.as_ref().and_then(|c| c.mm_per_pixel));
+        .or(input.capture.as_ref().and_then(|c| c.mm_per_pixel));
     let surface = depth::run(opts, &result, mask.as_deref(), mm, &lp_name)?;
 
     // Write.
@@ -519,67 +291,31 @@ pub fn run_with_stack(
         &mut staged,
         opts,
         &result,
-        calibration.as_ref(),
+        lit.calibration.as_ref(),
         surface.as_ref(),
         ptm.as_ref(),
         rti.as_deref(),
     )?;
-    let write_s = t_write.elapsed().as_secs_f64();
-    let total_s = t_start.elapsed().as_secs_f64();
+    timings.write_s = t_write.elapsed().as_secs_f64();
+    timings.total_s = t_start.elapsed().as_secs_f64();
 
-    let stats = result.stats.clone();
-    let report = Report {
-        wedgelight_version: env!("CARGO_PKG_VERSION"),
-        created: wedgelight_processing::time::now_rfc3339(),
-        input: lp_path.display().to_string(),
-        solver: solver_id.clone(),
-        solver_plugin: plugin.map(|p| p.path.display().to_string()),
-        lights: light_count,
-        width: w,
-        height: h,
-        mm_per_pixel: mm,
-        channels: info.channels,
-        bit_depth: source_info.depth.bits(),
-        lights_model: light_model,
-        input_transfer: InputTransfer {
-            frames: survey.summary,
-            white_sheet: calibrated.white_transfer.clone(),
-        },
-        calibration: calibration.as_ref().map(|c| CalibrationSummary {
-            method: c.method,
-            source: c.source.clone(),
-            dome: c.dome.clone(),
-            created: c.created.clone(),
-            falloff: c.lights.iter().any(|l| l.falloff.is_some()),
-        }),
+    let report = Finished {
+        input,
+        plugins: &plugins,
+        lit,
+        decoded,
+        light_model,
         memory,
-        timings: Timings {
-            read_lights_s,
-            calibrate_s,
-            decode_s,
-            solve_s,
-            ptm_s,
-            write_s,
-            total_s,
-        },
-        solve_s,
-        total_s,
-        inlier_fraction_mean: stats.inliers_mean / light_count as f64,
-        pixels: stats,
-        albedo_png_scale: written.albedo_png_scale,
-        stack_bytes: stack_bytes as usize,
-        peak_memory_bytes: peak_memory_bytes(),
-        excluded_leds: capture
-            .map(|c| c.excluded)
-            .unwrap_or_default()
-            .into_iter()
-            .chain(calibrated.excluded)
-            .collect(),
+        timings,
+        stack_bytes,
+        light_count,
+        mm,
         ptm: ptm.map(|p| p.summary),
         depth: surface.map(|s| s.summary),
         warnings,
-        outputs: written.names,
-    };
+        written,
+    }
+    .report(&result);
     let json = serde_json::to_string_pretty(&report)
         .map_err(|e| CliError::new(format!("the report cannot be encoded: {e}")))?;
     // report.json goes last: its presence means the run is complete.
@@ -590,6 +326,545 @@ pub fn run_with_stack(
         report,
         outputs,
     })
+}
+
+/// The PTM flags that need each other.
+fn check_ptm_flags(opts: &Options) -> Result<(), CliError> {
+    if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
+        return Err(CliError::usage(
+            "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
+        ));
+    }
+    if opts.ptm_references && opts.ptm_jpeg.is_none() {
+        return Err(CliError::usage(
+            "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
+        ));
+    }
+    Ok(())
+}
+
+/// At most one source of the light calibration.
+fn check_calibration_flags(opts: &Options) -> Result<(), CliError> {
+    let given = [&opts.white, &opts.calibration, &opts.light_intensities]
+        .iter()
+        .filter(|o| o.is_some())
+        .count();
+    if given > 1 {
+        return Err(CliError::usage(
+            "--white, --calibration and --light-intensities each give the light calibration; use only one",
+        ));
+    }
+    Ok(())
+}
+
+/// The solver and fitters asked for, as plugins where they were found.
+struct Plugins<'h> {
+    solver_id: String,
+    solver: Option<&'h LoadedPlugin>,
+    /// The built-in solver of that id, standing in for a missing plugin.
+    builtin: SolverId,
+    ptm: Option<&'h LoadedPlugin>,
+    hsh: Option<&'h LoadedPlugin>,
+}
+
+impl<'h> Plugins<'h> {
+    /// Looks up the solver (refusing an id neither a plugin nor built in)
+    /// and the PTM and HSH fitters.
+    fn find(opts: &Options, host: &'h PluginHost) -> Result<Self, CliError> {
+        let solver_id = opts
+            .solver
+            .clone()
+            .unwrap_or_else(|| SolverId::Robust.id().to_owned());
+        let solver = host.find(Kind::Solver, &solver_id);
+        let builtin = SolverId::from_id(&solver_id);
+        if solver.is_none() && builtin.is_none() {
+            return Err(unknown_solver(host, &solver_id));
+        }
+        Ok(Self {
+            solver,
+            builtin: builtin.unwrap_or(SolverId::Robust),
+            ptm: host.find(Kind::PtmFitter, "ptm"),
+            hsh: host.find(Kind::PtmFitter, "hsh"),
+            solver_id,
+        })
+    }
+
+    fn ps_options(&self, opts: &Options) -> PsOptions {
+        let mut options = PsOptions {
+            solver: self.builtin,
+            ..PsOptions::default()
+        };
+        if opts.precise {
+            options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
+        }
+        options
+    }
+
+    /// The solver plugin, or the built-in solver with a warning naming
+    /// where the plugin was looked for.
+    fn choice(&self, host: &PluginHost, warnings: &mut Vec<String>) -> solve::SolverChoice<'h> {
+        match self.solver {
+            Some(p) => solve::SolverChoice::Plugin(p),
+            None => {
+                warnings.push(format!(
+                    "solver plugin {} was not found (searched {}); the built-in solver was used",
+                    self.solver_id,
+                    host.searched
+                        .iter()
+                        .map(|(d, _)| d.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+                solve::SolverChoice::Builtin
+            }
+        }
+    }
+
+    /// The PTM and HSH fits asked for, by plugin or built in.
+    fn fit_request<'a>(
+        &self,
+        opts: &Options,
+        display: Option<&'a DisplayEncoder>,
+        warnings: &mut Vec<String>,
+    ) -> solve::FitRequest<'a>
+    where
+        'h: 'a,
+    {
+        if opts.ptm && self.ptm.is_none() {
+            warnings.push(
+                "the PTM fitter plugin was not found; the built-in fitter was used".to_owned(),
+            );
+        }
+        if opts.rti && self.hsh.is_none() {
+            warnings.push(
+                "the HSH fitter plugin was not found; the built-in fitter was used".to_owned(),
+            );
+        }
+        solve::FitRequest {
+            ptm: opts.ptm.then_some((opts.ptm_format, self.ptm)),
+            hsh: opts.rti.then_some(self.hsh),
+            display,
+        }
+    }
+
+    /// Near lights and demosaiced RAW frames are the built-in solver's:
+    /// says so when a solver plugin was asked for.
+    fn warn_built_in_takes_over(
+        &self,
+        pass: &solve::Pass<'_>,
+        near: Option<&(NearGeometry, String)>,
+        warnings: &mut Vec<String>,
+    ) {
+        let solver_id = &self.solver_id;
+        if let (Some((_, from)), solve::SolverChoice::Plugin(p)) = (near, &pass.solver) {
+            warnings.push(format!(
+                "near lights ({from}) are solved by the built-in {solver_id} solver; the solver plugin {} takes distant lights only",
+                p.path.display()
+            ));
+        } else if let (Some(_), solve::SolverChoice::Plugin(p)) = (&pass.cfa, &pass.solver) {
+            warnings.push(format!(
+                "demosaiced RAW frames are solved by the built-in {solver_id} solver, from each pixel's own photosite; the solver plugin {} takes full RGB only",
+                p.path.display()
+            ));
+        }
+    }
+}
+
+/// The input resolved: the light file, a capture folder's record, and the
+/// light model (near point sources where the geometry is known).
+struct Inputs {
+    /// Names the input in messages and the report.
+    lp_path: PathBuf,
+    lights: LightFile,
+    capture: Option<input::CaptureInput>,
+    near: Option<(NearGeometry, String)>,
+}
+
+impl Inputs {
+    fn read(opts: &Options) -> Result<Self, CliError> {
+        let input::Input {
+            path: lp_path,
+            lights,
+            capture,
+        } = input::resolve_input(&opts.input)?;
+        let near = input::near_geometry(
+            opts.dome_geometry.as_deref(),
+            lights.entries.len(),
+            capture.as_ref(),
+        )?;
+        Ok(Self {
+            lp_path,
+            lights,
+            capture,
+            near,
+        })
+    }
+
+    /// One warning for each LED the capture left out.
+    fn excluded_warnings(&self) -> Vec<String> {
+        self.capture.as_ref().map_or_else(Vec::new, |c| {
+            c.excluded
+                .iter()
+                .map(|e| format!("LED {} is left out: {}", e.led, e.reason))
+                .collect()
+        })
+    }
+}
+
+/// The lights once calibrated, and the light model the calibration allows.
+struct Lit {
+    calibration: Option<LightCalibration>,
+    white_transfer: Option<TransferSummary>,
+    /// LEDs left out because the calibration lacks them.
+    excluded: Vec<report::ExcludedLed>,
+    directions: Vec<Vec3>,
+    near: Option<(NearGeometry, String)>,
+}
+
+/// Calibrates the lights under the same light model; lights the
+/// calibration drops leave `input`'s lights and geometry too.
+fn calibrate_lights(
+    opts: &Options,
+    input: &mut Inputs,
+    warnings: &mut Vec<String>,
+    progress: &Progress<'_>,
+) -> Result<Lit, CliError> {
+    let calibrated = calibrate::run(
+        opts,
+        &mut input.lights,
+        input.capture.as_ref(),
+        input.near.as_ref().map(|(g, _)| g),
+        warnings,
+        progress,
+    )?;
+    let near = match (&calibrated.kept, input.near.take()) {
+        (Some(kept), Some((g, from))) => g.subset(kept).map(|g| (g, from)),
+        (_, near) => near,
+    };
+    let near = near::reconcile(
+        near,
+        calibrated.calibration.as_ref(),
+        opts.dome_geometry.is_some(),
+        warnings,
+    );
+    Ok(Lit {
+        calibration: calibrated.calibration,
+        white_transfer: calibrated.white_transfer,
+        excluded: calibrated.excluded,
+        directions: input.lights.directions(),
+        near,
+    })
+}
+
+/// What the decode stage reads.
+struct DecodeRequest<'a> {
+    opts: &'a Options,
+    input: &'a Inputs,
+    lit: &'a Lit,
+    scratch_dir: &'a Path,
+}
+
+/// The frames decoded: each one's transfer undone, in memory or into bands
+/// within the memory budget.
+struct Decoded {
+    source: bands::Source,
+    layout: Layout,
+    /// The frames came decoded from the capture (the kiosk).
+    preloaded: bool,
+    limit_bytes: u64,
+    /// The frames as stored.
+    source_info: stack::ImageInfo,
+    /// The frames as decoded (16 bits where they were linearised).
+    info: stack::ImageInfo,
+    /// For demosaiced RAW frames: the filter pattern.
+    cfa: Option<CfaPattern>,
+    /// Back to the files' codes, for fits of linearised frames.
+    display: Option<DisplayEncoder>,
+    transfer: TransferSummary,
+}
+
+/// [`Decoded`] once its band store is removed: what the report needs.
+struct DecodedInfo {
+    source_info: stack::ImageInfo,
+    info: stack::ImageInfo,
+    transfer: TransferSummary,
+}
+
+impl DecodeRequest<'_> {
+    /// Surveys the frames' transfers, checks the sizes, plans the layout and
+    /// decodes (or takes the preloaded store when it holds these frames).
+    fn run(
+        &self,
+        preloaded: Option<bands::BandStore>,
+        warnings: &mut Vec<String>,
+        progress: &Progress<'_>,
+    ) -> Result<Decoded, CliError> {
+        let (opts, lp_path) = (self.opts, &self.input.lp_path);
+        let paths = self.input.lights.images();
+        let first = paths.first().ok_or(StackError::Empty)?;
+        let (request, forced_by) =
+            input::frames_transfer(opts.input_transfer, self.input.capture.as_ref(), lp_path)?;
+        let mut survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
+        survey.decoding = survey.decoding.with_raw_half(opts.raw_half);
+        warnings.extend(survey.warnings.iter().cloned());
+        // The frames as stored, and for demosaiced RAW frames the filter
+        // pattern, each pixel's normal then coming from its own photosite (one
+        // decode of the first RAW frame gives both).
+        let (source_info, cfa) = if wedgelight_processing::raw::is_raw(first) {
+            wedgelight_processing::raw::probe(first, opts.raw_half)?
+        } else {
+            (stack::probe(first)?, None)
+        };
+        let info = stack::ImageInfo {
+            depth: survey.decoding.storage(source_info.depth),
+            ..source_info
+        };
+        let display = survey
+            .decoding
+            .display_encoder(source_info.depth, info.channels);
+        let directions = &self.lit.directions;
+        if directions.len() < 3 {
+            return Err(CliError::new(format!(
+                "light file {} lists only {} lights, and photometric stereo needs at least 3",
+                lp_path.display(),
+                directions.len()
+            )));
+        }
+        if opts.ptm && opts.ptm_jpeg.is_some() && !info.width.is_multiple_of(8) {
+            return Err(CliError::usage(format!(
+                "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
+                info.width
+            )));
+        }
+        let limit_bytes = opts.memory_limit_bytes.unwrap_or_else(default_memory_limit);
+        let preloaded = preloaded
+            .filter(|s| s.plan().info == info)
+            .and_then(|s| s.slots_of(&paths).and_then(|slots| s.select(&slots)));
+        let (layout, source, preloaded) = match preloaded {
+            Some(store) => (
+                Layout::Banded(*store.plan()),
+                bands::Source::Banded(store),
+                true,
+            ),
+            None => {
+                let budget = self.budget(limit_bytes);
+                let layout =
+                    bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
+                let source =
+                    bands::load(&paths, layout, self.scratch_dir, &survey.decoding, progress)
+                        .map_err(|e| match e {
+                            bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(
+                                format!("the images of light file {}: {e}", lp_path.display()),
+                            ),
+                            other => other.into(),
+                        })?;
+                (layout, source, false)
+            }
+        };
+        Ok(Decoded {
+            source,
+            layout,
+            preloaded,
+            limit_bytes,
+            source_info,
+            info,
+            cfa,
+            display,
+            transfer: survey.summary,
+        })
+    }
+
+    /// The memory budget: the limit, and what each pixel needs besides the stack.
+    fn budget(&self, limit_bytes: u64) -> Budget {
+        Budget {
+            limit_bytes,
+            per_pixel_bytes: per_pixel_bytes(self.opts)
+                + if self.lit.near.is_some() {
+                    // A pass's whole PsResult beside the last one (30 bytes a
+                    // pixel), the heights (4) and the Poisson solver's arrays (32).
+                    30 + 4 + 32
+                } else {
+                    0
+                },
+            force_bands: false,
+        }
+    }
+}
+
+impl Decoded {
+    /// Warns when the calibration was made at another aspect ratio.
+    fn check_calibration_size(
+        &self,
+        calibration: Option<&LightCalibration>,
+        warnings: &mut Vec<String>,
+    ) {
+        let (w, h) = (self.info.width, self.info.height);
+        if let Some([cw, ch]) = calibration.and_then(|c| c.image_size) {
+            if cw * h != ch * w {
+                warnings.push(format!(
+                    "the calibration was made on {cw}x{ch} images but these are {w}x{h}: its fall-off field is stretched to fit"
+                ));
+            }
+        }
+    }
+
+    /// How the stack was held, for the report.
+    fn memory_summary(&self) -> MemorySummary {
+        let source = &self.source;
+        MemorySummary {
+            limit_bytes: self.limit_bytes,
+            layout: match self.layout {
+                Layout::InMemory => "in-memory",
+                Layout::Banded(_) => "banded",
+            }
+            .to_owned(),
+            bands: source.band_count(),
+            rows_per_band: match self.layout {
+                Layout::InMemory => self.info.height,
+                Layout::Banded(p) => p.rows_per_band,
+            },
+            band_bytes: match self.layout {
+                Layout::InMemory => source.stack_bytes(),
+                Layout::Banded(p) => p.band_bytes(0),
+            },
+            scratch_bytes: match source {
+                bands::Source::Banded(s) => s.scratch_bytes(),
+                bands::Source::Memory(_) => 0,
+            },
+            scratch_dir: match source {
+                bands::Source::Banded(s) => {
+                    s.scratch_path().parent().map(|d| d.display().to_string())
+                }
+                bands::Source::Memory(_) => None,
+            },
+            frames_preloaded: self.preloaded,
+        }
+    }
+
+    /// Drops the stack (and removes its band store), keeping what the report needs.
+    fn without_source(self) -> DecodedInfo {
+        DecodedInfo {
+            source_info: self.source_info,
+            info: self.info,
+            transfer: self.transfer,
+        }
+    }
+}
+
+/// Under near lights: integrates the normals, re-solves at those heights,
+/// and again, until a pass moves the normals by less than
+/// [`NEAR_SETTLED_DEG`] or [`NEAR_MAX_PASSES`] are done.
+fn settle_near(
+    pass: &solve::Pass<'_>,
+    mut result: PsResult,
+    geometry: &NearGeometry,
+    from: &str,
+) -> Result<(PsResult, LightModel), CliError> {
+    let no_fits = solve::FitRequest {
+        ptm: None,
+        hsh: None,
+        display: None,
+    };
+    let mut model = LightModel {
+        model: "near".to_owned(),
+        source: Some(from.to_owned()),
+        image_width_mm: Some(geometry.image_width_mm),
+        passes: 1,
+        normal_change_deg: Vec::new(),
+    };
+    let mm = geometry.mm_per_px(result.width);
+    for _ in 1..NEAR_MAX_PASSES {
+        let heights = near::surface_heights_mm(&result, mm)?;
+        let (next, _) = solve::run(
+            pass,
+            &no_fits,
+            Some(solve::Near {
+                geometry,
+                heights_mm: Some(&heights),
+            }),
+            &Progress::none(),
+        )?;
+        let change = near::mean_change_deg(&result.normals, &next.normals);
+        result = next;
+        model.passes += 1;
+        model.normal_change_deg.push(change);
+        if change < NEAR_SETTLED_DEG {
+            break;
+        }
+    }
+    Ok((result, model))
+}
+
+/// Everything the report is made of, once the outputs are staged.
+struct Finished<'p> {
+    input: Inputs,
+    plugins: &'p Plugins<'p>,
+    lit: Lit,
+    decoded: DecodedInfo,
+    light_model: LightModel,
+    memory: MemorySummary,
+    timings: Timings,
+    stack_bytes: u64,
+    light_count: usize,
+    mm: Option<f64>,
+    ptm: Option<report::PtmSummary>,
+    depth: Option<report::DepthSummary>,
+    warnings: Vec<String>,
+    written: write::Written,
+}
+
+impl Finished<'_> {
+    /// The contents of `report.json`.
+    fn report(self, result: &PsResult) -> Report {
+        let stats = result.stats.clone();
+        let calibration = self.lit.calibration.as_ref();
+        Report {
+            wedgelight_version: env!("CARGO_PKG_VERSION"),
+            created: wedgelight_processing::time::now_rfc3339(),
+            input: self.input.lp_path.display().to_string(),
+            solver: self.plugins.solver_id.clone(),
+            solver_plugin: self.plugins.solver.map(|p| p.path.display().to_string()),
+            lights: self.light_count,
+            width: result.width,
+            height: result.height,
+            mm_per_pixel: self.mm,
+            channels: self.decoded.info.channels,
+            bit_depth: self.decoded.source_info.depth.bits(),
+            lights_model: self.light_model,
+            input_transfer: InputTransfer {
+                frames: self.decoded.transfer,
+                white_sheet: self.lit.white_transfer.clone(),
+            },
+            calibration: calibration.map(|c| CalibrationSummary {
+                method: c.method,
+                source: c.source.clone(),
+                dome: c.dome.clone(),
+                created: c.created.clone(),
+                falloff: c.lights.iter().any(|l| l.falloff.is_some()),
+            }),
+            memory: self.memory,
+            solve_s: self.timings.solve_s,
+            total_s: self.timings.total_s,
+            timings: self.timings,
+            inlier_fraction_mean: stats.inliers_mean / self.light_count as f64,
+            pixels: stats,
+            albedo_png_scale: self.written.albedo_png_scale,
+            stack_bytes: self.stack_bytes as usize,
+            peak_memory_bytes: peak_memory_bytes(),
+            excluded_leds: self
+                .input
+                .capture
+                .map(|c| c.excluded)
+                .unwrap_or_default()
+                .into_iter()
+                .chain(self.lit.excluded)
+                .collect(),
+            ptm: self.ptm,
+            depth: self.depth,
+            warnings: self.warnings,
+            outputs: self.written.names,
+        }
+    }
 }
 
 fn unknown_solver(host: &wedgelight_plugin_api::PluginHost, solver_id: &str) -> CliError {

@@ -51,22 +51,47 @@ pub(crate) struct Near<'a> {
     pub(crate) heights_mm: Option<&'a [f32]>,
 }
 
-/// Solves and fits every band of `source`. `lp_name` names the input in errors.
+/// What every pass of the solve reads: the stack, its lights and their
+/// calibration, the solver and its options. `lp_name` names the input in errors.
+#[derive(Clone, Copy)]
+pub(crate) struct Pass<'a> {
+    pub(crate) source: &'a Source,
+    pub(crate) directions: &'a [Vec3],
+    pub(crate) calibration: Option<&'a LightCalibration>,
+    pub(crate) mask: Option<&'a [bool]>,
+    pub(crate) solver: SolverChoice<'a>,
+    pub(crate) options: &'a PsOptions,
+    pub(crate) cfa: Option<&'a CfaPattern>,
+    pub(crate) lp_name: &'a str,
+}
+
+/// One band's share of a pass: its rows of the calibration, mask, near
+/// field and filter pattern.
+struct BandInputs<'a> {
+    calibration: Option<&'a LightCalibration>,
+    mask: Option<&'a [bool]>,
+    near: Option<ps::NearField<'a>>,
+    cfa: Option<ps::CfaField<'a>>,
+}
+
+/// Solves and fits every band of the pass's source.
 /// Under near lights the built-in solver runs (plugins take distant lights).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn run(
-    source: &Source,
-    directions: &[Vec3],
-    calibration: Option<&LightCalibration>,
-    mask: Option<&[bool]>,
-    solver: SolverChoice<'_>,
-    options: &PsOptions,
+    pass: &Pass<'_>,
     fits: &FitRequest<'_>,
     near: Option<Near<'_>>,
-    cfa: Option<&CfaPattern>,
-    lp_name: &str,
     progress: &Progress<'_>,
 ) -> Result<(PsResult, Fits), CliError> {
+    let Pass {
+        source,
+        directions,
+        calibration,
+        mask,
+        solver: _,
+        options,
+        cfa,
+        lp_name,
+    } = *pass;
     let info = source.info();
     let (w, h) = (info.width, info.height);
     let pixels = w * h;
@@ -122,16 +147,16 @@ pub(crate) fn run(
             });
             let part = solve_band(
                 band,
-                directions,
-                cal.as_ref(),
-                band_mask,
-                solver,
-                options,
-                band_near,
-                cfa.map(|pattern| ps::CfaField {
-                    pattern,
-                    row0: rows.start,
-                }),
+                pass,
+                BandInputs {
+                    calibration: cal.as_ref(),
+                    mask: band_mask,
+                    near: band_near,
+                    cfa: cfa.map(|pattern| ps::CfaField {
+                        pattern,
+                        row0: rows.start,
+                    }),
+                },
                 inner,
             )?;
             result.normals[px.clone()].copy_from_slice(&part.normals);
@@ -193,18 +218,19 @@ pub(crate) fn run(
     ))
 }
 
-#[allow(clippy::too_many_arguments)]
 fn solve_band(
     band: &ImageStack,
-    directions: &[Vec3],
-    calibration: Option<&LightCalibration>,
-    mask: Option<&[bool]>,
-    solver: SolverChoice<'_>,
-    options: &PsOptions,
-    near: Option<ps::NearField<'_>>,
-    cfa: Option<ps::CfaField<'_>>,
+    pass: &Pass<'_>,
+    part: BandInputs<'_>,
     progress: &Progress<'_>,
 ) -> Result<PsResult, CliError> {
+    let BandInputs {
+        calibration,
+        mask,
+        near,
+        cfa,
+    } = part;
+    let (directions, solver, options) = (pass.directions, pass.solver, pass.options);
     match solver {
         SolverChoice::Plugin(p) if near.is_none() && cfa.is_none() => crate::plugins::solve(
             p,
