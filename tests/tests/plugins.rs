@@ -679,3 +679,119 @@ fn a_plugins_folder_tries_every_library_whatever_its_name_and_reports_each_refus
     let folder = dir.path().display().to_string();
     assert!(!listed.contains(&folder), "{doc}");
 }
+
+/// The variable the count-init test plugin's `init` appends its pid to.
+const INIT_LOG: &str = "WEDGELIGHT_TEST_INIT_LOG";
+
+/// The pids the count-init plugin's `init` logged, one a line.
+fn init_lines(log: &Path) -> Vec<u32> {
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| l.trim().parse().expect("a pid per line"))
+        .collect()
+}
+
+/// Runs `wedgelight ARGS` with `env`; returns its output and its pid.
+fn run_with_env(args: &[&OsStr], env: &[(&str, &OsStr)]) -> (std::process::Output, u32) {
+    let child = std::process::Command::new(binary())
+        .args(args)
+        .envs(env.iter().copied())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run wedgelight");
+    let pid = child.id();
+    let out = child.wait_with_output().expect("wait for wedgelight");
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out, pid)
+}
+
+#[test]
+fn each_process_loads_a_plugin_library_and_runs_its_init_once() {
+    let dir = tempfile::tempdir().expect("tmp");
+    install("wedgelight_testplugin_count_init", dir.path(), "count_init");
+    let log = dir.path().join("init.log");
+    let env = [(INIT_LOG, log.as_os_str())];
+    let fx = Fixture::new(32, 24, 12, SampleDepth::U8);
+    let res = fx.path("res");
+    let mut pids = Vec::new();
+
+    // It loads and is offered.
+    let (out, pid) = run_with_env(
+        &[
+            os("plugins"),
+            os("--plugins"),
+            dir.path().as_os_str(),
+            os("--json"),
+        ],
+        &env,
+    );
+    pids.push(pid);
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("\"test-count-init\""),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // `process`, through the solver and the PTM fitter plugins.
+    let (_, pid) = run_with_env(
+        &[
+            os("process"),
+            fx.capture_lp.as_os_str(),
+            os("--out"),
+            res.as_os_str(),
+            os("--plugins"),
+            dir.path().as_os_str(),
+            os("--ptm"),
+            os("--rti"),
+            os("-q"),
+        ],
+        &env,
+    );
+    pids.push(pid);
+    // `relight` of that result, through the npr filter plugin.
+    let view = fx.path("view.png");
+    let (_, pid) = run_with_env(
+        &[
+            os("relight"),
+            res.as_os_str(),
+            os("--out"),
+            view.as_os_str(),
+            os("--plugins"),
+            dir.path().as_os_str(),
+        ],
+        &env,
+    );
+    pids.push(pid);
+    assert!(view.is_file());
+    // `demo` processes twice in one process (ps-robust, then ps-l2); its
+    // plugins come from $WEDGELIGHT_PLUGINS.
+    let demo = fx.path("demo");
+    let (_, pid) = run_with_env(
+        &[
+            os("demo"),
+            os("--out"),
+            demo.as_os_str(),
+            os("--size"),
+            os("96x72"),
+            os("--lights"),
+            os("48"),
+        ],
+        &[
+            (INIT_LOG, log.as_os_str()),
+            ("WEDGELIGHT_PLUGINS", dir.path().as_os_str()),
+        ],
+    );
+    pids.push(pid);
+    assert!(demo.join("results-ps-l2/report.json").is_file());
+
+    assert_eq!(
+        init_lines(&log),
+        pids,
+        "one init per process, in the order the processes ran"
+    );
+}

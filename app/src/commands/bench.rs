@@ -363,7 +363,7 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
             args.solver
         ))
     })?;
-    let host = wedgelight_plugin_api::PluginHost::discover(&[]);
+    let host = crate::plugins::PluginArgs::default().host();
     let plugin = host.find(Kind::Solver, &args.solver).ok_or_else(|| {
         CliError::new(format!(
             "the solver plugin {} was not found beside the executable",
@@ -567,7 +567,7 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
     let directions = lp.directions();
     eprintln!("Decoding {} images...", lp.entries.len());
     let stack = wedgelight_processing::stack::ImageStack::load(&lp.images(), &Progress::none())?;
-    let host = wedgelight_plugin_api::PluginHost::discover(&[]);
+    let host = crate::plugins::PluginArgs::default().host();
     let fitter = host
         .find(Kind::PtmFitter, "ptm")
         .ok_or_else(|| CliError::new("the ptm plugin was not found beside the executable"))?;

@@ -1,5 +1,8 @@
 //! Screen 1: which dome and camera. Simulated hardware is the default; the
-//! devices found on this machine are listed beside it.
+//! devices found on this machine are listed beside it. A technician who has
+//! installed a plugin reloads the plugins here without restarting the kiosk.
+
+use std::sync::{Arc, Mutex, PoisonError};
 
 use egui::RichText;
 
@@ -111,6 +114,8 @@ impl KioskApp {
                         }
                     }
                 }
+                ui.add_space(10.0);
+                reload_plugins(ui);
             });
         ui.add_space(10.0);
         ui.label(
@@ -123,5 +128,57 @@ impl KioskApp {
         if theme::primary(ui, "Next: calibration", true).clicked() {
             self.go(Screen::Calibration);
         }
+    }
+}
+
+/// The "Reload plugins" row's state, kept in egui's memory: whether a
+/// reload runs, and the last one's result.
+#[derive(Debug, Clone, Default)]
+struct PluginReload(Arc<Mutex<ReloadState>>);
+
+#[derive(Debug, Default)]
+struct ReloadState {
+    running: bool,
+    summary: Option<String>,
+}
+
+/// "Reload plugins": looks in the plugin folders again on a thread (a new
+/// library's `init` may take a while; the ui never waits), makes the result
+/// the host every later job uses, and shows what changed.
+fn reload_plugins(ui: &mut egui::Ui) {
+    let id = egui::Id::unique("wedgelight-plugin-reload");
+    let shared = ui.data_mut(|d| d.get_temp_mut_or_default::<PluginReload>(id).clone());
+    let (running, summary) = {
+        let s = shared.0.lock().unwrap_or_else(PoisonError::into_inner);
+        (s.running, s.summary.clone())
+    };
+    if theme::button(ui, "Reload plugins", !running).clicked() {
+        shared
+            .0
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .running = true;
+        let ctx = ui.ctx().clone();
+        let state = Arc::clone(&shared.0);
+        let started = std::thread::Builder::new()
+            .name("wedgelight-reload-plugins".into())
+            .spawn(move || {
+                let summary = crate::plugins::PluginArgs::default().reload().summary();
+                let mut s = state.lock().unwrap_or_else(PoisonError::into_inner);
+                s.summary = Some(summary);
+                s.running = false;
+                drop(s);
+                ctx.request_repaint();
+            });
+        if let Err(e) = started {
+            let mut s = shared.0.lock().unwrap_or_else(PoisonError::into_inner);
+            s.summary = Some(format!("The plugins cannot be reloaded: {e}."));
+            s.running = false;
+        }
+    }
+    if running {
+        ui.label(RichText::new("Reloading the plugins…").color(theme::MUTED));
+    } else if let Some(summary) = summary {
+        ui.label(RichText::new(summary).color(theme::MUTED));
     }
 }
