@@ -42,15 +42,15 @@ fn kiosk(app: KioskApp) -> Kiosk {
 fn describe(app: &KioskApp) -> String {
     format!(
         "screen {:?}, error {:?}, notice {:?}, warnings {:?}, progress {:?}, background {:?}, jobs: {:?} {:?} {:?}",
-        app.saved.screen,
-        app.error,
-        app.notice,
-        app.warnings,
-        app.progress,
-        app.background_progress,
-        app.job.as_ref().map(|j| j.name),
-        app.background.as_ref().map(|j| j.name),
-        app.side_job.as_ref().map(|j| j.name),
+        app.screen(),
+        app.error(),
+        app.notice(),
+        app.warnings(),
+        app.progress(),
+        app.background_progress(),
+        app.job_name(),
+        app.background_job_name(),
+        app.side_job_name(),
     )
 }
 
@@ -189,9 +189,9 @@ fn fill_tablet(h: &mut Kiosk, number: &str, side: &str) {
     h.get_by_label("Museum number").type_text(number);
     h.step();
     h.step();
-    assert_eq!(h.state().saved.museum_number, number);
+    assert_eq!(h.state().saved().museum_number, number);
     click(h, side);
-    assert_eq!(h.state().saved.side, side.to_lowercase());
+    assert_eq!(h.state().saved().side, side.to_lowercase());
 }
 
 #[test]
@@ -199,7 +199,7 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     let dir = tempfile::tempdir().expect("tmp");
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
     h.step();
-    assert_eq!(h.state().saved.screen, Screen::Hardware);
+    assert_eq!(h.state().screen(), Screen::Hardware);
     check_touch_sizes(&h, "Hardware");
 
     // The simulated choice a person takes; then back to the small devices
@@ -207,20 +207,20 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     click(&mut h, "Simulated dome and camera (quick, 640x480)");
     assert_eq!(
         (
-            h.state().saved.hardware.dome.as_str(),
-            h.state().saved.hardware.camera.as_str()
+            h.state().saved().hardware.dome.as_str(),
+            h.state().saved().hardware.camera.as_str()
         ),
         ("mock", "mock")
     );
-    h.state_mut().saved.hardware.dome = DOME.into();
-    h.state_mut().saved.hardware.camera = CAMERA.into();
+    h.state_mut().hardware_mut().dome = DOME.into();
+    h.state_mut().hardware_mut().camera = CAMERA.into();
 
     click(&mut h, "Next: calibration");
-    assert_eq!(h.state().saved.screen, Screen::Calibration);
+    assert_eq!(h.state().screen(), Screen::Calibration);
     check_touch_sizes(&h, "Calibration");
     click(&mut h, "Check exposure");
     wait_until(&mut h, "the exposure verdict", WAIT, |a| {
-        a.exposure.is_some() && a.job.is_none()
+        a.exposure().is_some() && a.job_name().is_none()
     });
     h.step();
     assert!(
@@ -231,51 +231,54 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
 
     click(&mut h, "Calibrate");
     wait_until(&mut h, "calibration, then the Tablet screen", WAIT, |a| {
-        a.saved.screen == Screen::Tablet
+        a.screen() == Screen::Tablet
     });
     let calibration = h
         .state()
-        .saved
+        .saved()
         .calibration
         .clone()
         .expect("calibration set");
     assert!(calibration.is_file(), "{}", calibration.display());
     assert!(calibration.starts_with(dir.path().join("calibrations")));
-    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    assert!(h.state().error().is_none(), "{}", describe(h.state()));
     h.step();
     check_touch_sizes(&h, "Tablet");
 
     let number = "BM 92670 ᵈUTU";
     fill_tablet(&mut h, number, "Reverse");
     click(&mut h, "Start capture");
-    assert_eq!(h.state().saved.screen, Screen::Capture);
+    assert_eq!(h.state().screen(), Screen::Capture);
     // The dome diagram follows the frames as they are saved.
     wait_until(&mut h, "the dome diagram of 24 LEDs", WAIT, |a| {
-        a.capture.directions.len() == 24
+        a.capture_view().directions.len() == 24
     });
-    wait_until(&mut h, "the quick preview", WAIT, |a| a.maps.is_some());
+    wait_until(&mut h, "the quick preview", WAIT, |a| a.maps().is_some());
     {
         let a = h.state();
-        assert_eq!(a.saved.screen, Screen::Preview, "{}", describe(a));
+        assert_eq!(a.screen(), Screen::Preview, "{}", describe(a));
         assert!(
-            a.capture.states.iter().all(|s| *s == Some(FrameState::Ok)),
+            a.capture_view()
+                .states
+                .iter()
+                .all(|s| *s == Some(FrameState::Ok)),
             "dome diagram: {:?}",
-            a.capture.states
+            a.capture_view().states
         );
-        assert!(a.saved.capture_complete);
-        let maps = a.maps.as_ref().expect("maps");
+        assert!(a.saved().capture_complete);
+        let maps = a.maps().expect("maps");
         assert!(!maps.full_resolution, "the first picture is the quick one");
-        let after = a.preview_after_last_frame_s.expect("time to preview");
+        let after = a.preview_after_last_frame_s().expect("time to preview");
         assert!((0.0..120.0).contains(&after), "{after}");
     }
     wait_until(&mut h, "a relit picture", WAIT, |a| {
-        a.preview.has_picture() && !a.preview.waiting()
+        a.preview().has_picture() && !a.preview().waiting()
     });
     assert!(shows(&h, "quick preview") || shows(&h, "full resolution"));
     wait_until(&mut h, "full resolution", WAIT, |a| {
-        a.saved.results.is_some() && a.maps.as_ref().is_some_and(|m| m.full_resolution)
+        a.saved().results.is_some() && a.maps().is_some_and(|m| m.full_resolution)
     });
-    let results = h.state().saved.results.clone().expect("results");
+    let results = h.state().saved().results.clone().expect("results");
     assert!(results.join("normals.exr").is_file());
     // The full resolution came from the frames decoded during the capture,
     // not from reading them back, and left no band store behind.
@@ -298,7 +301,7 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
         })
         .collect();
     assert!(scratch.is_empty(), "{scratch:?}");
-    let capture = h.state().saved.capture.clone().expect("capture folder");
+    let capture = h.state().saved().capture.clone().expect("capture folder");
     assert_capture_complete(&capture, 24);
     assert_eq!(
         Manifest::read(&capture)
@@ -320,15 +323,15 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
 
     // A second light, warm, dragged to the left of the tablet.
     click(&mut h, "Add light");
-    assert_eq!(h.state().saved.setup.lights.len(), 2);
-    assert_eq!(h.state().preview.selected, 1);
+    assert_eq!(h.state().saved().setup.lights.len(), 2);
+    assert_eq!(h.state().preview().selected, 1);
     click(&mut h, "Warm");
-    assert_eq!(h.state().saved.setup.lights[1].colour, [1.0, 0.8, 0.55]);
+    assert_eq!(h.state().saved().setup.lights[1].colour, [1.0, 0.8, 0.55]);
     wait_until(&mut h, "the picture with two lights", WAIT, |a| {
-        !a.preview.waiting()
+        !a.preview().waiting()
     });
-    let before = h.state().saved.setup.lights[1].direction;
-    let first_light = h.state().saved.setup.lights[0].direction;
+    let before = h.state().saved().setup.lights[1].direction;
+    let first_light = h.state().saved().setup.lights[0].direction;
     // The picture fills the screen left of the controls.
     let controls_left = h.get_by_label("Add light").rect().left();
     let y = h.get_by_label("Add light").rect().center().y + 150.0;
@@ -342,35 +345,35 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     for i in 1..=10 {
         h.hover_at(start.lerp(end, i as f32 / 10.0));
         h.step();
-        requested |= h.state().preview.waiting();
+        requested |= h.state().preview().waiting();
     }
     h.drop_at(end);
     h.step();
     h.step();
-    requested |= h.state().preview.waiting();
-    let after = h.state().saved.setup.lights[1].direction;
+    requested |= h.state().preview().waiting();
+    let after = h.state().saved().setup.lights[1].direction;
     assert_ne!(after, before, "the drag did not move light 2");
     assert!(after[0] < -0.3, "light 2 should be to the left: {after:?}");
     assert_eq!(
-        h.state().saved.setup.lights[0].direction,
+        h.state().saved().setup.lights[0].direction,
         first_light,
         "light 1 moved"
     );
     assert!(requested, "the drag asked for no new picture");
     wait_until(&mut h, "the picture with the moved light", WAIT, |a| {
-        !a.preview.waiting()
+        !a.preview().waiting()
     });
-    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    assert!(h.state().error().is_none(), "{}", describe(h.state()));
     // Saved when the drag ends, so a restart keeps the lights.
     let (stored, _) = Saved::load(dir.path());
-    assert_eq!(stored.setup.lights, h.state().saved.setup.lights);
+    assert_eq!(stored.setup.lights, h.state().saved().setup.lights);
 
     click(&mut h, "Style");
     check_touch_sizes(&h, "Preview, style");
     click(&mut h, "Wet");
-    assert_eq!(h.state().saved.style, "wet");
+    assert_eq!(h.state().saved().style, "wet");
     assert_eq!(Saved::load(dir.path()).0.style, "wet");
-    wait_until(&mut h, "the wet picture", WAIT, |a| !a.preview.waiting());
+    wait_until(&mut h, "the wet picture", WAIT, |a| !a.preview().waiting());
 
     click(&mut h, "Presets");
     check_touch_sizes(&h, "Preview, presets");
@@ -398,12 +401,12 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     check_touch_sizes(&h, "Preview, save and next");
     click(&mut h, "Export full resolution");
     wait_until(&mut h, "the export", WAIT, |a| {
-        a.preview.exported.is_some() && a.side_job.is_none()
+        a.preview().exported.is_some() && a.side_job_name().is_none()
     });
     let exports = results.join("exports");
     let pngs = files_with_extension(&exports, "png");
     assert_eq!(pngs.len(), 1, "{pngs:?}");
-    assert_eq!(h.state().preview.exported.as_ref(), Some(&pngs[0]));
+    assert_eq!(h.state().preview().exported.as_ref(), Some(&pngs[0]));
     let img = image::open(&pngs[0]).expect("exported PNG");
     assert_eq!((img.width(), img.height()), (160, 120));
     let sidecar = wedgelight::commands::relight::sidecar_path(&pngs[0]);
@@ -414,9 +417,9 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
 
     // Annotation: a box dragged over the relit view, a transliteration typed.
     click(&mut h, "Annotate");
-    assert_eq!(h.state().saved.screen, Screen::Annotate);
+    assert_eq!(h.state().screen(), Screen::Annotate);
     wait_until(&mut h, "the side in the annotation database", WAIT, |a| {
-        a.annotate.side_id.is_some()
+        a.annotate().side_id.is_some()
     });
     check_touch_sizes(&h, "Annotate");
     click(&mut h, "Transliteration");
@@ -436,7 +439,7 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     }
     h.drop_at(to);
     h.step();
-    let region = h.state().annotate.region().expect("a box was drawn");
+    let region = h.state().annotate().region().expect("a box was drawn");
     let b = region["box"].as_array().expect("box").clone();
     assert!(
         b[2].as_f64().unwrap_or(0.0) > 5.0 && b[3].as_f64().unwrap_or(0.0) > 5.0,
@@ -449,9 +452,9 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     h.step();
     click(&mut h, "Save annotation");
     wait_until(&mut h, "the stored annotation", WAIT, |a| {
-        a.annotate.annotations.len() == 1
+        a.annotate().annotations.len() == 1
     });
-    let stored = h.state().annotate.annotations[0].clone();
+    let stored = h.state().annotate().annotations[0].clone();
     assert_eq!(stored["body"]["text"], text);
     assert_eq!(stored["body"]["kind"], "transliteration");
     assert_eq!(stored["region"], region);
@@ -464,22 +467,24 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     assert!(dir.path().join("annotations.sqlite").is_file());
     // The list jumps to it: the view zooms in.
     h.step();
-    let zoom_before = h.state().preview.zoom;
+    let zoom_before = h.state().preview().zoom;
     click(&mut h, &format!("transliteration: {text}"));
     assert!(
-        h.state().preview.zoom > zoom_before,
+        h.state().preview().zoom > zoom_before,
         "the list did not jump to the annotation"
     );
-    assert_eq!(h.state().annotate.selected, stored["id"].as_i64());
+    assert_eq!(h.state().annotate().selected, stored["id"].as_i64());
     click(&mut h, "Back to relighting");
-    assert_eq!(h.state().saved.screen, Screen::Preview);
+    assert_eq!(h.state().screen(), Screen::Preview);
 
     click(&mut h, "All sides");
-    assert_eq!(h.state().saved.screen, Screen::Sides);
-    wait_until(&mut h, "the side's picture", WAIT, |a| a.sides.shown() == 1);
+    assert_eq!(h.state().screen(), Screen::Sides);
+    wait_until(&mut h, "the side's picture", WAIT, |a| {
+        a.sides().shown() == 1
+    });
     assert!(h.query_by_label("reverse").is_some());
     wait_until(&mut h, "the side's annotations", WAIT, |a| {
-        a.annotate
+        a.annotate()
             .all_sides
             .iter()
             .any(|(side, notes)| side == "reverse" && notes.len() == 1)
@@ -503,10 +508,10 @@ fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
     fill_tablet(&mut h, "K 3375", "Obverse");
     click(&mut h, "Start capture");
     wait_until(&mut h, "the camera error", WAIT, |a| {
-        a.error.is_some() && a.job.is_none()
+        a.error().is_some() && a.job_name().is_none()
     });
     h.step();
-    let err = h.state().error.clone().expect("error");
+    let err = h.state().error().cloned().expect("error");
     assert!(err.needs_reconnect(), "{err:?}");
     assert!(
         shows(&h, "unplugged"),
@@ -515,7 +520,7 @@ fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
     assert!(shows(&h, "What to do: Reconnect"), "{err:?}");
     assert!(h.query_by_label("Resume capture").is_some());
     check_touch_sizes(&h, "Capture (interrupted)");
-    let folder = h.state().saved.capture.clone().expect("capture folder");
+    let folder = h.state().saved().capture.clone().expect("capture folder");
     let before = saved_frames(&folder);
     // Frame 0 is the dark frame, so nine LEDs were saved.
     assert_eq!(before.len(), 9, "{before:?}");
@@ -527,14 +532,14 @@ fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
     std::thread::sleep(Duration::from_millis(50));
 
     // The person plugs the camera back in.
-    h.state_mut().saved.hardware.camera = CAMERA.into();
+    h.state_mut().hardware_mut().camera = CAMERA.into();
     click(&mut h, "Resume capture");
-    assert!(h.state().error.is_none());
+    assert!(h.state().error().is_none());
     wait_until(&mut h, "the resumed capture's preview", WAIT, |a| {
-        a.maps.is_some()
+        a.maps().is_some()
     });
-    assert_eq!(h.state().saved.screen, Screen::Preview);
-    assert_eq!(h.state().saved.capture.as_ref(), Some(&folder));
+    assert_eq!(h.state().screen(), Screen::Preview);
+    assert_eq!(h.state().saved().capture.as_ref(), Some(&folder));
     assert_capture_complete(&folder, 24);
     let after = saved_frames(&folder);
     for frame in &before {
@@ -542,7 +547,7 @@ fn a_camera_unplugged_mid_capture_is_reconnected_and_resumed() {
         assert_eq!(now, frame, "{} was taken again", frame.0);
     }
     wait_until(&mut h, "full resolution", WAIT, |a| {
-        a.saved.results.is_some()
+        a.saved().results.is_some()
     });
 }
 
@@ -553,13 +558,13 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     // paused midway.
     let mut h = kiosk(KioskApp::new(&options(dir.path(), "mock:160x120,realtime")));
     h.step();
-    h.state_mut().saved.hardware.exposure_ms = 100.0;
+    h.state_mut().hardware_mut().exposure_ms = 100.0;
     click(&mut h, "Next: calibration");
     click(&mut h, "Continue without calibration");
     fill_tablet(&mut h, "VAT 10000", "Obverse");
     click(&mut h, "Start capture");
     wait_until(&mut h, "a few frames", WAIT, |a| {
-        a.capture
+        a.capture_view()
             .states
             .iter()
             .filter(|s| **s == Some(FrameState::Ok))
@@ -568,13 +573,15 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     });
     check_touch_sizes(&h, "Capture (running)");
     click(&mut h, "Pause");
-    assert!(h.state().capture.paused);
+    assert!(h.state().capture_view().paused);
     assert!(shows(&h, "Paused"));
     click(&mut h, "Abort");
-    wait_until(&mut h, "the capture to stop", WAIT, |a| a.job.is_none());
+    wait_until(&mut h, "the capture to stop", WAIT, |a| {
+        a.job_name().is_none()
+    });
     h.step();
     assert!(h.query_by_label("Resume capture").is_some());
-    let folder = h.state().saved.capture.clone().expect("capture folder");
+    let folder = h.state().saved().capture.clone().expect("capture folder");
     let saved = saved_frames(&folder);
     assert!(
         (3..24).contains(&saved.len()),
@@ -586,7 +593,7 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     // The kiosk is started again on the same folder.
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
     h.step();
-    assert_eq!(h.state().saved.screen, Screen::Capture);
+    assert_eq!(h.state().screen(), Screen::Capture);
     assert!(
         shows(&h, &format!("with {} of 24 frames saved", saved.len())),
         "{}",
@@ -594,7 +601,7 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     );
     assert_eq!(
         h.state()
-            .capture
+            .capture_view()
             .states
             .iter()
             .filter(|s| s.is_some())
@@ -604,7 +611,7 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
     );
     click(&mut h, "Resume capture");
     wait_until(&mut h, "the resumed capture's preview", WAIT, |a| {
-        a.maps.is_some()
+        a.maps().is_some()
     });
     assert_capture_complete(&folder, 24);
     let after = saved_frames(&folder);
@@ -612,14 +619,14 @@ fn a_restart_mid_capture_offers_to_resume_and_resuming_completes() {
         assert!(after.contains(frame), "{} was taken again", frame.0);
     }
     wait_until(&mut h, "full resolution", WAIT, |a| {
-        a.saved.results.is_some()
+        a.saved().results.is_some()
     });
     // And a third start reopens the results.
     drop(h);
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
     h.step();
-    assert_eq!(h.state().saved.screen, Screen::Preview);
-    assert!(h.state().maps.as_ref().is_some_and(|m| m.full_resolution));
+    assert_eq!(h.state().screen(), Screen::Preview);
+    assert!(h.state().maps().is_some_and(|m| m.full_resolution));
 }
 
 #[test]
@@ -632,15 +639,15 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
     // second on the one chosen on the hardware screen after "Change camera".
     for (side, camera) in [("Obverse", CAMERA), ("Reverse", "mock")] {
         // The hardware screen, then a calibration for this dome and camera.
-        assert_eq!(h.state().saved.screen, Screen::Hardware);
+        assert_eq!(h.state().screen(), Screen::Hardware);
         if camera == "mock" {
             click(&mut h, "Simulated dome and camera (quick, 640x480)");
         }
-        assert_eq!(h.state().saved.hardware.camera, camera);
+        assert_eq!(h.state().saved().hardware.camera, camera);
         click(&mut h, "Next: calibration");
         click(&mut h, "Calibrate");
         wait_until(&mut h, "calibration, then the Tablet screen", WAIT, |a| {
-            a.saved.screen == Screen::Tablet
+            a.screen() == Screen::Tablet
         });
         h.step();
         assert!(shows(&h, &format!("Camera for this side: {camera}")));
@@ -648,21 +655,21 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
             fill_tablet(&mut h, "BM 12345", side);
         } else {
             // The next side of the same tablet keeps its number.
-            assert_eq!(h.state().saved.museum_number, "BM 12345");
+            assert_eq!(h.state().saved().museum_number, "BM 12345");
             click(&mut h, side);
         }
         click(&mut h, "Start capture");
         wait_until(&mut h, "the full-resolution result", WAIT, |a| {
-            a.saved.results.is_some() && !a.busy()
+            a.saved().results.is_some() && !a.busy()
         });
-        folders.push(h.state().saved.capture.clone().expect("capture folder"));
+        folders.push(h.state().saved().capture.clone().expect("capture folder"));
         wait_until(&mut h, "the relighting screen", WAIT, |a| {
-            a.saved.screen == Screen::Preview && a.preview.has_picture()
+            a.screen() == Screen::Preview && a.preview().has_picture()
         });
         h.step();
         click(&mut h, "Save & next");
         click(&mut h, "Next side");
-        assert_eq!(h.state().saved.screen, Screen::Tablet);
+        assert_eq!(h.state().screen(), Screen::Tablet);
         click(&mut h, "Change camera");
     }
     let specs: Vec<(String, u32)> = folders
@@ -715,13 +722,13 @@ fn the_hardware_screen_lists_a_gige_vision_camera_and_takes_it() {
     }
     let dir = tempfile::tempdir().expect("tmp");
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
-    wait_until(&mut h, "discovery", WAIT, |a| a.discovered.is_some());
+    wait_until(&mut h, "discovery", WAIT, |a| a.discovered().is_some());
     h.step();
     click(
         &mut h,
         "Camera: Aravis Fake (machine-vision camera, GigEVision at 127.0.0.1)",
     );
-    assert_eq!(h.state().saved.hardware.camera, SPEC);
+    assert_eq!(h.state().saved().hardware.camera, SPEC);
     assert!(shows(&h, &format!("Camera: {SPEC}")));
 }
 
@@ -771,16 +778,16 @@ fn the_sides_screen_saves_a_fatcross_of_the_tablet() {
     saved.store(dir.path()).expect("state");
     let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
     wait_until(&mut h, "the three sides' pictures", WAIT, |a| {
-        a.sides.shown() == 3
+        a.sides().shown() == 3
     });
     check_touch_sizes(&h, "Sides");
     click(&mut h, "Save fatcross");
     wait_until(&mut h, "the saved fatcross", WAIT, |a| {
-        a.sides.fatcross_saved.is_some()
+        a.sides().fatcross_saved.is_some()
     });
-    let path = h.state().sides.fatcross_saved.clone().expect("saved");
+    let path = h.state().sides().fatcross_saved.clone().expect("saved");
     assert_eq!(files_with_extension(&tablet, "png"), vec![path.clone()]);
-    assert!(h.state().error.is_none(), "{}", describe(h.state()));
+    assert!(h.state().error().is_none(), "{}", describe(h.state()));
     let img = image::open(&path).expect("fatcross PNG");
     assert!(
         img.width() >= 80 && img.height() >= 60 + 16 + 58,

@@ -2,8 +2,9 @@
 //! reports over a channel that `ui` drains without waiting.
 
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender, SyncSender, TryRecvError, TrySendError};
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use wedgelight_hal::{CameraSettings, CaptureRequest, ErrorKind, FrameData};
@@ -67,41 +68,158 @@ pub enum JobEvent {
     },
 }
 
+/// Room for the events that matter (a frame saved, done, failed): more than
+/// a 256-LED capture sends in all, so that a capture never waits on a busy ui.
+pub const EVENT_QUEUE: usize = 1024;
+/// Progress events held for the ui; while it is behind, more are dropped
+/// (the next one says the same, newer).
+pub const PROGRESS_QUEUE: usize = 16;
+/// Saved frames queued for the capture's decoder; while it is behind, a
+/// frame is read back from its file after the capture instead.
+pub const FRAME_QUEUE: usize = 64;
+
+/// Wakes the ui when a worker has news, through egui's context once the ui
+/// has drawn its first frame (news sent before that is drained on it).
+#[derive(Clone, Default)]
+pub struct Waker(Arc<OnceLock<egui::Context>>);
+
+impl std::fmt::Debug for Waker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("Waker")
+            .field(&self.0.get().is_some())
+            .finish()
+    }
+}
+
+impl Waker {
+    /// Wakes through `ctx` from now on (the first context given stays).
+    pub fn set(&self, ctx: &egui::Context) {
+        let _ = self.0.set(ctx.clone());
+    }
+
+    /// Asks the ui for a frame; nothing before the ui has drawn one.
+    pub fn wake(&self) {
+        if let Some(ctx) = self.0.get() {
+            ctx.request_repaint();
+        }
+    }
+}
+
+/// A job's side of its channels, both bounded. Events that matter wait for
+/// room and are never lost; progress is dropped while the ui is behind.
+/// Every event is numbered, so that the ui handles them in the order sent,
+/// and each wakes the ui.
+#[derive(Debug, Clone)]
+pub struct Events {
+    next: Arc<AtomicU64>,
+    events: SyncSender<(u64, JobEvent)>,
+    progress: SyncSender<(u64, JobEvent)>,
+    waker: Waker,
+}
+
+impl Events {
+    /// Sends `e`: a [`JobEvent::Progress`] only when there is room, any other
+    /// event waiting for room. False only once the ui has gone.
+    pub fn send(&self, e: JobEvent) -> bool {
+        let n = self.next.fetch_add(1, Ordering::Relaxed);
+        let sent = if matches!(e, JobEvent::Progress { .. }) {
+            !matches!(
+                self.progress.try_send((n, e)),
+                Err(TrySendError::Disconnected(_))
+            )
+        } else {
+            self.events.send((n, e)).is_ok()
+        };
+        self.waker.wake();
+        sent
+    }
+}
+
+/// Where a job's events go: the kiosk's [`Events`], or a plain channel
+/// (the bench's preview timing, which reads them when the job is done).
+pub trait EventSink: Send {
+    /// Sends one event; false once nobody listens.
+    fn send_event(&self, e: JobEvent) -> bool;
+}
+
+impl EventSink for Events {
+    fn send_event(&self, e: JobEvent) -> bool {
+        self.send(e)
+    }
+}
+
+impl EventSink for Sender<JobEvent> {
+    fn send_event(&self, e: JobEvent) -> bool {
+        self.send(e).is_ok()
+    }
+}
+
 /// A running job.
 #[derive(Debug)]
 pub struct Job {
     pub name: &'static str,
     pub control: Arc<Control>,
-    rx: Receiver<JobEvent>,
+    events: Receiver<(u64, JobEvent)>,
+    progress: Receiver<(u64, JobEvent)>,
+    /// The number of the last event drained: progress older than it is stale.
+    last: Option<u64>,
     finished: bool,
 }
 
 impl Job {
-    /// Starts `work` on a thread named `wedgelight-NAME`.
+    /// Starts `work` on a thread named `wedgelight-NAME`; nothing wakes a
+    /// ui (the caller polls).
     pub fn spawn(
         name: &'static str,
-        work: impl FnOnce(&Sender<JobEvent>, &Control) + Send + 'static,
+        work: impl FnOnce(&Events, &Control) + Send + 'static,
     ) -> Result<Self, String> {
-        let (tx, rx) = mpsc::channel();
+        Self::spawn_waking(name, &Waker::default(), work)
+    }
+
+    /// [`spawn`](Self::spawn), waking the ui through `waker` after each event.
+    pub fn spawn_waking(
+        name: &'static str,
+        waker: &Waker,
+        work: impl FnOnce(&Events, &Control) + Send + 'static,
+    ) -> Result<Self, String> {
+        let (events_tx, events) = mpsc::sync_channel(EVENT_QUEUE);
+        let (progress_tx, progress) = mpsc::sync_channel(PROGRESS_QUEUE);
+        let tx = Events {
+            next: Arc::new(AtomicU64::new(0)),
+            events: events_tx,
+            progress: progress_tx,
+            waker: waker.clone(),
+        };
         let control = Control::new();
         let c = Arc::clone(&control);
+        let wake = waker.clone();
         std::thread::Builder::new()
             .name(format!("wedgelight-{name}"))
-            .spawn(move || work(&tx, &c))
+            .spawn(move || {
+                work(&tx, &c);
+                drop(tx);
+                // The ui learns that the job has ended.
+                wake.wake();
+            })
             .map_err(|e| format!("the {name} thread cannot start: {e}"))?;
         Ok(Self {
             name,
             control,
-            rx,
+            events,
+            progress,
+            last: None,
             finished: false,
         })
     }
 
-    /// Everything the job has said since the last call; never waits.
+    /// Everything the job has said since the last call, in the order sent;
+    /// never waits.
     pub fn drain(&mut self) -> Vec<JobEvent> {
         let mut out = Vec::new();
+        // The events first: progress sent before one of them is then
+        // already in its own queue, and sorts before it.
         loop {
-            match self.rx.try_recv() {
+            match self.events.try_recv() {
                 Ok(e) => out.push(e),
                 Err(TryRecvError::Empty) => break,
                 Err(TryRecvError::Disconnected) => {
@@ -110,7 +228,17 @@ impl Job {
                 }
             }
         }
-        out
+        let last = self.last;
+        out.extend(
+            self.progress
+                .try_iter()
+                .filter(|(n, _)| last.is_none_or(|l| *n > l)),
+        );
+        out.sort_by_key(|(n, _)| *n);
+        if let Some((n, _)) = out.last() {
+            self.last = Some(*n);
+        }
+        out.into_iter().map(|(_, e)| e).collect()
     }
 
     /// The thread has ended and everything it sent has been drained.
@@ -176,8 +304,8 @@ impl Verdict {
     }
 }
 
-fn failed(tx: &Sender<JobEvent>, message: String, kind: Option<ErrorKind>) {
-    let _ = tx.send(JobEvent::Failed {
+fn failed(tx: &impl EventSink, message: String, kind: Option<ErrorKind>) {
+    tx.send_event(JobEvent::Failed {
         message,
         kind,
         aborted: false,
@@ -185,7 +313,7 @@ fn failed(tx: &Sender<JobEvent>, message: String, kind: Option<ErrorKind>) {
 }
 
 /// The exposure check of the calibration screen.
-pub fn check_exposure(hw: &Hardware, tx: &Sender<JobEvent>) {
+pub fn check_exposure(hw: &Hardware, tx: &Events) {
     let run = || -> Result<ExposureReport, (String, Option<ErrorKind>)> {
         let mut d = open_devices(&hw.dome, &hw.camera, hal_subject(Subject::WhiteSheet))
             .map_err(|e| (e.to_string(), None))?;
@@ -269,7 +397,7 @@ pub fn check_exposure(hw: &Hardware, tx: &Sender<JobEvent>) {
     }
 }
 
-fn forward<'a>(tx: &'a Sender<JobEvent>, stage: &str) -> impl FnMut(Event) + 'a {
+fn forward<'a>(tx: &'a Events, stage: &str) -> impl FnMut(Event) + 'a {
     let stage = stage.to_owned();
     move |e| {
         let msg = match e {
@@ -302,7 +430,7 @@ fn forward<'a>(tx: &'a Sender<JobEvent>, stage: &str) -> impl FnMut(Event) + 'a 
     }
 }
 
-fn session_failed(tx: &Sender<JobEvent>, e: session::SessionError) {
+fn session_failed(tx: &Events, e: session::SessionError) {
     let _ = tx.send(JobEvent::Failed {
         message: e.message,
         kind: e.kind,
@@ -316,7 +444,7 @@ pub fn calibrate(
     frames: &Path,
     out: &Path,
     resume: bool,
-    tx: &Sender<JobEvent>,
+    tx: &Events,
     control: &Control,
 ) {
     let mut devices = match open_devices(&hw.dome, &hw.camera, hal_subject(Subject::WhiteSheet)) {
@@ -366,7 +494,7 @@ pub fn capture(
     metadata: std::collections::BTreeMap<String, String>,
     resume: bool,
     handoff: &StackHandoff,
-    tx: &Sender<JobEvent>,
+    tx: &Events,
     control: &Control,
 ) {
     let mut devices = match open_devices(&hw.dome, &hw.camera, hal_subject(Subject::Tablet)) {
@@ -385,7 +513,7 @@ pub fn capture(
     // saved (which also proves each file readable), shrunk for the quick
     // preview, and written at full resolution into the band store that
     // the full-resolution solve starts from.
-    let (frame_tx, frame_rx) = mpsc::channel::<(usize, PathBuf, usize)>();
+    let (frame_tx, frame_rx) = mpsc::sync_channel::<(usize, PathBuf, usize)>(FRAME_QUEUE);
     let results = results_folder(out);
     let decoder = std::thread::Builder::new()
         .name("wedgelight-decode".into())
@@ -419,7 +547,10 @@ pub fn capture(
                 Event::Saved { led, state, .. } if *state == FrameState::Ok => {
                     last_frame = Instant::now();
                     let name = folder::frame_file_name(*led, led_count.max(led + 1));
-                    let _ = frame_tx.send((*led, folder_dir.join(name), led_count.max(led + 1)));
+                    // Never wait on the decoder: a frame it has no room for is
+                    // read back from its file after the capture (below).
+                    let _ =
+                        frame_tx.try_send((*led, folder_dir.join(name), led_count.max(led + 1)));
                 }
                 _ => {}
             }
@@ -451,7 +582,7 @@ pub fn capture(
         )));
     }
     // On a resume the frames saved before the interruption were never
-    // seen by this run's decoder: read them now.
+    // seen by this run's decoder, nor those it had no room for: read them now.
     let manifest = match Manifest::read(out) {
         Ok(m) => m,
         Err(e) => return failed(tx, e.to_string(), None),
@@ -631,17 +762,17 @@ impl StackHandoff {
 
 /// Full resolution: the pipeline on the capture folder, into `results`,
 /// from the frames decoded during the capture when they are there.
-pub fn process(
+pub fn process<S: EventSink + Clone + Sync + 'static>(
     capture: &Path,
     results: &Path,
     stack: Option<bands::BandStore>,
-    tx: &Sender<JobEvent>,
+    tx: &S,
 ) {
     let progress_tx = tx.clone();
     let t0 = Instant::now();
     let hook = move |stage: &str, done: usize, total: usize| {
         let elapsed = t0.elapsed().as_secs_f64();
-        let _ = progress_tx.send(JobEvent::Progress {
+        progress_tx.send_event(JobEvent::Progress {
             stage: stage.to_owned(),
             done,
             total,
@@ -661,7 +792,7 @@ pub fn process(
     }
     match Maps::load(results) {
         Ok(m) => {
-            let _ = tx.send(JobEvent::Processed {
+            tx.send_event(JobEvent::Processed {
                 maps: Arc::new(m),
                 results: results.to_path_buf(),
             });
@@ -671,7 +802,7 @@ pub fn process(
 }
 
 /// A view at full resolution, as `wedgelight relight` renders it.
-pub fn export(request: &crate::view::ExportRequest, tx: &Sender<JobEvent>) {
+pub fn export(request: &crate::view::ExportRequest, tx: &Events) {
     match crate::view::export(request) {
         Ok(_) => {
             let _ = tx.send(JobEvent::Exported(request.out.clone()));
@@ -681,7 +812,7 @@ pub fn export(request: &crate::view::ExportRequest, tx: &Sender<JobEvent>) {
 }
 
 /// Every side of the tablet in one picture, as `wedgelight fatcross` makes it.
-pub fn fatcross(request: &crate::fatcross::FatcrossRequest, tx: &Sender<JobEvent>) {
+pub fn fatcross(request: &crate::fatcross::FatcrossRequest, tx: &Events) {
     if let Some(parent) = request.out.parent() {
         if let Err(e) = std::fs::create_dir_all(parent) {
             return failed(

@@ -75,28 +75,8 @@ pub struct UserError {
 impl UserError {
     #[must_use]
     pub fn new(message: String, kind: Option<ErrorKind>) -> Self {
-        let fix = match kind {
-            Some(ErrorKind::Disconnected) => {
-                "Reconnect the dome and the camera (check both cables), then press Resume capture. Nothing already saved is lost."
-            }
-            Some(ErrorKind::Timeout) => {
-                "The device did not answer in time. Press Retry; if it happens again, switch the dome off and on."
-            }
-            Some(ErrorKind::Busy) => "Another program is using the device. Close it, then press Retry.",
-            Some(ErrorKind::Unsupported) => {
-                "This kiosk was built without the software for that device. Choose another on the Hardware screen."
-            }
-            Some(ErrorKind::Corrupt) => {
-                "The camera kept sending damaged frames. Check its cable (or network link), then press Retry."
-            }
-            Some(ErrorKind::InvalidConfiguration) => {
-                "The settings do not suit this device. Go back to Hardware or Calibration and change them."
-            }
-            Some(ErrorKind::Io) | Some(ErrorKind::Other) | None => {
-                "Press Retry. If it happens again, restart the kiosk: it reopens where it was."
-            }
-        }
-        .to_owned();
+        // hal owns the advice for every kind; no kind reads as "other".
+        let fix = kind.unwrap_or(ErrorKind::Other).kiosk_advice().to_owned();
         Self { message, fix, kind }
     }
 
@@ -116,38 +96,44 @@ pub struct CaptureView {
     pub paused: bool,
 }
 
-/// The kiosk.
+/// The kiosk. Its state is private to the kiosk's screens; the methods
+/// below are what a test (or a front end) reads and changes.
 pub struct KioskApp {
-    pub dir: PathBuf,
-    pub saved: Saved,
+    dir: PathBuf,
+    saved: Saved,
     /// The job the current screen waits on (calibration, capture...).
-    pub job: Option<Job>,
+    job: Option<Job>,
     /// Full-resolution processing, which runs while the preview is shown.
-    pub background: Option<Job>,
+    background: Option<Job>,
     /// Exports and loading of other sides.
-    pub side_job: Option<Job>,
-    pub progress: Option<(String, usize, usize, Option<f64>)>,
-    pub background_progress: Option<(String, usize, usize, Option<f64>)>,
-    pub error: Option<UserError>,
-    pub notice: Option<String>,
-    pub warnings: Vec<String>,
-    pub exposure: Option<ExposureReport>,
+    side_job: Option<Job>,
+    progress: Option<JobProgress>,
+    background_progress: Option<JobProgress>,
+    error: Option<UserError>,
+    notice: Option<String>,
+    warnings: Vec<String>,
+    exposure: Option<ExposureReport>,
     exposure_texture: Option<egui::TextureHandle>,
-    pub capture: CaptureView,
-    pub maps: Option<Arc<Maps>>,
+    capture: CaptureView,
+    maps: Option<Arc<Maps>>,
     /// Seconds from the last frame saved to the quick preview.
-    pub preview_after_last_frame_s: Option<f64>,
-    pub preview: preview::PreviewUi,
-    pub sides: sides::SidesUi,
-    pub tour: Option<tour::Tour>,
-    pub discovered: Option<wedgelight_hal::spec::Discovered>,
+    preview_after_last_frame_s: Option<f64>,
+    preview: preview::PreviewUi,
+    sides: sides::SidesUi,
+    tour: Option<tour::Tour>,
+    discovered: Option<wedgelight_hal::spec::Discovered>,
     pending_calibration: Option<state::CalibrationEntry>,
-    pub annotate: annotate::AnnotateUi,
+    annotate: annotate::AnnotateUi,
     themed: bool,
     /// The capture's frames, decoded into a band store as they were saved,
     /// for the full-resolution solve to start without reading them back.
     handoff: jobs::StackHandoff,
+    /// Wakes the ui when a worker has news (set on the first frame).
+    waker: jobs::Waker,
 }
+
+/// A long step's `(stage, done, total, eta_s)`.
+pub type JobProgress = (String, usize, usize, Option<f64>);
 
 impl std::fmt::Debug for KioskApp {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -193,6 +179,7 @@ impl KioskApp {
             annotate: annotate::AnnotateUi::default(),
             themed: false,
             handoff: jobs::StackHandoff::default(),
+            waker: jobs::Waker::default(),
         };
         app.reopen();
         app
@@ -287,11 +274,9 @@ impl KioskApp {
     fn spawn(
         &mut self,
         name: &'static str,
-        work: impl FnOnce(&std::sync::mpsc::Sender<JobEvent>, &crate::capture::session::Control)
-            + Send
-            + 'static,
+        work: impl FnOnce(&jobs::Events, &crate::capture::session::Control) + Send + 'static,
     ) -> Option<Job> {
-        match Job::spawn(name, work) {
+        match Job::spawn_waking(name, &self.waker, work) {
             Ok(j) => Some(j),
             Err(e) => {
                 self.error = Some(UserError::new(e, None));
@@ -457,6 +442,8 @@ impl KioskApp {
             theme::apply(ui.ctx());
             self.themed = true;
         }
+        // From now on the workers wake the ui when they have news.
+        self.waker.set(ui.ctx());
         self.poll_jobs();
         self.poll_annotations();
         if self.tour.is_some() {
@@ -480,15 +467,146 @@ impl KioskApp {
                 self.annotate_screen(ui);
             }
         });
-        // Keep polling while anything runs in the background.
-        if self.job.is_some()
-            || self.background.is_some()
-            || self.side_job.is_some()
-            || self.preview.waiting()
-        {
+        // The workers wake the ui themselves; what is left to time is an
+        // ETA on screen, and the annotation thread's answers (it does not
+        // wake the ui yet).
+        let eta_shown = [&self.progress, &self.background_progress]
+            .iter()
+            .any(|p| p.as_ref().is_some_and(|(_, _, _, eta)| eta.is_some()));
+        let db_pending = self.annotate.db.as_ref().is_some_and(|d| d.pending > 0);
+        if db_pending {
             ui.ctx()
                 .request_repaint_after(std::time::Duration::from_millis(30));
+        } else if eta_shown {
+            ui.ctx()
+                .request_repaint_after(std::time::Duration::from_secs(1));
         }
+    }
+
+    /// The folder of the kiosk's state, calibrations, captures and results.
+    #[must_use]
+    pub fn dir(&self) -> &std::path::Path {
+        &self.dir
+    }
+
+    /// What survives a restart: the screen, the tablet, the devices, the view.
+    #[must_use]
+    pub fn saved(&self) -> &Saved {
+        &self.saved
+    }
+
+    /// The devices and exposure to use, as the Hardware and Calibration
+    /// screens set them (saved with the next change of state).
+    pub fn hardware_mut(&mut self) -> &mut jobs::Hardware {
+        &mut self.saved.hardware
+    }
+
+    /// The screen shown.
+    #[must_use]
+    pub fn screen(&self) -> Screen {
+        self.saved.screen
+    }
+
+    /// The error shown, with what to do.
+    #[must_use]
+    pub fn error(&self) -> Option<&UserError> {
+        self.error.as_ref()
+    }
+
+    /// The notice shown (a success, or a problem that needs no action).
+    #[must_use]
+    pub fn notice(&self) -> Option<&str> {
+        self.notice.as_deref()
+    }
+
+    /// The notes gathered (LEDs left out, frames read back, ...).
+    #[must_use]
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+
+    /// The progress of the job the screen waits on.
+    #[must_use]
+    pub fn progress(&self) -> Option<&JobProgress> {
+        self.progress.as_ref()
+    }
+
+    /// The progress of the full-resolution processing.
+    #[must_use]
+    pub fn background_progress(&self) -> Option<&JobProgress> {
+        self.background_progress.as_ref()
+    }
+
+    /// The name of the job the screen waits on, while it runs.
+    #[must_use]
+    pub fn job_name(&self) -> Option<&'static str> {
+        self.job.as_ref().map(|j| j.name)
+    }
+
+    /// The name of the background job (full resolution), while it runs.
+    #[must_use]
+    pub fn background_job_name(&self) -> Option<&'static str> {
+        self.background.as_ref().map(|j| j.name)
+    }
+
+    /// The name of the side job (export, other sides, discovery), while it runs.
+    #[must_use]
+    pub fn side_job_name(&self) -> Option<&'static str> {
+        self.side_job.as_ref().map(|j| j.name)
+    }
+
+    /// The last exposure check of the calibration screen.
+    #[must_use]
+    pub fn exposure(&self) -> Option<&ExposureReport> {
+        self.exposure.as_ref()
+    }
+
+    /// The capture in progress, as the dome diagram shows it.
+    #[must_use]
+    pub fn capture_view(&self) -> &CaptureView {
+        &self.capture
+    }
+
+    /// The maps shown: the quick preview's, then the full resolution's.
+    #[must_use]
+    pub fn maps(&self) -> Option<&Arc<Maps>> {
+        self.maps.as_ref()
+    }
+
+    /// Seconds from the last frame saved to the quick preview.
+    #[must_use]
+    pub fn preview_after_last_frame_s(&self) -> Option<f64> {
+        self.preview_after_last_frame_s
+    }
+
+    /// The relit view's state.
+    #[must_use]
+    pub fn preview(&self) -> &preview::PreviewUi {
+        &self.preview
+    }
+
+    /// The sides screen's state.
+    #[must_use]
+    pub fn sides(&self) -> &sides::SidesUi {
+        &self.sides
+    }
+
+    /// The devices found on this machine, once discovery has run.
+    #[must_use]
+    pub fn discovered(&self) -> Option<&wedgelight_hal::spec::Discovered> {
+        self.discovered.as_ref()
+    }
+
+    /// The annotation screen's state.
+    #[must_use]
+    pub fn annotate(&self) -> &annotate::AnnotateUi {
+        &self.annotate
+    }
+
+    /// Wakes the ui from a worker thread (the annotation thread's answers).
+    #[must_use]
+    pub fn waker(&self) -> jobs::Waker {
+        self.waker.clone()
     }
 
     fn steps_bar(&mut self, ui: &mut egui::Ui) {

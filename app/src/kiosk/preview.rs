@@ -162,7 +162,7 @@ impl KioskApp {
             return;
         };
         if self.preview.renderer.is_none() {
-            match Renderer::new() {
+            match Renderer::with_waker(self.waker.clone()) {
                 Ok(r) => self.preview.renderer = Some(r),
                 Err(e) => {
                     self.error = Some(super::UserError::new(e, None));
@@ -401,188 +401,11 @@ impl KioskApp {
         });
         ui.separator();
         match self.preview.section {
-            0 => {
-                ui.horizontal_wrapped(|ui| {
-                    for i in 0..self.saved.setup.lights.len() {
-                        if theme::choice(
-                            ui,
-                            self.preview.selected == i,
-                            &format!("Light {}", i + 1),
-                        )
-                        .clicked()
-                        {
-                            self.preview.selected = i;
-                        }
-                    }
-                });
-                ui.horizontal_wrapped(|ui| {
-                    let n = self.saved.setup.lights.len();
-                    if theme::button(ui, "Add light", n < MAX_LIGHTS).clicked() {
-                        // A new light opposite the first, so the two do not overlap.
-                        let d = self
-                            .saved
-                            .setup
-                            .lights
-                            .first()
-                            .map_or([-0.5, 0.5, 0.7], |l| {
-                                [-l.direction[0], -l.direction[1], l.direction[2]]
-                            });
-                        self.saved.setup.lights.push(Light {
-                            direction: d,
-                            colour: [1.0; 3],
-                            intensity: 0.6,
-                        });
-                        self.preview.selected = n;
-                        self.preview.dirty = true;
-                        self.save();
-                    }
-                    if theme::button(ui, "Remove light", n > 1).clicked() {
-                        let i = self.preview.selected.min(n - 1);
-                        self.saved.setup.lights.remove(i);
-                        self.preview.selected = i.saturating_sub(1);
-                        self.preview.dirty = true;
-                        self.save();
-                    }
-                });
-                let sel = self
-                    .preview
-                    .selected
-                    .min(self.saved.setup.lights.len().saturating_sub(1));
-                ui.horizontal_wrapped(|ui| {
-                    for (name, c) in COLOURS {
-                        let current = self
-                            .saved
-                            .setup
-                            .lights
-                            .get(sel)
-                            .is_some_and(|l| l.colour == c);
-                        let b = egui::Button::selectable(
-                            current,
-                            RichText::new(name).color(Color32::BLACK).strong(),
-                        )
-                        .fill(display_colour(c))
-                        .min_size(vec2(100.0, theme::TOUCH_PX + 4.0));
-                        if ui.add(b).clicked() {
-                            if let Some(l) = self.saved.setup.lights.get_mut(sel) {
-                                l.colour = c;
-                                self.preview.dirty = true;
-                                self.save();
-                            }
-                        }
-                    }
-                });
-                if let Some(l) = self.saved.setup.lights.get_mut(sel) {
-                    let r =
-                        ui.add(egui::Slider::new(&mut l.intensity, 0.0..=3.0).text("Intensity"));
-                    if r.changed() {
-                        self.preview.dirty = true;
-                    }
-                    if r.drag_stopped() || r.lost_focus() {
-                        self.save();
-                    }
-                }
-                let r = ui.add(
-                    egui::Slider::new(&mut self.saved.setup.ambient[0], 0.0..=0.5).text("Ambient"),
-                );
-                if r.changed() {
-                    let a = self.saved.setup.ambient[0];
-                    self.saved.setup.ambient = [a; 3];
-                    self.preview.dirty = true;
-                }
-            }
-            1 => {
-                ui.horizontal_wrapped(|ui| {
-                    for (label, name) in STYLES {
-                        let current = self.saved.style.split(':').next() == Some(name);
-                        if theme::choice(ui, current, label).clicked() {
-                            self.saved.style = name.to_owned();
-                            self.preview.dirty = true;
-                            self.save();
-                        }
-                    }
-                });
-                if self.saved.style.starts_with("exaggerated")
-                    && ui
-                        .add(
-                            egui::Slider::new(&mut self.preview.exaggeration, 1.0..=10.0)
-                                .text("Exaggeration"),
-                        )
-                        .changed()
-                {
-                    self.preview.dirty = true;
-                }
-            }
-            2 => {
-                ui.horizontal_wrapped(|ui| {
-                    if theme::button(ui, "Zoom in", true).clicked() {
-                        self.preview.zoom = (self.preview.zoom * 1.5).min(16.0);
-                    }
-                    if theme::button(ui, "Zoom out", true).clicked() {
-                        self.preview.zoom = (self.preview.zoom / 1.5).max(0.5);
-                    }
-                    if theme::button(ui, "Fit", true).clicked() {
-                        self.preview.zoom = 1.0;
-                        self.preview.pan = Vec2::ZERO;
-                    }
-                });
-                ui.horizontal_wrapped(|ui| {
-                    ui.label("A drag");
-                    if theme::choice(ui, self.preview.mode == DragMode::Light, "moves the light")
-                        .clicked()
-                    {
-                        self.preview.mode = DragMode::Light;
-                    }
-                    if theme::choice(ui, self.preview.mode == DragMode::Pan, "moves the tablet")
-                        .clicked()
-                    {
-                        self.preview.mode = DragMode::Pan;
-                    }
-                });
-            }
-            3 => {
-                self.presets_ui(ui);
-            }
-            _ => {
-                let exporting = self.side_job.as_ref().is_some_and(|j| j.name == "export");
-                if theme::button(ui, "Export full resolution", full_resolution && !exporting)
-                    .clicked()
-                {
-                    self.export_view();
-                }
-                if !full_resolution {
-                    ui.label(
-                        RichText::new("Export is ready once the full resolution is.")
-                            .size(17.0)
-                            .color(theme::MUTED),
-                    );
-                    // The background processing failed or was interrupted: retry it.
-                    if self.background.is_none()
-                        && self.saved.capture_complete
-                        && theme::button(ui, "Retry full resolution", true).clicked()
-                    {
-                        self.error = None;
-                        self.start_processing();
-                    }
-                }
-                if let Some(p) = &self.preview.exported {
-                    ui.label(RichText::new(format!("Saved: {}", p.display())).size(17.0));
-                }
-                ui.horizontal_wrapped(|ui| {
-                    if theme::button(ui, "Annotate", true).clicked() {
-                        self.go(Screen::Annotate);
-                    }
-                    if theme::button(ui, "All sides", true).clicked() {
-                        self.sides.reset();
-                        self.go(Screen::Sides);
-                    }
-                    if theme::button(ui, "Next side", !self.busy()).clicked() {
-                        self.next_side();
-                    }
-                    if theme::button(ui, "Next tablet", !self.busy()).clicked() {
-                        self.next_tablet();
-                    }
-                });
-            }
+            0 => self.lights_controls(ui),
+            1 => self.style_controls(ui),
+            2 => self.view_controls(ui),
+            3 => self.presets_ui(ui),
+            _ => self.save_controls(ui, full_resolution),
         }
         if let Some(ms) = self.preview.last_render_ms {
             ui.label(
@@ -591,6 +414,182 @@ impl KioskApp {
                     .color(theme::MUTED),
             );
         }
+    }
+
+    /// The "Lights" section: which light, add and remove, colour, intensity, ambient.
+    fn lights_controls(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal_wrapped(|ui| {
+            for i in 0..self.saved.setup.lights.len() {
+                if theme::choice(ui, self.preview.selected == i, &format!("Light {}", i + 1))
+                    .clicked()
+                {
+                    self.preview.selected = i;
+                }
+            }
+        });
+        ui.horizontal_wrapped(|ui| {
+            let n = self.saved.setup.lights.len();
+            if theme::button(ui, "Add light", n < MAX_LIGHTS).clicked() {
+                // A new light opposite the first, so the two do not overlap.
+                let d = self
+                    .saved
+                    .setup
+                    .lights
+                    .first()
+                    .map_or([-0.5, 0.5, 0.7], |l| {
+                        [-l.direction[0], -l.direction[1], l.direction[2]]
+                    });
+                self.saved.setup.lights.push(Light {
+                    direction: d,
+                    colour: [1.0; 3],
+                    intensity: 0.6,
+                });
+                self.preview.selected = n;
+                self.preview.dirty = true;
+                self.save();
+            }
+            if theme::button(ui, "Remove light", n > 1).clicked() {
+                let i = self.preview.selected.min(n - 1);
+                self.saved.setup.lights.remove(i);
+                self.preview.selected = i.saturating_sub(1);
+                self.preview.dirty = true;
+                self.save();
+            }
+        });
+        let sel = self
+            .preview
+            .selected
+            .min(self.saved.setup.lights.len().saturating_sub(1));
+        ui.horizontal_wrapped(|ui| {
+            for (name, c) in COLOURS {
+                let current = self
+                    .saved
+                    .setup
+                    .lights
+                    .get(sel)
+                    .is_some_and(|l| l.colour == c);
+                let b = egui::Button::selectable(
+                    current,
+                    RichText::new(name).color(Color32::BLACK).strong(),
+                )
+                .fill(display_colour(c))
+                .min_size(vec2(100.0, theme::TOUCH_PX + 4.0));
+                if ui.add(b).clicked() {
+                    if let Some(l) = self.saved.setup.lights.get_mut(sel) {
+                        l.colour = c;
+                        self.preview.dirty = true;
+                        self.save();
+                    }
+                }
+            }
+        });
+        if let Some(l) = self.saved.setup.lights.get_mut(sel) {
+            let r = ui.add(egui::Slider::new(&mut l.intensity, 0.0..=3.0).text("Intensity"));
+            if r.changed() {
+                self.preview.dirty = true;
+            }
+            if r.drag_stopped() || r.lost_focus() {
+                self.save();
+            }
+        }
+        let r =
+            ui.add(egui::Slider::new(&mut self.saved.setup.ambient[0], 0.0..=0.5).text("Ambient"));
+        if r.changed() {
+            let a = self.saved.setup.ambient[0];
+            self.saved.setup.ambient = [a; 3];
+            self.preview.dirty = true;
+        }
+    }
+
+    /// The "Style" section: the styles, and the exaggeration of "exaggerated".
+    fn style_controls(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal_wrapped(|ui| {
+            for (label, name) in STYLES {
+                let current = self.saved.style.split(':').next() == Some(name);
+                if theme::choice(ui, current, label).clicked() {
+                    self.saved.style = name.to_owned();
+                    self.preview.dirty = true;
+                    self.save();
+                }
+            }
+        });
+        if self.saved.style.starts_with("exaggerated")
+            && ui
+                .add(
+                    egui::Slider::new(&mut self.preview.exaggeration, 1.0..=10.0)
+                        .text("Exaggeration"),
+                )
+                .changed()
+        {
+            self.preview.dirty = true;
+        }
+    }
+
+    /// The "View" section: zoom, fit, and what a drag does.
+    fn view_controls(&mut self, ui: &mut egui::Ui) {
+        ui.horizontal_wrapped(|ui| {
+            if theme::button(ui, "Zoom in", true).clicked() {
+                self.preview.zoom = (self.preview.zoom * 1.5).min(16.0);
+            }
+            if theme::button(ui, "Zoom out", true).clicked() {
+                self.preview.zoom = (self.preview.zoom / 1.5).max(0.5);
+            }
+            if theme::button(ui, "Fit", true).clicked() {
+                self.preview.zoom = 1.0;
+                self.preview.pan = Vec2::ZERO;
+            }
+        });
+        ui.horizontal_wrapped(|ui| {
+            ui.label("A drag");
+            if theme::choice(ui, self.preview.mode == DragMode::Light, "moves the light").clicked()
+            {
+                self.preview.mode = DragMode::Light;
+            }
+            if theme::choice(ui, self.preview.mode == DragMode::Pan, "moves the tablet").clicked() {
+                self.preview.mode = DragMode::Pan;
+            }
+        });
+    }
+
+    /// The "Save & next" section: export, retry, and on to the next side or tablet.
+    fn save_controls(&mut self, ui: &mut egui::Ui, full_resolution: bool) {
+        let exporting = self.side_job.as_ref().is_some_and(|j| j.name == "export");
+        if theme::button(ui, "Export full resolution", full_resolution && !exporting).clicked() {
+            self.export_view();
+        }
+        if !full_resolution {
+            ui.label(
+                RichText::new("Export is ready once the full resolution is.")
+                    .size(17.0)
+                    .color(theme::MUTED),
+            );
+            // The background processing failed or was interrupted: retry it.
+            if self.background.is_none()
+                && self.saved.capture_complete
+                && theme::button(ui, "Retry full resolution", true).clicked()
+            {
+                self.error = None;
+                self.start_processing();
+            }
+        }
+        if let Some(p) = &self.preview.exported {
+            ui.label(RichText::new(format!("Saved: {}", p.display())).size(17.0));
+        }
+        ui.horizontal_wrapped(|ui| {
+            if theme::button(ui, "Annotate", true).clicked() {
+                self.go(Screen::Annotate);
+            }
+            if theme::button(ui, "All sides", true).clicked() {
+                self.sides.reset();
+                self.go(Screen::Sides);
+            }
+            if theme::button(ui, "Next side", !self.busy()).clicked() {
+                self.next_side();
+            }
+            if theme::button(ui, "Next tablet", !self.busy()).clicked() {
+                self.next_tablet();
+            }
+        });
     }
 
     fn presets_dir(&self) -> PathBuf {

@@ -3,11 +3,12 @@
 //! a finger dragging a light never waits for a frame.
 
 use std::collections::HashMap;
-use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::mpsc::{self, Receiver, SyncSender};
 use std::sync::{Arc, Condvar, Mutex, PoisonError};
 
 use wedgelight_processing::relight::{self, LightSetup, Style, StyleOptions};
 
+use super::jobs::Waker;
 use super::live::Maps;
 
 /// What one view should show.
@@ -42,14 +43,24 @@ pub struct Renderer {
     generation: u64,
 }
 
+/// Finished pictures held for the ui; the thread waits for room beyond
+/// that (a picture is never dropped: the ui waits for each one it asked for).
+const RESULT_QUEUE: usize = 4;
+
 impl Renderer {
+    /// The render thread, with nothing to wake (the caller polls).
     pub fn new() -> Result<Self, String> {
+        Self::with_waker(Waker::default())
+    }
+
+    /// The render thread, waking the ui through `waker` after each picture.
+    pub fn with_waker(waker: Waker) -> Result<Self, String> {
         let shared = Arc::new((Mutex::new(Pending::default()), Condvar::new()));
-        let (tx, rx) = mpsc::channel();
+        let (tx, rx) = mpsc::sync_channel(RESULT_QUEUE);
         let s = Arc::clone(&shared);
         std::thread::Builder::new()
             .name("wedgelight-relight".into())
-            .spawn(move || worker(&s, &tx))
+            .spawn(move || worker(&s, &tx, &waker))
             .map_err(|e| format!("the relighting thread cannot start: {e}"))?;
         Ok(Self {
             shared,
@@ -96,7 +107,7 @@ impl Drop for Renderer {
     }
 }
 
-fn worker(shared: &(Mutex<Pending>, Condvar), tx: &Sender<Rendered>) {
+fn worker(shared: &(Mutex<Pending>, Condvar), tx: &SyncSender<Rendered>, waker: &Waker) {
     let (lock, cv) = shared;
     // A real GPU renders the live view; a software adapter (lavapipe) is
     // slower than the CPU renderer, so then the CPU does.
@@ -127,6 +138,7 @@ fn worker(shared: &(Mutex<Pending>, Condvar), tx: &Sender<Rendered>) {
             if sent.is_err() {
                 return;
             }
+            waker.wake();
         }
     }
 }
