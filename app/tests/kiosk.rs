@@ -813,3 +813,142 @@ fn the_sides_screen_saves_a_fatcross_of_the_tablet() {
         describe(h.state())
     );
 }
+
+/// A library of this build (`target/debug`), by its crate's lib name.
+fn built_library(lib: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary");
+    let name = format!(
+        "{}{lib}{}",
+        std::env::consts::DLL_PREFIX,
+        std::env::consts::DLL_SUFFIX
+    );
+    exe.ancestors()
+        .skip(1)
+        .take(2)
+        .map(|d| d.join(&name))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("{name} is missing: run `cargo build --workspace` first"))
+}
+
+/// One plugin host per process: a kiosk session of several jobs (capture,
+/// quick preview, full-resolution process, relighting, export, the
+/// annotation database's thread) and a "Reload plugins" that finds a new
+/// library run the count-init plugin's `init` once. The session runs in a
+/// fresh process of this test binary, so that no other test shares its
+/// host, its environment or its log.
+#[test]
+fn a_kiosk_session_of_several_jobs_loads_each_plugin_once() {
+    const CHILD: &str = "WEDGELIGHT_TEST_KIOSK_SESSION_CHILD";
+    const NAME: &str = "a_kiosk_session_of_several_jobs_loads_each_plugin_once";
+    if std::env::var_os(CHILD).is_some() {
+        kiosk_session_in_this_process();
+        return;
+    }
+    let plugins = tempfile::tempdir().expect("tmp");
+    std::fs::copy(
+        built_library("wedgelight_testplugin_count_init"),
+        plugins.path().join(format!(
+            "{}wedgelight_plugin_count_init{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        )),
+    )
+    .expect("install the count-init plugin");
+    let log = plugins.path().join("init.log");
+    let child = std::process::Command::new(std::env::current_exe().expect("test binary"))
+        .args(["--exact", NAME, "--nocapture", "--test-threads", "1"])
+        .env(CHILD, "1")
+        .env("WEDGELIGHT_PLUGINS", plugins.path())
+        .env("WEDGELIGHT_TEST_INIT_LOG", &log)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("start the session's process");
+    let pid = child.id();
+    let out = child.wait_with_output().expect("the session's process");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the session failed: {text}");
+    assert!(text.contains("1 passed"), "the session did not run: {text}");
+    let lines: Vec<String> = std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_owned)
+        .collect();
+    assert_eq!(
+        lines,
+        vec![pid.to_string()],
+        "one init for the whole session"
+    );
+}
+
+/// The session itself, run by the child process of the test above.
+fn kiosk_session_in_this_process() {
+    use wedgelight_plugin_api::Kind;
+    let plugin_dir = PathBuf::from(std::env::var_os("WEDGELIGHT_PLUGINS").expect("folder"));
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut h = kiosk(KioskApp::new(&options(dir.path(), CAMERA)));
+    h.step();
+    click(&mut h, "Next: calibration");
+    click(&mut h, "Continue without calibration");
+    fill_tablet(&mut h, "K 3376", "Obverse");
+    click(&mut h, "Start capture");
+    wait_until(&mut h, "the full-resolution result", WAIT, |a| {
+        a.saved().results.is_some() && !a.busy()
+    });
+    wait_until(&mut h, "the relit picture", WAIT, |a| {
+        a.screen() == Screen::Preview && a.preview().has_picture() && !a.preview().waiting()
+    });
+    h.step();
+    click(&mut h, "Save & next");
+    click(&mut h, "Export full resolution");
+    wait_until(&mut h, "the export", WAIT, |a| {
+        a.preview().exported.is_some() && a.side_job_name().is_none()
+    });
+    click(&mut h, "Annotate");
+    wait_until(&mut h, "the side in the annotation database", WAIT, |a| {
+        a.annotate().side_id.is_some()
+    });
+    assert!(h.state().error().is_none(), "{}", describe(h.state()));
+    let shared = wedgelight::plugins::PluginArgs::default().host();
+    assert!(
+        shared.find(Kind::Filter, "test-count-init").is_some(),
+        "the count-init plugin is in the shared host: {:?}",
+        shared.refused
+    );
+
+    // Back on the hardware screen, a technician installs a plugin and reloads.
+    click(&mut h, "Back to relighting");
+    click(&mut h, "Save & next");
+    click(&mut h, "Next side");
+    click(&mut h, "Change camera");
+    assert_eq!(h.state().screen(), Screen::Hardware);
+    std::fs::copy(
+        built_library("wedgelight_testplugin_misbehaving"),
+        plugin_dir.join(format!(
+            "{}wedgelight_plugin_misbehaving{}",
+            std::env::consts::DLL_PREFIX,
+            std::env::consts::DLL_SUFFIX
+        )),
+    )
+    .expect("install a plugin");
+    click(&mut h, "Reload plugins");
+    let t0 = Instant::now();
+    while !shows(&h, "Plugins reloaded") {
+        assert!(
+            t0.elapsed() < WAIT,
+            "no reload result; {}",
+            describe(h.state())
+        );
+        h.step();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(
+        shows(&h, "new: test-panics, test-fails"),
+        "the reload did not show the new plugins"
+    );
+    check_touch_sizes(&h, "Hardware, after a reload");
+    let reloaded = wedgelight::plugins::PluginArgs::default().host();
+    assert!(reloaded.find(Kind::Solver, "test-fails").is_some());
+    assert!(reloaded.find(Kind::Filter, "test-count-init").is_some());
+}
