@@ -1,0 +1,290 @@
+//! The structure ARCHITECTURE.md promises, checked against the tree:
+//! every crate of the workspace has its row, its dependencies on our own
+//! crates are the edges that row allows, the kiosk never reaches into the
+//! command-line front end, and no function of the non-test code outgrows 200
+//! lines.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
+}
+
+/// One row of ARCHITECTURE.md's crate table.
+#[derive(Debug)]
+struct Row {
+    krate: String,
+    /// A folder relative to the workspace, maybe with one `*` segment.
+    path: String,
+    /// The folders of the crates it may depend on.
+    allowed: BTreeSet<String>,
+}
+
+fn backticked(cell: &str) -> Vec<String> {
+    cell.split('`')
+        .skip(1)
+        .step_by(2)
+        .map(|s| s.trim_end_matches('/').to_string())
+        .collect()
+}
+
+fn rows(architecture: &str) -> Vec<Row> {
+    let table = architecture
+        .split("## Crates")
+        .nth(1)
+        .expect("ARCHITECTURE.md has a `## Crates` section");
+    table
+        .lines()
+        .skip_while(|l| !l.starts_with('|'))
+        .take_while(|l| l.starts_with('|'))
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| {
+            let cells: Vec<&str> = l.split('|').collect();
+            assert!(cells.len() >= 6, "a crate row has four cells: {l}");
+            let krate = backticked(cells[1]).join("");
+            let path = backticked(cells[2]).join("");
+            let allowed = backticked(cells[cells.len() - 2]).into_iter().collect();
+            Row {
+                krate,
+                path,
+                allowed,
+            }
+        })
+        .collect()
+}
+
+/// Does a folder match a row's path (`plugins/testing/*` matches each test plugin)?
+fn matches(pattern: &str, dir: &str) -> bool {
+    let p: Vec<&str> = pattern.split('/').collect();
+    let d: Vec<&str> = dir.split('/').collect();
+    p.len() == d.len() && p.iter().zip(&d).all(|(a, b)| *a == "*" || a == b)
+}
+
+fn relative(root: &Path, dir: &str) -> String {
+    Path::new(dir)
+        .strip_prefix(root)
+        .unwrap_or_else(|_| panic!("{dir} lies outside the workspace"))
+        .to_string_lossy()
+        .replace('\\', "/")
+}
+
+#[test]
+fn each_crate_depends_only_on_the_edges_architecture_md_allows() {
+    let root = workspace();
+    let architecture =
+        std::fs::read_to_string(root.join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
+    let rows = rows(&architecture);
+    assert!(rows.len() >= 5, "too few crate rows in ARCHITECTURE.md: {rows:?}");
+    let out = Command::new(env!("CARGO"))
+        .args(["metadata", "--format-version", "1", "--no-deps", "--offline"])
+        .current_dir(&root)
+        .output()
+        .expect("cargo metadata runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta: Value = serde_json::from_slice(&out.stdout).expect("cargo metadata's JSON");
+    let root = PathBuf::from(meta["workspace_root"].as_str().expect("workspace_root"));
+    let mut problems = Vec::new();
+    let packages = meta["packages"].as_array().expect("packages");
+    for package in packages {
+        let name = package["name"].as_str().expect("package name");
+        let manifest = Path::new(package["manifest_path"].as_str().expect("manifest_path"));
+        let dir = relative(&root, &manifest.parent().expect("crate folder").to_string_lossy());
+        let Some(row) = rows.iter().find(|r| matches(&r.path, &dir)) else {
+            problems.push(format!(
+                "crate {name} ({dir}/) has no row in ARCHITECTURE.md"
+            ));
+            continue;
+        };
+        let prefix = row.krate.trim_end_matches('*');
+        if !name.starts_with(prefix) {
+            problems.push(format!(
+                "crate {name} ({dir}/) stands in the row of {}",
+                row.krate
+            ));
+        }
+        for dep in package["dependencies"].as_array().expect("dependencies") {
+            let Some(dep_dir) = dep["path"].as_str() else {
+                continue; // not a crate of ours
+            };
+            let dep_dir = relative(&root, dep_dir);
+            if !row.allowed.contains(&dep_dir) {
+                problems.push(format!(
+                    "crate {name} ({dir}/) depends on {dep_dir}/, which its row does not allow ({:?})",
+                    row.allowed
+                ));
+            }
+        }
+    }
+    assert!(problems.is_empty(), "{}", problems.join("\n"));
+}
+
+/// The non-test Rust files under `dir`.
+fn sources(dir: &Path, found: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let name = entry.file_name();
+        if path.is_dir() {
+            if name != "tests" && name != "target" && name != "benches" {
+                sources(&path, found);
+            }
+        } else if path.extension().is_some_and(|e| e == "rs") && name != "tests.rs" {
+            found.push(path);
+        }
+    }
+}
+
+#[test]
+fn the_kiosk_never_calls_into_the_command_line_front_end() {
+    let mut files = Vec::new();
+    sources(&workspace().join("app/src/kiosk"), &mut files);
+    assert!(files.len() > 5, "the kiosk's files: {files:?}");
+    let offenders: Vec<String> = files
+        .iter()
+        .filter(|f| {
+            std::fs::read_to_string(f)
+                .expect("kiosk source")
+                .contains("commands::")
+        })
+        .map(|f| f.display().to_string())
+        .collect();
+    assert!(
+        offenders.is_empty(),
+        "these kiosk files use `commands::`: {offenders:?}"
+    );
+}
+
+/// Strips string and character literals and line comments, so braces in them do not count.
+fn code_of(line: &str) -> String {
+    let mut out = String::new();
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '"' => {
+                while let Some(d) = chars.next() {
+                    if d == '\\' {
+                        chars.next();
+                    } else if d == '"' {
+                        break;
+                    }
+                }
+            }
+            '\'' => {
+                // A char literal ('{', '\n'), or a lifetime ('a): skip only the former.
+                let rest: String = chars.clone().take(3).collect();
+                let mut r = rest.chars();
+                match (r.next(), r.next(), r.next()) {
+                    (Some('\\'), _, _) => {
+                        chars.next();
+                        for d in chars.by_ref() {
+                            if d == '\'' {
+                                break;
+                            }
+                        }
+                    }
+                    (Some(_), Some('\''), _) => {
+                        chars.next();
+                        chars.next();
+                    }
+                    _ => {}
+                }
+            }
+            '/' if chars.peek() == Some(&'/') => break,
+            _ => out.push(c),
+        }
+    }
+    out
+}
+
+/// `(first line, lines, name)` of each `fn` outside `#[cfg(test)]` items.
+fn long_functions(text: &str, limit: usize) -> Vec<(usize, usize, String)> {
+    let lines: Vec<String> = text.lines().map(code_of).collect();
+    let mut found = Vec::new();
+    let item_end = |start: usize| -> usize {
+        let mut depth = 0i64;
+        let mut opened = false;
+        for (j, l) in lines.iter().enumerate().skip(start) {
+            depth += l.matches('{').count() as i64 - l.matches('}').count() as i64;
+            opened |= l.contains('{');
+            if opened && depth <= 0 {
+                return j;
+            }
+            if !opened && l.trim_end().ends_with(';') {
+                return j;
+            }
+        }
+        lines.len().saturating_sub(1)
+    };
+    let mut i = 0;
+    while i < lines.len() {
+        let t = lines[i].trim_start();
+        if t.starts_with("#[cfg(test)]") {
+            i = item_end(i + 1) + 1;
+            continue;
+        }
+        let words: Vec<&str> = t.split_whitespace().collect();
+        if let Some(k) = words.iter().position(|w| *w == "fn") {
+            let before_ok = words[..k].iter().all(|w| {
+                w.starts_with("pub")
+                    || matches!(*w, "const" | "async" | "unsafe" | "extern" | "\"C\"")
+            });
+            if before_ok {
+                let name = words
+                    .get(k + 1)
+                    .map(|w| w.split(['(', '<']).next().unwrap_or(w).to_string())
+                    .unwrap_or_default();
+                let end = item_end(i);
+                let n = end - i + 1;
+                if n > limit {
+                    found.push((i + 1, n, name));
+                }
+            }
+        }
+        i += 1;
+    }
+    found
+}
+
+#[test]
+fn the_line_counter_sees_a_long_function_and_skips_tests() {
+    let body = "    let x = '{';\n".repeat(12);
+    let text = format!(
+        "fn short() {{\n}}\npub(crate) fn long() {{\n{body}}}\n#[cfg(test)]\nmod tests {{\n    fn long_test() {{\n{body}    }}\n}}\n"
+    );
+    let found = long_functions(&text, 10);
+    assert_eq!(found, vec![(3, 14, "long".to_string())]);
+}
+
+#[test]
+fn no_function_of_the_non_test_code_is_longer_than_200_lines() {
+    let root = workspace();
+    let mut files = Vec::new();
+    for dir in ["app/src", "processing/src", "hal/src", "plugins"] {
+        sources(&root.join(dir), &mut files);
+    }
+    assert!(files.len() > 40, "too few sources found: {}", files.len());
+    let mut long = Vec::new();
+    for file in &files {
+        let text = std::fs::read_to_string(file).expect("source");
+        for (line, n, name) in long_functions(&text, 200) {
+            long.push(format!(
+                "{}:{line}: fn {name} is {n} lines",
+                file.strip_prefix(&root).unwrap_or(file).display()
+            ));
+        }
+    }
+    assert!(long.is_empty(), "{}", long.join("\n"));
+}
