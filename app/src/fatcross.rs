@@ -434,7 +434,8 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
             }
         }
     }
-    // Never a half-written picture: a temporary name, renamed when complete.
+    // Never a half-written picture: a temporary name, synced and renamed
+    // when complete.
     let mut tmp_name = req.out.as_os_str().to_owned();
     tmp_name.push(".tmp");
     let tmp = PathBuf::from(tmp_name);
@@ -442,7 +443,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         let _ = std::fs::remove_file(&tmp);
         return Err(CliError::new(e.to_string()));
     }
-    std::fs::rename(&tmp, &req.out).map_err(|e| {
+    wedgelight_processing::capture::replace_atomic(&tmp, &req.out).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         CliError::new(format!("{} cannot be written: {e}", req.out.display()))
     })?;
@@ -462,9 +463,11 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         created: wedgelight_processing::time::now_rfc3339(),
     };
     let side = crate::view::sidecar_path(&req.out);
-    std::fs::write(
+    wedgelight_processing::capture::write_atomic(
         &side,
-        serde_json::to_string_pretty(&sidecar).unwrap_or_default(),
+        serde_json::to_string_pretty(&sidecar)
+            .unwrap_or_default()
+            .as_bytes(),
     )
     .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
     Ok(Outcome {

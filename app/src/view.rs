@@ -371,17 +371,22 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
         created: wedgelight_processing::time::now_rfc3339(),
     };
     let side = sidecar_path(&req.out);
-    std::fs::write(
+    wedgelight_processing::capture::write_atomic(
         &side,
-        serde_json::to_string_pretty(&sidecar).unwrap_or_default(),
+        serde_json::to_string_pretty(&sidecar)
+            .unwrap_or_default()
+            .as_bytes(),
     )
     .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
     if let Some(p) = &req.save_preset {
         let name = p
             .file_stem()
             .map_or_else(|| "preset".to_owned(), |s| s.to_string_lossy().into_owned());
-        std::fs::write(p, Preset::new(&name, view.setup.clone()).to_json())
-            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))?;
+        wedgelight_processing::capture::write_atomic(
+            p,
+            Preset::new(&name, view.setup.clone()).to_json().as_bytes(),
+        )
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))?;
     }
     Ok(side)
 }
