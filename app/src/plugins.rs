@@ -216,30 +216,6 @@ pub fn solve_with(
     })
 }
 
-/// [`solve_with`] with its inputs spelled out, for the callers that have
-/// not moved to [`SolveCall`] yet (`pipeline/solve.rs`, `commands/bench.rs`).
-#[allow(clippy::too_many_arguments)]
-pub fn solve(
-    plugin: &LoadedPlugin,
-    solver: SolverId,
-    view: StackView<'_>,
-    directions: &[Vec3],
-    calibration: Option<&LightCalibration>,
-    mask: Option<&[bool]>,
-    robust: &RobustOptions,
-    progress: &Progress<'_>,
-) -> Result<PsResult, CliError> {
-    let call = SolveCall {
-        solver,
-        view,
-        directions,
-        calibration,
-        mask,
-        robust,
-    };
-    solve_with(plugin, &call, progress)
-}
-
 /// The solver plugins available, for messages.
 #[must_use]
 pub fn solver_ids(host: &PluginHost) -> Vec<&str> {

@@ -90,7 +90,7 @@ pub fn load_preset(name: &str) -> Result<Preset, CliError> {
 /// The renderer of full-resolution views: the GPU when asked, else the
 /// `npr` filter plugin, else the built-in one (the same formulas).
 pub struct ViewRenderer {
-    host: wedgelight_plugin_api::PluginHost,
+    host: std::sync::Arc<wedgelight_plugin_api::PluginHost>,
     gpu: Option<crate::gpu::GpuRelighter>,
     use_plugin: bool,
 }
@@ -114,7 +114,7 @@ impl ViewRenderer {
             None
         };
         Ok(Self {
-            host: wedgelight_plugin_api::PluginHost::clone(&plugins.host()),
+            host: plugins.host(),
             use_plugin: gpu.is_none(),
             gpu,
         })

@@ -81,9 +81,18 @@ fn each_crate_depends_only_on_the_edges_architecture_md_allows() {
     let architecture =
         std::fs::read_to_string(root.join("ARCHITECTURE.md")).expect("ARCHITECTURE.md");
     let rows = rows(&architecture);
-    assert!(rows.len() >= 5, "too few crate rows in ARCHITECTURE.md: {rows:?}");
+    assert!(
+        rows.len() >= 5,
+        "too few crate rows in ARCHITECTURE.md: {rows:?}"
+    );
     let out = Command::new(env!("CARGO"))
-        .args(["metadata", "--format-version", "1", "--no-deps", "--offline"])
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
         .current_dir(&root)
         .output()
         .expect("cargo metadata runs");
@@ -99,7 +108,10 @@ fn each_crate_depends_only_on_the_edges_architecture_md_allows() {
     for package in packages {
         let name = package["name"].as_str().expect("package name");
         let manifest = Path::new(package["manifest_path"].as_str().expect("manifest_path"));
-        let dir = relative(&root, &manifest.parent().expect("crate folder").to_string_lossy());
+        let dir = relative(
+            &root,
+            &manifest.parent().expect("crate folder").to_string_lossy(),
+        );
         let Some(row) = rows.iter().find(|r| matches(&r.path, &dir)) else {
             problems.push(format!(
                 "crate {name} ({dir}/) has no row in ARCHITECTURE.md"

@@ -392,14 +392,16 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         };
         let time_plugin = || -> Result<f64, CliError> {
             let t = Instant::now();
-            let r = crate::plugins::solve(
+            let r = crate::plugins::solve_with(
                 plugin,
-                solver,
-                stack.view(),
-                &directions,
-                Some(&calibration),
-                None,
-                &options.robust,
+                &crate::plugins::SolveCall {
+                    solver,
+                    view: stack.view(),
+                    directions: &directions,
+                    calibration: Some(&calibration),
+                    mask: None,
+                    robust: &options.robust,
+                },
                 &Progress::none(),
             )?;
             std::hint::black_box(&r);
@@ -792,16 +794,14 @@ pub fn preview_latency(args: &BenchArgs) -> Result<(), CliError> {
     let job_handoff = handoff.clone();
     let capture_dir = out.clone();
     let mut job = jobs::Job::spawn("capture", move |tx, control| {
-        jobs::capture(
-            &hw,
-            &out,
-            None,
-            std::collections::BTreeMap::new(),
-            false,
-            &job_handoff,
-            tx,
-            control,
-        );
+        let capture = jobs::CaptureJob {
+            hardware: hw,
+            folder: out,
+            calibration: None,
+            metadata: std::collections::BTreeMap::new(),
+            resume: false,
+        };
+        jobs::capture(capture, &job_handoff, tx, control);
     })
     .map_err(CliError::new)?;
     let mut capture_s = None;

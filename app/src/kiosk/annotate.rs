@@ -57,13 +57,17 @@ pub struct Db {
 }
 
 impl Db {
-    /// Starts the thread over the database file `path`.
-    pub fn start(path: PathBuf) -> Result<Self, String> {
+    /// Starts the thread over the database file `path`; it wakes the ui
+    /// through `waker` after each answer.
+    pub fn start(path: PathBuf, waker: super::jobs::Waker) -> Result<Self, String> {
+        // Requests come one per user action, and each answer is read on the
+        // next frame, which the answer itself wakes: neither side can run far
+        // ahead, so the channels stay small without a bound.
         let (tx, req_rx) = mpsc::channel::<DbRequest>();
         let (ans_tx, rx) = mpsc::channel();
         std::thread::Builder::new()
             .name("wedgelight-annotations".into())
-            .spawn(move || serve(&path, &req_rx, &ans_tx))
+            .spawn(move || serve(&path, &req_rx, &ans_tx, &waker))
             .map_err(|e| format!("the annotation thread cannot start: {e}"))?;
         Ok(Self { tx, rx, pending: 0 })
     }
@@ -81,12 +85,18 @@ impl Db {
     }
 }
 
-fn serve(path: &std::path::Path, rx: &Receiver<DbRequest>, tx: &Sender<DbAnswer>) {
+fn serve(
+    path: &std::path::Path,
+    rx: &Receiver<DbRequest>,
+    tx: &Sender<DbAnswer>,
+    waker: &super::jobs::Waker,
+) {
     let host = crate::plugins::PluginArgs::default().host();
     let Some(plugin) = Store::plugin(&host) else {
         let _ = tx.send(DbAnswer::Failed(
             "the annotation store plugin `annotations` was not found beside the kiosk; annotations cannot be saved".into(),
         ));
+        waker.wake();
         return;
     };
     // Dropped when the UI hangs up: closing checkpoints the WAL.
@@ -101,6 +111,7 @@ fn serve(path: &std::path::Path, rx: &Receiver<DbRequest>, tx: &Sender<DbAnswer>
         if tx.send(answer.unwrap_or_else(DbAnswer::Failed)).is_err() {
             break;
         }
+        waker.wake();
     }
 }
 
@@ -206,12 +217,26 @@ pub struct AnnotateUi {
     pub all_sides: Vec<(String, Vec<Value>)>,
     pub selected: Option<i64>,
     opened_for: Option<(String, String)>,
+    /// Wakes the ui when the database thread answers.
+    waker: super::jobs::Waker,
 }
 
 impl AnnotateUi {
+    /// The annotation screen's state; `waker` wakes the ui on each answer.
+    #[must_use]
+    pub fn new(waker: super::jobs::Waker) -> Self {
+        Self {
+            waker,
+            ..Self::default()
+        }
+    }
+
     fn db(&mut self, dir: &std::path::Path) -> Result<&mut Db, String> {
         if self.db.is_none() {
-            self.db = Some(Db::start(dir.join("annotations.sqlite"))?);
+            self.db = Some(Db::start(
+                dir.join("annotations.sqlite"),
+                self.waker.clone(),
+            )?);
         }
         self.db.as_mut().ok_or_else(|| "no database".to_owned())
     }
@@ -685,7 +710,11 @@ mod tests {
         }
         std::env::set_var("WEDGELIGHT_PLUGINS", &plugins);
         let dir = tempfile::tempdir().expect("tmp");
-        let mut db = Db::start(dir.path().join("a.sqlite")).expect("start");
+        let mut db = Db::start(
+            dir.path().join("a.sqlite"),
+            super::super::jobs::Waker::default(),
+        )
+        .expect("start");
         let open = |side: &str| DbRequest::OpenSide {
             museum_number: "BM 92670".into(),
             side: side.into(),

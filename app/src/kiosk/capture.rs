@@ -38,17 +38,15 @@ impl KioskApp {
         metadata.insert("side".to_owned(), self.saved.side.clone());
         let handoff = self.handoff.clone();
         // The session makes the capture folder and its parents.
+        let job = jobs::CaptureJob {
+            hardware: hw,
+            folder,
+            calibration,
+            metadata,
+            resume,
+        };
         self.job = self.spawn("capture", move |tx, control| {
-            jobs::capture(
-                &hw,
-                &folder,
-                calibration.as_deref(),
-                metadata,
-                resume,
-                &handoff,
-                tx,
-                control,
-            );
+            jobs::capture(job, &handoff, tx, control);
         });
     }
 

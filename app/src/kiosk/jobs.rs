@@ -485,18 +485,29 @@ pub fn calibrate(
     let _ = tx.send(JobEvent::Calibrated(out.to_path_buf()));
 }
 
+/// What a capture job is asked to do: the kiosk's devices, the capture
+/// folder, the light calibration to use and the tablet's metadata.
+#[derive(Debug, Clone)]
+pub struct CaptureJob {
+    pub hardware: Hardware,
+    pub folder: PathBuf,
+    pub calibration: Option<PathBuf>,
+    pub metadata: std::collections::BTreeMap<String, String>,
+    /// Continue the folder's interrupted capture.
+    pub resume: bool,
+}
+
 /// The tablet capture, decoding frames as they are saved, then the quick
 /// preview from them.
-pub fn capture(
-    hw: &Hardware,
-    out: &Path,
-    calibration: Option<&Path>,
-    metadata: std::collections::BTreeMap<String, String>,
-    resume: bool,
-    handoff: &StackHandoff,
-    tx: &Events,
-    control: &Control,
-) {
+pub fn capture(job: CaptureJob, handoff: &StackHandoff, tx: &Events, control: &Control) {
+    let CaptureJob {
+        hardware,
+        folder,
+        calibration,
+        metadata,
+        resume,
+    } = job;
+    let (hw, out, calibration) = (&hardware, folder.as_path(), calibration.as_deref());
     let mut devices = match open_devices(&hw.dome, &hw.camera, hal_subject(Subject::Tablet)) {
         Ok(d) => d,
         Err(e) => return failed(tx, e.to_string(), None),

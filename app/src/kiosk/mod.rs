@@ -155,6 +155,7 @@ impl KioskApp {
         if let Some(c) = &options.camera {
             saved.hardware.camera.clone_from(c);
         }
+        let waker = jobs::Waker::default();
         let mut app = Self {
             dir: options.dir.clone(),
             saved,
@@ -176,10 +177,10 @@ impl KioskApp {
             tour: options.tour.clone().map(tour::Tour::new),
             discovered: None,
             pending_calibration: None,
-            annotate: annotate::AnnotateUi::default(),
+            annotate: annotate::AnnotateUi::new(waker.clone()),
             themed: false,
             handoff: jobs::StackHandoff::default(),
-            waker: jobs::Waker::default(),
+            waker,
         };
         app.reopen();
         app
@@ -467,17 +468,12 @@ impl KioskApp {
                 self.annotate_screen(ui);
             }
         });
-        // The workers wake the ui themselves; what is left to time is an
-        // ETA on screen, and the annotation thread's answers (it does not
-        // wake the ui yet).
+        // The workers, the relighting and the annotation threads wake the ui
+        // themselves; what is left to time is an ETA on screen.
         let eta_shown = [&self.progress, &self.background_progress]
             .iter()
             .any(|p| p.as_ref().is_some_and(|(_, _, _, eta)| eta.is_some()));
-        let db_pending = self.annotate.db.as_ref().is_some_and(|d| d.pending > 0);
-        if db_pending {
-            ui.ctx()
-                .request_repaint_after(std::time::Duration::from_millis(30));
-        } else if eta_shown {
+        if eta_shown {
             ui.ctx()
                 .request_repaint_after(std::time::Duration::from_secs(1));
         }

@@ -104,7 +104,7 @@ impl KioskApp {
         let key = (format!("{:?}", self.saved.setup), self.style_name());
         if self.sides.rendered.as_ref() != Some(&key) && !self.sides.maps.is_empty() {
             if self.sides.renderer.is_none() {
-                self.sides.renderer = Renderer::new().ok();
+                self.sides.renderer = Renderer::with_waker(self.waker()).ok();
             }
             let setup = self.saved.setup.clone();
             let style = self.style_name();
@@ -138,9 +138,6 @@ impl KioskApp {
                         }
                     }
                 }
-            }
-            if r.busy() {
-                ui.ctx().request_repaint();
             }
         }
         if records.is_empty() {
@@ -208,7 +205,7 @@ impl KioskApp {
                     }
                 }
             });
-        self.poll_fatcross(ui.ctx());
+        self.poll_fatcross();
         let sides: Vec<(Side, PathBuf)> = records
             .iter()
             .filter_map(|r| Side::from_name(&r.side).map(|s| (s, r.results.clone())))
@@ -264,7 +261,7 @@ impl KioskApp {
     }
 
     /// The fatcross worker's news; never waits.
-    fn poll_fatcross(&mut self, ctx: &egui::Context) {
+    fn poll_fatcross(&mut self) {
         let Some(job) = &mut self.sides.fatcross else {
             return;
         };
@@ -287,10 +284,9 @@ impl KioskApp {
                 _ => {}
             }
         }
+        // The job wakes the ui with each event and when it ends.
         if finished {
             self.sides.fatcross = None;
-        } else {
-            ctx.request_repaint_after(std::time::Duration::from_millis(100));
         }
     }
 }

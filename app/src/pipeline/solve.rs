@@ -232,14 +232,16 @@ fn solve_band(
     } = part;
     let (directions, solver, options) = (pass.directions, pass.solver, pass.options);
     match solver {
-        SolverChoice::Plugin(p) if near.is_none() && cfa.is_none() => crate::plugins::solve(
+        SolverChoice::Plugin(p) if near.is_none() && cfa.is_none() => crate::plugins::solve_with(
             p,
-            options.solver,
-            band.view(),
-            directions,
-            calibration,
-            mask,
-            &options.robust,
+            &crate::plugins::SolveCall {
+                solver: options.solver,
+                view: band.view(),
+                directions,
+                calibration,
+                mask,
+                robust: &options.robust,
+            },
             progress,
         ),
         SolverChoice::Plugin(_) | SolverChoice::Builtin => {

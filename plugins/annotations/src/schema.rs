@@ -127,14 +127,32 @@ pub(crate) fn open(path: &str) -> Result<Connection, PluginError> {
             format!("it has schema version {version}, newer than this build's {SCHEMA_VERSION}; update Wedgelight"),
         ));
     }
-    conn.pragma_update(None, "journal_mode", "WAL")
-        .map_err(|e| fail(path, e))?;
+    wal(&conn, path)?;
     conn.pragma_update(None, "foreign_keys", "ON")
         .map_err(|e| fail(path, e))?;
     if version < SCHEMA_VERSION {
         migrate(&conn, path)?;
     }
     Ok(conn)
+}
+
+/// Switches the file to WAL. The switch needs the file to itself and SQLite
+/// does not wait for that through the busy handler, so several processes
+/// opening a new database at once are retried here, within the busy timeout.
+fn wal(conn: &Connection, path: &str) -> Result<(), PluginError> {
+    let started = std::time::Instant::now();
+    loop {
+        match conn.pragma_update(None, "journal_mode", "WAL") {
+            Ok(()) => return Ok(()),
+            Err(rusqlite::Error::SqliteFailure(e, _))
+                if e.code == rusqlite::ErrorCode::DatabaseBusy
+                    && started.elapsed() < BUSY_TIMEOUT =>
+            {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            Err(e) => return Err(fail(path, e)),
+        }
+    }
 }
 
 /// Runs the migrations the file lacks, all in one write transaction.
