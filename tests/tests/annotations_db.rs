@@ -661,11 +661,16 @@ fn concurrent_writers_in_separate_processes_lose_nothing() {
         .collect();
     let started = std::time::Instant::now();
     let exe = std::env::current_exe().expect("test binary");
+    // The test's name in this binary: the module's path without the crate.
+    let writer_test = match module_path!().split_once("::") {
+        Some((_, module)) => format!("{module}::writer_process"),
+        None => "writer_process".to_owned(),
+    };
     let writers: Vec<std::process::Child> = (0..4)
         .map(|w| {
             Command::new(&exe)
                 .args([
-                    "writer_process",
+                    writer_test.as_str(),
                     "--exact",
                     "--ignored",
                     "--test-threads=1",

@@ -79,11 +79,22 @@ fn without_default_features_no_system_library_is_needed() {
     }
 }
 
+/// A folder removed when dropped.
+struct Removed(PathBuf);
+
+impl Drop for Removed {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 #[test]
 fn the_hal_without_backends_builds_and_says_which_were_left_out() {
-    // Its own target folder: the feature set differs from the workspace build's.
-    let target = workspace().join("target").join("hal-no-default-features");
-    let target = target.to_str().expect("utf-8 path");
+    // Its own target folder: the feature set differs from the workspace
+    // build's. Removed afterwards, pass or fail: it holds a second build of
+    // every dependency, and CI's disk is small.
+    let target = Removed(workspace().join("target").join("hal-no-default-features"));
+    let target = target.0.to_str().expect("utf-8 path");
     // Its unit tests include the specs of every backend, each of which
     // must then open to "made without the ... backend".
     let shown = cargo(&[

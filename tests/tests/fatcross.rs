@@ -418,7 +418,7 @@ fn bad_input_is_one_sentence_naming_it() {
 
 /// Regenerates the README's picture, `docs/fatcross.png`, from six sides of
 /// simulated tablets processed by the real pipeline:
-/// `cargo test -p wedgelight-tests --test fatcross -- --ignored`.
+/// `cargo test -p wedgelight-tests --test end_to_end fatcross:: -- --ignored`.
 #[test]
 #[ignore = "writes docs/fatcross.png"]
 fn readme_picture() {
