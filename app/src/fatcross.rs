@@ -462,14 +462,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         filter_plugin: renderer.plugin().map(|p| p.path.display().to_string()),
         created: wedgelight_processing::time::now_rfc3339(),
     };
-    let side = crate::view::sidecar_path(&req.out);
-    wedgelight_processing::capture::write_atomic(
-        &side,
-        serde_json::to_string_pretty(&sidecar)
-            .unwrap_or_default()
-            .as_bytes(),
-    )
-    .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
+    let side = crate::view::write_sidecar(&req.out, &sidecar)?;
     Ok(Outcome {
         out: req.out.clone(),
         sidecar: side,

@@ -370,14 +370,7 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
         filter_plugin: renderer.plugin().map(|p| p.path.display().to_string()),
         created: wedgelight_processing::time::now_rfc3339(),
     };
-    let side = sidecar_path(&req.out);
-    wedgelight_processing::capture::write_atomic(
-        &side,
-        serde_json::to_string_pretty(&sidecar)
-            .unwrap_or_default()
-            .as_bytes(),
-    )
-    .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
+    let side = write_sidecar(&req.out, &sidecar)?;
     if let Some(p) = &req.save_preset {
         let name = p
             .file_stem()
@@ -388,6 +381,15 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
         )
         .map_err(|e| CliError::new(format!("{} cannot be written: {e}", p.display())))?;
     }
+    Ok(side)
+}
+
+/// Writes `sidecar` as `IMAGE.json` beside `image`, atomically; returns its path.
+pub fn write_sidecar(image: &Path, sidecar: &impl serde::Serialize) -> Result<PathBuf, CliError> {
+    let side = sidecar_path(image);
+    let json = serde_json::to_string_pretty(sidecar).unwrap_or_default();
+    wedgelight_processing::capture::write_atomic(&side, json.as_bytes())
+        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
     Ok(side)
 }
 

@@ -599,6 +599,22 @@ impl KioskApp {
         &self.annotate
     }
 
+    /// The view on screen (lights and style) for an export or a fatcross;
+    /// `None` with the error shown when the style cannot be rendered.
+    fn shown_view(&mut self) -> Option<crate::view::ViewSpec> {
+        match crate::view::ViewSpec::new(
+            self.saved.setup.clone(),
+            &self.style_name(),
+            wedgelight_processing::relight::StyleOptions::default(),
+        ) {
+            Ok(v) => Some(v),
+            Err(e) => {
+                self.error = Some(UserError::new(e.to_string(), None));
+                None
+            }
+        }
+    }
+
     /// Wakes the ui from a worker thread (the annotation thread's answers).
     #[must_use]
     pub fn waker(&self) -> jobs::Waker {

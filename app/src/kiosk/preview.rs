@@ -676,16 +676,8 @@ impl KioskApp {
         };
         let stamp = wedgelight_processing::time::now_rfc3339().replace([':', '-'], "");
         let out = results.join("exports").join(format!("view-{stamp}.png"));
-        let view = match crate::view::ViewSpec::new(
-            self.saved.setup.clone(),
-            &self.style_name(),
-            StyleOptions::default(),
-        ) {
-            Ok(v) => v,
-            Err(e) => {
-                self.error = Some(super::UserError::new(e.to_string(), None));
-                return;
-            }
+        let Some(view) = self.shown_view() else {
+            return;
         };
         let request = crate::view::ExportRequest::new(results, out.clone(), view);
         self.side_job = self.spawn("export", move |tx, _| {

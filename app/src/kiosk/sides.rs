@@ -10,7 +10,6 @@ use wedgelight_processing::fatcross::Side;
 use wedgelight_processing::relight::StyleOptions;
 
 use crate::fatcross::FatcrossRequest;
-use crate::view::ViewSpec;
 
 use super::jobs::{self, Job, JobEvent};
 use super::live::Maps;
@@ -236,16 +235,8 @@ impl KioskApp {
     /// Every side of this tablet in one picture under the current lights
     /// and style, rendered on a worker into the tablet's folder.
     fn save_fatcross(&mut self, sides: &[(Side, PathBuf)]) {
-        let view = match ViewSpec::new(
-            self.saved.setup.clone(),
-            &self.style_name(),
-            StyleOptions::default(),
-        ) {
-            Ok(v) => v,
-            Err(e) => {
-                self.error = Some(super::UserError::new(e.to_string(), None));
-                return;
-            }
+        let Some(view) = self.shown_view() else {
+            return;
         };
         // The tablet's folder, which holds a folder per side.
         let side_dir = self.saved.side_dir(&self.dir);

@@ -615,12 +615,13 @@ pub struct CallError {
     pub message: String,
 }
 
-/// Runs one call with a fresh `HostCall`; returns the plugin's JSON result.
-fn call(
-    progress: Option<ProgressFn<'_>>,
-    cancelled: Option<CancelFn<'_>>,
-    f: impl FnOnce(*const HostCall) -> i32,
-) -> Result<String, CallError> {
+/// Runs `f` with a fresh `HostCall` whose callbacks reach `progress` and
+/// `cancelled`; returns what `f` returned and what the plugin said through it.
+fn with_host<'a, R>(
+    progress: Option<ProgressFn<'a>>,
+    cancelled: Option<CancelFn<'a>>,
+    f: impl FnOnce(&HostCall) -> R,
+) -> (R, CallState<'a>) {
     let mut state = CallState {
         progress,
         cancelled,
@@ -634,7 +635,18 @@ fn call(
         set_error: host_set_error,
         set_result: host_set_result,
     };
-    let status = Status::from_raw(f(&host));
+    let r = f(&host);
+    (r, state)
+}
+
+/// Runs one call with a fresh `HostCall`; returns the plugin's JSON result.
+fn call(
+    progress: Option<ProgressFn<'_>>,
+    cancelled: Option<CancelFn<'_>>,
+    f: impl FnOnce(*const HostCall) -> i32,
+) -> Result<String, CallError> {
+    let (raw, state) = with_host(progress, cancelled, |host| f(host));
+    let status = Status::from_raw(raw);
     if status == Status::Ok {
         Ok(state.result.unwrap_or_default())
     } else {
@@ -656,21 +668,11 @@ pub fn in_process<R>(
     cancelled: Option<CancelFn<'_>>,
     f: impl FnOnce(&Context<'_>) -> R,
 ) -> R {
-    let mut state = CallState {
-        progress,
-        cancelled,
-        error: None,
-        result: None,
-    };
-    let host = HostCall {
-        ctx: std::ptr::addr_of_mut!(state).cast::<c_void>(),
-        progress: host_progress,
-        cancelled: host_cancelled,
-        set_error: host_set_error,
-        set_result: host_set_result,
-    };
-    let ctx = PluginCtx { host: &host };
-    f(&Context { inner: &ctx })
+    with_host(progress, cancelled, |host| {
+        let ctx = PluginCtx { host };
+        f(&Context { inner: &ctx })
+    })
+    .0
 }
 
 /// A library the host opened: the handle, kept by the host's registry for
