@@ -10,6 +10,7 @@ use wedgelight::commands::demo::{write_capture_folder, FrameFormat};
 use wedgelight_processing::geometry::fibonacci_hemisphere;
 use wedgelight_processing::sim::{CaptureOptions, SimLight, TabletSpec, VirtualTablet};
 use wedgelight_processing::stack::SampleDepth;
+pub mod slurm;
 
 /// The `wedgelight` binary of this build (`cargo build --workspace` makes it).
 #[must_use]

@@ -20,5 +20,6 @@ mod publish;
 mod publish_openseadragon;
 mod raw;
 mod relight;
+mod slurm_cluster;
 mod tethered;
 mod transfer;
