@@ -7,7 +7,7 @@ use clap::{Parser, Subcommand};
 use wedgelight_processing::stack::SampleDepth;
 
 use crate::commands::{
-    bench, capture, db, demo, fatcross, plugins, process, ptm, publish, relight, serve,
+    batch, bench, capture, db, demo, fatcross, plugins, process, ptm, publish, relight, serve,
 };
 use crate::CliError;
 
@@ -103,6 +103,8 @@ pub enum Command {
     },
     /// Images + lights to normal and albedo maps.
     Process(process::ProcessArgs),
+    /// An archive processed again: every capture folder and .lp under ROOT, here or on Slurm.
+    Batch(batch::BatchArgs),
     /// A relit view of a result folder at full resolution, in any style.
     Relight(relight::RelightArgs),
     /// Every side of a tablet in one picture (the CDLI fatcross), relit under the same lights.
@@ -259,6 +261,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         }
         Some(Command::Fatcross(args)) => fatcross::run(&args).map(|_| ()),
         Some(Command::Publish(args)) => publish::run(&args).map(|_| ()),
+        Some(Command::Batch(args)) => crate::batch::run(&args),
         Some(Command::Serve(args)) => serve::run(&args),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;

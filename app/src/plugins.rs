@@ -27,7 +27,9 @@ use wedgelight_processing::{Progress, Vec3};
 use crate::CliError;
 
 /// `--plugins DIR`, shared by every command that loads plugins.
-#[derive(Debug, Clone, Default, clap::Args)]
+#[derive(
+    Debug, Clone, Default, PartialEq, Eq, clap::Args, serde::Serialize, serde::Deserialize,
+)]
 pub struct PluginArgs {
     /// A folder of plugins, searched before $WEDGELIGHT_PLUGINS and the
     /// executable's folder (repeatable). Every shared library in it is

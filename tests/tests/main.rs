@@ -7,6 +7,7 @@ mod annotations_db;
 mod architecture;
 mod bad_input;
 mod bands;
+mod batch;
 mod build_features;
 mod capture;
 mod fatcross;

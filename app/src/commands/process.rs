@@ -1,12 +1,14 @@
 //! `wedgelight process INPUT --out DIR`: images and lights to normal and
 //! albedo maps. Parses the flags; the work is [`crate::pipeline`].
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
 
 use crate::pipeline::{self, Options, Outcome};
 use crate::CliError;
 
-/// The flags of `process` (clap reads them straight into this struct).
+/// The arguments of `process` (clap reads them straight into this struct).
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct ProcessArgs {
     /// A capture folder (its manifest.json), a .lp light file, or a folder holding exactly one.
@@ -14,6 +16,15 @@ pub struct ProcessArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub flags: ProcessFlags,
+}
+
+/// The flags of `process` besides INPUT and `--out`, which `batch` takes
+/// too and records in its plan (hence serde).
+#[derive(Debug, Clone, Default, PartialEq, clap::Args, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessFlags {
     /// White-sheet folder (same lights, its own .lp) to calibrate from.
     #[arg(long)]
     pub white: Option<PathBuf>,
@@ -82,6 +93,7 @@ pub struct ProcessArgs {
     /// linear for 16-bit and float), linear, srgb or gamma:G. Applies to the
     /// white sheet too.
     #[arg(long = "input-transfer", default_value = "auto", value_parser = parse_transfer)]
+    #[serde(with = "transfer_text")]
     pub input_transfer: wedgelight_processing::transfer::TransferRequest,
     /// Camera RAW frames binned 2x2 to half resolution instead of demosaiced
     /// (four times fewer pixels, and often enough).
@@ -103,12 +115,20 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    /// The pipeline's options for these flags.
+    /// The pipeline's options for these arguments.
     #[must_use]
     pub fn to_options(&self) -> Options {
+        self.flags.to_options(&self.input, &self.out)
+    }
+}
+
+impl ProcessFlags {
+    /// The pipeline's options for these flags, processing `input` into `out`.
+    #[must_use]
+    pub fn to_options(&self, input: &Path, out: &Path) -> Options {
         Options {
-            input: self.input.clone(),
-            out: self.out.clone(),
+            input: input.to_path_buf(),
+            out: out.to_path_buf(),
             white: self.white.clone(),
             calibration: self.calibration.clone(),
             light_intensities: self.light_intensities.clone(),
@@ -136,6 +156,7 @@ impl ProcessArgs {
             plugins: self.plugins.clone(),
             quiet: self.quiet,
             progress: None,
+            batch: None,
         }
     }
 }
@@ -148,6 +169,22 @@ pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
 fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRequest, String> {
     s.parse()
         .map_err(|e: wedgelight_processing::transfer::TransferError| e.to_string())
+}
+
+/// `--input-transfer` in a plan as the text the flag takes (`gamma:2.2`).
+mod transfer_text {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use wedgelight_processing::transfer::TransferRequest;
+
+    #[allow(clippy::trivially_copy_pass_by_ref)] // serde's `with` passes a reference
+    pub fn serialize<S: Serializer>(t: &TransferRequest, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(t)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<TransferRequest, D::Error> {
+        let text = String::deserialize(d)?;
+        super::parse_transfer(&text).map_err(serde::de::Error::custom)
+    }
 }
 
 fn parse_ptm_format(s: &str) -> Result<wedgelight_processing::ptm::PtmFormat, String> {

@@ -93,6 +93,8 @@ pub struct Options {
     pub quiet: bool,
     /// `(stage, done, total)` for a caller that shows progress.
     pub progress: Option<Arc<ProgressFn>>,
+    /// From `wedgelight batch`: recorded in `report.json`.
+    pub batch: Option<report::BatchStamp>,
 }
 
 impl std::fmt::Debug for Options {
@@ -314,6 +316,7 @@ pub fn run_with_stack(
         depth: surface.map(|s| s.summary),
         warnings,
         written,
+        batch: opts.batch.clone(),
     }
     .report(&result);
     let json = serde_json::to_string_pretty(&report)
@@ -811,6 +814,7 @@ struct Finished<'p> {
     depth: Option<report::DepthSummary>,
     warnings: Vec<String>,
     written: write::Written,
+    batch: Option<report::BatchStamp>,
 }
 
 impl Finished<'_> {
@@ -863,6 +867,7 @@ impl Finished<'_> {
             depth: self.depth,
             warnings: self.warnings,
             outputs: self.written.names,
+            batch: self.batch,
         }
     }
 }

@@ -1,6 +1,6 @@
 //! What `report.json` holds, and the numbers it is made from.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use wedgelight_processing::calibration::{self, DomeIdentity};
 use wedgelight_processing::ps::PsStats;
 use wedgelight_processing::transfer::TransferSummary;
@@ -123,6 +123,20 @@ pub struct Report {
     pub depth: Option<DepthSummary>,
     pub warnings: Vec<String>,
     pub outputs: Vec<String>,
+    /// Written by `wedgelight batch`: what it processed, so that a later
+    /// batch skips the unit while these still hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub batch: Option<BatchStamp>,
+}
+
+/// A batch unit's inputs and options as they were when it was processed.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BatchStamp {
+    /// SHA-256 over the unit's input files' names, sizes and modification
+    /// times, and the manifest's or `.lp`'s own bytes (which hold the frames' checksums).
+    pub input_fingerprint: String,
+    /// SHA-256 over the processing options and the files they name.
+    pub options_digest: String,
 }
 
 /// The light-model part of `report.json`.

@@ -159,13 +159,27 @@ pub fn mm_per_pixel(report: &Value) -> Option<f64> {
     .filter(|v| *v > 0.0 && v.is_finite())
 }
 
-/// The capture's metadata (museum number, side), through the report's `input`.
+/// The capture's metadata (museum number, side), through the report's
+/// `input`: the manifest itself, a `.lp` in a capture folder, or the folder.
 #[must_use]
 pub fn capture_metadata(report: &Value) -> serde_json::Map<String, Value> {
+    const MANIFEST: &str = wedgelight_processing::capture::MANIFEST_NAME;
     report
         .get("input")
         .and_then(Value::as_str)
-        .map(|dir| Path::new(dir).join("manifest.json"))
+        .map(Path::new)
+        .map(|input| {
+            if input.file_name().is_some_and(|n| n == MANIFEST) {
+                input.to_path_buf()
+            } else if input
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("lp"))
+            {
+                input.with_file_name(MANIFEST)
+            } else {
+                input.join(MANIFEST)
+            }
+        })
         .and_then(|p| std::fs::read_to_string(p).ok())
         .and_then(|t| serde_json::from_str::<Value>(&t).ok())
         .and_then(|m| m.get("metadata").and_then(Value::as_object).cloned())

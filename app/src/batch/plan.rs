@@ -1,0 +1,359 @@
+//! The plan, `RESULTS/batch.json`: every unit with the fingerprint of its
+//! inputs and whether it is up to date, and the options they are processed
+//! with. A Slurm task reads it to find its slice; a rerun compares with it.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::discover::{Found, Ignored, UnitKind};
+use super::fingerprint::{self, Fingerprint};
+use crate::commands::process::ProcessFlags;
+use crate::CliError;
+
+pub const PLAN_NAME: &str = "batch.json";
+pub const FORMAT: &str = "wedgelight-batch-plan";
+pub const VERSION: u32 = 1;
+/// This build's version, which a result must have been made by to be up to date.
+pub const WEDGELIGHT_VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// `RESULTS/batch.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Plan {
+    pub format: String,
+    pub version: u32,
+    /// Names this run: task records of other runs are not counted.
+    pub run_id: String,
+    pub created: String,
+    pub wedgelight_version: String,
+    pub roots: Vec<PathBuf>,
+    /// Absolute.
+    pub results: PathBuf,
+    /// The flags each unit is processed with (paths absolute).
+    pub process: ProcessFlags,
+    /// SHA-256 over the flags that change results and the files they name.
+    pub options_digest: String,
+    /// Each unit's share of the memory budget (`process --memory-limit`).
+    pub memory_limit_bytes: u64,
+    /// Each unit's share of the cores.
+    pub threads: usize,
+    /// How many slices the units to do are dealt into (Slurm array tasks; 1 locally).
+    pub tasks: usize,
+    /// Refresh the web editions of the tablets whose units are done.
+    pub publish: bool,
+    pub units: Vec<PlanUnit>,
+    pub ignored: Vec<Ignored>,
+}
+
+/// One unit of the plan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanUnit {
+    pub input: PathBuf,
+    pub kind: UnitKind,
+    /// Relative to the results folder.
+    pub result: PathBuf,
+    pub files: usize,
+    pub bytes: u64,
+    pub fingerprint: String,
+    /// Whether it needs processing (else it is up to date and skipped).
+    pub todo: bool,
+    /// Why it is to do, or `up to date`.
+    pub why: String,
+    /// A failure that shows already; the unit is still tried.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub problem: Option<String>,
+}
+
+/// Whether a result folder holds a result of these inputs and options.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Standing {
+    UpToDate,
+    /// To do, and why (one phrase).
+    ToDo(String),
+}
+
+/// Reads what a result folder's `report.json` records, against the
+/// fingerprint of the inputs now and the options digest.
+#[must_use]
+pub fn standing(result_dir: &Path, fingerprint: &str, options_digest: &str) -> Standing {
+    let Ok(text) = std::fs::read(result_dir.join("report.json")) else {
+        return Standing::ToDo("no result yet".to_owned());
+    };
+    let Ok(report) = serde_json::from_slice::<Value>(&text) else {
+        return Standing::ToDo("its report.json cannot be read".to_owned());
+    };
+    let version = report.get("wedgelight_version").and_then(Value::as_str);
+    if version != Some(WEDGELIGHT_VERSION) {
+        return Standing::ToDo(format!(
+            "made by Wedgelight {}",
+            version.unwrap_or("of unknown version")
+        ));
+    }
+    let stamp = report.get("batch");
+    let field = |name: &str| stamp.and_then(|b| b.get(name)).and_then(Value::as_str);
+    if stamp.is_none() {
+        return Standing::ToDo("made outside a batch, with options not recorded".to_owned());
+    }
+    if field("input_fingerprint") != Some(fingerprint) {
+        return Standing::ToDo("its inputs changed".to_owned());
+    }
+    if field("options_digest") != Some(options_digest) {
+        return Standing::ToDo("the options changed".to_owned());
+    }
+    Standing::UpToDate
+}
+
+/// The flags as a plan records them: paths absolute (tasks may start in
+/// another folder), and no terminal bar.
+pub fn normalised(flags: &ProcessFlags) -> Result<ProcessFlags, CliError> {
+    let abs = |p: &Option<PathBuf>| -> Result<Option<PathBuf>, CliError> {
+        p.as_ref()
+            .map(|p| {
+                std::path::absolute(p)
+                    .map_err(|e| CliError::new(format!("{} cannot be found: {e}", p.display())))
+            })
+            .transpose()
+    };
+    let mut f = flags.clone();
+    f.white = abs(&flags.white)?;
+    f.calibration = abs(&flags.calibration)?;
+    f.light_intensities = abs(&flags.light_intensities)?;
+    f.mask = abs(&flags.mask)?;
+    f.dome_geometry = abs(&flags.dome_geometry)?;
+    f.scratch_dir = abs(&flags.scratch_dir)?;
+    f.plugins.plugin_dirs = flags
+        .plugins
+        .plugin_dirs
+        .iter()
+        .map(|d| abs(&Some(d.clone())).map(Option::unwrap_or_default))
+        .collect::<Result<_, _>>()?;
+    f.quiet = true;
+    Ok(f)
+}
+
+/// SHA-256 over what changes results: the flags but for the memory limit,
+/// the scratch folder and the bar, the stats of the files they name (a
+/// white-sheet folder as a light file and its images), and the plugins
+/// this process loads (id, version, file size and time).
+#[must_use]
+pub fn options_digest(flags: &ProcessFlags, host: &wedgelight_plugin_api::PluginHost) -> String {
+    let mut f = flags.clone();
+    f.memory_limit = None;
+    f.scratch_dir = None;
+    f.quiet = true;
+    let mut text = serde_json::to_string(&f).unwrap_or_default();
+    text.push('\n');
+    text.push_str(WEDGELIGHT_VERSION);
+    text.push('\n');
+    for (what, path) in [
+        ("calibration", &f.calibration),
+        ("light-intensities", &f.light_intensities),
+        ("mask", &f.mask),
+        ("dome-geometry", &f.dome_geometry),
+    ] {
+        if let Some(p) = path {
+            text.push_str(&format!("{what} {:?}\n", fingerprint::stat(p)));
+        }
+    }
+    if let Some(white) = &f.white {
+        let lp = crate::pipeline::resolve_lp(white, "white-sheet folder");
+        let fp = lp.map(|lp| fingerprint::of_light_file(&lp).digest);
+        text.push_str(&format!("white {:?}\n", fp.ok()));
+    }
+    for p in &host.plugins {
+        text.push_str(&format!(
+            "plugin {} {} {} {:?}\n",
+            p.id,
+            p.version,
+            p.path.display(),
+            fingerprint::stat(&p.path)
+        ));
+    }
+    wedgelight_processing::capture::sha256_hex(text.as_bytes())
+}
+
+/// The units as they stand: fingerprints and standings, in parallel (a
+/// stat per input file and a read of each manifest, `.lp` and report).
+#[must_use]
+pub fn assess(found: Vec<Found>, results: &Path, options_digest: &str) -> Vec<PlanUnit> {
+    found
+        .into_par_iter()
+        .map(|f| {
+            let fp = fingerprint::of_unit(&f.input, f.kind);
+            let (todo, why) = match standing(&results.join(&f.result), &fp.digest, options_digest) {
+                Standing::UpToDate => (false, "up to date".to_owned()),
+                Standing::ToDo(why) => (true, why),
+            };
+            let Fingerprint {
+                digest,
+                files,
+                bytes,
+                problem,
+            } = fp;
+            PlanUnit {
+                input: f.input,
+                kind: f.kind,
+                result: f.result,
+                files,
+                bytes,
+                fingerprint: digest,
+                todo,
+                why,
+                problem,
+            }
+        })
+        .collect()
+}
+
+impl Plan {
+    #[must_use]
+    pub fn path(results: &Path) -> PathBuf {
+        results.join(PLAN_NAME)
+    }
+
+    /// Indices (into `units`) of the units to do.
+    #[must_use]
+    pub fn todo(&self) -> Vec<usize> {
+        (0..self.units.len())
+            .filter(|&i| self.units[i].todo)
+            .collect()
+    }
+
+    /// The units that task `task` of `tasks` takes: every `tasks`-th unit to
+    /// do, starting at its own number, so that a run of large tablets is
+    /// spread over the tasks.
+    #[must_use]
+    pub fn slice(&self, task: usize) -> Vec<usize> {
+        if task >= self.tasks.max(1) {
+            return Vec::new();
+        }
+        self.todo()
+            .into_iter()
+            .skip(task)
+            .step_by(self.tasks.max(1))
+            .collect()
+    }
+
+    /// Writes the plan atomically.
+    pub fn write(&self) -> Result<PathBuf, CliError> {
+        let path = Self::path(&self.results);
+        let json = serde_json::to_vec_pretty(self)
+            .map_err(|e| CliError::new(format!("the batch plan cannot be encoded: {e}")))?;
+        wedgelight_processing::capture::write_atomic(&path, &json)
+            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))?;
+        Ok(path)
+    }
+
+    /// Reads a plan, refusing one of another format, version or build.
+    pub fn read(path: &Path) -> Result<Self, CliError> {
+        let bytes = std::fs::read(path).map_err(|e| {
+            CliError::new(format!("batch plan {} cannot be read: {e}", path.display()))
+        })?;
+        let plan: Self = serde_json::from_slice(&bytes).map_err(|e| {
+            CliError::new(format!("batch plan {} is not valid: {e}", path.display()))
+        })?;
+        if plan.format != FORMAT || plan.version != VERSION {
+            return Err(CliError::new(format!(
+                "{} is not a batch plan of this version ({} {}, want {FORMAT} {VERSION})",
+                path.display(),
+                plan.format,
+                plan.version
+            )));
+        }
+        if plan.wedgelight_version != WEDGELIGHT_VERSION {
+            return Err(CliError::new(format!(
+                "batch plan {} was made by Wedgelight {}, and this is {WEDGELIGHT_VERSION}: plan the batch again with this build",
+                path.display(),
+                plan.wedgelight_version
+            )));
+        }
+        Ok(plan)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_result_is_up_to_date_only_with_the_same_version_inputs_and_options() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        assert_eq!(
+            standing(d, "f", "o"),
+            Standing::ToDo("no result yet".into())
+        );
+        let write = |v: &str, batch: &str| {
+            std::fs::write(
+                d.join("report.json"),
+                format!(r#"{{"wedgelight_version":"{v}"{batch}}}"#),
+            )
+            .unwrap();
+        };
+        write(
+            WEDGELIGHT_VERSION,
+            r#","batch":{"input_fingerprint":"f","options_digest":"o"}"#,
+        );
+        assert_eq!(standing(d, "f", "o"), Standing::UpToDate);
+        assert_eq!(
+            standing(d, "g", "o"),
+            Standing::ToDo("its inputs changed".into())
+        );
+        assert_eq!(
+            standing(d, "f", "p"),
+            Standing::ToDo("the options changed".into())
+        );
+        write(
+            "0.0.1",
+            r#","batch":{"input_fingerprint":"f","options_digest":"o"}"#,
+        );
+        assert_eq!(
+            standing(d, "f", "o"),
+            Standing::ToDo("made by Wedgelight 0.0.1".into())
+        );
+        write(WEDGELIGHT_VERSION, "");
+        assert!(matches!(standing(d, "f", "o"), Standing::ToDo(w) if w.contains("outside")));
+        std::fs::write(d.join("report.json"), "{").unwrap();
+        assert!(matches!(standing(d, "f", "o"), Standing::ToDo(w) if w.contains("cannot be read")));
+    }
+
+    #[test]
+    fn slices_deal_the_units_to_do_round_the_tasks() {
+        let unit = |todo| PlanUnit {
+            input: PathBuf::new(),
+            kind: UnitKind::Lp,
+            result: PathBuf::new(),
+            files: 0,
+            bytes: 0,
+            fingerprint: String::new(),
+            todo,
+            why: String::new(),
+            problem: None,
+        };
+        let plan = Plan {
+            format: FORMAT.into(),
+            version: VERSION,
+            run_id: String::new(),
+            created: String::new(),
+            wedgelight_version: WEDGELIGHT_VERSION.into(),
+            roots: vec![],
+            results: PathBuf::new(),
+            process: ProcessFlags::default(),
+            options_digest: String::new(),
+            memory_limit_bytes: 0,
+            threads: 1,
+            tasks: 2,
+            publish: false,
+            units: [true, false, true, true, true, false, true]
+                .into_iter()
+                .map(unit)
+                .collect(),
+            ignored: vec![],
+        };
+        assert_eq!(plan.slice(0), [0, 3, 6]);
+        assert_eq!(plan.slice(1), [2, 4]);
+        assert!(plan.slice(2).is_empty());
+    }
+}

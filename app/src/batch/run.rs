@@ -1,0 +1,138 @@
+//! Running units: the local batch's `--jobs` slots and a Slurm task's slice
+//! alike. Each unit is checked again just before it runs (its inputs may
+//! have changed since the plan, or another run may have done it), then
+//! processed with the pipeline's staged, all-or-nothing write.
+
+use std::panic::AssertUnwindSafe;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use super::fingerprint;
+use super::plan::{self, Plan, Standing};
+use super::state::{Outcome, Writer};
+use crate::pipeline::report::BatchStamp;
+use crate::CliError;
+
+/// Counts of a run of units.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counts {
+    pub done: usize,
+    pub skipped: usize,
+    pub failed: usize,
+}
+
+/// How one unit ended, and why when not done.
+fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>) {
+    let unit = &plan.units[index];
+    let out = plan.results.join(&unit.result);
+    let fp = fingerprint::of_unit(&unit.input, unit.kind);
+    if plan::standing(&out, &fp.digest, &plan.options_digest) == Standing::UpToDate {
+        return (Outcome::Skipped, Some("up to date".to_owned()));
+    }
+    let mut opts = plan.process.to_options(&unit.input, &out);
+    opts.quiet = true;
+    opts.memory_limit_bytes = Some(plan.memory_limit_bytes);
+    // Units running at once must not share a band store (a run removes
+    // the stale stores it finds in its scratch folder).
+    opts.scratch_dir = plan
+        .process
+        .scratch_dir
+        .as_ref()
+        .map(|d| d.join(&unit.result));
+    opts.batch = Some(BatchStamp {
+        input_fingerprint: fp.digest,
+        options_digest: plan.options_digest.clone(),
+    });
+    match std::panic::catch_unwind(AssertUnwindSafe(|| crate::pipeline::run(&opts))) {
+        Ok(Ok(_)) => (Outcome::Done, None),
+        Ok(Err(e)) => (Outcome::Failed, Some(e.to_string())),
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("a panic");
+            (
+                Outcome::Failed,
+                Some(format!(
+                    "internal error while processing {} ({what}); please report this",
+                    unit.input.display()
+                )),
+            )
+        }
+    }
+}
+
+/// What a caller sees as units end.
+pub trait Watch: Sync {
+    fn ended(&self, index: usize, outcome: Outcome, reason: Option<&str>);
+}
+
+/// Runs `units` (indices into the plan) on `slots` at once, each slot with
+/// a pool of `plan.threads` threads, appending a record per unit to
+/// `writer`. A failed unit is recorded and the rest go on; only a record
+/// that cannot be written stops the run (its result would be lost).
+pub fn run_units(
+    plan: &Plan,
+    units: &[usize],
+    slots: usize,
+    writer: &mut Writer,
+    watch: &dyn Watch,
+) -> Result<Counts, CliError> {
+    let next = AtomicUsize::new(0);
+    let shared = Mutex::new((writer, Counts::default(), None::<CliError>));
+    let slots = slots.clamp(1, units.len().max(1));
+    std::thread::scope(|scope| {
+        for _ in 0..slots {
+            scope.spawn(|| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(plan.threads.max(1))
+                    .build();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&index) = units.get(i) else { break };
+                    let started = Instant::now();
+                    let (outcome, reason) = match &pool {
+                        Ok(pool) => pool.install(|| run_unit(plan, index)),
+                        Err(_) => run_unit(plan, index),
+                    };
+                    let seconds = started.elapsed().as_secs_f64();
+                    let Ok(mut guard) = shared.lock() else { break };
+                    let (writer, counts, error) = &mut *guard;
+                    if error.is_some() {
+                        break;
+                    }
+                    match outcome {
+                        Outcome::Done => counts.done += 1,
+                        Outcome::Skipped => counts.skipped += 1,
+                        Outcome::Failed => counts.failed += 1,
+                    }
+                    if let Err(e) = writer.record(index, outcome, reason.clone(), seconds) {
+                        *error = Some(e);
+                        break;
+                    }
+                    drop(guard);
+                    watch.ended(index, outcome, reason.as_deref());
+                }
+            });
+        }
+    });
+    let (_, counts, error) = shared
+        .into_inner()
+        .map_err(|_| CliError::new("a batch worker stopped unexpectedly".to_owned()))?;
+    match error {
+        Some(e) => Err(e),
+        None => Ok(counts),
+    }
+}
+
+/// The result folders of `units`, for messages.
+#[must_use]
+pub fn result_paths(plan: &Plan, units: &[usize]) -> Vec<PathBuf> {
+    units
+        .iter()
+        .map(|&i| plan.results.join(&plan.units[i].result))
+        .collect()
+}

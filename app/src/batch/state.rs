@@ -1,0 +1,233 @@
+//! What happened to each unit: one record file per writer (a Slurm array
+//! task, or the local run) under `RESULTS/batch-state/RUN/`, a JSON line
+//! per unit, appended and synced as each unit ends. Writers never share a
+//! file, so no locking is needed on a cluster's shared filesystem; a line
+//! torn by a kill is ignored when read.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::plan::Plan;
+use crate::CliError;
+
+pub const STATE_DIR: &str = "batch-state";
+
+/// How a unit ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Outcome {
+    Done,
+    Skipped,
+    Failed,
+}
+
+/// One line of a record file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Record {
+    pub run: String,
+    /// Index into the plan's units.
+    pub unit: usize,
+    pub outcome: Outcome,
+    /// Why it failed, or why it was skipped (one sentence).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    pub seconds: f64,
+    /// Which writer: `local` or the array task's number.
+    pub task: String,
+}
+
+/// The folder of this run's record files.
+#[must_use]
+pub fn run_dir(results: &Path, run_id: &str) -> PathBuf {
+    results.join(STATE_DIR).join(run_id)
+}
+
+/// Makes this run's record folder, removing those of earlier runs (their
+/// results stand in the result folders' reports, not here).
+pub fn start_run(results: &Path, run_id: &str) -> Result<PathBuf, CliError> {
+    let root = results.join(STATE_DIR);
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for e in entries.flatten() {
+            if e.file_name() != run_id {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    let dir = run_dir(results, run_id);
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| CliError::new(format!("{} cannot be created: {e}", dir.display())))?;
+    Ok(dir)
+}
+
+/// Appends records to one writer's file.
+#[derive(Debug)]
+pub struct Writer {
+    file: std::fs::File,
+    path: PathBuf,
+    run: String,
+    task: String,
+}
+
+impl Writer {
+    pub fn open(plan: &Plan, task: &str) -> Result<Self, CliError> {
+        let dir = run_dir(&plan.results, &plan.run_id);
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| CliError::new(format!("{} cannot be created: {e}", dir.display())))?;
+        let path = dir.join(format!("task-{task}.jsonl"));
+        let file = std::fs::File::options()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| CliError::new(format!("{} cannot be opened: {e}", path.display())))?;
+        Ok(Self {
+            file,
+            path,
+            run: plan.run_id.clone(),
+            task: task.to_owned(),
+        })
+    }
+
+    /// Appends one record as one write, synced.
+    pub fn record(
+        &mut self,
+        unit: usize,
+        outcome: Outcome,
+        reason: Option<String>,
+        seconds: f64,
+    ) -> Result<(), CliError> {
+        let record = Record {
+            run: self.run.clone(),
+            unit,
+            outcome,
+            reason,
+            seconds,
+            task: self.task.clone(),
+        };
+        let mut line = serde_json::to_vec(&record)
+            .map_err(|e| CliError::new(format!("a batch record cannot be encoded: {e}")))?;
+        line.push(b'\n');
+        self.file
+            .write_all(&line)
+            .and_then(|()| self.file.sync_data())
+            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", self.path.display())))
+    }
+}
+
+/// Every record of this run, from every writer's file; the last record of
+/// a unit wins.
+#[must_use]
+pub fn read_records(plan: &Plan) -> Vec<Option<Record>> {
+    let mut by_unit: Vec<Option<Record>> = vec![None; plan.units.len()];
+    let dir = run_dir(&plan.results, &plan.run_id);
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return by_unit;
+    };
+    let mut files: Vec<PathBuf> = entries.flatten().map(|e| e.path()).collect();
+    files.sort();
+    for path in files {
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        for line in text.lines() {
+            let Ok(r) = serde_json::from_str::<Record>(line) else {
+                continue;
+            };
+            if r.run == plan.run_id && r.unit < by_unit.len() {
+                let slot = r.unit;
+                by_unit[slot] = Some(r);
+            }
+        }
+    }
+    by_unit
+}
+
+/// Where a batch stands.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Summary {
+    pub units: usize,
+    pub done: usize,
+    /// Up to date at planning, or found so by a task.
+    pub skipped: usize,
+    pub failed: Vec<(PathBuf, String)>,
+    /// To do and not recorded yet.
+    pub pending: Vec<PathBuf>,
+    /// Seconds of the units done, summed.
+    pub done_s: f64,
+}
+
+impl Summary {
+    #[must_use]
+    pub fn of(plan: &Plan) -> Self {
+        let records = read_records(plan);
+        let mut s = Self {
+            units: plan.units.len(),
+            ..Self::default()
+        };
+        for (unit, record) in plan.units.iter().zip(records) {
+            match record {
+                Some(r) => match r.outcome {
+                    Outcome::Done => {
+                        s.done += 1;
+                        s.done_s += r.seconds;
+                    }
+                    Outcome::Skipped => s.skipped += 1,
+                    Outcome::Failed => s.failed.push((
+                        unit.result.clone(),
+                        r.reason.unwrap_or_else(|| "no reason recorded".to_owned()),
+                    )),
+                },
+                None if !unit.todo => s.skipped += 1,
+                None => s.pending.push(unit.result.clone()),
+            }
+        }
+        s
+    }
+
+    /// Units that ended (done, skipped or failed).
+    #[must_use]
+    pub fn ended(&self) -> usize {
+        self.done + self.skipped + self.failed.len()
+    }
+
+    /// The summary as a person reads it; `stopped` when nothing more will
+    /// run (pending units are then named as not run).
+    #[must_use]
+    pub fn text(&self, results: &Path, stopped: bool) -> String {
+        let mut out = format!(
+            "{} units in {}: {} done, {} skipped (up to date), {} failed, {} {}.\n",
+            self.units,
+            results.display(),
+            self.done,
+            self.skipped,
+            self.failed.len(),
+            self.pending.len(),
+            if stopped { "not run" } else { "pending" }
+        );
+        if self.done > 0 {
+            out.push_str(&format!(
+                "The units done took {:.1} s each on average.\n",
+                self.done_s / self.done as f64
+            ));
+        }
+        if !self.failed.is_empty() {
+            out.push_str("Failed:\n");
+            for (path, reason) in &self.failed {
+                out.push_str(&format!("  {}: {reason}\n", path.display()));
+            }
+        }
+        if stopped && !self.pending.is_empty() {
+            out.push_str(
+                "Not run (their task ended without recording them; see its log in batch-slurm/):\n",
+            );
+            for path in self.pending.iter().take(20) {
+                out.push_str(&format!("  {}\n", path.display()));
+            }
+            if self.pending.len() > 20 {
+                out.push_str(&format!("  and {} more\n", self.pending.len() - 20));
+            }
+        }
+        out
+    }
+}

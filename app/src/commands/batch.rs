@@ -1,0 +1,60 @@
+//! `wedgelight batch ROOT... --out RESULTS`: reprocesses an archive, locally
+//! or as a Slurm job array. Parses the flags; the work is [`crate::batch`].
+
+use std::path::PathBuf;
+
+use super::process::ProcessFlags;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BatchArgs {
+    /// Folders searched for capture folders (manifest.json) and .lp light files.
+    #[arg(value_name = "ROOT", required_unless_present_any = ["plan", "status"])]
+    pub roots: Vec<PathBuf>,
+    /// The results folder: a unit's result goes to RESULTS/<its path under ROOT>/,
+    /// and the plan to RESULTS/batch.json.
+    #[arg(long, value_name = "RESULTS", required_unless_present_any = ["plan", "status"])]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub process: ProcessFlags,
+    /// Units processed at once here, each with its share of the cores and of --memory-limit.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub jobs: u32,
+    /// Cores per unit (default: the cores divided by --jobs; 4 per task on Slurm).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub threads: Option<u32>,
+    /// Submit the units as a Slurm job array (sbatch) instead of running them here.
+    #[arg(long)]
+    pub slurm: bool,
+    /// An option passed to sbatch, such as --slurm-arg=--partition=short (repeatable).
+    #[arg(
+        long = "slurm-arg",
+        value_name = "ARG",
+        allow_hyphen_values = true,
+        requires = "slurm"
+    )]
+    pub slurm_args: Vec<String>,
+    /// Array tasks running at once at most (the %P of --array).
+    #[arg(long = "slurm-parallel", default_value_t = 50, value_parser = clap::value_parser!(u32).range(1..))]
+    pub slurm_parallel: u32,
+    /// Units per array task (default: as few as keep the array within 1000 tasks).
+    #[arg(long = "units-per-task", requires = "slurm", value_parser = clap::value_parser!(u32).range(1..))]
+    pub units_per_task: Option<u32>,
+    /// With --slurm: wait for the array to end, then print the summary.
+    #[arg(long, requires = "slurm")]
+    pub wait: bool,
+    /// Print the plan and what would be skipped; write and run nothing.
+    #[arg(long = "dry-run")]
+    pub dry_run: bool,
+    /// Also refresh the web edition (`wedgelight publish`) of each tablet whose units are done.
+    #[arg(long)]
+    pub publish: bool,
+    /// Run one array task of a plan: what the sbatch script runs.
+    #[arg(long, value_name = "PLAN", conflicts_with_all = ["roots", "out", "status"])]
+    pub plan: Option<PathBuf>,
+    /// With --plan: the array task's number.
+    #[arg(long, requires = "plan")]
+    pub task: Option<usize>,
+    /// Print where the batch in RESULTS stands.
+    #[arg(long, value_name = "RESULTS", conflicts_with_all = ["roots", "out"])]
+    pub status: Option<PathBuf>,
+}

@@ -1,0 +1,479 @@
+//! `wedgelight batch`: an archive processed locally and on a real
+//! single-node Slurm, results equal to `process` by hand, up-to-date units
+//! skipped, a broken unit named, a killed batch resumed, and a plan of
+//! 100,000 units made quickly without reading an image.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant, SystemTime};
+
+use wedgelight::commands::demo::{write_capture_folder, FrameFormat};
+use wedgelight_processing::sim::CaptureOptions;
+use wedgelight_processing::stack::SampleDepth;
+use wedgelight_tests::slurm::SlurmCluster;
+use wedgelight_tests::{binary, ok, s, Fixture};
+
+fn run_env(args: &[&str], env: &[(String, String)]) -> Output {
+    Command::new(binary())
+        .args(args)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .output()
+        .expect("run wedgelight")
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// An archive of four units: two capture folders of one tablet (made by
+/// `capture` on the simulated dome), a good `.lp` folder and a broken one
+/// (a frame cut short). Returns the root and the good units' paths.
+fn archive(dir: &Path) -> (PathBuf, Vec<&'static str>) {
+    let root = dir.join("archive");
+    for side in ["obverse", "reverse"] {
+        let out = root.join("BM 1").join(side);
+        ok(&wedgelight_tests::run_str(&[
+            "capture",
+            "--dome",
+            "mock,leds=24",
+            "--camera",
+            "mock:64x48",
+            "--exposure-ms",
+            "0",
+            "--out",
+            s(&out),
+            "-q",
+            "--set",
+            "museum-number=BM 1",
+            "--set",
+            &format!("side={side}"),
+        ]));
+    }
+    let fx = Fixture::new(48, 40, 12, SampleDepth::U8);
+    let options = CaptureOptions::realistic(SampleDepth::U8);
+    for name in ["good", "broken"] {
+        write_capture_folder(
+            &root.join("lp").join(name),
+            "img",
+            &fx.tablet,
+            &fx.lights,
+            &options,
+            false,
+            FrameFormat::Png { fast: true },
+        )
+        .expect("lp folder");
+    }
+    let frame = root.join("lp/broken/img_005.png");
+    let bytes = std::fs::read(&frame).expect("frame");
+    std::fs::write(&frame, &bytes[..bytes.len() / 2]).expect("cut the frame short");
+    (root, vec!["BM 1/obverse", "BM 1/reverse", "lp/good"])
+}
+
+fn input_of(root: &Path, unit: &str) -> PathBuf {
+    root.join(unit)
+}
+
+/// Every file of a folder (recursively) with its bytes.
+fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).expect("read dir").flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).expect("below").to_path_buf();
+                out.insert(rel, std::fs::read(&p).expect("read"));
+            }
+        }
+    }
+    out
+}
+
+/// Each result file's modification time, to see that nothing was rewritten.
+fn times(dir: &Path) -> BTreeMap<PathBuf, SystemTime> {
+    files(dir)
+        .into_keys()
+        .map(|rel| {
+            let t = std::fs::metadata(dir.join(&rel))
+                .and_then(|m| m.modified())
+                .expect("mtime");
+            (rel, t)
+        })
+        .collect()
+}
+
+/// The batch's results of the good units equal `process` by hand, file
+/// for file, but for report.json (times, paths, and the batch's stamp).
+fn same_as_by_hand(root: &Path, results: &Path, units: &[&str], work: &Path) {
+    for unit in units {
+        let by_hand = work.join("by-hand").join(unit);
+        ok(&wedgelight_tests::run_str(&[
+            "process",
+            s(&input_of(root, unit)),
+            "--out",
+            s(&by_hand),
+            "-q",
+        ]));
+        let mut a = files(&results.join(unit));
+        let mut b = files(&by_hand);
+        let report = a.remove(Path::new("report.json")).expect("batch report");
+        b.remove(Path::new("report.json"));
+        assert_eq!(
+            a.keys().collect::<Vec<_>>(),
+            b.keys().collect::<Vec<_>>(),
+            "{unit}: the same files"
+        );
+        for (name, bytes) in &a {
+            assert!(
+                b[name] == *bytes,
+                "{unit}/{}: differs from process by hand",
+                name.display()
+            );
+        }
+        let report: serde_json::Value = serde_json::from_slice(&report).expect("report");
+        assert!(
+            report["batch"]["input_fingerprint"]
+                .as_str()
+                .is_some_and(|f| f.len() == 64),
+            "{report}"
+        );
+    }
+}
+
+#[test]
+fn a_local_batch_equals_process_by_hand_names_the_broken_unit_and_skips_what_is_up_to_date() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (root, good) = archive(dir.path());
+    let results = dir.path().join("results");
+    let first =
+        wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results), "--jobs", "2"]);
+    let said = text(&first);
+    assert!(
+        !first.status.success(),
+        "a failed unit fails the batch: {said}"
+    );
+    assert!(said.contains("4 units in"), "{said}");
+    assert!(
+        said.contains("3 done, 0 skipped (up to date), 1 failed"),
+        "{said}"
+    );
+    assert!(
+        said.contains("lp/broken: ") && said.contains("img_005.png"),
+        "{said}"
+    );
+    assert!(
+        !results.join("lp/broken/report.json").exists(),
+        "nothing half-written"
+    );
+    same_as_by_hand(&root, &results, &good, dir.path());
+
+    // Run again: the good units are up to date and not rewritten; the broken one is tried again.
+    let before = times(&results.join("BM 1"));
+    let second = wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results)]);
+    let said = text(&second);
+    assert!(
+        said.contains("0 done, 3 skipped (up to date), 1 failed"),
+        "{said}"
+    );
+    assert_eq!(times(&results.join("BM 1")), before, "nothing rewritten");
+
+    // A dry run says what would be done and writes nothing.
+    let plan = std::fs::read(results.join("batch.json")).expect("plan");
+    let frame = root.join("lp/good/img_000.png");
+    std::fs::File::options()
+        .write(true)
+        .open(&frame)
+        .and_then(|f| f.set_modified(SystemTime::now() + Duration::from_secs(5)))
+        .expect("touch");
+    let dry = wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results), "--dry-run"]);
+    let said = ok(&dry);
+    assert!(said.contains("skip    BM 1/obverse (up to date)"), "{said}");
+    assert!(
+        said.contains("process lp/good (its inputs changed)"),
+        "{said}"
+    );
+    assert!(said.contains("process lp/broken (no result yet)"), "{said}");
+    assert!(said.contains("2 would be processed, 2 skipped"), "{said}");
+    assert_eq!(
+        std::fs::read(results.join("batch.json")).expect("plan"),
+        plan,
+        "dry run wrote the plan"
+    );
+    let other = wedgelight_tests::run_str(&[
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--dry-run",
+        "--solver",
+        "ps-l2",
+    ]);
+    assert!(ok(&other).contains("process BM 1/obverse (the options changed)"));
+
+    // The status of the last run, at any time.
+    let status = wedgelight_tests::run_str(&["batch", "--status", s(&results)]);
+    assert!(text(&status).contains("lp/broken: "), "{}", text(&status));
+    assert!(!status.status.success());
+}
+
+#[test]
+fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
+    let Some(cluster) = SlurmCluster::start() else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tmp");
+    let (root, good) = archive(dir.path());
+    let results = dir.path().join("results");
+    let args = [
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--slurm",
+        "--wait",
+        "--threads",
+        "1",
+        "--memory-limit",
+        "256M",
+        "--units-per-task",
+        "1",
+        "--slurm-arg=--time=10",
+        "--publish",
+    ];
+    let started = Instant::now();
+    let first = run_env(&args, &cluster.env());
+    let said = text(&first);
+    assert!(!first.status.success(), "{said}\n{}", cluster.log_tail());
+    assert!(
+        said.contains("Submitted job array"),
+        "{said}\n{}",
+        cluster.log_tail()
+    );
+    assert!(
+        said.contains("3 done, 0 skipped (up to date), 1 failed, 0 not run"),
+        "{said}\n{}",
+        cluster.log_tail()
+    );
+    assert!(
+        said.contains("lp/broken: ") && said.contains("img_005.png"),
+        "{said}"
+    );
+    eprintln!(
+        "the array of 4 tasks took {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    let script = std::fs::read_to_string(results.join("batch.sbatch")).expect("script");
+    for line in [
+        "#SBATCH --array=0-3%50",
+        "#SBATCH --cpus-per-task=1",
+        "#SBATCH --mem=832M",
+        "--task \"$SLURM_ARRAY_TASK_ID\"",
+    ] {
+        assert!(script.contains(line), "{line} in\n{script}");
+    }
+    same_as_by_hand(&root, &results, &good, dir.path());
+    // The two sides of BM 1 make one web edition; the lp folder its own.
+    let site: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(results.join("web-editions/bm-1/tablet.json")).expect("BM 1's site"),
+    )
+    .expect("tablet.json");
+    assert_eq!(site["sides"].as_array().map(Vec::len), Some(2), "{site}");
+    assert!(
+        results.join("web-editions/lp-good/index.html").is_file(),
+        "{said}"
+    );
+
+    let before = times(&results.join("BM 1"));
+    let before_lp = times(&results.join("lp/good"));
+    let before_web = times(&results.join("web-editions"));
+    let second = run_env(&args, &cluster.env());
+    let said = text(&second);
+    assert!(
+        said.contains("0 done, 3 skipped (up to date), 1 failed"),
+        "{said}"
+    );
+    assert_eq!(times(&results.join("BM 1")), before, "nothing rewritten");
+    assert_eq!(
+        times(&results.join("lp/good")),
+        before_lp,
+        "nothing rewritten"
+    );
+    assert_eq!(
+        times(&results.join("web-editions")),
+        before_web,
+        "no site rebuilt"
+    );
+    let status = run_env(&["batch", "--status", s(&results)], &cluster.env());
+    assert!(text(&status).contains("has ended"), "{}", text(&status));
+}
+
+#[test]
+fn a_batch_killed_halfway_completes_when_run_again_without_redoing_finished_units() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("archive");
+    let fx = Fixture::new(320, 240, 32, SampleDepth::U8);
+    let options = CaptureOptions::realistic(SampleDepth::U8);
+    let units: Vec<String> = (0..6).map(|i| format!("tablet-{i}")).collect();
+    for u in &units {
+        write_capture_folder(
+            &root.join(u),
+            "img",
+            &fx.tablet,
+            &fx.lights,
+            &options,
+            false,
+            FrameFormat::Png { fast: true },
+        )
+        .expect("lp folder");
+    }
+    let results = dir.path().join("results");
+    let mut child = Command::new(binary())
+        .args(["batch", s(&root), "--out", s(&results), "--threads", "1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start the batch");
+    let reports = || -> Vec<String> {
+        units
+            .iter()
+            .filter(|u| results.join(u).join("report.json").is_file())
+            .cloned()
+            .collect()
+    };
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while reports().len() < 2 {
+        assert!(Instant::now() < deadline, "the batch made no progress");
+        assert!(
+            child.try_wait().expect("wait").is_none(),
+            "the batch ended before the kill"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reap");
+    let finished = reports();
+    assert!(finished.len() < units.len(), "killed before the end");
+    let kept: Vec<(PathBuf, Vec<u8>, SystemTime)> = finished
+        .iter()
+        .map(|u| {
+            let p = results.join(u).join("report.json");
+            let t = std::fs::metadata(&p)
+                .and_then(|m| m.modified())
+                .expect("mtime");
+            (p.clone(), std::fs::read(&p).expect("report"), t)
+        })
+        .collect();
+
+    let again = wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results)]);
+    let said = ok(&again);
+    let expect = format!(
+        "6 units in {}: {} done, {} skipped (up to date), 0 failed",
+        results.display(),
+        units.len() - finished.len(),
+        finished.len()
+    );
+    assert!(said.contains(&expect), "{expect} in {said}");
+    for (path, bytes, t) in kept {
+        assert_eq!(
+            std::fs::read(&path).expect("report"),
+            bytes,
+            "{} redone",
+            path.display()
+        );
+        assert_eq!(
+            std::fs::metadata(&path)
+                .and_then(|m| m.modified())
+                .expect("mtime"),
+            t
+        );
+    }
+    for u in &units {
+        assert!(results.join(u).join("normals.png").is_file(), "{u}");
+        let left: Vec<_> = std::fs::read_dir(results.join(u))
+            .expect("dir")
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
+            .map(|e| e.file_name())
+            .collect();
+        assert!(left.is_empty(), "{u}: temporaries left: {left:?}");
+    }
+}
+
+#[test]
+fn planning_100000_light_files_takes_under_a_minute_and_500_mb_and_reads_no_image() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("archive");
+    // The images are named, and stat'ed, but never read: a cut-off PNG header.
+    let images = root.join("images");
+    std::fs::create_dir_all(&images).expect("images");
+    let lights = 8;
+    let mut lp = format!("{lights}\n");
+    for i in 0..lights {
+        std::fs::write(images.join(format!("led_{i}.png")), b"\x89PNG").expect("image");
+        let a = i as f64 * 0.7;
+        lp.push_str(&format!(
+            "../../images/led_{i}.png {:.4} {:.4} 0.8\n",
+            0.6 * a.cos(),
+            0.6 * a.sin()
+        ));
+    }
+    let t_make = Instant::now();
+    // Ten light files a folder: 10,000 folders (a folder each would take 800 MB of disk here).
+    for f in 0..10_000 {
+        let folder = root
+            .join(format!("shelf-{:02}", f / 1000))
+            .join(format!("box-{f:05}"));
+        std::fs::create_dir_all(&folder).expect("folder");
+        for k in 0..10 {
+            std::fs::write(folder.join(format!("side-{k}.lp")), &lp).expect("lp");
+        }
+    }
+    eprintln!(
+        "made 100,000 .lp files in {:.1} s",
+        t_make.elapsed().as_secs_f64()
+    );
+    let results = dir.path().join("results");
+    let started = Instant::now();
+    let out = wedgelight_tests::run_str(&[
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--dry-run",
+        "--slurm",
+    ]);
+    let elapsed = started.elapsed().as_secs_f64();
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        said.contains("Dry run: 100000 units (900000 input files"),
+        "{}",
+        &said[said.len().saturating_sub(2000)..]
+    );
+    assert!(said.contains("100000 would be processed"));
+    assert!(
+        said.contains("#SBATCH --array=0-999%50"),
+        "a slice of 100 units per task"
+    );
+    assert!(!results.exists(), "a dry run writes nothing");
+    let peak_mb: f64 = said
+        .split("peak memory ")
+        .nth(1)
+        .and_then(|t| t.split(" MB").next())
+        .and_then(|n| n.parse().ok())
+        .expect("the dry run reports its peak memory");
+    eprintln!("planned 100,000 units in {elapsed:.1} s, peak memory {peak_mb} MB");
+    assert!(elapsed < 60.0, "{elapsed} s");
+    assert!(peak_mb < 500.0, "{peak_mb} MB");
+}
