@@ -152,9 +152,29 @@ fn a_local_batch_equals_process_by_hand_names_the_broken_unit_and_skips_what_is_
     let dir = tempfile::tempdir().expect("tmp");
     let (root, good) = archive(dir.path());
     let results = dir.path().join("results");
-    let first =
-        wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results), "--jobs", "2"]);
+    let first = wedgelight_tests::run_str(&[
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--jobs",
+        "2",
+        "--memory-limit",
+        "256M",
+    ]);
     let said = text(&first);
+    // Two at once: each unit with half the budget and half the cores.
+    let plan: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(results.join("batch.json")).expect("plan"))
+            .expect("plan json");
+    assert_eq!(plan["memory_limit_bytes"], 128 << 20, "{plan}");
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    assert_eq!(plan["threads"], (cores / 2).max(1));
+    let report: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(results.join("lp/good/report.json")).expect("report"),
+    )
+    .expect("report json");
+    assert_eq!(report["memory"]["limit_bytes"], 128 << 20, "{report}");
     assert!(
         !first.status.success(),
         "a failed unit fails the batch: {said}"
@@ -360,6 +380,11 @@ fn a_batch_killed_halfway_completes_when_run_again_without_redoing_finished_unit
     child.wait().expect("reap");
     let finished = reports();
     assert!(finished.len() < units.len(), "killed before the end");
+    eprintln!(
+        "killed with {} of {} units finished",
+        finished.len(),
+        units.len()
+    );
     let kept: Vec<(PathBuf, Vec<u8>, SystemTime)> = finished
         .iter()
         .map(|u| {

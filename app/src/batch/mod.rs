@@ -25,6 +25,9 @@ use crate::CliError;
 use plan::{Plan, PlanUnit};
 use state::{Outcome, Summary};
 
+/// Held by the batch that plans and runs in a results folder.
+pub const LOCK_NAME: &str = "batch.lock";
+
 /// Cores per Slurm task unless `--threads` says otherwise.
 pub const SLURM_DEFAULT_THREADS: usize = 4;
 
@@ -36,7 +39,16 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
     if let Some(plan_path) = &args.plan {
         let plan = Plan::read(plan_path)?;
         return match args.task {
-            Some(task) => run_task(&plan, task),
+            Some(task) => {
+                if let Some(run) = args.run_id.as_deref().filter(|r| *r != plan.run_id) {
+                    return Err(CliError::new(format!(
+                        "batch plan {} is of run {}, not {run}: a newer batch was planned after this job was submitted, so this task does nothing",
+                        plan_path.display(),
+                        plan.run_id
+                    )));
+                }
+                run_task(&plan, task)
+            }
             None if args.publish => publish::refresh(&plan, &mut |line| println!("{line}")),
             None => Err(CliError::usage(
                 "--plan needs --task N (or --publish): it runs one array task of a plan",
@@ -57,6 +69,9 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
             plan.results.display()
         ))
     })?;
+    // Held until this process ends: one batch plans and runs at a time.
+    let _lock = lock(&plan.results)?;
+    refuse_if_array_runs(&plan.results)?;
     let path = plan.write()?;
     state::start_run(&plan.results, &plan.run_id)?;
     let todo = plan.todo().len();
@@ -71,6 +86,49 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         return on_slurm(&plan, args);
     }
     locally(&plan, args.jobs as usize)
+}
+
+/// Takes `RESULTS/batch.lock`, or says that another batch holds it.
+fn lock(results: &Path) -> Result<std::fs::File, CliError> {
+    let path = results.join(LOCK_NAME);
+    let file = std::fs::File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|e| CliError::new(format!("{} cannot be opened: {e}", path.display())))?;
+    match file.try_lock() {
+        Ok(()) => Ok(file),
+        Err(std::fs::TryLockError::WouldBlock) => Err(CliError::new(format!(
+            "another `wedgelight batch` is planning or running in {}; wait for it to end",
+            results.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(CliError::new(format!(
+            "{} cannot be locked: {e}",
+            path.display()
+        ))),
+    }
+}
+
+/// A new plan must not change the slices of an array still in the queue.
+fn refuse_if_array_runs(results: &Path) -> Result<(), CliError> {
+    let Some(job) = slurm::Job::read(results) else {
+        return Ok(());
+    };
+    let planned = Plan::read(&Plan::path(results)).ok();
+    if planned.is_none_or(|p| p.run_id != job.run_id) {
+        return Ok(());
+    }
+    match slurm::queued_tasks(&job.job_id) {
+        Some(n) if n > 0 => Err(CliError::new(format!(
+            "job array {} of the last batch in {} still has {n} tasks queued or running; wait for it (`wedgelight batch --status {}`) or cancel it with scancel {}",
+            job.job_id,
+            results.display(),
+            results.display(),
+            job.job_id
+        ))),
+        _ => Ok(()),
+    }
 }
 
 /// Finds the units, fingerprints them and writes nothing.
@@ -192,7 +250,7 @@ fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), Cl
             w,
             "The sbatch script ({} array tasks):\n{}",
             plan.tasks,
-            slurm::script(plan, &exe, args.slurm_parallel as usize)
+            slurm::script(plan, &exe, args.slurm_parallel as usize, &args.slurm_args)
         )
         .map_err(fail)?;
     }
@@ -315,7 +373,7 @@ fn on_slurm(plan: &Plan, args: &BatchArgs) -> Result<(), CliError> {
     }
     let exe = std::env::current_exe()
         .map_err(|e| CliError::new(format!("this program's own path cannot be found: {e}")))?;
-    let text = slurm::script(plan, &exe, args.slurm_parallel as usize);
+    let text = slurm::script(plan, &exe, args.slurm_parallel as usize, &args.slurm_args);
     let job = slurm::submit(plan, &text, &args.slurm_args)?;
     println!(
         "Submitted job array {} ({} tasks, at most {} at once) from {}; follow it with `wedgelight batch --status {}`.",

@@ -319,39 +319,73 @@ mod tests {
         assert!(matches!(standing(d, "f", "o"), Standing::ToDo(w) if w.contains("cannot be read")));
     }
 
-    #[test]
-    fn slices_deal_the_units_to_do_round_the_tasks() {
-        let unit = |todo| PlanUnit {
-            input: PathBuf::new(),
-            kind: UnitKind::Lp,
-            result: PathBuf::new(),
-            files: 0,
-            bytes: 0,
-            fingerprint: String::new(),
+    fn unit(todo: bool) -> PlanUnit {
+        PlanUnit {
+            input: PathBuf::from("/archive/BM 1/obverse"),
+            kind: UnitKind::Capture,
+            result: PathBuf::from("BM 1/obverse"),
+            files: 3,
+            bytes: 1234,
+            fingerprint: "ab".repeat(32),
             todo,
-            why: String::new(),
+            why: "no result yet".into(),
             problem: None,
-        };
-        let plan = Plan {
+        }
+    }
+
+    fn sample_plan(units: Vec<PlanUnit>, tasks: usize) -> Plan {
+        Plan {
             format: FORMAT.into(),
             version: VERSION,
-            run_id: String::new(),
+            run_id: "20261220T101500Z-42".into(),
             created: String::new(),
             wedgelight_version: WEDGELIGHT_VERSION.into(),
-            roots: vec![],
-            results: PathBuf::new(),
+            roots: vec![PathBuf::from("/archive")],
+            results: PathBuf::from("/results"),
             process: ProcessFlags::default(),
-            options_digest: String::new(),
-            memory_limit_bytes: 0,
-            threads: 1,
-            tasks: 2,
+            options_digest: "cd".repeat(32),
+            memory_limit_bytes: 1 << 30,
+            threads: 4,
+            tasks,
             publish: false,
-            units: [true, false, true, true, true, false, true]
+            units,
+            ignored: vec![],
+        }
+    }
+
+    proptest::proptest! {
+        /// A plan cut short or with a byte changed is read or refused in
+        /// one sentence naming the file, never a panic.
+        #[test]
+        fn damaged_plans_are_refused_in_one_sentence(cut in 0usize..4000, at in 0usize..4000, byte in 0u8..=255) {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join(PLAN_NAME);
+            let mut bytes = serde_json::to_vec_pretty(&sample_plan(vec![unit(true), unit(false)], 2)).unwrap();
+            if at < bytes.len() {
+                bytes[at] = byte;
+            }
+            bytes.truncate(cut.min(bytes.len()));
+            std::fs::write(&path, &bytes).unwrap();
+            match Plan::read(&path) {
+                Ok(plan) => proptest::prop_assert_eq!(plan.units.len(), 2),
+                Err(e) => {
+                    let text = e.to_string();
+                    proptest::prop_assert!(text.contains(&path.display().to_string()), "{}", text);
+                    proptest::prop_assert!(!text.contains('\n'), "{}", text);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn slices_deal_the_units_to_do_round_the_tasks() {
+        let plan = sample_plan(
+            [true, false, true, true, true, false, true]
                 .into_iter()
                 .map(unit)
                 .collect(),
-            ignored: vec![],
-        };
+            2,
+        );
         assert_eq!(plan.slice(0), [0, 3, 6]);
         assert_eq!(plan.slice(1), [2, 4]);
         assert!(plan.slice(2).is_empty());

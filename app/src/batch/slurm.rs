@@ -35,32 +35,42 @@ pub fn task_count(todo: usize, units_per_task: usize) -> usize {
 
 /// The sbatch script for `plan`, `parallel` tasks at once at most.
 #[must_use]
-pub fn script(plan: &Plan, exe: &Path, parallel: usize) -> String {
+pub fn script(plan: &Plan, exe: &Path, parallel: usize, sbatch_args: &[String]) -> String {
     let results = &plan.results;
     let plan_path = Plan::path(results);
     let quote = |p: &Path| shell_quote(&p.display().to_string());
+    // The --slurm-arg options go on sbatch's command line too; here they
+    // keep the script whole for a resubmission by hand.
+    let extra: String = sbatch_args
+        .iter()
+        .filter(|a| a.starts_with('-'))
+        .map(|a| format!("#SBATCH {a}\n"))
+        .collect();
+    let tasks = plan.tasks.max(1);
     format!(
         "#!/bin/bash\n\
          # Written by `wedgelight batch --slurm`: {units} units, {todo} to do, in {tasks} array tasks.\n\
-         # Each task processes every {tasks}th unit to do, from its own number on, one at a time.\n\
+         # Task i processes the units to do numbered i, i+{tasks}, i+{twice}, ..., one at a time.\n\
          # RESULTS must be on a filesystem every node sees; so must the wedgelight binary.\n\
          #SBATCH --job-name=wedgelight-batch\n\
          #SBATCH --array=0-{last}%{parallel}\n\
          #SBATCH --cpus-per-task={cpus}\n\
          #SBATCH --mem={mem}M\n\
          #SBATCH --output={log}/%A_%a.out\n\
+         {extra}\
          set -eu\n\
-         exec {exe} batch --plan {plan} --task \"$SLURM_ARRAY_TASK_ID\"\n",
+         exec {exe} batch --plan {plan} --run-id {run} --task \"$SLURM_ARRAY_TASK_ID\"\n",
         units = plan.units.len(),
         todo = plan.todo().len(),
-        tasks = plan.tasks,
-        last = plan.tasks.saturating_sub(1),
+        twice = 2 * tasks,
+        last = tasks - 1,
         parallel = parallel.max(1),
         cpus = plan.threads.max(1),
         mem = task_memory_mib(plan.memory_limit_bytes),
         log = quote(&results.join(LOG_DIR)),
         exe = quote(exe),
         plan = quote(&plan_path),
+        run = shell_quote(&plan.run_id),
     )
 }
 

@@ -231,3 +231,85 @@ impl Summary {
         out
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::batch::discover::UnitKind;
+
+    fn plan(dir: &Path) -> Plan {
+        let unit = |name: &str, todo| crate::batch::plan::PlanUnit {
+            input: dir.join(name),
+            kind: UnitKind::Lp,
+            result: PathBuf::from(name),
+            files: 1,
+            bytes: 1,
+            fingerprint: String::new(),
+            todo,
+            why: String::new(),
+            problem: None,
+        };
+        Plan {
+            format: crate::batch::plan::FORMAT.into(),
+            version: crate::batch::plan::VERSION,
+            run_id: "run-1".into(),
+            created: String::new(),
+            wedgelight_version: crate::batch::plan::WEDGELIGHT_VERSION.into(),
+            roots: vec![],
+            results: dir.to_path_buf(),
+            process: crate::commands::process::ProcessFlags::default(),
+            options_digest: String::new(),
+            memory_limit_bytes: 1 << 30,
+            threads: 1,
+            tasks: 2,
+            publish: false,
+            units: vec![
+                unit("a", true),
+                unit("b", true),
+                unit("c", false),
+                unit("d", true),
+            ],
+            ignored: vec![],
+        }
+    }
+
+    #[test]
+    fn records_of_every_writer_make_the_summary_and_a_torn_line_is_ignored() {
+        let dir = tempfile::tempdir().unwrap();
+        let plan = plan(dir.path());
+        start_run(dir.path(), &plan.run_id).unwrap();
+        let mut t0 = Writer::open(&plan, "0").unwrap();
+        let mut t1 = Writer::open(&plan, "1").unwrap();
+        t0.record(0, Outcome::Done, None, 2.0).unwrap();
+        t1.record(
+            1,
+            Outcome::Failed,
+            Some("frame x.png is cut short".into()),
+            0.5,
+        )
+        .unwrap();
+        // A kill in the middle of a write, and a record of an older run.
+        let path = run_dir(dir.path(), &plan.run_id).join("task-1.jsonl");
+        let mut f = std::fs::File::options().append(true).open(&path).unwrap();
+        f.write_all(br#"{"run":"run-0","unit":3,"outcome":"done","seconds":1,"task":"1"}"#)
+            .unwrap();
+        f.write_all(b"\n{\"run\":\"run-1\",\"unit\":3,\"outc")
+            .unwrap();
+        let s = Summary::of(&plan);
+        assert_eq!(
+            (s.done, s.skipped, s.failed.len(), s.pending.len()),
+            (1, 1, 1, 1)
+        );
+        assert_eq!(s.failed[0].0, Path::new("b"));
+        let text = s.text(dir.path(), true);
+        assert!(
+            text.contains("1 done, 1 skipped (up to date), 1 failed, 1 not run."),
+            "{text}"
+        );
+        assert!(text.contains("  b: frame x.png is cut short"), "{text}");
+        assert!(text.contains("  d\n"), "{text}");
+        // A new run forgets the old records.
+        start_run(dir.path(), "run-2").unwrap();
+        assert!(!run_dir(dir.path(), &plan.run_id).exists());
+    }
+}

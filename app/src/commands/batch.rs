@@ -54,6 +54,10 @@ pub struct BatchArgs {
     /// With --plan: the array task's number.
     #[arg(long, requires = "plan")]
     pub task: Option<usize>,
+    /// With --plan: the run the task was submitted for; a plan of a later
+    /// batch is refused rather than sliced differently.
+    #[arg(long = "run-id", requires = "plan")]
+    pub run_id: Option<String>,
     /// Print where the batch in RESULTS stands.
     #[arg(long, value_name = "RESULTS", conflicts_with_all = ["roots", "out"])]
     pub status: Option<PathBuf>,
