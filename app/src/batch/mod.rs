@@ -418,6 +418,11 @@ fn status(results: &Path) -> Result<(), CliError> {
             ),
         }
     }
+    if let Ok(file) = std::fs::File::open(plan.results.join(LOCK_NAME)) {
+        if matches!(file.try_lock(), Err(std::fs::TryLockError::WouldBlock)) {
+            println!("A batch is running in {} now.", plan.results.display());
+        }
+    }
     let summary = Summary::of(&plan);
     let stopped = match &job {
         Some(_) => queued == Some(0),

@@ -4,7 +4,6 @@
 //! processed with the pipeline's staged, all-or-nothing write.
 
 use std::panic::AssertUnwindSafe;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
@@ -23,13 +22,14 @@ pub struct Counts {
     pub failed: usize,
 }
 
-/// How one unit ended, and why when not done.
-fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>) {
+/// How one unit ended: the outcome, why when not done, and how many
+/// warnings its report holds.
+fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
     let unit = &plan.units[index];
     let out = plan.results.join(&unit.result);
     let fp = fingerprint::of_unit(&unit.input, unit.kind);
     if plan::standing(&out, &fp.digest, &plan.options_digest) == Standing::UpToDate {
-        return (Outcome::Skipped, Some("up to date".to_owned()));
+        return (Outcome::Skipped, Some("up to date".to_owned()), 0);
     }
     let mut opts = plan.process.to_options(&unit.input, &out);
     opts.quiet = true;
@@ -46,8 +46,8 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>) {
         options_digest: plan.options_digest.clone(),
     });
     match std::panic::catch_unwind(AssertUnwindSafe(|| crate::pipeline::run(&opts))) {
-        Ok(Ok(_)) => (Outcome::Done, None),
-        Ok(Err(e)) => (Outcome::Failed, Some(e.to_string())),
+        Ok(Ok(outcome)) => (Outcome::Done, None, outcome.report.warnings.len()),
+        Ok(Err(e)) => (Outcome::Failed, Some(e.to_string()), 0),
         Err(panic) => {
             let what = panic
                 .downcast_ref::<String>()
@@ -60,6 +60,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>) {
                     "internal error while processing {} ({what}); please report this",
                     unit.input.display()
                 )),
+                0,
             )
         }
     }
@@ -94,7 +95,7 @@ pub fn run_units(
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&index) = units.get(i) else { break };
                     let started = Instant::now();
-                    let (outcome, reason) = match &pool {
+                    let (outcome, reason, warnings) = match &pool {
                         Ok(pool) => pool.install(|| run_unit(plan, index)),
                         Err(_) => run_unit(plan, index),
                     };
@@ -109,7 +110,8 @@ pub fn run_units(
                         Outcome::Skipped => counts.skipped += 1,
                         Outcome::Failed => counts.failed += 1,
                     }
-                    if let Err(e) = writer.record(index, outcome, reason.clone(), seconds) {
+                    if let Err(e) = writer.record(index, outcome, reason.clone(), seconds, warnings)
+                    {
                         *error = Some(e);
                         break;
                     }
@@ -126,13 +128,4 @@ pub fn run_units(
         Some(e) => Err(e),
         None => Ok(counts),
     }
-}
-
-/// The result folders of `units`, for messages.
-#[must_use]
-pub fn result_paths(plan: &Plan, units: &[usize]) -> Vec<PathBuf> {
-    units
-        .iter()
-        .map(|&i| plan.results.join(&plan.units[i].result))
-        .collect()
 }

@@ -34,8 +34,16 @@ pub struct Record {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
     pub seconds: f64,
+    /// Warnings in the unit's report.json (a done unit).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub warnings: usize,
     /// Which writer: `local` or the array task's number.
     pub task: String,
+}
+
+#[allow(clippy::trivially_copy_pass_by_ref)] // serde's skip_serializing_if passes a reference
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The folder of this run's record files.
@@ -96,6 +104,7 @@ impl Writer {
         outcome: Outcome,
         reason: Option<String>,
         seconds: f64,
+        warnings: usize,
     ) -> Result<(), CliError> {
         let record = Record {
             run: self.run.clone(),
@@ -103,6 +112,7 @@ impl Writer {
             outcome,
             reason,
             seconds,
+            warnings,
             task: self.task.clone(),
         };
         let mut line = serde_json::to_vec(&record)
@@ -155,6 +165,8 @@ pub struct Summary {
     pub pending: Vec<PathBuf>,
     /// Seconds of the units done, summed.
     pub done_s: f64,
+    /// Units done whose report.json holds warnings.
+    pub with_warnings: usize,
 }
 
 impl Summary {
@@ -171,6 +183,7 @@ impl Summary {
                     Outcome::Done => {
                         s.done += 1;
                         s.done_s += r.seconds;
+                        s.with_warnings += usize::from(r.warnings > 0);
                     }
                     Outcome::Skipped => s.skipped += 1,
                     Outcome::Failed => s.failed.push((
@@ -209,6 +222,12 @@ impl Summary {
             out.push_str(&format!(
                 "The units done took {:.1} s each on average.\n",
                 self.done_s / self.done as f64
+            ));
+        }
+        if self.with_warnings > 0 {
+            out.push_str(&format!(
+                "{} of the units done have warnings; each report.json lists its own.\n",
+                self.with_warnings
             ));
         }
         if !self.failed.is_empty() {
@@ -280,12 +299,13 @@ mod tests {
         start_run(dir.path(), &plan.run_id).unwrap();
         let mut t0 = Writer::open(&plan, "0").unwrap();
         let mut t1 = Writer::open(&plan, "1").unwrap();
-        t0.record(0, Outcome::Done, None, 2.0).unwrap();
+        t0.record(0, Outcome::Done, None, 2.0, 1).unwrap();
         t1.record(
             1,
             Outcome::Failed,
             Some("frame x.png is cut short".into()),
             0.5,
+            0,
         )
         .unwrap();
         // A kill in the middle of a write, and a record of an older run.
@@ -308,6 +328,7 @@ mod tests {
         );
         assert!(text.contains("  b: frame x.png is cut short"), "{text}");
         assert!(text.contains("  d\n"), "{text}");
+        assert!(text.contains("1 of the units done have warnings"), "{text}");
         // A new run forgets the old records.
         start_run(dir.path(), "run-2").unwrap();
         assert!(!run_dir(dir.path(), &plan.run_id).exists());
