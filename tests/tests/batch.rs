@@ -55,23 +55,27 @@ fn archive(dir: &Path) -> (PathBuf, Vec<&'static str>) {
         ]));
     }
     let fx = Fixture::new(48, 40, 12, SampleDepth::U8);
-    let options = CaptureOptions::realistic(SampleDepth::U8);
     for name in ["good", "broken"] {
-        write_capture_folder(
-            &root.join("lp").join(name),
-            "img",
-            &fx.tablet,
-            &fx.lights,
-            &options,
-            false,
-            FrameFormat::Png { fast: true },
-        )
-        .expect("lp folder");
+        lp_folder(&root.join("lp").join(name), &fx);
     }
     let frame = root.join("lp/broken/img_005.png");
     let bytes = std::fs::read(&frame).expect("frame");
     std::fs::write(&frame, &bytes[..bytes.len() / 2]).expect("cut the frame short");
     (root, vec!["BM 1/obverse", "BM 1/reverse", "lp/good"])
+}
+
+/// A `.lp` folder of the fixture's tablet and lights, as a camera's PNGs.
+fn lp_folder(dir: &Path, fx: &Fixture) {
+    write_capture_folder(
+        dir,
+        "img",
+        &fx.tablet,
+        &fx.lights,
+        &CaptureOptions::realistic(SampleDepth::U8),
+        false,
+        FrameFormat::Png { fast: true },
+    )
+    .expect("lp folder");
 }
 
 fn input_of(root: &Path, unit: &str) -> PathBuf {
@@ -339,19 +343,9 @@ fn a_batch_killed_halfway_completes_when_run_again_without_redoing_finished_unit
     let dir = tempfile::tempdir().expect("tmp");
     let root = dir.path().join("archive");
     let fx = Fixture::new(320, 240, 32, SampleDepth::U8);
-    let options = CaptureOptions::realistic(SampleDepth::U8);
     let units: Vec<String> = (0..6).map(|i| format!("tablet-{i}")).collect();
     for u in &units {
-        write_capture_folder(
-            &root.join(u),
-            "img",
-            &fx.tablet,
-            &fx.lights,
-            &options,
-            false,
-            FrameFormat::Png { fast: true },
-        )
-        .expect("lp folder");
+        lp_folder(&root.join(u), &fx);
     }
     let results = dir.path().join("results");
     let mut child = Command::new(binary())

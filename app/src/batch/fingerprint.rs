@@ -74,6 +74,24 @@ impl Lines {
         }
     }
 
+    /// The manifest or `.lp` itself, hashed whole: its bytes, or `None`
+    /// (and the problem) when it cannot be read.
+    fn head(&mut self, tag: &str, what: &str, path: &Path) -> Option<Vec<u8>> {
+        match std::fs::read(path) {
+            Ok(bytes) => {
+                let _ = writeln!(self.text, "{tag} {}", sha256_hex(&bytes));
+                self.files += 1;
+                self.bytes += bytes.len() as u64;
+                Some(bytes)
+            }
+            Err(e) => {
+                let _ = writeln!(self.text, "{tag} unreadable");
+                self.problem = Some(format!("{what} {} cannot be read: {e}", path.display()));
+                None
+            }
+        }
+    }
+
     fn finish(self) -> Fingerprint {
         Fingerprint {
             digest: sha256_hex(self.text.as_bytes()),
@@ -114,17 +132,9 @@ struct CalibrationFile {
 fn of_capture(dir: &Path) -> Fingerprint {
     let mut lines = Lines::new();
     let path = dir.join(MANIFEST_NAME);
-    let bytes = match std::fs::read(&path) {
-        Ok(b) => b,
-        Err(e) => {
-            lines.text.push_str("manifest unreadable\n");
-            lines.problem = Some(format!("{} cannot be read: {e}", path.display()));
-            return lines.finish();
-        }
+    let Some(bytes) = lines.head("manifest", "capture manifest", &path) else {
+        return lines.finish();
     };
-    let _ = writeln!(lines.text, "manifest {}", sha256_hex(&bytes));
-    lines.files += 1;
-    lines.bytes += bytes.len() as u64;
     match serde_json::from_slice::<ManifestFiles>(&bytes) {
         Ok(m) => {
             for f in m.frames.iter().filter(|f| f.state == "ok") {
@@ -148,17 +158,9 @@ fn of_capture(dir: &Path) -> Fingerprint {
 #[must_use]
 pub fn of_light_file(path: &Path) -> Fingerprint {
     let mut lines = Lines::new();
-    let bytes = match std::fs::read(path) {
-        Ok(b) => b,
-        Err(e) => {
-            lines.text.push_str("lp unreadable\n");
-            lines.problem = Some(format!("light file {} cannot be read: {e}", path.display()));
-            return lines.finish();
-        }
+    let Some(bytes) = lines.head("lp", "light file", path) else {
+        return lines.finish();
     };
-    let _ = writeln!(lines.text, "lp {}", sha256_hex(&bytes));
-    lines.files += 1;
-    lines.bytes += bytes.len() as u64;
     let base = path.parent().unwrap_or(Path::new("."));
     match LightFile::parse(&String::from_utf8_lossy(&bytes), base) {
         Ok(lights) => {

@@ -17,7 +17,7 @@ pub struct BatchArgs {
     #[command(flatten)]
     pub process: ProcessFlags,
     /// Units processed at once here, each with its share of the cores and of --memory-limit.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    #[arg(long, default_value_t = 1, conflicts_with = "slurm", value_parser = clap::value_parser!(u32).range(1..=1024))]
     pub jobs: u32,
     /// Cores per unit (default: the cores divided by --jobs; 4 per task on Slurm).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
