@@ -336,6 +336,46 @@ fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
     );
     let status = run_env(&["batch", "--status", s(&results)], &cluster.env());
     assert!(text(&status).contains("has ended"), "{}", text(&status));
+
+    // A changed frame, submitted without --wait: the array redoes that unit
+    // alone, and a job that waits for the array refreshes its web edition.
+    let frame = root.join("lp/good/img_000.png");
+    std::fs::File::options()
+        .write(true)
+        .open(&frame)
+        .and_then(|f| f.set_modified(SystemTime::now() + Duration::from_secs(5)))
+        .expect("touch");
+    let third: Vec<&str> = args.iter().copied().filter(|a| *a != "--wait").collect();
+    let submitted = run_env(&third, &cluster.env());
+    let said = ok(&submitted);
+    assert!(said.contains("2 to process, 2 up to date"), "{said}");
+    assert!(said.contains("refreshed by job"), "{said}");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let queue = Command::new("squeue")
+            .args(["-h", "-o", "%i"])
+            .envs(cluster.env())
+            .output()
+            .expect("squeue");
+        if queue.status.success() && queue.stdout.iter().all(u8::is_ascii_whitespace) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the jobs did not end\n{}", cluster.log_tail());
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let status = run_env(&["batch", "--status", s(&results)], &cluster.env());
+    let said = text(&status);
+    assert!(said.contains("1 done, 2 skipped (up to date), 1 failed, 0 not run"), "{said}");
+    assert_eq!(times(&results.join("BM 1")), before, "BM 1 not redone");
+    assert_ne!(times(&results.join("lp/good")), before_lp, "lp/good redone");
+    let web = times(&results.join("web-editions"));
+    let rebuilt = |site: &str| {
+        web.iter()
+            .filter(|(p, _)| p.starts_with(site))
+            .any(|(p, t)| before_web.get(p) != Some(t))
+    };
+    assert!(rebuilt("lp-good"), "lp/good's site refreshed");
+    assert!(!rebuilt("bm-1"), "BM 1's site left as it was");
 }
 
 #[test]
