@@ -360,12 +360,19 @@ fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
         if queue.status.success() && queue.stdout.iter().all(u8::is_ascii_whitespace) {
             break;
         }
-        assert!(Instant::now() < deadline, "the jobs did not end\n{}", cluster.log_tail());
+        assert!(
+            Instant::now() < deadline,
+            "the jobs did not end\n{}",
+            cluster.log_tail()
+        );
         std::thread::sleep(Duration::from_millis(500));
     }
     let status = run_env(&["batch", "--status", s(&results)], &cluster.env());
     let said = text(&status);
-    assert!(said.contains("1 done, 2 skipped (up to date), 1 failed, 0 not run"), "{said}");
+    assert!(
+        said.contains("1 done, 2 skipped (up to date), 1 failed, 0 not run"),
+        "{said}"
+    );
     assert_eq!(times(&results.join("BM 1")), before, "BM 1 not redone");
     assert_ne!(times(&results.join("lp/good")), before_lp, "lp/good redone");
     let web = times(&results.join("web-editions"));
@@ -535,4 +542,96 @@ fn planning_100000_light_files_takes_under_a_minute_and_500_mb_and_reads_no_imag
     eprintln!("planned 100,000 units in {elapsed:.1} s, peak memory {peak_mb} MB");
     assert!(elapsed < 60.0, "{elapsed} s");
     assert!(peak_mb < 500.0, "{peak_mb} MB");
+}
+
+#[test]
+fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finishes_them() {
+    let Some(cluster) = SlurmCluster::start() else {
+        return;
+    };
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("archive");
+    let fx = Fixture::new(480, 360, 48, SampleDepth::U8);
+    let units: Vec<String> = (0..4).map(|i| format!("tablet-{i}")).collect();
+    for u in &units {
+        lp_folder(&root.join(u), &fx);
+    }
+    let results = dir.path().join("results");
+    let args = [
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--slurm",
+        "--threads",
+        "1",
+        "--memory-limit",
+        "256M",
+        "--units-per-task",
+        "4",
+    ];
+    let said = ok(&run_env(&args, &cluster.env()));
+    let job = said
+        .split("Submitted job array ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .expect("a job id")
+        .to_owned();
+    // Cancel the one task after its first unit, as a time limit would.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !units
+        .iter()
+        .any(|u| results.join(u).join("report.json").is_file())
+    {
+        assert!(
+            Instant::now() < deadline,
+            "no unit finished\n{}",
+            cluster.log_tail()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let cancel = Command::new("scancel")
+        .arg(&job)
+        .envs(cluster.env())
+        .output()
+        .expect("scancel");
+    assert!(cancel.status.success(), "{}", text(&cancel));
+    let finished: Vec<&String> = loop {
+        let status = run_env(&["batch", "--status", s(&results)], &cluster.env());
+        let said = text(&status);
+        if said.contains("has ended") {
+            assert!(
+                !status.status.success(),
+                "units not run make --status fail: {said}"
+            );
+            assert!(
+                said.contains("not run.") && said.contains("Not run ("),
+                "{said}"
+            );
+            break units
+                .iter()
+                .filter(|u| results.join(u).join("report.json").is_file())
+                .collect();
+        }
+        assert!(Instant::now() < deadline, "the job did not end: {said}");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(finished.len() < units.len(), "cancelled before the end");
+    let kept: Vec<Vec<u8>> = finished
+        .iter()
+        .map(|u| std::fs::read(results.join(u).join("report.json")).expect("report"))
+        .collect();
+    let mut again: Vec<&str> = args.to_vec();
+    again.push("--wait");
+    let said = ok(&run_env(&again, &cluster.env()));
+    let expect = format!(
+        "{} done, {} skipped (up to date), 0 failed, 0 not run",
+        units.len() - finished.len(),
+        finished.len()
+    );
+    assert!(said.contains(&expect), "{expect} in {said}");
+    for (u, bytes) in finished.iter().zip(kept) {
+        let now = std::fs::read(results.join(u).join("report.json")).expect("report");
+        assert_eq!(now, bytes, "{u} redone");
+    }
 }

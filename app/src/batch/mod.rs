@@ -430,12 +430,13 @@ fn status(results: &Path) -> Result<(), CliError> {
         None => false,
     };
     print!("{}", summary.text(&plan.results, stopped));
-    if summary.failed.is_empty() {
+    let not_run = if stopped { summary.pending.len() } else { 0 };
+    if summary.failed.is_empty() && not_run == 0 {
         Ok(())
     } else {
         Err(CliError::new(format!(
-            "{} of {} units of the batch in {} failed",
-            summary.failed.len(),
+            "{} of {} units of the batch in {} failed or did not run",
+            summary.failed.len() + not_run,
             summary.units,
             plan.results.display()
         )))
