@@ -37,7 +37,9 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         return status(results);
     }
     if let Some(plan_path) = &args.plan {
+        let read_started = std::time::Instant::now();
         let plan = Plan::read(plan_path)?;
+        let read_s = read_started.elapsed().as_secs_f64();
         return match args.task {
             Some(task) => {
                 if let Some(run) = args.run_id.as_deref().filter(|r| *r != plan.run_id) {
@@ -47,7 +49,7 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
                         plan.run_id
                     )));
                 }
-                run_task(&plan, task)
+                run_task(&plan, task, read_s)
             }
             None if args.publish => publish::refresh(&plan, &mut |line| println!("{line}")),
             None => Err(CliError::usage(
@@ -321,7 +323,7 @@ fn finish(plan: &Plan, stopped: bool) -> Result<(), CliError> {
 
 /// One array task: its slice of the plan, one unit at a time, with the
 /// cores Slurm gave it.
-fn run_task(plan: &Plan, task: usize) -> Result<(), CliError> {
+fn run_task(plan: &Plan, task: usize, read_s: f64) -> Result<(), CliError> {
     if task >= plan.tasks {
         return Err(CliError::usage(format!(
             "task {task} is not in the plan, which has tasks 0 to {}",
@@ -355,7 +357,16 @@ fn run_task(plan: &Plan, task: usize) -> Result<(), CliError> {
         }
     }
     let mut writer = state::Writer::open(&plan, &task.to_string())?;
+    let started = std::time::Instant::now();
     let counts = run::run_units(&plan, &units, 1, &mut writer, &Lines(&plan))?;
+    // What a cluster's admin sizes a slice by.
+    println!(
+        "Task {task} ended in {:.1} s: {} done, {} skipped, {} failed; the plan took {read_s:.2} s to read.",
+        started.elapsed().as_secs_f64(),
+        counts.done,
+        counts.skipped,
+        counts.failed
+    );
     if counts.failed > 0 {
         return Err(CliError::new(format!(
             "{} of the {} units of task {task} failed",
