@@ -269,6 +269,9 @@ fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
         "--units-per-task",
         "1",
         "--slurm-arg=--time=10",
+        // An option and its value as two words, as sbatch takes them.
+        "--slurm-arg=-p",
+        "--slurm-arg=debug",
         "--publish",
     ];
     let started = Instant::now();
@@ -634,4 +637,64 @@ fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finis
         let now = std::fs::read(results.join(u).join("report.json")).expect("report");
         assert_eq!(now, bytes, "{u} redone");
     }
+}
+
+#[test]
+fn units_run_at_once_band_their_stacks_in_scratch_folders_of_their_own() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("archive");
+    let fx = Fixture::new(160, 120, 64, SampleDepth::U8);
+    for u in ["a", "b", "c"] {
+        lp_folder(&root.join(u), &fx);
+    }
+    let results = dir.path().join("results");
+    let scratch = dir.path().join("scratch space");
+    let said = ok(&wedgelight_tests::run_str(&[
+        "batch",
+        s(&root),
+        "--out",
+        s(&results),
+        "--jobs",
+        "2",
+        "--memory-limit",
+        "8M",
+        "--scratch-dir",
+        s(&scratch),
+    ]));
+    assert!(
+        said.contains("3 done, 0 skipped (up to date), 0 failed"),
+        "{said}"
+    );
+    let mut folders = Vec::new();
+    for u in ["a", "b", "c"] {
+        let report: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(results.join(u).join("report.json")).expect("report"),
+        )
+        .expect("report json");
+        assert_eq!(report["memory"]["layout"], "banded", "{u}: {report}");
+        assert_eq!(
+            report["memory"]["limit_bytes"],
+            4 << 20,
+            "{u}: half of 8M each"
+        );
+        let used = PathBuf::from(report["memory"]["scratch_dir"].as_str().expect("scratch"));
+        assert_eq!(
+            used.parent(),
+            Some(scratch.as_path()),
+            "{u}: {}",
+            used.display()
+        );
+        folders.push(used);
+    }
+    folders.sort();
+    folders.dedup();
+    assert_eq!(folders.len(), 3, "a scratch folder each");
+    let left: Vec<_> = std::fs::read_dir(&scratch)
+        .expect("scratch")
+        .flatten()
+        .collect();
+    assert!(
+        left.is_empty(),
+        "nothing left in the scratch folder: {left:?}"
+    );
 }

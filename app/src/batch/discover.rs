@@ -2,7 +2,7 @@
 //! `manifest.json`) and every `.lp` light file, each with the place of its
 //! result under the results folder.
 
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use wedgelight_processing::capture::MANIFEST_NAME;
@@ -43,42 +43,159 @@ pub struct Ignored {
 /// A capture folder is one unit whatever else it holds. Elsewhere a folder
 /// with one `.lp` is one unit, its result at the folder's path; a folder with
 /// several gives one unit per `.lp`, at the folder's path and the file's stem.
-/// White-sheet captures are calibrations, not tablets: they are listed as
-/// ignored. A root that is itself a unit has its result at its own name.
+/// A root that is itself a unit has its result at its own name.
+///
+/// Listed as ignored, with the reason, and passed over: white-sheet and
+/// incomplete captures, links to folders, names that are not UTF-8 (the
+/// plan is JSON), hidden files (macOS's `._NAME` among them) and folders
+/// that cannot be read. A root that cannot be read is an error.
 pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignored>), CliError> {
     let results_real = std::fs::canonicalize(results).ok();
-    let mut found = Vec::new();
-    let mut ignored = Vec::new();
+    let results_abs = results_real
+        .clone()
+        .unwrap_or_else(|| results.to_path_buf());
+    let mut walk = Walk {
+        found: Vec::new(),
+        ignored: Vec::new(),
+        results_real,
+    };
     for root in roots {
-        let root = absolute(root)?;
+        // Real paths: `..` and links in a root would otherwise put results
+        // outside RESULTS.
+        let root = std::fs::canonicalize(root).map_err(|e| {
+            CliError::new(format!(
+                "batch root {} cannot be found: {e}",
+                root.display()
+            ))
+        })?;
         if !root.is_dir() {
             return Err(CliError::new(format!(
                 "batch root {} is not a folder",
                 root.display()
             )));
         }
+        let listing = walk.list(&root)?;
         // A root that is a unit names its result by its own name.
         let base = match root.parent() {
-            Some(parent) if is_unit_folder(&root) => parent.to_path_buf(),
+            Some(parent) if listing.is_unit() => parent.to_path_buf(),
             _ => root.clone(),
         };
-        let mut stack = vec![root.clone()];
-        while let Some(dir) = stack.pop() {
-            if results_real.is_some() && std::fs::canonicalize(&dir).ok() == results_real {
+        walk.tree(&root, listing, &base);
+    }
+    let Walk { found, ignored, .. } = walk;
+    check_distinct(&found)?;
+    for f in &found {
+        let own = match f.kind {
+            UnitKind::Capture => f.input.as_path(),
+            UnitKind::Lp => f.input.parent().unwrap_or(&f.input),
+        };
+        if results_abs.join(&f.result).starts_with(own) {
+            return Err(CliError::new(format!(
+                "the result of {} would be written into its own input folder {}; choose an --out outside the units",
+                f.input.display(),
+                own.display()
+            )));
+        }
+    }
+    Ok((found, ignored))
+}
+
+/// What one folder holds, by kind.
+#[derive(Debug, Default)]
+struct Listing {
+    files: Vec<String>,
+    dirs: Vec<String>,
+}
+
+impl Listing {
+    fn is_unit(&self) -> bool {
+        self.files.iter().any(|n| n == MANIFEST_NAME) || self.files.iter().any(|n| is_lp(n))
+    }
+}
+
+struct Walk {
+    found: Vec<Found>,
+    ignored: Vec<Ignored>,
+    results_real: Option<PathBuf>,
+}
+
+impl Walk {
+    fn ignore(&mut self, path: PathBuf, reason: impl Into<String>) {
+        self.ignored.push(Ignored {
+            path,
+            reason: reason.into(),
+        });
+    }
+
+    /// The folder's names, sorted; what cannot be used is ignored here.
+    fn list(&mut self, dir: &Path) -> Result<Listing, CliError> {
+        let cannot = |e: std::io::Error| {
+            CliError::new(format!("folder {} cannot be read: {e}", dir.display()))
+        };
+        let mut listing = Listing::default();
+        for entry in std::fs::read_dir(dir).map_err(cannot)? {
+            let entry = entry.map_err(cannot)?;
+            let Ok(kind) = entry.file_type() else {
+                continue;
+            };
+            let path = entry.path();
+            let Some(name) = entry.file_name().to_str().map(str::to_owned) else {
+                if kind.is_dir()
+                    || Path::new(&entry.file_name())
+                        .extension()
+                        .is_some_and(|e| e.eq_ignore_ascii_case("lp"))
+                {
+                    // Shown as the plan can hold it.
+                    let shown = PathBuf::from(path.to_string_lossy().into_owned());
+                    self.ignore(
+                        shown,
+                        "a name that is not UTF-8, which the plan (JSON) cannot hold; rename it",
+                    );
+                }
+                continue;
+            };
+            if name.starts_with('.') {
                 continue;
             }
-            let rel = dir.strip_prefix(&base).unwrap_or(&dir).to_path_buf();
-            let mut entries = read_sorted(&dir)?;
-            if entries
-                .iter()
-                .any(|(n, is_dir)| !is_dir && n == MANIFEST_NAME)
-            {
-                match white_sheet(&dir) {
-                    true => ignored.push(Ignored {
-                        path: dir.clone(),
-                        reason: "a white-sheet capture (a calibration, not a tablet)".to_owned(),
-                    }),
-                    false => found.push(Found {
+            if kind.is_symlink() && path.is_dir() {
+                self.ignore(
+                    path,
+                    "a link to a folder, not followed (give its target as a root)",
+                );
+            } else if kind.is_dir() {
+                listing.dirs.push(name);
+            } else {
+                listing.files.push(name);
+            }
+        }
+        listing.files.sort();
+        listing.dirs.sort();
+        Ok(listing)
+    }
+
+    /// The units of `root` and below, depth first in name order.
+    fn tree(&mut self, root: &Path, listing: Listing, base: &Path) {
+        let mut stack = vec![(root.to_path_buf(), Some(listing))];
+        while let Some((dir, listing)) = stack.pop() {
+            if self.results_real.as_deref() == Some(dir.as_path()) {
+                continue;
+            }
+            let listing = match listing {
+                Some(l) => l,
+                None => match self.list(&dir) {
+                    Ok(l) => l,
+                    Err(e) => {
+                        // One restricted folder must not stop an archive.
+                        self.ignore(dir.clone(), e.to_string());
+                        continue;
+                    }
+                },
+            };
+            let rel = dir.strip_prefix(base).unwrap_or(&dir).to_path_buf();
+            if listing.files.iter().any(|n| n == MANIFEST_NAME) {
+                match capture_standing(&dir) {
+                    Some(reason) => self.ignore(dir.clone(), reason),
+                    None => self.found.push(Found {
                         input: dir.clone(),
                         kind: UnitKind::Capture,
                         result: rel,
@@ -86,39 +203,33 @@ pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignore
                 }
                 continue;
             }
-            let lps: Vec<&String> = entries
-                .iter()
-                .filter(|(n, is_dir)| !is_dir && is_lp(n))
-                .map(|(n, _)| n)
-                .collect();
+            let lps: Vec<&String> = listing.files.iter().filter(|n| is_lp(n)).collect();
             for name in &lps {
+                let stem = Path::new(name.as_str()).file_stem().unwrap_or_default();
                 let result = if lps.len() == 1 {
                     rel.clone()
                 } else {
-                    rel.join(Path::new(name.as_str()).file_stem().unwrap_or_default())
+                    rel.join(stem)
                 };
-                found.push(Found {
+                if !result
+                    .components()
+                    .all(|c| matches!(c, Component::Normal(_)))
+                {
+                    self.ignore(
+                        dir.join(name.as_str()),
+                        "a name that would put its result outside RESULTS",
+                    );
+                    continue;
+                }
+                self.found.push(Found {
                     input: dir.join(name.as_str()),
                     kind: UnitKind::Lp,
                     result,
                 });
             }
-            // Depth first, in name order: push in reverse.
-            entries.retain(|(n, is_dir)| *is_dir && !n.starts_with('.'));
-            stack.extend(entries.into_iter().rev().map(|(n, _)| dir.join(n)));
+            stack.extend(listing.dirs.into_iter().rev().map(|n| (dir.join(n), None)));
         }
     }
-    check_distinct(&found)?;
-    Ok((found, ignored))
-}
-
-fn absolute(path: &Path) -> Result<PathBuf, CliError> {
-    std::path::absolute(path).map_err(|e| {
-        CliError::new(format!(
-            "batch root {} cannot be found: {e}",
-            path.display()
-        ))
-    })
 }
 
 fn is_lp(name: &str) -> bool {
@@ -127,48 +238,48 @@ fn is_lp(name: &str) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("lp"))
 }
 
-fn is_unit_folder(dir: &Path) -> bool {
-    dir.join(MANIFEST_NAME).is_file()
-        || read_sorted(dir).is_ok_and(|e| e.iter().any(|(n, d)| !d && is_lp(n)))
-}
-
-/// Names in `dir`, sorted, each with whether it is a real folder (links
-/// are not followed: a link to a folder counts as neither).
-fn read_sorted(dir: &Path) -> Result<Vec<(String, bool)>, CliError> {
-    let cannot =
-        |e: std::io::Error| CliError::new(format!("folder {} cannot be read: {e}", dir.display()));
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(cannot)? {
-        let entry = entry.map_err(cannot)?;
-        let Ok(kind) = entry.file_type() else {
-            continue;
-        };
-        if kind.is_symlink() && entry.path().is_dir() {
-            continue;
-        }
-        let name = entry.file_name().to_string_lossy().into_owned();
-        out.push((name, kind.is_dir()));
-    }
-    out.sort();
-    Ok(out)
-}
-
-/// Whether the manifest in `dir` is of a white sheet. Read without the
-/// rest of the manifest: a broken manifest is the unit's failure, later.
-fn white_sheet(dir: &Path) -> bool {
+/// Why the capture in `dir` is not a unit: a white sheet, or not complete.
+/// Read without the rest of the manifest: a broken manifest is the unit's
+/// failure, later, in `process`'s words.
+fn capture_standing(dir: &Path) -> Option<String> {
     #[derive(Deserialize)]
-    struct Subject {
+    struct Head {
         subject: Option<String>,
+        state: Option<String>,
     }
-    std::fs::read(dir.join(MANIFEST_NAME))
+    let head = std::fs::read(dir.join(MANIFEST_NAME))
         .ok()
-        .and_then(|b| serde_json::from_slice::<Subject>(&b).ok())
-        .and_then(|s| s.subject)
-        .is_some_and(|s| s == "white-sheet")
+        .and_then(|b| serde_json::from_slice::<Head>(&b).ok())?;
+    if head.subject.as_deref() == Some("white-sheet") {
+        return Some("a white-sheet capture (a calibration, not a tablet)".to_owned());
+    }
+    match head.state.as_deref() {
+        Some("in-progress") => Some(
+            "an incomplete capture (resume it with `wedgelight capture --resume`); planned once complete"
+                .to_owned(),
+        ),
+        _ => None,
+    }
 }
 
-/// Two roots may hold the same path; their results would collide.
+/// Two roots may hold the same path, or overlap; their results would
+/// collide, or one input would be processed twice.
 fn check_distinct(found: &[Found]) -> Result<(), CliError> {
+    let mut inputs: Vec<(&Path, &Path)> = found
+        .iter()
+        .map(|f| (f.input.as_path(), f.result.as_path()))
+        .collect();
+    inputs.sort();
+    for pair in inputs.windows(2) {
+        if pair[0].0 == pair[1].0 {
+            return Err(CliError::new(format!(
+                "{} is under two of the roots (as {} and {}): give roots that do not overlap",
+                pair[0].0.display(),
+                pair[0].1.display(),
+                pair[1].1.display()
+            )));
+        }
+    }
     let mut by_result: Vec<(&Path, &Path)> = found
         .iter()
         .map(|f| (f.result.as_path(), f.input.as_path()))
@@ -213,6 +324,18 @@ mod tests {
         touch(&root.join("lp/two/a.LP"), "");
         touch(&root.join("lp/two/b.lp"), "");
         touch(&root.join(".hidden/c.lp"), "");
+        touch(&root.join("lp/one/._t.lp"), "\0\u{5}");
+        touch(
+            &root.join("BM 2/manifest.json"),
+            r#"{"subject":"tablet","state":"in-progress"}"#,
+        );
+        // Hidden: not a second light file beside x.lp.
+        touch(&root.join("lp/dots/...lp"), "");
+        touch(&root.join("lp/dots/x.lp"), "");
+        std::os::unix::fs::symlink(root.join("lp/one"), root.join("lp/link")).unwrap();
+        let latin1 =
+            root.join(<std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(b"caf\xe9"));
+        touch(&latin1.join("t.lp"), "");
         let results = root.join("results");
         touch(&results.join("old/d.lp"), "");
         let (found, ignored) = find(std::slice::from_ref(&root), &results).unwrap();
@@ -224,14 +347,53 @@ mod tests {
             got,
             [
                 ("BM 1/obverse".to_owned(), UnitKind::Capture),
+                ("lp/dots".to_owned(), UnitKind::Lp),
                 ("lp/one".to_owned(), UnitKind::Lp),
                 ("lp/two/a".to_owned(), UnitKind::Lp),
                 ("lp/two/b".to_owned(), UnitKind::Lp),
             ]
         );
-        assert_eq!(found[1].input, root.join("lp/one/t.lp"));
-        assert_eq!(ignored.len(), 1);
-        assert!(ignored[0].path.ends_with("BM 1/white"));
+        let root = std::fs::canonicalize(&root).unwrap();
+        assert_eq!(found[2].input, root.join("lp/one/t.lp"));
+        let mut why: Vec<(String, &str)> = ignored
+            .iter()
+            .map(|i| {
+                let rel = i
+                    .path
+                    .strip_prefix(&root)
+                    .unwrap()
+                    .to_string_lossy()
+                    .into_owned();
+                (rel, i.reason.split(' ').nth(1).unwrap_or(""))
+            })
+            .collect();
+        why.sort();
+        assert_eq!(
+            why,
+            [
+                ("BM 1/white".to_owned(), "white-sheet"),
+                ("BM 2".to_owned(), "incomplete"),
+                ("caf\u{fffd}".to_owned(), "name"),
+                ("lp/link".to_owned(), "link"),
+            ]
+        );
+    }
+
+    #[test]
+    fn overlapping_roots_and_results_inside_a_unit_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        touch(&dir.path().join("a/side/t.lp"), "");
+        let e = find(
+            &[dir.path().join("a"), dir.path().join("a/side")],
+            &dir.path().join("out"),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("under two of the roots"), "{e}");
+        // `batch a/side --out a`: the result would land in the unit itself.
+        let e = find(&[dir.path().join("a/side")], &dir.path().join("a")).unwrap_err();
+        assert!(e.to_string().contains("its own input folder"), "{e}");
+        let e = find(&[dir.path().join("nowhere")], &dir.path().join("out")).unwrap_err();
+        assert!(e.to_string().contains("nowhere cannot be found"), "{e}");
     }
 
     #[test]

@@ -43,6 +43,12 @@ pub struct Plan {
     pub tasks: usize,
     /// Refresh the web editions of the tablets whose units are done.
     pub publish: bool,
+    /// Planned for Slurm: without a job record the plan was not submitted.
+    #[serde(default)]
+    pub slurm: bool,
+    /// `--redo`: every unit is processed, up to date or not.
+    #[serde(default)]
+    pub redo: bool,
     pub units: Vec<PlanUnit>,
     pub ignored: Vec<Ignored>,
 }
@@ -122,7 +128,14 @@ pub fn normalised(flags: &ProcessFlags) -> Result<ProcessFlags, CliError> {
     f.light_intensities = abs(&flags.light_intensities)?;
     f.mask = abs(&flags.mask)?;
     f.dome_geometry = abs(&flags.dome_geometry)?;
-    f.scratch_dir = abs(&flags.scratch_dir)?;
+    // `$TMPDIR` and the like are expanded by each task, on its node.
+    if !flags
+        .scratch_dir
+        .as_ref()
+        .is_some_and(|d| d.to_string_lossy().starts_with('$'))
+    {
+        f.scratch_dir = abs(&flags.scratch_dir)?;
+    }
     f.plugins.plugin_dirs = flags
         .plugins
         .plugin_dirs
@@ -139,35 +152,40 @@ pub fn normalised(flags: &ProcessFlags) -> Result<ProcessFlags, CliError> {
 /// this process loads (id, version, file size and time).
 #[must_use]
 pub fn options_digest(flags: &ProcessFlags, host: &wedgelight_plugin_api::PluginHost) -> String {
+    // The files the flags name count by what they hold, not by how their
+    // paths are spelled: the same white sheet given as `../white/` or from
+    // another mount redoes nothing.
     let mut f = flags.clone();
     f.memory_limit = None;
     f.scratch_dir = None;
     f.quiet = true;
+    let named = [
+        ("calibration", f.calibration.take()),
+        ("light-intensities", f.light_intensities.take()),
+        ("mask", f.mask.take()),
+        ("dome-geometry", f.dome_geometry.take()),
+    ];
+    let white = f.white.take();
+    f.plugins.plugin_dirs.clear();
     let mut text = serde_json::to_string(&f).unwrap_or_default();
     text.push('\n');
     text.push_str(WEDGELIGHT_VERSION);
     text.push('\n');
-    for (what, path) in [
-        ("calibration", &f.calibration),
-        ("light-intensities", &f.light_intensities),
-        ("mask", &f.mask),
-        ("dome-geometry", &f.dome_geometry),
-    ] {
+    for (what, path) in named {
         if let Some(p) = path {
-            text.push_str(&format!("{what} {:?}\n", fingerprint::stat(p)));
+            text.push_str(&format!("{what} {:?}\n", fingerprint::stat(&p)));
         }
     }
-    if let Some(white) = &f.white {
-        let lp = crate::pipeline::resolve_lp(white, "white-sheet folder");
+    if let Some(white) = white {
+        let lp = crate::pipeline::resolve_lp(&white, "white-sheet folder");
         let fp = lp.map(|lp| fingerprint::of_light_file(&lp).digest);
         text.push_str(&format!("white {:?}\n", fp.ok()));
     }
     for p in &host.plugins {
         text.push_str(&format!(
-            "plugin {} {} {} {:?}\n",
+            "plugin {} {} {:?}\n",
             p.id,
             p.version,
-            p.path.display(),
             fingerprint::stat(&p.path)
         ));
     }
@@ -348,6 +366,8 @@ mod tests {
             threads: 4,
             tasks,
             publish: false,
+            slurm: false,
+            redo: false,
             units,
             ignored: vec![],
         }

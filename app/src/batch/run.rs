@@ -4,9 +4,12 @@
 //! processed with the pipeline's staged, all-or-nothing write.
 
 use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
+use wedgelight_processing::capture::sha256_hex;
 
 use super::fingerprint;
 use super::plan::{self, Plan, Standing};
@@ -28,24 +31,45 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
     let unit = &plan.units[index];
     let out = plan.results.join(&unit.result);
     let fp = fingerprint::of_unit(&unit.input, unit.kind);
-    if plan::standing(&out, &fp.digest, &plan.options_digest) == Standing::UpToDate {
+    if !plan.redo && plan::standing(&out, &fp.digest, &plan.options_digest) == Standing::UpToDate {
         return (Outcome::Skipped, Some("up to date".to_owned()), 0);
     }
     let mut opts = plan.process.to_options(&unit.input, &out);
     opts.quiet = true;
     opts.memory_limit_bytes = Some(plan.memory_limit_bytes);
     // Units running at once must not share a band store (a run removes
-    // the stale stores it finds in its scratch folder).
-    opts.scratch_dir = plan
+    // the stale stores it finds in its scratch folder): each has a folder
+    // of its own, named flat (by its result's path) so no tree is left.
+    let scratch = match plan
         .process
         .scratch_dir
-        .as_ref()
-        .map(|d| d.join(&unit.result));
+        .as_deref()
+        .map(scratch_root)
+        .transpose()
+    {
+        Ok(root) => root.map(|r| {
+            let key = sha256_hex(unit.result.to_string_lossy().as_bytes());
+            r.join(format!("wedgelight-unit-{}", &key[..16]))
+        }),
+        Err(e) => return (Outcome::Failed, Some(e), 0),
+    };
+    if let Some(dir) = &scratch {
+        if let Err(e) = std::fs::create_dir_all(dir) {
+            let why = format!("scratch folder {} cannot be created: {e}", dir.display());
+            return (Outcome::Failed, Some(why), 0);
+        }
+    }
+    opts.scratch_dir.clone_from(&scratch);
     opts.batch = Some(BatchStamp {
         input_fingerprint: fp.digest,
         options_digest: plan.options_digest.clone(),
     });
-    match std::panic::catch_unwind(AssertUnwindSafe(|| crate::pipeline::run(&opts))) {
+    let ran = std::panic::catch_unwind(AssertUnwindSafe(|| crate::pipeline::run(&opts)));
+    if let Some(dir) = &scratch {
+        // Empty once the run has removed its band store.
+        let _ = std::fs::remove_dir(dir);
+    }
+    match ran {
         Ok(Ok(outcome)) => (Outcome::Done, None, outcome.report.warnings.len()),
         Ok(Err(e)) => (Outcome::Failed, Some(e.to_string()), 0),
         Err(panic) => {
@@ -63,6 +87,22 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
                 0,
             )
         }
+    }
+}
+
+/// The scratch folder as the plan gives it: a path, or `$NAME` for a
+/// folder the task's environment names (`$TMPDIR` on a node), expanded
+/// where the unit runs.
+fn scratch_root(given: &Path) -> Result<PathBuf, String> {
+    let text = given.to_string_lossy();
+    let Some(name) = text.strip_prefix('$') else {
+        return Ok(given.to_path_buf());
+    };
+    match std::env::var_os(name) {
+        Some(v) if !v.is_empty() => Ok(PathBuf::from(v)),
+        _ => Err(format!(
+            "--scratch-dir ${name} names an environment variable that is not set where the unit ran"
+        )),
     }
 }
 

@@ -3,7 +3,7 @@
 //! `wedgelight batch --plan RESULTS/batch.json --task $SLURM_ARRAY_TASK_ID`
 //! on its slice. We only speak to Slurm through `sbatch` and `squeue`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
@@ -39,25 +39,26 @@ pub fn script(plan: &Plan, exe: &Path, parallel: usize, sbatch_args: &[String]) 
     let results = &plan.results;
     let plan_path = Plan::path(results);
     let quote = |p: &Path| shell_quote(&p.display().to_string());
-    // The --slurm-arg options go on sbatch's command line too; here they
-    // keep the script whole for a resubmission by hand.
-    let extra: String = sbatch_args
-        .iter()
-        .filter(|a| a.starts_with('-'))
-        .map(|a| format!("#SBATCH {a}\n"))
-        .collect();
+    // The --slurm-arg options go on sbatch's command line, where an option
+    // and its value may be two words; here they are a note for a
+    // resubmission by hand.
+    let submitted = std::iter::once("sbatch --parsable".to_owned())
+        .chain(sbatch_args.iter().map(|a| shell_quote(a)))
+        .chain(std::iter::once(SCRIPT_NAME.to_owned()))
+        .collect::<Vec<_>>()
+        .join(" ");
     let tasks = plan.tasks.max(1);
     format!(
         "#!/bin/bash\n\
          # Written by `wedgelight batch --slurm`: {units} units, {todo} to do, in {tasks} array tasks.\n\
          # Task i processes the units to do numbered i, i+{tasks}, i+{twice}, ..., one at a time.\n\
          # RESULTS must be on a filesystem every node sees; so must the wedgelight binary.\n\
+         # Submitted from RESULTS as: {submitted}\n\
          #SBATCH --job-name=wedgelight-batch\n\
          #SBATCH --array=0-{last}%{parallel}\n\
          #SBATCH --cpus-per-task={cpus}\n\
          #SBATCH --mem={mem}M\n\
          #SBATCH --output={log}/%A_%a.out\n\
-         {extra}\
          set -eu\n\
          exec {exe} batch --plan {plan} --run-id {run} --task \"$SLURM_ARRAY_TASK_ID\"\n",
         units = plan.units.len(),
@@ -67,14 +68,15 @@ pub fn script(plan: &Plan, exe: &Path, parallel: usize, sbatch_args: &[String]) 
         parallel = parallel.max(1),
         cpus = plan.threads.max(1),
         mem = task_memory_mib(plan.memory_limit_bytes),
-        log = quote(&results.join(LOG_DIR)),
+        // `%` starts a pattern in Slurm's file names.
+        log = shell_quote(&results.join(LOG_DIR).display().to_string().replace('%', "%%")),
         exe = quote(exe),
         plan = quote(&plan_path),
         run = shell_quote(&plan.run_id),
     )
 }
 
-fn shell_quote(s: &str) -> String {
+pub(crate) fn shell_quote(s: &str) -> String {
     if s.chars()
         .all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c))
     {
@@ -88,10 +90,16 @@ fn shell_quote(s: &str) -> String {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Job {
     pub job_id: String,
+    /// The cluster sbatch named (`ID;CLUSTER`, with `--clusters`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cluster: Option<String>,
     pub run_id: String,
     pub tasks: usize,
     pub submitted: String,
     pub sbatch_args: Vec<String>,
+    /// With `--publish` and no `--wait`: the job that refreshes the web editions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub publish_job_id: Option<String>,
 }
 
 impl Job {
@@ -99,6 +107,32 @@ impl Job {
         let bytes = std::fs::read(results.join(JOB_NAME)).ok()?;
         serde_json::from_slice(&bytes).ok()
     }
+
+    /// Writes the record atomically.
+    pub fn write(&self, results: &Path) -> Result<(), CliError> {
+        let path = results.join(JOB_NAME);
+        let json = serde_json::to_vec_pretty(self)
+            .map_err(|e| CliError::new(format!("the job record cannot be encoded: {e}")))?;
+        wedgelight_processing::capture::write_atomic(&path, &json)
+            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+    }
+
+    /// The array's id, and the publishing job's when there is one.
+    #[must_use]
+    pub fn job_ids(&self) -> Vec<String> {
+        std::iter::once(self.job_id.clone())
+            .chain(self.publish_job_id.clone())
+            .collect()
+    }
+}
+
+/// Why the units of an array that ended are not done, for the summary.
+#[must_use]
+pub fn not_run_note(job: &Job) -> String {
+    format!(
+        "their task ended without recording them, killed or cancelled; its log is {}/{}_TASK.out",
+        LOG_DIR, job.job_id
+    )
 }
 
 /// Writes the script and submits it: `sbatch --parsable ARGS SCRIPT`.
@@ -132,9 +166,8 @@ pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<
     }
     // `--parsable` prints `ID` or `ID;CLUSTER`.
     let text = String::from_utf8_lossy(&out.stdout);
-    let job_id = text
-        .trim()
-        .split(';')
+    let mut parts = text.trim().split(';');
+    let job_id = parts
         .next()
         .filter(|id| !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()))
         .ok_or_else(|| {
@@ -146,16 +179,18 @@ pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<
         .to_owned();
     let job = Job {
         job_id,
+        cluster: parts
+            .next()
+            .map(str::trim)
+            .filter(|c| !c.is_empty())
+            .map(str::to_owned),
         run_id: plan.run_id.clone(),
         tasks: plan.tasks,
         submitted: wedgelight_processing::time::now_rfc3339(),
         sbatch_args: sbatch_args.to_vec(),
+        publish_job_id: None,
     };
-    let path = results.join(JOB_NAME);
-    let json = serde_json::to_vec_pretty(&job)
-        .map_err(|e| CliError::new(format!("the job record cannot be encoded: {e}")))?;
-    wedgelight_processing::capture::write_atomic(&path, &json)
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))?;
+    job.write(results)?;
     Ok(job)
 }
 
@@ -166,11 +201,13 @@ fn one_line(s: &str) -> String {
 /// The job's array tasks that Slurm still holds (pending or running), or
 /// `None` when squeue cannot tell.
 #[must_use]
-pub fn queued_tasks(job_id: &str) -> Option<usize> {
-    let out = Command::new("squeue")
-        .args(["-h", "-r", "-j", job_id, "-o", "%i"])
-        .output()
-        .ok()?;
+pub fn queued_tasks(job_id: &str, cluster: Option<&str>) -> Option<usize> {
+    let mut cmd = Command::new("squeue");
+    cmd.args(["-h", "-r", "-j", job_id, "-o", "%i"]);
+    if let Some(c) = cluster {
+        cmd.args(["-M", c]);
+    }
+    let out = cmd.output().ok()?;
     if !out.status.success() {
         // A job Slurm has already forgotten: "Invalid job id specified".
         let said = String::from_utf8_lossy(&out.stderr);
@@ -185,33 +222,38 @@ pub fn queued_tasks(job_id: &str) -> Option<usize> {
 }
 
 /// Waits until the job has no task left in the queue, calling `tick`
-/// between looks (every `every`). Gives up after `squeue` has failed to
-/// answer 30 times in a row.
-pub fn wait(job: &Job, every: Duration, tick: &mut dyn FnMut()) -> Result<(), CliError> {
-    let mut failures = 0;
+/// every 2 s (the bar reads the records). squeue is asked after 2 s, then
+/// less and less often, to every 30 s: a long array must not load the
+/// controller. A controller that does not answer (a failover) is waited
+/// for up to 15 minutes.
+pub fn wait(job: &Job, results: &Path, tick: &mut dyn FnMut()) -> Result<(), CliError> {
+    const TICK: Duration = Duration::from_secs(2);
+    let mut every = TICK;
+    let mut next_look = std::time::Instant::now() + TICK;
+    let mut failing_since: Option<std::time::Instant> = None;
     loop {
         tick();
-        match queued_tasks(&job.job_id) {
+        std::thread::sleep(TICK);
+        if std::time::Instant::now() < next_look {
+            continue;
+        }
+        match queued_tasks(&job.job_id, job.cluster.as_deref()) {
             Some(0) => return Ok(()),
-            Some(_) => failures = 0,
+            Some(_) => failing_since = None,
             None => {
-                failures += 1;
-                if failures >= 30 {
+                let since = *failing_since.get_or_insert_with(std::time::Instant::now);
+                if since.elapsed() > Duration::from_secs(15 * 60) {
                     return Err(CliError::new(format!(
-                        "squeue stopped answering about job {}; follow it with `wedgelight batch --status`",
-                        job.job_id
+                        "squeue has not answered about job {} for 15 minutes; follow it with `wedgelight batch --status {}`",
+                        job.job_id,
+                        shell_quote(&results.display().to_string())
                     )));
                 }
             }
         }
-        std::thread::sleep(every);
+        every = (every * 2).min(Duration::from_secs(30));
+        next_look = std::time::Instant::now() + every;
     }
-}
-
-/// Where a task's log goes, for messages.
-#[must_use]
-pub fn log_path(results: &Path, job_id: &str, task: usize) -> PathBuf {
-    results.join(LOG_DIR).join(format!("{job_id}_{task}.out"))
 }
 
 #[cfg(test)]

@@ -146,7 +146,16 @@ pub fn read_records(plan: &Plan) -> Vec<Option<Record>> {
             };
             if r.run == plan.run_id && r.unit < by_unit.len() {
                 let slot = r.unit;
-                by_unit[slot] = Some(r);
+                // A task run again (Slurm requeues after a node failure)
+                // finds its units up to date: they were still done in
+                // this run, and their web editions still need refreshing.
+                let redone = r.outcome == Outcome::Skipped
+                    && by_unit[slot]
+                        .as_ref()
+                        .is_some_and(|o| o.outcome == Outcome::Done);
+                if !redone {
+                    by_unit[slot] = Some(r);
+                }
             }
         }
     }
@@ -204,10 +213,10 @@ impl Summary {
         self.done + self.skipped + self.failed.len()
     }
 
-    /// The summary as a person reads it; `stopped` when nothing more will
-    /// run (pending units are then named as not run).
+    /// The summary as a person reads it. `not_run` when nothing more will
+    /// run: why the units still to do were not (they are then listed).
     #[must_use]
-    pub fn text(&self, results: &Path, stopped: bool) -> String {
+    pub fn text(&self, results: &Path, not_run: Option<&str>) -> String {
         let mut out = format!(
             "{} units in {}: {} done, {} skipped (up to date), {} failed, {} {}.\n",
             self.units,
@@ -216,7 +225,11 @@ impl Summary {
             self.skipped,
             self.failed.len(),
             self.pending.len(),
-            if stopped { "not run" } else { "pending" }
+            if not_run.is_some() {
+                "not run"
+            } else {
+                "pending"
+            }
         );
         if self.done > 0 {
             out.push_str(&format!(
@@ -236,10 +249,8 @@ impl Summary {
                 out.push_str(&format!("  {}: {reason}\n", path.display()));
             }
         }
-        if stopped && !self.pending.is_empty() {
-            out.push_str(
-                "Not run (their task ended without recording them; see its log in batch-slurm/):\n",
-            );
+        if let Some(why) = not_run.filter(|_| !self.pending.is_empty()) {
+            out.push_str(&format!("Not run ({why}):\n"));
             for path in self.pending.iter().take(20) {
                 out.push_str(&format!("  {}\n", path.display()));
             }
@@ -248,6 +259,20 @@ impl Summary {
             }
         }
         out
+    }
+
+    /// An error when a unit failed, or did not run and nothing more will.
+    pub fn verdict(&self, results: &Path, stopped: bool) -> Result<(), CliError> {
+        let not_run = if stopped { self.pending.len() } else { 0 };
+        if self.failed.is_empty() && not_run == 0 {
+            return Ok(());
+        }
+        Err(CliError::new(format!(
+            "{} of {} units of the batch in {} failed or did not run; the summary above names them",
+            self.failed.len() + not_run,
+            self.units,
+            results.display()
+        )))
     }
 }
 
@@ -282,6 +307,8 @@ mod tests {
             threads: 1,
             tasks: 2,
             publish: false,
+            slurm: false,
+            redo: false,
             units: vec![
                 unit("a", true),
                 unit("b", true),
@@ -321,13 +348,14 @@ mod tests {
             (1, 1, 1, 1)
         );
         assert_eq!(s.failed[0].0, Path::new("b"));
-        let text = s.text(dir.path(), true);
+        let text = s.text(dir.path(), Some("its task ended"));
         assert!(
             text.contains("1 done, 1 skipped (up to date), 1 failed, 1 not run."),
             "{text}"
         );
         assert!(text.contains("  b: frame x.png is cut short"), "{text}");
-        assert!(text.contains("  d\n"), "{text}");
+        assert!(text.contains("Not run (its task ended):\n  d\n"), "{text}");
+        assert!(s.verdict(dir.path(), true).is_err());
         assert!(text.contains("1 of the units done have warnings"), "{text}");
         // A new run forgets the old records.
         start_run(dir.path(), "run-2").unwrap();

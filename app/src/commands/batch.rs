@@ -34,7 +34,7 @@ pub struct BatchArgs {
     )]
     pub slurm_args: Vec<String>,
     /// Array tasks running at once at most (the %P of --array).
-    #[arg(long = "slurm-parallel", default_value_t = 50, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long = "slurm-parallel", default_value_t = 50, requires = "slurm", value_parser = clap::value_parser!(u32).range(1..))]
     pub slurm_parallel: u32,
     /// Units per array task (default: as few as keep the array within 1000 tasks).
     #[arg(long = "units-per-task", requires = "slurm", value_parser = clap::value_parser!(u32).range(1..))]
@@ -42,6 +42,9 @@ pub struct BatchArgs {
     /// With --slurm: wait for the array to end, then print the summary.
     #[arg(long, requires = "slurm")]
     pub wait: bool,
+    /// Process every unit, even those up to date (after a fix that kept the version number).
+    #[arg(long)]
+    pub redo: bool,
     /// Print the plan and what would be skipped; write and run nothing.
     #[arg(long = "dry-run")]
     pub dry_run: bool,

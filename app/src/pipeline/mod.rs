@@ -173,6 +173,14 @@ pub fn run_with_stack(
     // Check the destination before the long part, not after it.
     let mut staged = Staged::new(&opts.out)?;
     let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
+    if opts.scratch_dir.is_some() {
+        std::fs::create_dir_all(&scratch_dir).map_err(|e| {
+            CliError::new(format!(
+                "scratch folder {} cannot be created: {e}",
+                scratch_dir.display()
+            ))
+        })?;
+    }
     // A killed earlier run may have left its band store behind.
     bands::remove_stale(&scratch_dir);
     let mut timings = Timings {
