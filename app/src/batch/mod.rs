@@ -229,6 +229,24 @@ fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), Cl
         plan.units.len() - todo
     )
     .map_err(fail)?;
+    if plan.publish {
+        // Of the results there now; units processed by the run join theirs.
+        for t in publish::tablets(plan)? {
+            writeln!(
+                w,
+                "publish {} ({} side{}: {})",
+                t.site.display(),
+                t.sides.len(),
+                if t.sides.len() == 1 { "" } else { "s" },
+                t.sides
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+            .map_err(fail)?;
+        }
+    }
     if args.slurm {
         let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("wedgelight"));
         writeln!(
