@@ -155,10 +155,18 @@ fn make_plan(args: &BatchArgs, out: &Path) -> Result<Plan, CliError> {
     };
     let todo = units.iter().filter(|u| u.todo).count();
     let tasks = if args.slurm {
+        let most = slurm::max_tasks();
         let per_task = args
             .units_per_task
-            .map_or_else(|| todo.div_ceil(slurm::MAX_TASKS), |n| n as usize);
-        slurm::task_count(todo, per_task)
+            .map_or_else(|| todo.div_ceil(most), |n| n as usize);
+        let tasks = slurm::task_count(todo, per_task, most);
+        if tasks * per_task < todo {
+            println!(
+                "At most {most} array tasks here: each takes {} units, not {per_task}.",
+                todo.div_ceil(tasks)
+            );
+        }
+        tasks
     } else {
         1
     };

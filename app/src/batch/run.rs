@@ -71,7 +71,19 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
     }
     match ran {
         Ok(Ok(outcome)) => (Outcome::Done, None, outcome.report.warnings.len()),
-        Ok(Err(e)) => (Outcome::Failed, Some(e.to_string()), 0),
+        Ok(Err(e)) => {
+            let mut why = e.to_string();
+            // The pipeline's advice names the unit's share, not the flag.
+            if why.contains("--memory-limit")
+                && plan.process.memory_limit != Some(plan.memory_limit_bytes)
+            {
+                why.push_str(&format!(
+                    " (in this batch each unit gets {} MiB, its share of the budget)",
+                    plan.memory_limit_bytes >> 20
+                ));
+            }
+            (Outcome::Failed, Some(why), 0)
+        }
         Err(panic) => {
             let what = panic
                 .downcast_ref::<String>()

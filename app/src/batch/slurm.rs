@@ -27,10 +27,32 @@ pub fn task_memory_mib(memory_limit_bytes: u64) -> u64 {
 }
 
 /// How many array tasks for `todo` units: one per `units_per_task`, at
-/// most [`MAX_TASKS`], at least one.
+/// most `max_tasks`, at least one.
 #[must_use]
-pub fn task_count(todo: usize, units_per_task: usize) -> usize {
-    todo.div_ceil(units_per_task.max(1)).clamp(1, MAX_TASKS)
+pub fn task_count(todo: usize, units_per_task: usize, max_tasks: usize) -> usize {
+    todo.div_ceil(units_per_task.max(1))
+        .clamp(1, max_tasks.max(1))
+}
+
+/// The most array tasks to use here: [`MAX_TASKS`], or fewer where the
+/// site's `MaxArraySize` (from `scontrol show config`) is smaller.
+#[must_use]
+pub fn max_tasks() -> usize {
+    let site = Command::new("scontrol")
+        .args(["show", "config"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| {
+            String::from_utf8_lossy(&o.stdout).lines().find_map(|l| {
+                let (key, value) = l.split_once('=')?;
+                (key.trim() == "MaxArraySize")
+                    .then(|| value.trim().parse::<usize>().ok())
+                    .flatten()
+            })
+        });
+    // Indices run from 0 to MaxArraySize - 1.
+    site.map_or(MAX_TASKS, |n| n.saturating_sub(1).clamp(1, MAX_TASKS))
 }
 
 /// The sbatch script for `plan`, `parallel` tasks at once at most.
@@ -262,9 +284,10 @@ mod tests {
 
     #[test]
     fn tasks_and_memory_come_from_the_budget() {
-        assert_eq!(task_count(0, 8), 1);
-        assert_eq!(task_count(17, 8), 3);
-        assert_eq!(task_count(100_000, 1), MAX_TASKS);
+        assert_eq!(task_count(0, 8, MAX_TASKS), 1);
+        assert_eq!(task_count(17, 8, MAX_TASKS), 3);
+        assert_eq!(task_count(100_000, 1, MAX_TASKS), MAX_TASKS);
+        assert_eq!(task_count(100_000, 1, 500), 500);
         assert_eq!(task_memory_mib(1 << 30), 1280 + 512);
         assert_eq!(shell_quote("/a/b_c.json"), "/a/b_c.json");
         assert_eq!(shell_quote("/a b/it's"), r"'/a b/it'\''s'");

@@ -176,7 +176,7 @@ pub fn run_with_stack(
     if opts.scratch_dir.is_some() {
         std::fs::create_dir_all(&scratch_dir).map_err(|e| {
             CliError::new(format!(
-                "scratch folder {} cannot be created: {e}",
+                "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
                 scratch_dir.display()
             ))
         })?;
