@@ -625,8 +625,19 @@ fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finis
         .map(|u| std::fs::read(results.join(u).join("report.json")).expect("report"))
         .collect();
     let mut again: Vec<&str> = args.to_vec();
-    again.push("--wait");
+    // Slurm grants less than the plan asks (832 MiB): the task bands
+    // within (700 - 512) * 4/5 = 150 MiB.
+    again.extend(["--wait", "--slurm-arg=--mem=700M"]);
     let said = ok(&run_env(&again, &cluster.env()));
+    let logs: String = std::fs::read_dir(results.join("batch-slurm"))
+        .expect("logs")
+        .flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .collect();
+    assert!(
+        logs.contains("1 thread each, memory limit 150 MiB."),
+        "{logs}"
+    );
     let expect = format!(
         "{} done, {} skipped (up to date), 0 failed, 0 not run",
         units.len() - finished.len(),
