@@ -78,6 +78,26 @@ fn lp_folder(dir: &Path, fx: &Fixture) {
     .expect("lp folder");
 }
 
+/// `n` `.lp` folders `tablet-I` of one simulated tablet under `dir/archive`.
+fn lp_archive(dir: &Path, size: (usize, usize), lights: usize, n: usize) -> (PathBuf, Vec<String>) {
+    let root = dir.join("archive");
+    let fx = Fixture::new(size.0, size.1, lights, SampleDepth::U8);
+    let units: Vec<String> = (0..n).map(|i| format!("tablet-{i}")).collect();
+    for u in &units {
+        lp_folder(&root.join(u), &fx);
+    }
+    (root, units)
+}
+
+/// Moves a file's modification time, as a copy or an edit would.
+fn touch(path: &Path) {
+    std::fs::File::options()
+        .write(true)
+        .open(path)
+        .and_then(|f| f.set_modified(SystemTime::now() + Duration::from_secs(5)))
+        .expect("touch");
+}
+
 fn input_of(root: &Path, unit: &str) -> PathBuf {
     root.join(unit)
 }
@@ -211,11 +231,7 @@ fn a_local_batch_equals_process_by_hand_names_the_broken_unit_and_skips_what_is_
     // A dry run says what would be done and writes nothing.
     let plan = std::fs::read(results.join("batch.json")).expect("plan");
     let frame = root.join("lp/good/img_000.png");
-    std::fs::File::options()
-        .write(true)
-        .open(&frame)
-        .and_then(|f| f.set_modified(SystemTime::now() + Duration::from_secs(5)))
-        .expect("touch");
+    touch(&frame);
     let dry = wedgelight_tests::run_str(&["batch", s(&root), "--out", s(&results), "--dry-run"]);
     let said = ok(&dry);
     assert!(said.contains("skip    BM 1/obverse (up to date)"), "{said}");
@@ -343,11 +359,7 @@ fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
     // A changed frame, submitted without --wait: the array redoes that unit
     // alone, and a job that waits for the array refreshes its web edition.
     let frame = root.join("lp/good/img_000.png");
-    std::fs::File::options()
-        .write(true)
-        .open(&frame)
-        .and_then(|f| f.set_modified(SystemTime::now() + Duration::from_secs(5)))
-        .expect("touch");
+    touch(&frame);
     let third: Vec<&str> = args.iter().copied().filter(|a| *a != "--wait").collect();
     let submitted = run_env(&third, &cluster.env());
     let said = ok(&submitted);
@@ -391,12 +403,7 @@ fn a_batch_runs_as_a_slurm_job_array_and_a_second_run_rewrites_nothing() {
 #[test]
 fn a_batch_killed_halfway_completes_when_run_again_without_redoing_finished_units() {
     let dir = tempfile::tempdir().expect("tmp");
-    let root = dir.path().join("archive");
-    let fx = Fixture::new(320, 240, 32, SampleDepth::U8);
-    let units: Vec<String> = (0..6).map(|i| format!("tablet-{i}")).collect();
-    for u in &units {
-        lp_folder(&root.join(u), &fx);
-    }
+    let (root, units) = lp_archive(dir.path(), (320, 240), 32, 6);
     let results = dir.path().join("results");
     let mut child = Command::new(binary())
         .args(["batch", s(&root), "--out", s(&results), "--threads", "1"])
@@ -553,12 +560,7 @@ fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finis
         return;
     };
     let dir = tempfile::tempdir().expect("tmp");
-    let root = dir.path().join("archive");
-    let fx = Fixture::new(480, 360, 48, SampleDepth::U8);
-    let units: Vec<String> = (0..4).map(|i| format!("tablet-{i}")).collect();
-    for u in &units {
-        lp_folder(&root.join(u), &fx);
-    }
+    let (root, units) = lp_archive(dir.path(), (480, 360), 48, 4);
     let results = dir.path().join("results");
     let args = [
         "batch",
@@ -653,11 +655,7 @@ fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finis
 #[test]
 fn units_run_at_once_band_their_stacks_in_scratch_folders_of_their_own() {
     let dir = tempfile::tempdir().expect("tmp");
-    let root = dir.path().join("archive");
-    let fx = Fixture::new(160, 120, 64, SampleDepth::U8);
-    for u in ["a", "b", "c"] {
-        lp_folder(&root.join(u), &fx);
-    }
+    let (root, units) = lp_archive(dir.path(), (160, 120), 64, 3);
     let results = dir.path().join("results");
     let scratch = dir.path().join("scratch space");
     let said = ok(&wedgelight_tests::run_str(&[
@@ -677,7 +675,7 @@ fn units_run_at_once_band_their_stacks_in_scratch_folders_of_their_own() {
         "{said}"
     );
     let mut folders = Vec::new();
-    for u in ["a", "b", "c"] {
+    for u in &units {
         let report: serde_json::Value = serde_json::from_slice(
             &std::fs::read(results.join(u).join("report.json")).expect("report"),
         )
