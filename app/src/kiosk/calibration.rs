@@ -110,8 +110,22 @@ impl KioskApp {
     pub(super) fn start_calibration(&mut self) {
         let stamp = wedgelight_processing::time::now_rfc3339().replace([':', '-'], "");
         let dir = self.dir.join("calibrations");
-        let out = dir.join(format!("calibration-{stamp}.json"));
-        let frames = dir.join(format!("calibration-{stamp}.white"));
+        // Two calibrations may start within one second (a quick camera):
+        // each gets a name of its own.
+        let (out, frames) = (1..)
+            .map(|n| {
+                let name = if n == 1 {
+                    format!("calibration-{stamp}")
+                } else {
+                    format!("calibration-{stamp}-{n}")
+                };
+                (
+                    dir.join(format!("{name}.json")),
+                    dir.join(format!("{name}.white")),
+                )
+            })
+            .find(|(out, frames)| !out.exists() && !frames.exists())
+            .unwrap_or_else(|| (dir.join("calibration.json"), dir.join("calibration.white")));
         let hw = self.saved.hardware.clone();
         self.progress = None;
         self.error = None;
