@@ -613,6 +613,13 @@ fn a_task_that_slurm_cancels_leaves_its_units_named_as_not_run_and_a_rerun_finis
                 said.contains("not run.") && said.contains("Not run ("),
                 "{said}"
             );
+            let log = format!("batch-slurm/{job}_0.out");
+            assert!(
+                said.contains("Task 0 left ") && said.contains(&log),
+                "{said}"
+            );
+            let text = std::fs::read_to_string(results.join(&log)).expect("the task's log");
+            assert!(text.contains("CANCELLED"), "{text}");
             break units
                 .iter()
                 .filter(|u| results.join(u).join("report.json").is_file())

@@ -359,5 +359,10 @@ fn on_slurm(plan: &Plan, args: &BatchArgs, quiet: bool) -> Result<(), CliError> 
         bar.update("batch", total - s.pending.len().min(total), total);
     })?;
     bar.finish();
-    finish(plan, Some(&slurm::not_run_note(&job)))
+    let ended = finish(plan, Some(&slurm::not_run_note(&job)));
+    print!(
+        "{}",
+        slurm::early_logs(plan, &job, &Summary::of(plan).pending_units)
+    );
+    ended
 }

@@ -148,6 +148,30 @@ impl Job {
     }
 }
 
+/// The logs of the tasks that ended with units unrecorded, and how many
+/// each left: where to read why (a time limit, memory, a cancel).
+#[must_use]
+pub fn early_logs(plan: &Plan, job: &Job, pending_units: &[usize]) -> String {
+    let tasks = plan.tasks.max(1);
+    let mut left: std::collections::BTreeMap<usize, usize> = std::collections::BTreeMap::new();
+    for (position, index) in plan.todo().into_iter().enumerate() {
+        if pending_units.binary_search(&index).is_ok() {
+            *left.entry(position % tasks).or_default() += 1;
+        }
+    }
+    left.iter()
+        .map(|(task, n)| {
+            format!(
+                "Task {task} left {n} unit{} unrecorded; its log: {}/{}/{}_{task}.out\n",
+                if *n == 1 { "" } else { "s" },
+                plan.results.display(),
+                LOG_DIR,
+                job.job_id
+            )
+        })
+        .collect()
+}
+
 /// Why the units of an array that ended are not done, for the summary.
 #[must_use]
 pub fn not_run_note(job: &Job) -> String {

@@ -172,6 +172,8 @@ pub struct Summary {
     pub failed: Vec<(PathBuf, String)>,
     /// To do and not recorded yet.
     pub pending: Vec<PathBuf>,
+    /// The same units, as indices into the plan's units.
+    pub pending_units: Vec<usize>,
     /// Seconds of the units done, summed.
     pub done_s: f64,
     /// Units done whose report.json holds warnings.
@@ -186,7 +188,7 @@ impl Summary {
             units: plan.units.len(),
             ..Self::default()
         };
-        for (unit, record) in plan.units.iter().zip(records) {
+        for (index, (unit, record)) in plan.units.iter().zip(records).enumerate() {
             match record {
                 Some(r) => match r.outcome {
                     Outcome::Done => {
@@ -201,7 +203,10 @@ impl Summary {
                     )),
                 },
                 None if !unit.todo => s.skipped += 1,
-                None => s.pending.push(unit.result.clone()),
+                None => {
+                    s.pending.push(unit.result.clone());
+                    s.pending_units.push(index);
+                }
             }
         }
         s

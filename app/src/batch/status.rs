@@ -115,6 +115,9 @@ pub fn print(results: &Path) -> Result<(), CliError> {
     };
     let summary = Summary::of(&plan);
     print!("{}", summary.text(&plan.results, not_run.as_deref()));
+    if let (Some(j), Some(_)) = (&job, &not_run) {
+        print!("{}", slurm::early_logs(&plan, j, &summary.pending_units));
+    }
     let published = match super::publish::last_outcome(&plan) {
         Some(outcome) => {
             print!("{}", outcome.text());
