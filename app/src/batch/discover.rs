@@ -265,37 +265,37 @@ fn capture_standing(dir: &Path) -> Option<String> {
 /// Two roots may hold the same path, or overlap; their results would
 /// collide, or one input would be processed twice.
 fn check_distinct(found: &[Found]) -> Result<(), CliError> {
-    let mut inputs: Vec<(&Path, &Path)> = found
-        .iter()
-        .map(|f| (f.input.as_path(), f.result.as_path()))
-        .collect();
-    inputs.sort();
-    for pair in inputs.windows(2) {
-        if pair[0].0 == pair[1].0 {
-            return Err(CliError::new(format!(
-                "{} is under two of the roots (as {} and {}): give roots that do not overlap",
-                pair[0].0.display(),
-                pair[0].1.display(),
-                pair[1].1.display()
-            )));
-        }
+    if let Some((input, a, b)) = repeated(found, |f| (&f.input, &f.result)) {
+        return Err(CliError::new(format!(
+            "{} is under two of the roots (as {} and {}): give roots that do not overlap",
+            input.display(),
+            a.display(),
+            b.display()
+        )));
     }
-    let mut by_result: Vec<(&Path, &Path)> = found
-        .iter()
-        .map(|f| (f.result.as_path(), f.input.as_path()))
-        .collect();
-    by_result.sort();
-    for pair in by_result.windows(2) {
-        if pair[0].0 == pair[1].0 {
-            return Err(CliError::new(format!(
-                "{} and {} would both write their result to {}: give roots whose paths below them differ",
-                pair[0].1.display(),
-                pair[1].1.display(),
-                pair[0].0.display()
-            )));
-        }
+    if let Some((result, a, b)) = repeated(found, |f| (&f.result, &f.input)) {
+        return Err(CliError::new(format!(
+            "{} and {} would both write their result to {}: give roots whose paths below them differ",
+            a.display(),
+            b.display(),
+            result.display()
+        )));
     }
     Ok(())
+}
+
+/// The first key that two units share (by `key_of`: key and what goes
+/// with it), with both their companions.
+fn repeated<'a>(
+    found: &'a [Found],
+    key_of: impl Fn(&'a Found) -> (&'a PathBuf, &'a PathBuf),
+) -> Option<(&'a Path, &'a Path, &'a Path)> {
+    let mut pairs: Vec<(&PathBuf, &PathBuf)> = found.iter().map(key_of).collect();
+    pairs.sort();
+    pairs
+        .windows(2)
+        .find(|w| w[0].0 == w[1].0)
+        .map(|w| (w[0].0.as_path(), w[0].1.as_path(), w[1].1.as_path()))
 }
 
 #[cfg(test)]

@@ -57,11 +57,11 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         return Err(CliError::usage("batch needs --out RESULTS"));
     };
     let started = std::time::Instant::now();
+    let results = results_folder(out)?;
     if args.dry_run {
-        let plan = make_plan(args, out)?;
+        let plan = make_plan(args, results)?;
         return print_dry_run(&plan, args, started.elapsed().as_secs_f64());
     }
-    let results = results_folder(out)?;
     std::fs::create_dir_all(&results).map_err(|e| {
         CliError::new(format!(
             "results folder {} cannot be created: {e}",
@@ -71,7 +71,7 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
     // Held until this process ends: one batch plans and runs at a time.
     let _lock = status::lock(&results)?;
     status::refuse_if_array_runs(&results)?;
-    let plan = make_plan(args, out)?;
+    let plan = make_plan(args, results)?;
     let path = plan.write()?;
     state::start_run(&plan.results, &plan.run_id)?;
     let todo = plan.todo().len();
@@ -102,8 +102,7 @@ fn results_folder(out: &Path) -> Result<PathBuf, CliError> {
 }
 
 /// Finds the units, fingerprints them and writes nothing.
-fn make_plan(args: &BatchArgs, out: &Path) -> Result<Plan, CliError> {
-    let results = results_folder(out)?;
+fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, CliError> {
     if results.exists() && !results.is_dir() {
         return Err(CliError::new(format!(
             "results folder {} is a file",
@@ -225,9 +224,7 @@ fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), Cl
     let todo = plan.todo().len();
     let files: usize = plan.units.iter().map(|u| u.files).sum();
     let bytes: u64 = plan.units.iter().map(|u| u.bytes).sum();
-    let peak = crate::pipeline::peak_memory_bytes()
-        .map(|b| format!(", peak memory {} MB", b / 1_000_000))
-        .unwrap_or_default();
+    let peak = crate::pipeline::report::peak_memory_note();
     writeln!(
         w,
         "Dry run: {} units ({files} input files, {:.1} GB) in {}: {todo} would be processed, {} skipped as up to date; nothing was written (planned in {planned_s:.1} s{peak}).",
@@ -306,30 +303,26 @@ fn locally(plan: &Plan, jobs: usize, quiet: bool) -> Result<(), CliError> {
     };
     run::run_units(plan, &todo, jobs, &mut writer, &progress)?;
     bar.finish();
-    finish(plan, Some(LOCAL_NOT_RUN))
+    finish(plan, Some(status::LOCAL_NOT_RUN), None)
 }
 
-/// Why units of a local batch that stopped are not done.
-const LOCAL_NOT_RUN: &str = "the batch stopped before them; run it again to do them";
-
-/// Refreshes the web editions when asked, prints the summary; an error
-/// when any unit failed (or did not run) or a tablet could not be published.
-fn finish(plan: &Plan, not_run: Option<&str>) -> Result<(), CliError> {
+/// Refreshes the web editions when asked, then prints the summary as
+/// `--status` does; an error when any unit failed (or did not run) or a
+/// tablet could not be published.
+fn finish(plan: &Plan, not_run: Option<&str>, job: Option<&slurm::Job>) -> Result<(), CliError> {
     let published = if plan.publish {
         publish::refresh(plan, &mut |line| println!("{line}"))
     } else {
         Ok(())
     };
-    let summary = Summary::of(plan);
-    print!("{}", summary.text(&plan.results, not_run));
-    summary.verdict(&plan.results, not_run.is_some())?;
+    status::report(plan, not_run, job)?;
     published
 }
 
 fn on_slurm(plan: &Plan, args: &BatchArgs, quiet: bool) -> Result<(), CliError> {
     if plan.todo().is_empty() {
         println!("Nothing to submit: every unit is up to date.");
-        return finish(plan, Some(LOCAL_NOT_RUN));
+        return finish(plan, Some(status::LOCAL_NOT_RUN), None);
     }
     let exe = std::env::current_exe()
         .map_err(|e| CliError::new(format!("this program's own path cannot be found: {e}")))?;
@@ -359,10 +352,5 @@ fn on_slurm(plan: &Plan, args: &BatchArgs, quiet: bool) -> Result<(), CliError> 
         bar.update("batch", total - s.pending.len().min(total), total);
     })?;
     bar.finish();
-    let ended = finish(plan, Some(&slurm::not_run_note(&job)));
-    print!(
-        "{}",
-        slurm::early_logs(plan, &job, &Summary::of(plan).pending_units)
-    );
-    ended
+    finish(plan, Some(&slurm::not_run_note(&job)), Some(&job))
 }

@@ -16,7 +16,6 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -376,18 +375,8 @@ pub fn submit_after(
     array: &Job,
     sbatch_args: &[String],
 ) -> Result<String, CliError> {
-    let out = Command::new("sbatch")
-        .args(publish_job_args(plan, exe, array, sbatch_args))
-        .output()
-        .map_err(|e| CliError::new(format!("sbatch cannot be run: {e}")))?;
-    let text = String::from_utf8_lossy(&out.stdout);
-    match text.trim().split(';').next() {
-        Some(id) if out.status.success() && !id.is_empty() => Ok(id.to_owned()),
-        _ => Err(CliError::new(format!(
-            "sbatch refused the publishing job: {}",
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))),
-    }
+    let args = publish_job_args(plan, exe, array, sbatch_args);
+    super::slurm::sbatch(&args, &plan.results, "the publishing job").map(|(id, _)| id)
 }
 
 /// sbatch's arguments for the publishing job. Its cores and memory are an

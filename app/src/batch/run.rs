@@ -53,12 +53,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
         }),
         Err(e) => return (Outcome::Failed, Some(e), 0),
     };
-    if let Some(dir) = &scratch {
-        if let Err(e) = std::fs::create_dir_all(dir) {
-            let why = format!("scratch folder {} cannot be created: {e}", dir.display());
-            return (Outcome::Failed, Some(why), 0);
-        }
-    }
+    // The pipeline makes the folder, and says so when it cannot.
     opts.scratch_dir.clone_from(&scratch);
     opts.batch = Some(BatchStamp {
         input_fingerprint: fp.digest,
@@ -85,11 +80,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
             (Outcome::Failed, Some(why), 0)
         }
         Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .map(String::as_str)
-                .or_else(|| panic.downcast_ref::<&str>().copied())
-                .unwrap_or("a panic");
+            let what = crate::panic_text(panic.as_ref());
             (
                 Outcome::Failed,
                 Some(format!(

@@ -190,46 +190,14 @@ pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<
     let logs = results.join(LOG_DIR);
     std::fs::create_dir_all(&logs)
         .map_err(|e| CliError::new(format!("{} cannot be created: {e}", logs.display())))?;
-    let out = Command::new("sbatch")
-        .arg("--parsable")
-        .args(sbatch_args)
-        .arg(&script_path)
-        .current_dir(results)
-        .output()
-        .map_err(|e| {
-            CliError::new(format!(
-                "sbatch cannot be run ({e}); is this a Slurm login node? The script is in {}",
-                script_path.display()
-            ))
-        })?;
-    if !out.status.success() {
-        let said = String::from_utf8_lossy(&out.stderr);
-        return Err(CliError::new(format!(
-            "sbatch refused {}: {}",
-            script_path.display(),
-            one_line(&said)
-        )));
-    }
-    // `--parsable` prints `ID` or `ID;CLUSTER`.
-    let text = String::from_utf8_lossy(&out.stdout);
-    let mut parts = text.trim().split(';');
-    let job_id = parts
-        .next()
-        .filter(|id| !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()))
-        .ok_or_else(|| {
-            CliError::new(format!(
-                "sbatch answered {:?}, not a job id",
-                one_line(&text)
-            ))
-        })?
-        .to_owned();
+    let mut args = vec!["--parsable".to_owned()];
+    args.extend(sbatch_args.iter().cloned());
+    args.push(script_path.display().to_string());
+    let what = script_path.display().to_string();
+    let (job_id, cluster) = sbatch(&args, results, &what)?;
     let job = Job {
         job_id,
-        cluster: parts
-            .next()
-            .map(str::trim)
-            .filter(|c| !c.is_empty())
-            .map(str::to_owned),
+        cluster,
         run_id: plan.run_id.clone(),
         tasks: plan.tasks,
         submitted: wedgelight_processing::time::now_rfc3339(),
@@ -238,6 +206,50 @@ pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<
     };
     job.write(results)?;
     Ok(job)
+}
+
+/// Runs `sbatch ARGS` (which must hold `--parsable`) in `dir`: the job id
+/// and the cluster it names (`ID` or `ID;CLUSTER`), or one sentence on
+/// what went wrong with `what`.
+pub(crate) fn sbatch(
+    args: &[String],
+    dir: &Path,
+    what: &str,
+) -> Result<(String, Option<String>), CliError> {
+    let out = Command::new("sbatch")
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .map_err(|e| {
+            CliError::new(format!(
+                "sbatch cannot be run ({e}); is this a Slurm login node? {what} was not submitted"
+            ))
+        })?;
+    if !out.status.success() {
+        let said = String::from_utf8_lossy(&out.stderr);
+        return Err(CliError::new(format!(
+            "sbatch refused {what}: {}",
+            one_line(&said)
+        )));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut parts = text.trim().split(';');
+    let job_id = parts
+        .next()
+        .filter(|id| !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()))
+        .ok_or_else(|| {
+            CliError::new(format!(
+                "sbatch answered {:?} for {what}, not a job id",
+                one_line(&text)
+            ))
+        })?
+        .to_owned();
+    let cluster = parts
+        .next()
+        .map(str::trim)
+        .filter(|c| !c.is_empty())
+        .map(str::to_owned);
+    Ok((job_id, cluster))
 }
 
 fn one_line(s: &str) -> String {

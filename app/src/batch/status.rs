@@ -111,14 +111,29 @@ pub fn print(results: &Path) -> Result<(), CliError> {
             println!("A batch is running in {} now.", plan.results.display());
             None
         }
-        None => Some("the batch stopped before them; run it again to do them".to_owned()),
+        None => Some(LOCAL_NOT_RUN.to_owned()),
     };
-    let summary = Summary::of(&plan);
-    print!("{}", summary.text(&plan.results, not_run.as_deref()));
-    if let (Some(j), Some(_)) = (&job, &not_run) {
-        print!("{}", slurm::early_logs(&plan, j, &summary.pending_units));
+    report(&plan, not_run.as_deref(), job.as_ref())
+}
+
+/// Why units of a local batch that stopped are not done.
+pub const LOCAL_NOT_RUN: &str = "the batch stopped before them; run it again to do them";
+
+/// Prints the summary of the run (and, where an array ended with units
+/// unrecorded, its tasks' logs; and the web editions' outcome); an error
+/// when a unit failed, or did not run and nothing more will (`not_run`),
+/// or a web edition could not be published.
+pub fn report(
+    plan: &Plan,
+    not_run: Option<&str>,
+    job: Option<&slurm::Job>,
+) -> Result<(), CliError> {
+    let summary = Summary::of(plan);
+    print!("{}", summary.text(&plan.results, not_run));
+    if let (Some(j), Some(_)) = (job, not_run) {
+        print!("{}", slurm::early_logs(plan, j, &summary.pending_units));
     }
-    let published = match super::publish::last_outcome(&plan) {
+    let published = match super::publish::last_outcome(plan) {
         Some(outcome) => {
             print!("{}", outcome.text());
             if outcome.failed.is_empty() {

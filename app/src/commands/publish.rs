@@ -157,9 +157,7 @@ pub fn run(args: &PublishArgs) -> Result<PathBuf, CliError> {
     let started = std::time::Instant::now();
     let published = publish::publish(&opts, &mut |what| eprintln!("{what}"))?;
     let names: Vec<&str> = published.sides.iter().map(|s| s.name.as_str()).collect();
-    let peak = crate::pipeline::report::peak_memory_bytes()
-        .map(|b| format!(", peak memory {} MB", b / 1_000_000))
-        .unwrap_or_default();
+    let peak = crate::pipeline::report::peak_memory_note();
     println!(
         "Published {} ({}) to {}: {} tiles, {:.1} MB, {} annotations, in {:.1} s{peak}. Open it with `wedgelight serve {}`.",
         names.len(),

@@ -197,6 +197,14 @@ pub struct MemorySummary {
     pub frames_preloaded: bool,
 }
 
+/// `, peak memory N MB` for a closing line, or nothing where it is unknown.
+#[must_use]
+pub fn peak_memory_note() -> String {
+    peak_memory_bytes()
+        .map(|b| format!(", peak memory {} MB", b / 1_000_000))
+        .unwrap_or_default()
+}
+
 /// Peak resident set size of this process, from `/proc/self/status`.
 #[must_use]
 pub fn peak_memory_bytes() -> Option<u64> {
