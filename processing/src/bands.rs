@@ -404,13 +404,26 @@ impl BandStore {
 
     /// Band `b` as a stack of its rows, in the solvers' tiled layout.
     pub fn band(&self, b: usize) -> Result<ImageStack, BandError> {
+        self.band_rows(b, None)
+    }
+
+    /// Band `b` as a stack of some of its rows (`keep`: whole-image rows
+    /// of the band, ascending; `None`: all), in the solvers' tiled layout:
+    /// only those rows are read, which is what makes a sparse look at the
+    /// stack (the near-light grid) cheap.
+    pub fn band_rows(&self, b: usize, keep: Option<&[usize]>) -> Result<ImageStack, BandError> {
         let plan = &self.plan;
         let rows = plan.rows(b);
-        let info = ImageInfo {
+        let band_info = ImageInfo {
             height: rows.len(),
             ..plan.info
         };
-        let chunk = info.image_bytes();
+        let info = ImageInfo {
+            height: keep.map_or(rows.len(), <[usize]>::len),
+            ..plan.info
+        };
+        let chunk = band_info.image_bytes();
+        let row_bytes = chunk / rows.len().max(1) as u64;
         let count = self.selection.len();
         let mut builder = Builder::with_shape(&info, count)?.with_fixed_saturation();
         let read_err = |e: std::io::Error| BandError::ScratchRead(self.path.clone(), e.to_string());
@@ -420,10 +433,30 @@ impl BandStore {
             let batch: Vec<(PathBuf, Decoded)> = self.selection[first..end]
                 .par_iter()
                 .map(|&j| {
-                    let mut bytes = vec![0u8; chunk as usize];
-                    self.file
-                        .read_exact_at(&mut bytes, self.offsets[b] + j as u64 * chunk)
-                        .map_err(read_err)?;
+                    let at = self.offsets[b] + j as u64 * chunk;
+                    let bytes = match keep {
+                        None => {
+                            let mut bytes = vec![0u8; chunk as usize];
+                            self.file.read_exact_at(&mut bytes, at).map_err(read_err)?;
+                            bytes
+                        }
+                        Some(keep) => {
+                            let mut bytes = vec![0u8; (row_bytes as usize) * keep.len()];
+                            for (dst, &y) in bytes.chunks_exact_mut(row_bytes as usize).zip(keep) {
+                                let y = y.checked_sub(rows.start).filter(|y| *y < rows.len());
+                                let Some(y) = y else {
+                                    return Err(BandError::ScratchRead(
+                                        self.path.clone(),
+                                        format!("row outside band {b}"),
+                                    ));
+                                };
+                                self.file
+                                    .read_exact_at(dst, at + y as u64 * row_bytes)
+                                    .map_err(read_err)?;
+                            }
+                            bytes
+                        }
+                    };
                     Ok((
                         self.path.clone(),
                         Decoded {
@@ -655,6 +688,56 @@ impl Source {
             Self::Banded(b) => b.plan.band_count(),
             Self::Streamed(s) => s.plan().band_count(),
         }
+    }
+
+    /// Runs `f(rows_held, stack_of_those_rows)` over every band in order,
+    /// as [`Source::for_each_band`], where only the whole-image rows
+    /// `wanted` (ascending) are needed: a band store reads only those, the
+    /// other sources hand over whole bands. `rows_held` lists the rows of
+    /// the stack `f` gets, in its row order.
+    pub fn for_each_band_rows<E: From<BandError> + Send>(
+        &self,
+        wanted: &[usize],
+        mut f: impl FnMut(&[usize], &ImageStack) -> Result<(), E> + Send,
+    ) -> Result<(), E> {
+        let Self::Banded(store) = self else {
+            return self.for_each_band(|_, rows, band| {
+                let held: Vec<usize> = rows.collect();
+                f(&held, band)
+            });
+        };
+        let n = store.plan.band_count();
+        let keep = |b: usize| -> Vec<usize> {
+            let rows = store.plan.rows(b);
+            wanted
+                .iter()
+                .copied()
+                .filter(|y| rows.contains(y))
+                .collect()
+        };
+        let read = |b: usize| {
+            let k = keep(b);
+            store.band_rows(b, Some(&k)).map(|s| (k, s))
+        };
+        let mut current = read(0).map_err(E::from)?;
+        for b in 0..n {
+            let (done, next) = rayon::join(
+                || {
+                    if current.0.is_empty() {
+                        Ok(())
+                    } else {
+                        f(&current.0, &current.1)
+                    }
+                },
+                || (b + 1 < n).then(|| read(b + 1)),
+            );
+            done?;
+            match next {
+                Some(next) => current = next.map_err(E::from)?,
+                None => break,
+            }
+        }
+        Ok(())
     }
 
     /// Runs `f(band_index, rows, stack_of_those_rows)` over every band in

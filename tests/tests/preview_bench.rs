@@ -44,6 +44,27 @@ fn bench_preview_json_prints_one_object_with_the_times_and_the_capture_folder() 
         capture.display()
     );
     assert!(capture.starts_with(dir.path()));
+    // The final maps skip `process`'s reduced near-light passes (the
+    // simulated dome records where its LEDs are): the heights come from the
+    // first maps, and leave the normals within a few hundredths of a degree
+    // of `process`'s own.
+    let results = capture.with_file_name("results-preview-capture");
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(results.join("report.json")).expect("the final maps' report"),
+    )
+    .expect("report.json is JSON");
+    let model = &report["lights_model"];
+    assert_eq!(model["model"], "near", "{model}");
+    assert_eq!(model["reduced_passes"], 0, "{model}");
+    assert!(model["heights_from"].is_string(), "{model}");
+    assert_eq!(report["memory"]["frames_preloaded"], true, "{report}");
+    let off = v["final_vs_process_deg"]
+        .as_f64()
+        .expect("final_vs_process_deg");
+    assert!(
+        (0.0..0.05).contains(&off),
+        "final maps {off} degrees from process's"
+    );
     // The human summary went to stderr.
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("first full-resolution maps"), "{stderr}");

@@ -884,7 +884,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
             results.clone(),
             handoff.take(&capture_dir),
         );
-        let preloaded = stack.is_some();
+        let preloaded = stack.stack.is_some();
         std::thread::spawn(move || {
             let (tx, rx) = std::sync::mpsc::channel();
             jobs::process(&dir, &res, stack, &tx);
@@ -934,17 +934,17 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
             "the full-resolution job stopped unexpectedly",
         ));
     };
-    let mut done = false;
+    let mut done = None;
     for e in events {
         match e {
-            JobEvent::Processed { .. } => done = true,
+            JobEvent::Processed { maps, .. } => done = Some(maps),
             JobEvent::Failed { message, .. } => return Err(CliError::new(message)),
             _ => {}
         }
     }
-    if !done {
+    let Some(final_maps) = done else {
         return Err(CliError::new("the full-resolution job ended without maps"));
-    }
+    };
     let final_s = t_final.duration_since(last_frame).as_secs_f64();
     // The yardstick: `process` on the same capture folder, from its files.
     let yard_out = args.dir.join("preview-yardstick");
@@ -954,13 +954,17 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
             .map_err(|e| CliError::new(format!("{} cannot be cleared: {e}", yard_out.display())))?;
     }
     let t = Instant::now();
-    crate::pipeline::run(&crate::pipeline::Options {
+    let yard = crate::pipeline::run(&crate::pipeline::Options {
         input: capture_dir.clone(),
         out: yard_out,
         quiet: true,
         ..Default::default()
     })?;
     let process_s = t.elapsed().as_secs_f64();
+    // The kiosk's final maps start from the capture's work (its heights
+    // under near lights): how far that leaves them from `process`'s own.
+    let final_vs_process_deg =
+        crate::pipeline::near::mean_change_deg(&final_maps.normals, &yard.result.normals);
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     say(format!(
         "Kiosk after the last frame, {} frames of {}x{} ({cores} cores, {}):",
@@ -1000,6 +1004,9 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
         0.25 * process_s
     ));
     say(format!(
+        "    their normals against `process`'s: {final_vs_process_deg:.4} degrees on average"
+    ));
+    say(format!(
         "  first relit picture (four lights, wet): {:.1} ms",
         render_s * 1000.0
     ));
@@ -1011,6 +1018,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
             "quick_preview_s": after,
             "full_resolution_first_s": first.as_ref().map(|(_, s)| *s),
             "full_resolution_final_s": final_s,
+            "final_vs_process_deg": final_vs_process_deg,
             "capture_dir": capture_dir.display().to_string(),
             "process_s": process_s,
             "capture_s": capture_s,

@@ -625,16 +625,24 @@ pub fn capture(job: CaptureJob, handoff: &StackHandoff, tx: &Events, control: &C
             }
         }
     }
-    // Hand the full-resolution stack over before the preview is announced:
-    // the UI starts the full-resolution job on that event.
-    handoff.put(out, full.finish());
     // The first full-resolution maps: one solve of the sums. The quick
     // preview is then those maps shrunk, and the shrunk stack need not be
     // solved: the final maps (which the ui starts on the first ones) get
     // both cores.
     let t_first = Instant::now();
     let first = feed.maps().map(Arc::new);
+    // Hand the full-resolution stack over, with the near-light heights of
+    // the first maps, before the preview is announced: the UI starts the
+    // final solve on that event, and it then skips the reduced passes.
+    let heights_mm = first.as_deref().and_then(|m| feed.heights_mm(m));
     drop(feed);
+    handoff.put(
+        out,
+        crate::pipeline::HeadStart {
+            stack: full.finish(),
+            heights_mm,
+        },
+    );
     if let Some(maps) = &first {
         let _ = tx.send(JobEvent::FirstMaps {
             maps: Arc::clone(maps),
@@ -802,39 +810,41 @@ impl FullStack {
     }
 }
 
-/// A finished capture's band store, passed from the capture job to the
+/// What a finished capture worked out (its band store, the near-light
+/// heights of its first maps), passed from the capture job to the
 /// full-resolution job through the app (which starts the latter).
 #[derive(Debug, Clone, Default)]
-pub struct StackHandoff(Arc<std::sync::Mutex<Option<(PathBuf, bands::BandStore)>>>);
+pub struct StackHandoff(Arc<std::sync::Mutex<Option<(PathBuf, crate::pipeline::HeadStart)>>>);
 
 impl StackHandoff {
-    fn put(&self, capture: &Path, store: Option<bands::BandStore>) {
+    fn put(&self, capture: &Path, start: crate::pipeline::HeadStart) {
         let mut slot = self
             .0
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
-        *slot = store.map(|s| (capture.to_path_buf(), s));
+        *slot = Some((capture.to_path_buf(), start));
     }
 
-    /// The store of `capture`, if the capture job left one.
-    pub fn take(&self, capture: &Path) -> Option<bands::BandStore> {
+    /// The head start of `capture`, if the capture job left one (else none).
+    pub fn take(&self, capture: &Path) -> crate::pipeline::HeadStart {
         let mut slot = self
             .0
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         match slot.take() {
-            Some((c, s)) if c == capture => Some(s),
-            _ => None,
+            Some((c, s)) if c == capture => s,
+            _ => crate::pipeline::HeadStart::default(),
         }
     }
 }
 
 /// Full resolution: the pipeline on the capture folder, into `results`,
-/// from the frames decoded during the capture when they are there.
+/// from what the capture worked out (the frames decoded during the capture,
+/// the first maps' near-light heights) when it is there.
 pub fn process<S: EventSink + Clone + Sync + 'static>(
     capture: &Path,
     results: &Path,
-    stack: Option<bands::BandStore>,
+    start: crate::pipeline::HeadStart,
     tx: &S,
 ) {
     let progress_tx = tx.clone();
@@ -856,17 +866,15 @@ pub fn process<S: EventSink + Clone + Sync + 'static>(
         progress: Some(Arc::new(hook)),
         ..Default::default()
     };
-    if let Err(e) = crate::pipeline::run_with_stack(&options, stack) {
-        return failed(tx, e.to_string(), None);
-    }
-    match Maps::load(results) {
-        Ok(m) => {
+    match crate::pipeline::run_with_head_start(&options, start) {
+        // The maps the run wrote, as it solved them: not read back.
+        Ok(outcome) => {
             tx.send_event(JobEvent::Processed {
-                maps: Arc::new(m),
+                maps: Arc::new(Maps::from_result(outcome.result)),
                 results: results.to_path_buf(),
             });
         }
-        Err(e) => failed(tx, e, None),
+        Err(e) => failed(tx, e.to_string(), None),
     }
 }
 

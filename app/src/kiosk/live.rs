@@ -81,6 +81,19 @@ impl Maps {
 }
 
 impl Maps {
+    /// The final maps of a solve (those `process` writes into its result folder).
+    #[must_use]
+    pub fn from_result(result: wedgelight_processing::ps::PsResult) -> Self {
+        Self {
+            width: result.width,
+            height: result.height,
+            normals: result.normals,
+            albedo: result.albedo,
+            full_resolution: true,
+            kind: MapsKind::Final,
+        }
+    }
+
     /// The quick preview of full-resolution maps: box-filtered to within
     /// [`PREVIEW_PIXELS`] (undefined pixels left out, normals renormalised).
     #[must_use]
@@ -406,16 +419,37 @@ impl OnlineFeed {
     }
 
     fn refresh_heights(&mut self) {
-        let (Some(solver), Some(near)) = (&mut self.solver, &self.near) else {
+        let Some(solver) = &self.solver else {
             return;
         };
         let maps = solver.maps();
-        let mm = near.mm_per_px(maps.width);
-        // On the reduced grid of `process`'s near passes: smooth, and cheap.
-        let grid = crate::pipeline::near::Grid::new(maps.width, maps.height);
-        if let Ok(h) = grid.heights_mm(&maps.normals, mm) {
+        if let (Some(h), Some(solver)) = (
+            self.heights_of(&maps.normals, maps.width, maps.height),
+            &mut self.solver,
+        ) {
             let _ = solver.set_heights_mm(Some(h));
         }
+    }
+
+    /// Under near lights, the surface's heights in mm integrated from
+    /// `normals` (`width` x `height`), on the reduced grid of `process`'s
+    /// near passes: smooth, and cheap. `None` under distant lights.
+    fn heights_of(&self, normals: &[[f32; 3]], width: usize, height: usize) -> Option<Vec<f32>> {
+        let near = self.near.as_ref()?;
+        let mm = near.mm_per_px(width);
+        let grid = crate::pipeline::near::Grid::new(width, height);
+        grid.heights_mm(normals, mm).ok()
+    }
+
+    /// The heights of the first maps, for the final solve (`process`'s
+    /// reduced near passes then need not find them): `None` under distant
+    /// lights, or when the frames could not be solved online.
+    #[must_use]
+    pub fn heights_mm(&self, maps: &Maps) -> Option<Vec<f32>> {
+        if self.stopped || self.solver.is_none() {
+            return None;
+        }
+        self.heights_of(&maps.normals, maps.width, maps.height)
     }
 
     /// Frames in the sums.

@@ -38,9 +38,20 @@ pub(crate) struct CaptureInput {
     pub(crate) geometry: Option<NearGeometry>,
 }
 
+/// Whether the frame files are hashed against the manifest before use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum FrameCheck {
+    /// Every usable frame's SHA-256 against the manifest's.
+    Hash,
+    /// Sizes only: the caller hands over the samples, decoded as the
+    /// capture saved each frame, so the files are not read at all.
+    SizesOnly,
+}
+
 /// A capture folder through its manifest: complete, each usable frame
-/// present at its recorded size (the PNG decoder checks the rest).
-fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
+/// present at its recorded size (the PNG decoder checks the rest), and
+/// with `check`, each frame hashed.
+fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, CliError> {
     let manifest = Manifest::read(dir)?;
     let (ok, dark, faulty, pending) = manifest.counts();
     if manifest.state != CaptureState::Complete || pending > 0 {
@@ -70,7 +81,9 @@ fn read_capture_folder(dir: &Path) -> Result<Input, CliError> {
             )));
         }
     }
-    verify_frames(dir, &manifest)?;
+    if check == FrameCheck::Hash {
+        verify_frames(dir, &manifest)?;
+    }
     let excluded = manifest
         .frames
         .iter()
@@ -245,9 +258,9 @@ pub(crate) fn frames_transfer(
     }
 }
 
-pub(crate) fn resolve_input(input: &Path) -> Result<Input, CliError> {
+pub(crate) fn resolve_input(input: &Path, check: FrameCheck) -> Result<Input, CliError> {
     if input.is_dir() && Manifest::exists_in(input) {
-        return read_capture_folder(input);
+        return read_capture_folder(input, check);
     }
     let lp_path = resolve_lp(input, "input")?;
     let lights = LightFile::read(&lp_path)?;

@@ -161,24 +161,42 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
 
 /// Runs the whole pipeline; outputs appear only when all are complete.
 pub fn run(opts: &Options) -> Result<Outcome, CliError> {
-    run_with_stack(opts, None)
+    run_with_head_start(opts, HeadStart::default())
 }
 
-/// [`run`], with the frames already decoded into a band store (the kiosk
-/// fills one during the capture): nothing is read back from disk when the
-/// store holds every image of the input, in their files' names. Otherwise
-/// the store is dropped and the images are decoded as usual.
-pub fn run_with_stack(
-    opts: &Options,
-    preloaded: Option<bands::BandStore>,
-) -> Result<Outcome, CliError> {
+/// What a caller worked out before the run: the kiosk, during its capture.
+#[derive(Debug, Default)]
+pub struct HeadStart {
+    /// The frames, decoded into a band store as the capture saved them:
+    /// nothing is read back from disk (nor hashed again) when the store
+    /// holds every image of the input, in their files' names. Otherwise the
+    /// store is dropped and the images are decoded and checked as usual.
+    pub stack: Option<bands::BandStore>,
+    /// Under near lights, the surface's heights in mm (one per pixel, row
+    /// major), integrated from normals the caller already has (the kiosk's
+    /// online solve): the reduced passes that would find them are skipped.
+    /// Ignored under distant lights or at another size.
+    pub heights_mm: Option<Vec<f32>>,
+}
+
+/// [`run`], with a [`HeadStart`].
+pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, CliError> {
+    let HeadStart {
+        stack: preloaded,
+        heights_mm: given_heights,
+    } = start;
     let t_start = Instant::now();
     check_ptm_flags(opts)?;
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
     let host = opts.plugins.host();
     let plugins = Plugins::find(opts, &host)?;
     check_calibration_flags(opts)?;
-    let mut input = Inputs::read(opts)?;
+    let check = if preloaded.is_some() {
+        input::FrameCheck::SizesOnly
+    } else {
+        input::FrameCheck::Hash
+    };
+    let mut input = Inputs::read(opts, check)?;
     // Check the destination before the long part, not after it.
     let guard = crate::outputs::Guard {
         names: write::planned_names(opts),
@@ -259,9 +277,12 @@ pub fn run_with_stack(
     // Near lights: the surface's height changes each LED's direction and
     // distance. Found by reduced passes first; the one full-resolution pass
     // (with the fits) then solves at those heights.
-    let settled = (lit.near.as_ref())
-        .map(|(g, from)| settle_near(&pass, g, from, &progress))
-        .transpose()?;
+    let pixels = decoded.info.width * decoded.info.height;
+    let settled = match (lit.near.as_ref(), given_heights) {
+        (Some((g, from)), Some(h)) if h.len() == pixels => Some(Settled::given(h, g, from)),
+        (Some((g, from)), _) => Some(settle_near(&pass, g, from, &progress)?),
+        (None, _) => None,
+    };
     let (result, fits) = solve::run(
         &pass,
         &fit_request,
@@ -512,12 +533,12 @@ struct Inputs {
 }
 
 impl Inputs {
-    fn read(opts: &Options) -> Result<Self, CliError> {
+    fn read(opts: &Options, check: input::FrameCheck) -> Result<Self, CliError> {
         let input::Input {
             path: lp_path,
             lights,
             capture,
-        } = input::resolve_input(&opts.input)?;
+        } = input::resolve_input(&opts.input, check)?;
         // Directions that cannot give a normal are refused before anything is solved.
         lights.check_spread().map_err(|mut e| {
             e.path = Some(lp_path.clone());
@@ -830,24 +851,48 @@ impl Decoded {
     }
 }
 
+/// What the report says of heights brought by the caller.
+const HEIGHTS_GIVEN: &str = "integrated from the online solve's normals during the capture";
+
 /// Under near lights, what the reduced passes found: the heights for the
 /// full-resolution pass, the model so far, and the last reduced normals.
 struct Settled {
     heights_mm: Vec<f32>,
     model: LightModel,
-    /// The grid's normals of the last reduced pass.
+    /// The grid's normals of the last reduced pass (empty: no reduced pass).
     normals: Vec<[f32; 3]>,
     grid: near::Grid,
 }
 
 impl Settled {
+    /// Heights the caller brought ([`HeadStart::heights_mm`]): no reduced pass.
+    fn given(heights_mm: Vec<f32>, geometry: &NearGeometry, from: &str) -> Self {
+        Self {
+            heights_mm,
+            model: LightModel {
+                model: "near".to_owned(),
+                source: Some(from.to_owned()),
+                image_width_mm: Some(geometry.image_width_mm),
+                passes: 0,
+                reduced_passes: 0,
+                reduced_stride: 0,
+                normal_change_deg: Vec::new(),
+                heights_from: Some(HEIGHTS_GIVEN.to_owned()),
+            },
+            normals: Vec::new(),
+            grid: near::Grid::new(1, 1),
+        }
+    }
+
     /// The model once the full-resolution pass has solved `result`: one
     /// pass more, and how far it moved the grid's normals.
     fn finish(mut self, result: &PsResult) -> LightModel {
-        let on_grid = self.grid.sample(&result.normals, [f32::NAN; 3]);
-        let change = near::mean_change_deg(&self.normals, &on_grid);
         self.model.passes += 1;
-        self.model.normal_change_deg.push(change);
+        if !self.normals.is_empty() {
+            let on_grid = self.grid.sample(&result.normals, [f32::NAN; 3]);
+            let change = near::mean_change_deg(&self.normals, &on_grid);
+            self.model.normal_change_deg.push(change);
+        }
         self.model
     }
 }
@@ -881,6 +926,7 @@ fn settle_near(
         reduced_passes: 0,
         reduced_stride: grid.stride,
         normal_change_deg: Vec::new(),
+        heights_from: None,
     };
     let mm = geometry.mm_per_px(info.width);
     let (mut heights, mut last): (Option<Vec<f32>>, Option<Vec<[f32; 3]>>) = (None, None);

@@ -337,7 +337,8 @@ impl GridStack {
         let len = (grid.cols * grid.rows).div_ceil(TILE_PIXELS) * TILE_PIXELS * per;
         let (xs, ys) = (grid.xs(), grid.ys());
         let mut out: Option<Self> = None;
-        source.for_each_band(|_, rows, band| -> Result<(), CliError> {
+        // Only the grid's rows are read from a band store.
+        source.for_each_band_rows(&ys, |held, band| -> Result<(), CliError> {
             let view = band.view();
             let st = out.get_or_insert_with(|| Self {
                 grid,
@@ -351,9 +352,13 @@ impl GridStack {
                 saturation_level: view.saturation_level(),
                 table: view.table().cloned(),
             });
-            for (k, &y) in ys.iter().enumerate().filter(|(_, y)| rows.contains(y)) {
+            for (k, &y) in ys.iter().enumerate() {
+                // Where the band holds image row `y`, if it does.
+                let Ok(r) = held.binary_search(&y) else {
+                    continue;
+                };
                 for (i, &x) in xs.iter().enumerate() {
-                    let src = ((y - rows.start) * grid.width + x) * per..;
+                    let src = (r * grid.width + x) * per..;
                     let dst = (k * grid.cols + i) * per..;
                     match (view.samples(), &mut st.samples) {
                         (Samples::U8(s), GridSamples::U8(d)) => {

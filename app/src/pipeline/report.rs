@@ -166,6 +166,10 @@ pub struct LightModel {
     /// Mean change of the normals made by each pass after the first,
     /// degrees, over the reduced passes' pixels.
     pub normal_change_deg: Vec<f64>,
+    /// Near lights: where the full-resolution pass's heights came from when
+    /// no reduced pass found them (the kiosk's online solve).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heights_from: Option<String>,
 }
 
 impl LightModel {
@@ -179,6 +183,7 @@ impl LightModel {
             reduced_passes: 0,
             reduced_stride: 1,
             normal_change_deg: Vec::new(),
+            heights_from: None,
         }
     }
 }
