@@ -864,6 +864,53 @@ mod tests {
     }
 
     #[test]
+    fn a_sparse_read_holds_exactly_the_wanted_rows_of_every_band() {
+        let dir = tempfile::tempdir().unwrap();
+        let paths = frames(dir.path(), 5, 37, 11);
+        let whole = ImageStack::load(&paths, &Progress::none()).unwrap();
+        let info = stack::probe(&paths[0]).unwrap();
+        let banded = load(
+            &paths,
+            Layout::Banded(BandPlan::new(info, 5, 3)),
+            dir.path(),
+            &Decoding::as_stored(),
+            &Progress::none(),
+        )
+        .unwrap();
+        // Rows 2, 3 share band 0, band 1 (rows 3..6) has 3 and 5 only,
+        // band 2 none, band 3 the last row.
+        let wanted = [1usize, 2, 3, 5, 10];
+        for source in [banded, Source::Memory(whole.clone())] {
+            let mut seen = Vec::new();
+            source
+                .for_each_band_rows(&wanted, |held, band| -> Result<(), BandError> {
+                    assert_eq!(band.height(), held.len());
+                    for (k, &y) in held.iter().enumerate() {
+                        for x in 0..37 {
+                            for j in 0..5 {
+                                for c in 0..3 {
+                                    assert_eq!(
+                                        band.sample(k * 37 + x, j, c),
+                                        whole.sample(y * 37 + x, j, c)
+                                    );
+                                }
+                            }
+                        }
+                    }
+                    seen.extend_from_slice(held);
+                    Ok(())
+                })
+                .unwrap();
+            match source {
+                // Only the wanted rows were read.
+                Source::Banded(_) => assert_eq!(seen, wanted),
+                // Other sources hand over every row, in order.
+                _ => assert_eq!(seen, (0..11).collect::<Vec<_>>()),
+            }
+        }
+    }
+
+    #[test]
     fn a_store_filled_frame_by_frame_selects_the_frames_of_a_light_file() {
         let dir = tempfile::tempdir().unwrap();
         let paths = frames(dir.path(), 6, 20, 9);
