@@ -715,19 +715,20 @@ impl Source {
                 .filter(|y| rows.contains(y))
                 .collect()
         };
-        let read = |b: usize| {
+        // A band without a wanted row is not read at all.
+        let read = |b: usize| -> Result<Option<(Vec<usize>, ImageStack)>, BandError> {
             let k = keep(b);
-            store.band_rows(b, Some(&k)).map(|s| (k, s))
+            if k.is_empty() {
+                return Ok(None);
+            }
+            store.band_rows(b, Some(&k)).map(|s| Some((k, s)))
         };
         let mut current = read(0).map_err(E::from)?;
         for b in 0..n {
             let (done, next) = rayon::join(
-                || {
-                    if current.0.is_empty() {
-                        Ok(())
-                    } else {
-                        f(&current.0, &current.1)
-                    }
+                || match &current {
+                    Some((held, band)) => f(held, band),
+                    None => Ok(()),
                 },
                 || (b + 1 < n).then(|| read(b + 1)),
             );
