@@ -788,3 +788,80 @@ fn batch_keeps_the_users_files_beside_its_own_in_results() {
     note.intact();
     draft.intact();
 }
+
+/// The frames of a capture folder decoded into a band store, as the kiosk
+/// fills one during the capture.
+fn band_store_of(paths: &[PathBuf], scratch: &Path) -> wedgelight_processing::bands::BandStore {
+    use wedgelight_processing::bands::{self, BandPlan, Layout, Source};
+    let info = wedgelight_processing::stack::probe(&paths[0]).unwrap();
+    let source = bands::load(
+        paths,
+        Layout::Banded(BandPlan::new(info, paths.len(), 8)),
+        scratch,
+        &wedgelight_processing::transfer::Decoding::as_stored(),
+        &wedgelight_processing::Progress::none(),
+    )
+    .unwrap();
+    match source {
+        Source::Banded(store) => store,
+        _ => panic!("not a band store"),
+    }
+}
+
+#[test]
+fn a_head_start_skips_the_hash_only_when_its_store_is_used() {
+    use wedgelight::pipeline::{run_with_head_start, HeadStart, Options};
+    let dir = tempfile::tempdir().unwrap();
+    let capture = capture_folder(dir.path());
+    let frames = wedgelight_processing::lp::LightFile::read(&capture.join("capture.lp"))
+        .unwrap()
+        .images();
+    let scratch = dir.path().join("scratch");
+    std::fs::create_dir_all(&scratch).unwrap();
+    // The kiosk's store, filled as the frames were saved; then a frame changes.
+    let own = band_store_of(&frames, &scratch);
+    same_size_other_png(&capture.join("led_007.png"));
+    let options = |out: &str| Options {
+        input: capture.clone(),
+        out: dir.path().join(out),
+        quiet: true,
+        ..Default::default()
+    };
+    // Its own store: the files are not read, so not hashed either.
+    let outcome = run_with_head_start(
+        &options("preloaded"),
+        HeadStart {
+            stack: Some(own),
+            heights_mm: None,
+        },
+    )
+    .expect("processed from the store");
+    assert!(outcome.report.memory.frames_preloaded);
+    // A store of other frames is dropped and the files decoded: hashed first.
+    let others = dir.path().join("others");
+    std::fs::create_dir_all(&others).unwrap();
+    let other_frames: Vec<PathBuf> = (0..3)
+        .map(|j| {
+            let p = others.join(format!("o{j}.png"));
+            image::RgbImage::from_pixel(20, 10, image::Rgb([j as u8 * 40, 9, 9]))
+                .save(&p)
+                .unwrap();
+            p
+        })
+        .collect();
+    let foreign = band_store_of(&other_frames, &scratch);
+    let e = run_with_head_start(
+        &options("fallback"),
+        HeadStart {
+            stack: Some(foreign),
+            heights_mm: None,
+        },
+    )
+    .expect_err("a changed frame is refused");
+    assert!(
+        e.to_string()
+            .contains("led_007.png does not match the SHA-256"),
+        "{e}"
+    );
+    assert!(!dir.path().join("fallback").join("report.json").exists());
+}

@@ -121,6 +121,12 @@ fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, CliError>
     })
 }
 
+/// The frames of capture folder `dir` hashed against its manifest (see
+/// [`verify_frames`]), for a run that skipped it at first ([`FrameCheck::SizesOnly`]).
+pub(crate) fn verify_capture_frames(dir: &Path) -> Result<(), CliError> {
+    verify_frames(dir, &Manifest::read(dir)?)
+}
+
 /// Each usable frame's SHA-256 against the manifest's, on all cores, so
 /// that a frame changed since the capture is named before any is used.
 /// Reading ahead of the decoder costs little: it fills the page cache

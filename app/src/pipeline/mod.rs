@@ -245,6 +245,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         input: &input,
         lit: &lit,
         scratch_dir: &scratch_dir,
+        check,
     };
     let decoded = decode.run(preloaded, &mut warnings, &progress)?;
     timings.decode_s = t_decode.elapsed().as_secs_f64();
@@ -624,6 +625,9 @@ struct DecodeRequest<'a> {
     input: &'a Inputs,
     lit: &'a Lit,
     scratch_dir: &'a Path,
+    /// How the capture folder's frames were checked: unhashed frames (a
+    /// preloaded store was offered) are hashed after all if they are decoded.
+    check: input::FrameCheck,
 }
 
 /// The frames decoded: each one's transfer undone, in memory or into bands
@@ -725,6 +729,11 @@ impl DecodeRequest<'_> {
                 true,
             ),
             None => {
+                // The store could not be used: the files are read after all,
+                // so they are hashed first as for any capture folder.
+                if self.check == input::FrameCheck::SizesOnly && self.input.capture.is_some() {
+                    input::verify_capture_frames(&opts.input)?;
+                }
                 let budget = self.budget(limit_bytes);
                 let layout =
                     bands::plan(&info, paths.len(), &budget, rayon::current_num_threads())?;
