@@ -878,8 +878,8 @@ mod tests {
             &Progress::none(),
         )
         .unwrap();
-        // Rows 2, 3 share band 0, band 1 (rows 3..6) has 3 and 5 only,
-        // band 2 none, band 3 the last row.
+        // Bands of 3 rows: band 0 holds 1 and 2, band 1 (rows 3..6) 3 and
+        // 5, band 2 none (not read at all), band 3 the next-to-last row.
         let wanted = [1usize, 2, 3, 5, 10];
         for source in [banded, Source::Memory(whole.clone())] {
             let mut seen = Vec::new();
