@@ -29,9 +29,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use rayon::prelude::*;
 
 use crate::progress::Progress;
-use crate::stack::{
-    self, Builder, Decoded, ImageInfo, ImageStack, Planar, SampleDepth, StackError,
-};
+use crate::stack::{self, Builder, Decoded, ImageInfo, ImageStack, Planar, StackError};
 use crate::transfer::Decoding;
 
 /// The most samples a band holds by default: larger bands are no faster
@@ -276,25 +274,6 @@ fn to_bytes(p: &Planar, range: Range<usize>, out: &mut Vec<u8>) {
     }
 }
 
-fn from_bytes(depth: SampleDepth, bytes: Vec<u8>) -> Planar {
-    match depth {
-        // Already the samples: no copy.
-        SampleDepth::U8 => Planar::U8(bytes),
-        SampleDepth::U16 => Planar::U16(
-            bytes
-                .chunks_exact(2)
-                .map(|b| u16::from_ne_bytes([b[0], b[1]]))
-                .collect(),
-        ),
-        SampleDepth::F32 => Planar::F32(
-            bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ),
-    }
-}
-
 /// Lights read back per scatter pass: each pass writes every tile of the
 /// band, so fewer passes move less memory; the planar buffers are then a
 /// quarter of a band at 256 lights.
@@ -412,6 +391,19 @@ impl BandStore {
     /// only those rows are read, which is what makes a sparse look at the
     /// stack (the near-light grid) cheap.
     pub fn band_rows(&self, b: usize, keep: Option<&[usize]>) -> Result<ImageStack, BandError> {
+        self.band_rows_into(b, keep, None)
+    }
+
+    /// [`BandStore::band_rows`], into `spare`'s memory where it is a band of
+    /// the same shape (the one solved two bands ago): no fresh allocation
+    /// to fault in, and each light's run is scattered straight from the
+    /// bytes read, without a typed copy of it first.
+    fn band_rows_into(
+        &self,
+        b: usize,
+        keep: Option<&[usize]>,
+        spare: Option<ImageStack>,
+    ) -> Result<ImageStack, BandError> {
         let plan = &self.plan;
         let rows = plan.rows(b);
         let band_info = ImageInfo {
@@ -423,26 +415,26 @@ impl BandStore {
             ..plan.info
         };
         let chunk = band_info.image_bytes();
-        let row_bytes = chunk / rows.len().max(1) as u64;
+        let row_bytes = (chunk / rows.len().max(1) as u64) as usize;
+        let run_bytes = row_bytes * info.height;
         let count = self.selection.len();
-        let mut builder = Builder::with_shape(&info, count)?.with_fixed_saturation();
+        let mut builder = Builder::with_shape_reusing(&info, count, spare)?.with_fixed_saturation();
         let read_err = |e: std::io::Error| BandError::ScratchRead(self.path.clone(), e.to_string());
+        // One batch of runs, reused for every batch of this band.
+        let mut runs: Vec<Vec<u8>> = Vec::new();
         let mut first = 0;
         while first < count {
             let end = (first + READ_LIGHTS).min(count);
-            let batch: Vec<(PathBuf, Decoded)> = self.selection[first..end]
-                .par_iter()
-                .map(|&j| {
+            runs.resize_with(end - first, Vec::new);
+            runs.par_iter_mut()
+                .zip(&self.selection[first..end])
+                .try_for_each(|(run, &j)| -> Result<(), BandError> {
+                    run.resize(run_bytes, 0);
                     let at = self.offsets[b] + j as u64 * chunk;
-                    let bytes = match keep {
-                        None => {
-                            let mut bytes = vec![0u8; chunk as usize];
-                            self.file.read_exact_at(&mut bytes, at).map_err(read_err)?;
-                            bytes
-                        }
+                    match keep {
+                        None => self.file.read_exact_at(run, at).map_err(read_err),
                         Some(keep) => {
-                            let mut bytes = vec![0u8; (row_bytes as usize) * keep.len()];
-                            for (dst, &y) in bytes.chunks_exact_mut(row_bytes as usize).zip(keep) {
+                            for (dst, &y) in run.chunks_exact_mut(row_bytes).zip(keep) {
                                 let y = y.checked_sub(rows.start).filter(|y| *y < rows.len());
                                 let Some(y) = y else {
                                     return Err(BandError::ScratchRead(
@@ -451,29 +443,53 @@ impl BandStore {
                                     ));
                                 };
                                 self.file
-                                    .read_exact_at(dst, at + y as u64 * row_bytes)
+                                    .read_exact_at(dst, at + (y * row_bytes) as u64)
                                     .map_err(read_err)?;
                             }
-                            bytes
+                            Ok(())
                         }
-                    };
-                    Ok((
-                        self.path.clone(),
-                        Decoded {
-                            width: info.width,
-                            height: info.height,
-                            channels: info.channels,
-                            pixels: from_bytes(info.depth, bytes),
-                        },
-                    ))
-                })
-                .collect::<Result<_, BandError>>()?;
-            builder.insert_batch(first, batch)?;
+                    }
+                })?;
+            let views: Vec<&[u8]> = runs.iter().map(Vec::as_slice).collect();
+            builder
+                .insert_runs(first, &views)
+                .map_err(|e| BandError::ScratchRead(self.path.clone(), e.to_string()))?;
             first = end;
         }
         Ok(builder
             .with_table(self.table.clone())
             .finish_with_saturation(self.saturation))
+    }
+
+    /// Runs `f` on `read(b)` for every band in order, reading the next band
+    /// while `f` works on this one, into the memory of the band before (two
+    /// bands are held at once: the one solved and the one read).
+    fn prefetched<E: From<BandError> + Send, T: Send + Sync>(
+        &self,
+        read: impl Fn(usize, Option<ImageStack>) -> Result<Option<(T, ImageStack)>, BandError> + Sync,
+        mut f: impl FnMut(usize, &T, &ImageStack) -> Result<(), E> + Send,
+    ) -> Result<(), E> {
+        let n = self.plan.band_count();
+        let mut current = read(0, None).map_err(E::from)?;
+        let mut spare = None;
+        for b in 0..n {
+            let (done, next) = rayon::join(
+                || match &current {
+                    Some((held, band)) => f(b, held, band),
+                    None => Ok(()),
+                },
+                || (b + 1 < n).then(|| read(b + 1, spare.take())),
+            );
+            done?;
+            match next {
+                Some(next) => {
+                    let next = next.map_err(E::from)?;
+                    spare = std::mem::replace(&mut current, next).map(|(_, band)| band);
+                }
+                None => break,
+            }
+        }
+        Ok(())
     }
 }
 
@@ -706,7 +722,6 @@ impl Source {
                 f(&held, band)
             });
         };
-        let n = store.plan.band_count();
         let keep = |b: usize| -> Vec<usize> {
             let rows = store.plan.rows(b);
             wanted
@@ -716,29 +731,16 @@ impl Source {
                 .collect()
         };
         // A band without a wanted row is not read at all.
-        let read = |b: usize| -> Result<Option<(Vec<usize>, ImageStack)>, BandError> {
+        let read = |b: usize, spare| {
             let k = keep(b);
             if k.is_empty() {
                 return Ok(None);
             }
-            store.band_rows(b, Some(&k)).map(|s| Some((k, s)))
+            store
+                .band_rows_into(b, Some(&k), spare)
+                .map(|s| Some((k, s)))
         };
-        let mut current = read(0).map_err(E::from)?;
-        for b in 0..n {
-            let (done, next) = rayon::join(
-                || match &current {
-                    Some((held, band)) => f(held, band),
-                    None => Ok(()),
-                },
-                || (b + 1 < n).then(|| read(b + 1)),
-            );
-            done?;
-            match next {
-                Some(next) => current = next.map_err(E::from)?,
-                None => break,
-            }
-        }
-        Ok(())
+        store.prefetched(read, |_, held: &Vec<usize>, band| f(held, band))
     }
 
     /// Runs `f(band_index, rows, stack_of_those_rows)` over every band in
@@ -751,22 +753,10 @@ impl Source {
         match self {
             Self::Memory(s) => f(0, 0..s.height(), s),
             Self::Streamed(s) => s.for_each_band(f),
-            Self::Banded(store) => {
-                let n = store.plan.band_count();
-                let mut current = store.band(0).map_err(E::from)?;
-                for b in 0..n {
-                    let (done, next) = rayon::join(
-                        || f(b, store.plan.rows(b), &current),
-                        || (b + 1 < n).then(|| store.band(b + 1)),
-                    );
-                    done?;
-                    match next {
-                        Some(next) => current = next.map_err(E::from)?,
-                        None => break,
-                    }
-                }
-                Ok(())
-            }
+            Self::Banded(store) => store.prefetched(
+                |b, spare| store.band_rows_into(b, None, spare).map(|s| Some(((), s))),
+                |b, (), band| f(b, store.plan.rows(b), band),
+            ),
         }
     }
 }
@@ -796,6 +786,7 @@ pub fn load(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::stack::SampleDepth;
     use image::{ImageBuffer, Rgb};
 
     fn frames(dir: &Path, n: usize, w: u32, h: u32) -> Vec<PathBuf> {

@@ -351,6 +351,9 @@ pub enum StackError {
     RawUnsupported(PathBuf, String),
     #[error("the stack would need {:.1} GiB of memory{}", *.0 as f64 / 1073741824.0, .1.map_or(String::new(), |t| format!(", but this machine has {:.1} GiB", t as f64 / 1073741824.0)))]
     TooLarge(u128, Option<u64>),
+    /// Only from a band store's own reads, which name the scratch file.
+    #[error("a run of stored samples holds {found} bytes where the band has {expected}")]
+    RunLength { found: usize, expected: usize },
     #[error("cancelled")]
     Cancelled,
 }
@@ -1400,6 +1403,41 @@ impl Builder {
         })
     }
 
+    /// [`Builder::with_shape`], filling `spare`'s samples again where it has
+    /// exactly that shape: a band store reads band after band of one shape,
+    /// and a fresh zeroed allocation for each costs a page fault per 4 KiB.
+    /// Every sample inside the image is overwritten; the tiles' padding past
+    /// the last pixel is never written, so it stays the zero it started as.
+    pub(crate) fn with_shape_reusing(
+        info: &ImageInfo,
+        count: usize,
+        spare: Option<ImageStack>,
+    ) -> Result<Self, StackError> {
+        match spare {
+            Some(s)
+                if s.width == info.width
+                    && s.height == info.height
+                    && s.channels == info.channels
+                    && s.depth == info.depth
+                    && s.count == count =>
+            {
+                Ok(Self {
+                    width: s.width,
+                    height: s.height,
+                    channels: s.channels,
+                    count,
+                    depth: s.depth,
+                    data: s.data,
+                    max_sample: f32::NEG_INFINITY,
+                    samples_at_max: 0,
+                    table: None,
+                    scan_levels: true,
+                })
+            }
+            _ => Self::with_shape(info, count),
+        }
+    }
+
     /// The 8-bit codes are read through `table` (8-bit builders only).
     pub(crate) fn with_table(mut self, table: Option<CodeTable>) -> Self {
         self.table = table.filter(|_| self.depth == SampleDepth::U8);
@@ -1483,6 +1521,62 @@ impl Builder {
             StackData::U8(v) => scatter!(v, U8),
             StackData::U16(v) => scatter!(v, U16),
             StackData::F32(v) => scatter!(v, F32),
+        }
+        Ok(())
+    }
+
+    /// Scatters images `first..first + runs.len()` into the tiles, each given
+    /// as its samples' native-endian bytes (a band store's runs): read in
+    /// place, without first copying them into typed samples. The levels are
+    /// not scanned (a band takes its store's level).
+    pub(crate) fn insert_runs(&mut self, first: usize, runs: &[&[u8]]) -> Result<(), StackError> {
+        let ch = self.channels;
+        let pixels = self.width * self.height;
+        let bytes = self.depth.bytes();
+        let expected = pixels * ch * bytes;
+        if let Some(bad) = runs.iter().find(|r| r.len() != expected) {
+            return Err(StackError::RunLength {
+                found: bad.len(),
+                expected,
+            });
+        }
+        let count = self.count;
+        let tile_len = TILE_PIXELS * count * ch;
+        let pixel_len = count * ch;
+        macro_rules! scatter {
+            ($dst:expr, $t:ty) => {{
+                const B: usize = std::mem::size_of::<$t>();
+                let read = |b: &[u8]| <$t>::from_ne_bytes(b.try_into().unwrap_or([0; B]));
+                $dst.par_chunks_mut(tile_len)
+                    .enumerate()
+                    .for_each(|(t, tile)| {
+                        let p0 = t * TILE_PIXELS;
+                        let n = (pixels - p0).min(TILE_PIXELS);
+                        let span = p0 * ch * B..(p0 + n) * ch * B;
+                        for (j, run) in runs.iter().enumerate() {
+                            let src = &run[span.clone()];
+                            let off = (first + j) * ch;
+                            let blocks = tile.chunks_exact_mut(pixel_len);
+                            if ch == 3 {
+                                for (block, s) in blocks.zip(src.chunks_exact(3 * B)) {
+                                    let d = &mut block[off..off + 3];
+                                    d[0] = read(&s[..B]);
+                                    d[1] = read(&s[B..2 * B]);
+                                    d[2] = read(&s[2 * B..]);
+                                }
+                            } else {
+                                for (block, s) in blocks.zip(src.chunks_exact(B)) {
+                                    block[off] = read(s);
+                                }
+                            }
+                        }
+                    });
+            }};
+        }
+        match &mut self.data {
+            StackData::U8(v) => scatter!(v, u8),
+            StackData::U16(v) => scatter!(v, u16),
+            StackData::F32(v) => scatter!(v, f32),
         }
         Ok(())
     }
