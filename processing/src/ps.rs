@@ -1221,10 +1221,15 @@ impl Ctx<'_> {
             return None;
         }
         let floor = opt.shadow_fraction * level;
-        for (u, g) in s.usable.iter_mut().zip(&s.g) {
-            if *g <= floor {
-                *u = 0.0;
-            }
+        // In lanes: the scalar loop with its branch was 2 % of the solve.
+        for (u, g) in s
+            .usable
+            .chunks_exact_mut(LANES)
+            .zip(s.g.chunks_exact(LANES))
+        {
+            Lanes::load(u)
+                .zip(Lanes::load(g), |u, g| if g <= floor { 0.0 } else { u })
+                .store(u);
         }
         s.w.copy_from_slice(&s.usable);
         let mut ne = self.accumulate(s, d);
