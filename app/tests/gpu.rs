@@ -1,6 +1,7 @@
 //! The GPU renderer matches the CPU reference within 1/255 per channel, on
 //! whatever adapter this machine has (CI: Mesa's lavapipe); without one the
-//! test says why and passes.
+//! test says why and passes, unless `WEDGELIGHT_REQUIRE_GPU=1` (CI sets it
+//! where lavapipe is installed), which makes a missing adapter a failure.
 
 use wedgelight::gpu::GpuRelighter;
 use wedgelight_processing::relight::{self, Light, LightSetup, Style, StyleOptions};
@@ -11,6 +12,10 @@ fn gpu_matches_cpu_within_one_level() {
     let gpu = match GpuRelighter::new() {
         Ok(g) => g,
         Err(why) => {
+            assert!(
+                std::env::var("WEDGELIGHT_REQUIRE_GPU").as_deref() != Ok("1"),
+                "WEDGELIGHT_REQUIRE_GPU=1 but {why}"
+            );
             eprintln!("SKIPPED: GPU renderer not tested: {why}");
             return;
         }

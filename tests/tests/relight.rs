@@ -242,6 +242,12 @@ fn bad_relight_input_is_one_sentence() {
 #[test]
 fn relight_on_the_gpu_matches_the_cpu_where_an_adapter_exists() {
     if let Err(why) = wedgelight::gpu::GpuRelighter::new() {
+        // CI sets the switch where Mesa's lavapipe is installed: there a
+        // missing adapter is a failure, not a silent pass.
+        assert!(
+            std::env::var("WEDGELIGHT_REQUIRE_GPU").as_deref() != Ok("1"),
+            "WEDGELIGHT_REQUIRE_GPU=1 but {why}"
+        );
         eprintln!("SKIPPED: no GPU adapter here ({why})");
         return;
     }
