@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Screenshots of every kiosk screen for the README, taken under Xvfb: the
+# Screenshots of every kiosk screen for docs/kiosk.md and the README, taken under Xvfb: the
 # kiosk walks itself through the flow on simulated hardware (--tour) and
 # saves each screen as it is reached.
 #

@@ -416,7 +416,7 @@ fn bad_input_is_one_sentence_naming_it() {
     assert_one_sentence_error(&run, "--reverse");
 }
 
-/// Regenerates the README's picture, `docs/fatcross.png`, from six sides of
+/// Regenerates the picture in docs/fatcross.md, `docs/fatcross.png`, from six sides of
 /// simulated tablets processed by the real pipeline:
 /// `cargo test -p wedgelight-tests --test end_to_end fatcross:: -- --ignored`.
 #[test]

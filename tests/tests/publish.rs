@@ -505,7 +505,7 @@ fn serve_keeps_to_its_folder() {
 
 /// A synthetic 24 MP side (6000x4000) is tiled holding a few tile rows, not
 /// the maps: run with `--ignored`, ideally on a release build, for the
-/// numbers in README.md.
+/// numbers in docs/web-edition.md.
 #[test]
 #[ignore = "24 MP: minutes in a debug build"]
 fn a_24_megapixel_side_is_tiled_in_little_memory() {

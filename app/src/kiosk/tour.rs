@@ -1,6 +1,6 @@
 //! `wedgelight kiosk --tour DIR`: the kiosk walks itself through every
-//! screen on simulated hardware and saves a screenshot of each, for the
-//! README (`scripts/screenshots.sh` runs it under Xvfb).
+//! screen on simulated hardware and saves a screenshot of each, for
+//! docs/kiosk.md (`scripts/screenshots.sh` runs it under Xvfb).
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, PoisonError};
