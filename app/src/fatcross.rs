@@ -301,6 +301,36 @@ struct Sidecar<'a> {
 /// The `format` of a fatcross's sidecar.
 const SIDECAR_FORMAT: &str = "wedgelight-fatcross";
 
+impl Footer {
+    /// Draws the museum number at the footer's left and the scale bar, its
+    /// label centred over it, at its right.
+    fn draw(&self, canvas: &mut RgbImage, layout: &fatcross::Layout) {
+        let (cw, ch) = (canvas.width() as usize, canvas.height() as usize);
+        let (f, gap) = (layout.footer, self.gap_px);
+        if let Some(label) = &self.label {
+            draw(canvas, label, f.x, f.y + (f.height - label.height) / 2);
+        }
+        if let Some((len, label)) = &self.bar {
+            let right = f.x + f.width;
+            let x = right - (*len).max(label.width);
+            let bar_x = x + ((*len).max(label.width) - len) / 2;
+            let top = f.y + f.height - (label.height + gap / 2 + self.thickness_px);
+            draw(
+                canvas,
+                label,
+                x + ((*len).max(label.width) - label.width) / 2,
+                top,
+            );
+            let bar_y = top + label.height + gap / 2;
+            for y in bar_y..(bar_y + self.thickness_px).min(ch) {
+                for x in bar_x..(bar_x + len).min(cw) {
+                    canvas.put_pixel(x as u32, y as u32, image::Rgb([255; 3]));
+                }
+            }
+        }
+    }
+}
+
 /// Makes the fatcross; `warn` hears what a user should know (an unknown scale).
 pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outcome, CliError> {
     let ext = req
@@ -427,29 +457,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         };
         fatcross::paste_rgb8(&mut canvas, layout.width, img.as_raw(), &p);
     }
-    let f = layout.footer;
-    if let Some(label) = &footer.label {
-        draw(&mut canvas, label, f.x, f.y + (f.height - label.height) / 2);
-    }
-    if let Some((len, label)) = &footer.bar {
-        let right = f.x + f.width;
-        let x = right - (*len).max(label.width);
-        // The label centred over the bar.
-        let bar_x = x + ((*len).max(label.width) - len) / 2;
-        let top = f.y + f.height - (label.height + gap / 2 + footer.thickness_px);
-        draw(
-            &mut canvas,
-            label,
-            x + ((*len).max(label.width) - label.width) / 2,
-            top,
-        );
-        let bar_y = top + label.height + gap / 2;
-        for y in bar_y..(bar_y + footer.thickness_px).min(ch as usize) {
-            for x in bar_x..(bar_x + len).min(cw as usize) {
-                canvas.put_pixel(x as u32, y as u32, image::Rgb([255; 3]));
-            }
-        }
-    }
+    footer.draw(&mut canvas, &layout);
     // Never a half-written picture, nor one written through a link: a
     // temporary of our own, synced and renamed when complete.
     crate::outputs::write_named(&req.out, &inputs, |p| {

@@ -191,25 +191,7 @@ fn decode_with_pattern(
     limits: &DecodeLimits,
 ) -> Result<(Decoded, Option<CfaPattern>), StackError> {
     header(path, limits)?;
-    let raw = {
-        IN_DECODER.with(|f| f.set(true));
-        let raw = rawler::decode_file(path);
-        IN_DECODER.with(|f| f.set(false));
-        raw
-    }
-    .map_err(|e| match e {
-        rawler::RawlerError::Unsupported {
-            what, make, model, ..
-        } => StackError::RawUnsupported(path.to_path_buf(), unsupported_why(&make, &model, &what)),
-        // rawler's own message on a caught panic asks for a bug report
-        // (to rawler); what the user needs is that this file cannot be read.
-        rawler::RawlerError::DecoderFailed(m) if m.contains("panic") => StackError::Decode(
-            path.to_path_buf(),
-            "the RAW decoder failed on its data: it is damaged, or a variant the decoder does not know"
-                .to_owned(),
-        ),
-        rawler::RawlerError::DecoderFailed(m) => StackError::Decode(path.to_path_buf(), m),
-    })?;
+    let raw = read_raw(path)?;
     let fail = |why: String| StackError::Decode(path.to_path_buf(), why);
     let cpp = raw.cpp.max(1);
     // rawler's width is in pixels; the data hold `cpp` samples a pixel.
@@ -317,39 +299,8 @@ fn decode_with_pattern(
                 (demosaic(&mosaic), Some(pattern))
             })
         }
-        _ if cpp == 3 => {
-            // Linear RGB (a demosaiced DNG): levels only.
-            let (w2, h2) = if half { (w / 2, h / 2) } else { (w, h) };
-            let step = if half { 2 } else { 1 };
-            let mut out = vec![0u16; w2 * h2 * 3];
-            out.par_chunks_mut(w2 * 3).enumerate().for_each(|(y, row)| {
-                for x in 0..w2 {
-                    for c in 0..3 {
-                        let mut acc = 0u32;
-                        let mut clipped = false;
-                        for (dy, dx) in (0..step).flat_map(|a| (0..step).map(move |b| (a, b))) {
-                            let v = scale(x0 + x * step + dx, y0 + y * step + dy, c);
-                            clipped |= v == u16::MAX;
-                            acc += u32::from(v);
-                        }
-                        row[x * 3 + c] = if clipped {
-                            u16::MAX
-                        } else {
-                            (acc / (step * step) as u32) as u16
-                        };
-                    }
-                }
-            });
-            Ok((
-                Decoded {
-                    width: w2,
-                    height: h2,
-                    channels: 3,
-                    pixels: Planar::U16(out),
-                },
-                None,
-            ))
-        }
+        // Linear RGB (a demosaiced DNG): levels only.
+        _ if cpp == 3 => Ok((linear_rgb(&scale, [x0, y0, w, h], half), None)),
         _ if cpp == 1 => {
             // A monochrome sensor.
             let mut out = vec![0u16; w * h];
@@ -372,6 +323,63 @@ fn decode_with_pattern(
             path.to_path_buf(),
             format!("{} samples per pixel", raw.cpp),
         )),
+    }
+}
+
+/// The RAW file decoded by rawler, its errors in one sentence naming it.
+fn read_raw(path: &Path) -> Result<rawler::RawImage, StackError> {
+    IN_DECODER.with(|f| f.set(true));
+    let raw = rawler::decode_file(path);
+    IN_DECODER.with(|f| f.set(false));
+    raw.map_err(|e| match e {
+        rawler::RawlerError::Unsupported {
+            what, make, model, ..
+        } => StackError::RawUnsupported(path.to_path_buf(), unsupported_why(&make, &model, &what)),
+        // rawler's own message on a caught panic asks for a bug report
+        // (to rawler); what the user needs is that this file cannot be read.
+        rawler::RawlerError::DecoderFailed(m) if m.contains("panic") => StackError::Decode(
+            path.to_path_buf(),
+            "the RAW decoder failed on its data: it is damaged, or a variant the decoder does not know"
+                .to_owned(),
+        ),
+        rawler::RawlerError::DecoderFailed(m) => StackError::Decode(path.to_path_buf(), m),
+    })
+}
+
+/// An RGB image area `[x0, y0, w, h]` of a file already demosaiced, from
+/// `scale(x, y, c)` (its samples at 0..=65535); `half` bins 2x2, and a bin
+/// holding a clipped sample is clipped.
+fn linear_rgb(
+    scale: &(impl Fn(usize, usize, usize) -> u16 + Sync),
+    [x0, y0, w, h]: [usize; 4],
+    half: bool,
+) -> Decoded {
+    let (w2, h2) = if half { (w / 2, h / 2) } else { (w, h) };
+    let step = if half { 2 } else { 1 };
+    let mut out = vec![0u16; w2 * h2 * 3];
+    out.par_chunks_mut(w2 * 3).enumerate().for_each(|(y, row)| {
+        for x in 0..w2 {
+            for c in 0..3 {
+                let mut acc = 0u32;
+                let mut clipped = false;
+                for (dy, dx) in (0..step).flat_map(|a| (0..step).map(move |b| (a, b))) {
+                    let v = scale(x0 + x * step + dx, y0 + y * step + dy, c);
+                    clipped |= v == u16::MAX;
+                    acc += u32::from(v);
+                }
+                row[x * 3 + c] = if clipped {
+                    u16::MAX
+                } else {
+                    (acc / (step * step) as u32) as u16
+                };
+            }
+        }
+    });
+    Decoded {
+        width: w2,
+        height: h2,
+        channels: 3,
+        pixels: Planar::U16(out),
     }
 }
 

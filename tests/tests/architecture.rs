@@ -1,8 +1,9 @@
 //! The structure ARCHITECTURE.md promises, checked against the tree:
 //! every crate of the workspace has its row, its dependencies on our own
 //! crates are the edges that row allows, the kiosk never reaches into the
-//! command-line front end, and no function of the non-test code outgrows 200
-//! lines.
+//! command-line front end. The length of functions is clippy's
+//! `too_many_lines` (at most 150 lines of code, `clippy.toml`), which
+//! `.ci/run` denies.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -177,126 +178,4 @@ fn the_kiosk_never_calls_into_the_command_line_front_end() {
         offenders.is_empty(),
         "these kiosk files use `commands::`: {offenders:?}"
     );
-}
-
-/// Strips string and character literals and line comments, so braces in them do not count.
-fn code_of(line: &str) -> String {
-    let mut out = String::new();
-    let mut chars = line.chars().peekable();
-    while let Some(c) = chars.next() {
-        match c {
-            '"' => {
-                while let Some(d) = chars.next() {
-                    if d == '\\' {
-                        chars.next();
-                    } else if d == '"' {
-                        break;
-                    }
-                }
-            }
-            '\'' => {
-                // A char literal ('{', '\n'), or a lifetime ('a): skip only the former.
-                let rest: String = chars.clone().take(3).collect();
-                let mut r = rest.chars();
-                match (r.next(), r.next(), r.next()) {
-                    (Some('\\'), _, _) => {
-                        chars.next();
-                        for d in chars.by_ref() {
-                            if d == '\'' {
-                                break;
-                            }
-                        }
-                    }
-                    (Some(_), Some('\''), _) => {
-                        chars.next();
-                        chars.next();
-                    }
-                    _ => {}
-                }
-            }
-            '/' if chars.peek() == Some(&'/') => break,
-            _ => out.push(c),
-        }
-    }
-    out
-}
-
-/// `(first line, lines, name)` of each `fn` outside `#[cfg(test)]` items.
-fn long_functions(text: &str, limit: usize) -> Vec<(usize, usize, String)> {
-    let lines: Vec<String> = text.lines().map(code_of).collect();
-    let mut found = Vec::new();
-    let item_end = |start: usize| -> usize {
-        let mut depth = 0i64;
-        let mut opened = false;
-        for (j, l) in lines.iter().enumerate().skip(start) {
-            depth += l.matches('{').count() as i64 - l.matches('}').count() as i64;
-            opened |= l.contains('{');
-            if opened && depth <= 0 {
-                return j;
-            }
-            if !opened && l.trim_end().ends_with(';') {
-                return j;
-            }
-        }
-        lines.len().saturating_sub(1)
-    };
-    let mut i = 0;
-    while i < lines.len() {
-        let t = lines[i].trim_start();
-        if t.starts_with("#[cfg(test)]") {
-            i = item_end(i + 1) + 1;
-            continue;
-        }
-        let words: Vec<&str> = t.split_whitespace().collect();
-        if let Some(k) = words.iter().position(|w| *w == "fn") {
-            let before_ok = words[..k].iter().all(|w| {
-                w.starts_with("pub")
-                    || matches!(*w, "const" | "async" | "unsafe" | "extern" | "\"C\"")
-            });
-            if before_ok {
-                let name = words
-                    .get(k + 1)
-                    .map(|w| w.split(['(', '<']).next().unwrap_or(w).to_string())
-                    .unwrap_or_default();
-                let end = item_end(i);
-                let n = end - i + 1;
-                if n > limit {
-                    found.push((i + 1, n, name));
-                }
-            }
-        }
-        i += 1;
-    }
-    found
-}
-
-#[test]
-fn the_line_counter_sees_a_long_function_and_skips_tests() {
-    let body = "    let x = '{';\n".repeat(12);
-    let text = format!(
-        "fn short() {{\n}}\npub(crate) fn long() {{\n{body}}}\n#[cfg(test)]\nmod tests {{\n    fn long_test() {{\n{body}    }}\n}}\n"
-    );
-    let found = long_functions(&text, 10);
-    assert_eq!(found, vec![(3, 14, "long".to_string())]);
-}
-
-#[test]
-fn no_function_of_the_non_test_code_is_longer_than_200_lines() {
-    let root = workspace();
-    let mut files = Vec::new();
-    for dir in ["app/src", "processing/src", "hal/src", "plugins"] {
-        sources(&root.join(dir), &mut files);
-    }
-    assert!(files.len() > 40, "too few sources found: {}", files.len());
-    let mut long = Vec::new();
-    for file in &files {
-        let text = std::fs::read_to_string(file).expect("source");
-        for (line, n, name) in long_functions(&text, 200) {
-            long.push(format!(
-                "{}:{line}: fn {name} is {n} lines",
-                file.strip_prefix(&root).unwrap_or(file).display()
-            ));
-        }
-    }
-    assert!(long.is_empty(), "{}", long.join("\n"));
 }

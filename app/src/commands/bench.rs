@@ -965,6 +965,61 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
     // under near lights): how far that leaves them from `process`'s own.
     let final_vs_process_deg =
         crate::pipeline::near::mean_change_deg(&final_maps.normals, &yard.result.normals);
+    let times = PreviewTimes {
+        capture_s,
+        quick: (maps.width, maps.height, after),
+        quick_tail_s: tail,
+        quick_solve_s: solve,
+        first: first.as_ref().map(|(m, s)| (m.width, m.height, *s)),
+        final_s,
+        preloaded,
+        final_vs_process_deg,
+        render_s,
+        process_s,
+    };
+    print_preview(&times, args, &capture_dir, json);
+    Ok(())
+}
+
+/// What `bench --preview` measured, in seconds from the last saved frame.
+struct PreviewTimes {
+    capture_s: Option<f64>,
+    /// The quick preview's size and time.
+    quick: (usize, usize, f64),
+    quick_tail_s: f64,
+    quick_solve_s: f64,
+    /// The first full-resolution maps' size and time, where there were any.
+    first: Option<(usize, usize, f64)>,
+    final_s: f64,
+    /// Whether the final maps were solved from the capture's band store.
+    preloaded: bool,
+    final_vs_process_deg: f64,
+    render_s: f64,
+    process_s: f64,
+}
+
+/// Prints the times with their bars; with `json` the lines go to stderr
+/// and one JSON object to stdout.
+fn print_preview(t: &PreviewTimes, args: &BenchArgs, capture_dir: &Path, json: bool) {
+    let say = |line: String| {
+        if json {
+            eprintln!("{line}");
+        } else {
+            println!("{line}");
+        }
+    };
+    let PreviewTimes {
+        capture_s,
+        quick: (quick_w, quick_h, after),
+        quick_tail_s: tail,
+        quick_solve_s: solve,
+        first,
+        final_s,
+        preloaded,
+        final_vs_process_deg,
+        render_s,
+        process_s,
+    } = *t;
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     say(format!(
         "Kiosk after the last frame, {} frames of {}x{} ({cores} cores, {}):",
@@ -979,19 +1034,15 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
         ));
     }
     say(format!(
-        "  quick preview ({}x{}): {after:.2} s   (bar: {:.2} s = 0.05x process)",
-        maps.width,
-        maps.height,
+        "  quick preview ({quick_w}x{quick_h}): {after:.2} s   (bar: {:.2} s = 0.05x process)",
         0.05 * process_s
     ));
     say(format!(
         "    of which: the decoder's last frames and the capture's tail {tail:.2} s, the solve {solve:.2} s"
     ));
-    match &first {
-        Some((m, s)) => say(format!(
-            "  first full-resolution maps ({}x{}): {s:.2} s   (bar: {:.2} s = 0.05x process)",
-            m.width,
-            m.height,
+    match first {
+        Some((w, h, s)) => say(format!(
+            "  first full-resolution maps ({w}x{h}): {s:.2} s   (bar: {:.2} s = 0.05x process)",
             0.05 * process_s
         )),
         None => {
@@ -1016,7 +1067,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
     if json {
         let obj = serde_json::json!({
             "quick_preview_s": after,
-            "full_resolution_first_s": first.as_ref().map(|(_, s)| *s),
+            "full_resolution_first_s": first.map(|(_, _, s)| s),
             "full_resolution_final_s": final_s,
             "final_vs_process_deg": final_vs_process_deg,
             "capture_dir": capture_dir.display().to_string(),
@@ -1031,7 +1082,6 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
         });
         println!("{obj}");
     }
-    Ok(())
 }
 
 /// Seconds to the first relit picture of `maps` (four lights, wet), as the kiosk renders it.

@@ -535,27 +535,7 @@ pub fn capture(job: CaptureJob, handoff: &StackHandoff, tx: &Events, control: &C
     // the full-resolution solve starts from; and added to the online
     // solve, whose sums give the first full-resolution maps at the last frame.
     let (frame_tx, frame_rx) = mpsc::sync_channel::<(usize, PathBuf, usize)>(FRAME_QUEUE);
-    let results = results_folder(out);
-    let decoder = std::thread::Builder::new()
-        .name("wedgelight-decode".into())
-        .spawn(move || {
-            let mut live = LiveStack::new();
-            let mut full = FullStack::new(results);
-            let mut feed = feed;
-            let mut errors = Vec::new();
-            for (led, path, leds) in frame_rx {
-                match wedgelight_processing::stack::open_image(&path, &Default::default()) {
-                    Ok(img) => {
-                        live.add(led, &img);
-                        feed.add(led, &path, &img);
-                        full.add(led, &path, img, leds);
-                    }
-                    Err(e) => errors.push(e.to_string()),
-                }
-            }
-            (live, full, feed, errors)
-        });
-    let decoder = match decoder {
+    let decoder = match spawn_decoder(frame_rx, feed, results_folder(out)) {
         Ok(d) => d,
         Err(e) => return failed(tx, format!("the decoder thread cannot start: {e}"), None),
     };
@@ -683,6 +663,37 @@ pub fn capture(job: CaptureJob, handoff: &StackHandoff, tx: &Events, control: &C
         }
         Err(e) => failed(tx, e, None),
     }
+}
+
+/// What the decoder thread gives back: the quick preview's stack, the
+/// full-resolution store, the online solve and the frames it could not read.
+type Decoded = (LiveStack, FullStack, OnlineFeed, Vec<String>);
+
+/// The decoder thread of [`capture`]: each `(led, path, leds)` it receives
+/// is read back from its file and added to the three.
+fn spawn_decoder(
+    frames: mpsc::Receiver<(usize, PathBuf, usize)>,
+    mut feed: OnlineFeed,
+    results: PathBuf,
+) -> std::io::Result<std::thread::JoinHandle<Decoded>> {
+    std::thread::Builder::new()
+        .name("wedgelight-decode".into())
+        .spawn(move || {
+            let mut live = LiveStack::new();
+            let mut full = FullStack::new(results);
+            let mut errors = Vec::new();
+            for (led, path, leds) in frames {
+                match wedgelight_processing::stack::open_image(&path, &Default::default()) {
+                    Ok(img) => {
+                        live.add(led, &img);
+                        feed.add(led, &path, &img);
+                        full.add(led, &path, img, leds);
+                    }
+                    Err(e) => errors.push(e.to_string()),
+                }
+            }
+            (live, full, feed, errors)
+        })
 }
 
 /// The online solve of a capture on these devices: the dome's directions,

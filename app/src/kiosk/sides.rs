@@ -99,46 +99,7 @@ impl KioskApp {
                 }
             });
         }
-        // Render every loaded side whenever the lights or style change.
-        let key = (format!("{:?}", self.saved.setup), self.style_name());
-        if self.sides.rendered.as_ref() != Some(&key) && !self.sides.maps.is_empty() {
-            if self.sides.renderer.is_none() {
-                self.sides.renderer = Renderer::with_waker(self.waker()).ok();
-            }
-            let setup = self.saved.setup.clone();
-            let style = self.style_name();
-            if let Some(r) = &mut self.sides.renderer {
-                for (i, m) in &self.sides.maps {
-                    r.request(
-                        *i,
-                        ViewRequest {
-                            maps: Arc::clone(m),
-                            setup: setup.clone(),
-                            style: style.clone(),
-                            options: StyleOptions::default(),
-                        },
-                    );
-                }
-            }
-            self.sides.rendered = Some(key);
-        }
-        if let Some(r) = &self.sides.renderer {
-            for done in r.poll() {
-                if let Ok(img) = done.image {
-                    match self.sides.textures.get_mut(&done.slot) {
-                        Some(t) => t.set(img, egui::TextureOptions::LINEAR),
-                        None => {
-                            let t = ui.ctx().load_texture(
-                                format!("side-{}", done.slot),
-                                img,
-                                egui::TextureOptions::LINEAR,
-                            );
-                            self.sides.textures.insert(done.slot, t);
-                        }
-                    }
-                }
-            }
-        }
+        self.refresh_side_pictures(ui.ctx());
         if records.is_empty() {
             ui.label("No side of this tablet has full-resolution results yet.");
         }
@@ -230,6 +191,51 @@ impl KioskApp {
                 );
             }
         });
+    }
+
+    /// Renders every loaded side again whenever the lights or style change,
+    /// and takes the pictures the renderer has finished as textures.
+    fn refresh_side_pictures(&mut self, ctx: &egui::Context) {
+        // Render every loaded side whenever the lights or style change.
+        let key = (format!("{:?}", self.saved.setup), self.style_name());
+        if self.sides.rendered.as_ref() != Some(&key) && !self.sides.maps.is_empty() {
+            if self.sides.renderer.is_none() {
+                self.sides.renderer = Renderer::with_waker(self.waker()).ok();
+            }
+            let setup = self.saved.setup.clone();
+            let style = self.style_name();
+            if let Some(r) = &mut self.sides.renderer {
+                for (i, m) in &self.sides.maps {
+                    r.request(
+                        *i,
+                        ViewRequest {
+                            maps: Arc::clone(m),
+                            setup: setup.clone(),
+                            style: style.clone(),
+                            options: StyleOptions::default(),
+                        },
+                    );
+                }
+            }
+            self.sides.rendered = Some(key);
+        }
+        if let Some(r) = &self.sides.renderer {
+            for done in r.poll() {
+                if let Ok(img) = done.image {
+                    match self.sides.textures.get_mut(&done.slot) {
+                        Some(t) => t.set(img, egui::TextureOptions::LINEAR),
+                        None => {
+                            let t = ctx.load_texture(
+                                format!("side-{}", done.slot),
+                                img,
+                                egui::TextureOptions::LINEAR,
+                            );
+                            self.sides.textures.insert(done.slot, t);
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Every side of this tablet in one picture under the current lights

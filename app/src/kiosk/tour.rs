@@ -57,6 +57,27 @@ fn shoot(app: &mut KioskApp, ctx: &egui::Context, name: &str) {
     ));
 }
 
+/// The relight screen's lights in its screenshot: a warm key light from the
+/// upper left and a cool fill from the lower right.
+fn two_lights() -> wedgelight_processing::relight::LightSetup {
+    use wedgelight_processing::relight::{Light, LightSetup};
+    LightSetup {
+        lights: vec![
+            Light {
+                direction: [-0.75, 0.45, 0.48],
+                colour: [1.0, 0.8, 0.55],
+                intensity: 1.0,
+            },
+            Light {
+                direction: [0.7, -0.3, 0.65],
+                colour: [0.65, 0.8, 1.0],
+                intensity: 0.4,
+            },
+        ],
+        ambient: [0.03; 3],
+    }
+}
+
 /// One tick of the tour: wait for the screen to settle, shoot, act.
 pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
     ctx.request_repaint_after(Duration::from_millis(100));
@@ -124,21 +145,7 @@ pub fn step(app: &mut KioskApp, ctx: &egui::Context) {
             && app.preview.has_picture()
             && app.saved.results.is_some() =>
         {
-            app.saved.setup = wedgelight_processing::relight::LightSetup {
-                lights: vec![
-                    wedgelight_processing::relight::Light {
-                        direction: [-0.75, 0.45, 0.48],
-                        colour: [1.0, 0.8, 0.55],
-                        intensity: 1.0,
-                    },
-                    wedgelight_processing::relight::Light {
-                        direction: [0.7, -0.3, 0.65],
-                        colour: [0.65, 0.8, 1.0],
-                        intensity: 0.4,
-                    },
-                ],
-                ambient: [0.03; 3],
-            };
+            app.saved.setup = two_lights();
             app.saved.style = "wet".into();
             app.preview.invalidate();
             next = true;

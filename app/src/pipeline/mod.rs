@@ -204,17 +204,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         force: opts.force,
     };
     let mut staged = Staged::new(&opts.out, guard)?;
-    let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
-    if opts.scratch_dir.is_some() {
-        std::fs::create_dir_all(&scratch_dir).map_err(|e| {
-            CliError::new(format!(
-                "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
-                scratch_dir.display()
-            ))
-        })?;
-    }
-    // A killed earlier run may have left its band store behind.
-    bands::remove_stale(&scratch_dir);
+    let scratch_dir = scratch_folder(opts)?;
     let mut timings = Timings {
         read_lights_s: t_start.elapsed().as_secs_f64(),
         calibrate_s: 0.0,
@@ -250,14 +240,11 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
     let decoded = decode.run(preloaded, &mut warnings, &progress)?;
     timings.decode_s = t_decode.elapsed().as_secs_f64();
     decoded.check_calibration_size(lit.calibration.as_ref(), &mut warnings);
-    let mask = match &opts.mask {
-        Some(path) => Some(maps::read_mask(
-            path,
-            decoded.info.width,
-            decoded.info.height,
-        )?),
-        None => None,
-    };
+    let mask = opts
+        .mask
+        .as_ref()
+        .map(|path| maps::read_mask(path, decoded.info.width, decoded.info.height))
+        .transpose()?;
 
     // Solve, and fit the PTM and HSH in the same pass over the bands.
     let t_solve = Instant::now();
@@ -309,22 +296,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
     warnings.extend(report::solution_warnings(&result.stats, light_count));
 
     // PTM and RTI files.
-    let t_ptm = Instant::now();
-    let ptm = match fits.ptm {
-        Some(fit) => Some(write::encode_ptm(
-            &fit,
-            opts,
-            plugins.ptm,
-            &result,
-            fits.ptm_fit_s,
-        )?),
-        None => None,
-    };
-    // The fit runs inside the solve pass (band by band); add the file's encoding.
-    timings.ptm_s = ptm
-        .as_ref()
-        .map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
-    let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
+    let (ptm, rti) = encode_fits(opts, &plugins, &result, fits, &mut timings)?;
 
     // Depth and mesh, from the float normals.
     let mm = opts
@@ -377,6 +349,50 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         report,
         outputs,
     })
+}
+
+/// The scratch folder for a band store (created when it is given); a killed
+/// earlier run's band store left there is removed.
+fn scratch_folder(opts: &Options) -> Result<std::path::PathBuf, CliError> {
+    let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
+    if opts.scratch_dir.is_some() {
+        std::fs::create_dir_all(&scratch_dir).map_err(|e| {
+            CliError::new(format!(
+                "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
+                scratch_dir.display()
+            ))
+        })?;
+    }
+    bands::remove_stale(&scratch_dir);
+    Ok(scratch_dir)
+}
+
+/// The PTM file and the RTI (HSH) file's bytes from the fits made in the
+/// solve pass; `timings.ptm_s` gets the fit's time and the file's encoding.
+fn encode_fits(
+    opts: &Options,
+    plugins: &Plugins,
+    result: &PsResult,
+    fits: solve::Fits,
+    timings: &mut Timings,
+) -> Result<(Option<write::EncodedPtm>, Option<Vec<u8>>), CliError> {
+    let t_ptm = Instant::now();
+    let ptm = match fits.ptm {
+        Some(fit) => Some(write::encode_ptm(
+            &fit,
+            opts,
+            plugins.ptm,
+            result,
+            fits.ptm_fit_s,
+        )?),
+        None => None,
+    };
+    // The fit runs inside the solve pass (band by band); add the file's encoding.
+    timings.ptm_s = ptm
+        .as_ref()
+        .map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
+    let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
+    Ok((ptm, rti))
 }
 
 /// The PTM flags that need each other.
