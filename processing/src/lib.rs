@@ -34,6 +34,7 @@ pub mod rows;
 pub mod sim;
 pub mod small_file;
 pub mod stack;
+pub mod stats;
 pub mod time;
 pub mod transfer;
 

@@ -362,7 +362,7 @@ impl OnlineSolver {
         let len = frame.samples.len();
         let row_len = w * c;
         let frame_rows = len / row_len.max(1);
-        if len % row_len != 0 || frame.row0 + frame_rows > self.setup.height {
+        if !len.is_multiple_of(row_len) || frame.row0 + frame_rows > self.setup.height {
             return Err(OnlineError::FrameShape {
                 light: frame.light,
                 found: len,

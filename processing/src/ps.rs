@@ -1402,12 +1402,7 @@ pub fn summarize(
     }
     // 0, not NaN, when nothing is solved (`solved` says so): JSON has no
     // NaN, and serde would write null, which no reader takes as a number.
-    let residual_median = if res.is_empty() {
-        0.0
-    } else {
-        let mid = res.len() / 2;
-        f64::from(*res.select_nth_unstable_by(mid, f32::total_cmp).1)
-    };
+    let residual_median = crate::stats::median_in_place(&mut res).map_or(0.0, f64::from);
     PsStats {
         pixels,
         masked_out,

@@ -1213,12 +1213,7 @@ where
 }
 
 fn median(v: &[f64]) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    Some(s[s.len() / 2])
+    wedgelight_processing::stats::median_in_place(&mut v.to_vec())
 }
 
 #[cfg(test)]

@@ -388,9 +388,9 @@ fn error_against_truth(dir: &Path, out: &Path) -> Option<f64> {
     Some(wedgelight_processing::ps::angular_error_deg(&found, &truth, Some(&mask)).0)
 }
 
+/// NaN for no rounds (none are run with fewer than one).
 fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    wedgelight_processing::stats::median_in_place(v).unwrap_or(f64::NAN)
 }
 
 /// Times the solve on the benchmark stack called directly and through its

@@ -50,8 +50,8 @@ pub fn compare_normals(a: &[[f32; 3]], b: &[[f32; 3]]) -> (f64, f64, usize) {
         return (f64::NAN, f64::NAN, 0);
     }
     let mean = angles.iter().sum::<f64>() / angles.len() as f64;
-    angles.sort_by(f64::total_cmp);
-    (mean, angles[angles.len() / 2], angles.len())
+    let median = wedgelight_processing::stats::median_in_place(&mut angles).unwrap_or(f64::NAN);
+    (mean, median, angles.len())
 }
 
 #[derive(Debug, Clone, Serialize)]
