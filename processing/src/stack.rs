@@ -1340,6 +1340,50 @@ impl ImageStack {
     }
 }
 
+/// Scatters images `first..first + srcs.len()` into the tiled samples
+/// `dst` (`count` images of `pixels` pixels, `ch` channels). Each source
+/// holds `B` elements of `S` per sample, which `read` turns into one: typed
+/// samples are `B = 1`, a band store's native-endian bytes the sample's size.
+fn scatter_tiles<T: Send, S: Sync, const B: usize>(
+    dst: &mut [T],
+    srcs: &[&[S]],
+    first: usize,
+    ch: usize,
+    count: usize,
+    pixels: usize,
+    read: impl Fn(&[S]) -> T + Sync,
+) {
+    let pixel_len = count * ch;
+    dst.par_chunks_mut(TILE_PIXELS * pixel_len)
+        .enumerate()
+        .for_each(|(t, tile)| {
+            let p0 = t * TILE_PIXELS;
+            let n = (pixels - p0).min(TILE_PIXELS);
+            // Light by light: each source is read as one contiguous run of
+            // the tile's pixels (one bounds check), written at its place in
+            // every pixel's block.
+            let span = p0 * ch * B..(p0 + n) * ch * B;
+            for (j, src) in srcs.iter().enumerate() {
+                let src = &src[span.clone()];
+                let off = (first + j) * ch;
+                let blocks = tile.chunks_exact_mut(pixel_len);
+                // Fixed-size copies: a 3-sample `copy_from_slice` is a memcpy call.
+                if ch == 3 {
+                    for (block, s) in blocks.zip(src.chunks_exact(3 * B)) {
+                        let d = &mut block[off..off + 3];
+                        d[0] = read(&s[..B]);
+                        d[1] = read(&s[B..2 * B]);
+                        d[2] = read(&s[2 * B..]);
+                    }
+                } else {
+                    for (block, s) in blocks.zip(src.chunks_exact(B)) {
+                        block[off] = read(s);
+                    }
+                }
+            }
+        });
+}
+
 /// Fills a tiled stack image by image.
 pub(crate) struct Builder {
     width: usize,
@@ -1473,11 +1517,7 @@ impl Builder {
                 self.samples_at_max += c;
             }
         }
-        let ch = self.channels;
-        let count = self.count;
-        let pixels = self.width * self.height;
-        let tile_len = TILE_PIXELS * count * ch;
-        let pixel_len = count * ch;
+        let (ch, count, pixels) = (self.channels, self.count, self.width * self.height);
         macro_rules! scatter {
             ($dst:expr, $variant:ident) => {{
                 let srcs: Vec<&[_]> = batch
@@ -1487,34 +1527,7 @@ impl Builder {
                         _ => &[],
                     })
                     .collect();
-                $dst.par_chunks_mut(tile_len)
-                    .enumerate()
-                    .for_each(|(t, tile)| {
-                        let p0 = t * TILE_PIXELS;
-                        let n = (pixels - p0).min(TILE_PIXELS);
-                        // Light by light: each source is read as one
-                        // contiguous run of the tile's pixels (one bounds
-                        // check), written at its place in every pixel's block.
-                        let span = p0 * ch..(p0 + n) * ch;
-                        for (j, src) in srcs.iter().enumerate() {
-                            let src = &src[span.clone()];
-                            let off = (first + j) * ch;
-                            let blocks = tile.chunks_exact_mut(pixel_len);
-                            // Fixed-size copies: a 3-byte `copy_from_slice` is a memcpy call.
-                            if ch == 3 {
-                                for (block, s) in blocks.zip(src.chunks_exact(3)) {
-                                    let d = &mut block[off..off + 3];
-                                    d[0] = s[0];
-                                    d[1] = s[1];
-                                    d[2] = s[2];
-                                }
-                            } else {
-                                for (block, s) in blocks.zip(src) {
-                                    block[off] = *s;
-                                }
-                            }
-                        }
-                    });
+                scatter_tiles::<_, _, 1>($dst, &srcs, first, ch, count, pixels, |s| s[0]);
             }};
         }
         match &mut self.data {
@@ -1541,36 +1554,11 @@ impl Builder {
             });
         }
         let count = self.count;
-        let tile_len = TILE_PIXELS * count * ch;
-        let pixel_len = count * ch;
         macro_rules! scatter {
             ($dst:expr, $t:ty) => {{
                 const B: usize = std::mem::size_of::<$t>();
                 let read = |b: &[u8]| <$t>::from_ne_bytes(b.try_into().unwrap_or([0; B]));
-                $dst.par_chunks_mut(tile_len)
-                    .enumerate()
-                    .for_each(|(t, tile)| {
-                        let p0 = t * TILE_PIXELS;
-                        let n = (pixels - p0).min(TILE_PIXELS);
-                        let span = p0 * ch * B..(p0 + n) * ch * B;
-                        for (j, run) in runs.iter().enumerate() {
-                            let src = &run[span.clone()];
-                            let off = (first + j) * ch;
-                            let blocks = tile.chunks_exact_mut(pixel_len);
-                            if ch == 3 {
-                                for (block, s) in blocks.zip(src.chunks_exact(3 * B)) {
-                                    let d = &mut block[off..off + 3];
-                                    d[0] = read(&s[..B]);
-                                    d[1] = read(&s[B..2 * B]);
-                                    d[2] = read(&s[2 * B..]);
-                                }
-                            } else {
-                                for (block, s) in blocks.zip(src.chunks_exact(B)) {
-                                    block[off] = read(s);
-                                }
-                            }
-                        }
-                    });
+                scatter_tiles::<_, _, B>($dst, runs, first, ch, count, pixels, read);
             }};
         }
         match &mut self.data {
