@@ -707,10 +707,8 @@ fn each_side_may_be_taken_with_another_camera_and_records_it() {
 }
 
 /// The fake GigE Vision camera of Debian's aravis-tools on loopback.
-#[cfg(feature = "genicam")]
 struct FakeGv(std::process::Child);
 
-#[cfg(feature = "genicam")]
 impl Drop for FakeGv {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -718,9 +716,11 @@ impl Drop for FakeGv {
     }
 }
 
-#[cfg(feature = "genicam")]
 #[test]
 fn the_hardware_screen_lists_a_gige_vision_camera_and_takes_it() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     const SPEC: &str = "genicam:Aravis-Fake-WL03";
     let _fake = FakeGv(
         std::process::Command::new("arv-fake-gv-camera-0.8")

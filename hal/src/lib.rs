@@ -19,18 +19,16 @@
 pub mod bayer;
 pub mod camera;
 pub mod dome;
+mod dynlib;
 pub mod error;
-#[cfg(feature = "genicam")]
 pub mod genicam;
 pub mod geodesic;
-#[cfg(feature = "gphoto2")]
 pub mod gphoto2;
 pub mod protocol;
 #[cfg(feature = "serial")]
 pub mod serial;
 pub mod sim;
 pub mod spec;
-#[cfg(feature = "usb")]
 pub mod usb;
 #[cfg(feature = "uvc")]
 pub mod uvc;

@@ -6,7 +6,8 @@
 //!   (or `genicam:first`), `gphoto2:MODEL` (or `gphoto2:first`).
 //!
 //! Every spec parses in every build. Opening one whose backend this build
-//! left out (see [`BACKENDS`]) is one sentence that says so.
+//! left out, or whose system library is not installed (see [`backends`]),
+//! is one sentence that says how to get it.
 //!
 //! Options of the simulated dome: `leds=N`, `dead=I+J...` (LEDs that stay
 //! dark), `faulty=I+J...` (LEDs the dome reports faulty), `silent-after=N`
@@ -59,75 +60,117 @@ pub enum CameraSpec {
     Gphoto2(Option<String>),
 }
 
-/// A hardware backend, and whether this build has it.
+/// How a binary reaches a backend's system library.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BackendLink {
+    /// Pure Rust (or a vendored C source): always in the binary.
+    BuiltIn,
+    /// Opened at run time where `library` is installed (Debian `package`).
+    Runtime {
+        library: &'static str,
+        package: &'static str,
+    },
+    /// A cargo feature of the field build, which needs `build_packages`.
+    Feature {
+        feature: &'static str,
+        build_packages: &'static str,
+    },
+}
+
+/// A hardware backend, and whether this binary can use it here.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
 pub struct Backend {
-    /// The cargo feature and the spec prefix (`genicam`).
+    /// The spec prefix (`genicam`).
     pub name: &'static str,
     /// What it drives.
     pub drives: &'static str,
-    pub compiled: bool,
-    /// The Debian packages a build with it needs.
-    pub packages: &'static str,
+    pub link: BackendLink,
+    /// Whether this binary, on this machine, can use it.
+    pub available: bool,
+    /// When it cannot: what to install or rebuild with, in one sentence.
+    pub missing: Option<String>,
 }
 
-/// Every backend that needs a system library; the simulated dome and
-/// camera are always built.
-pub const BACKENDS: [Backend; 5] = [
-    Backend {
-        name: "uvc",
-        drives: "UVC (V4L2) cameras",
-        compiled: cfg!(feature = "uvc"),
-        packages: "libclang-dev",
-    },
-    Backend {
-        name: "genicam",
-        drives: "GigE Vision and USB3 Vision cameras (Aravis)",
-        compiled: cfg!(feature = "genicam"),
-        packages: "libaravis-dev libusb-1.0-0-dev",
-    },
-    Backend {
-        name: "gphoto2",
-        drives: "tethered DSLR and mirrorless cameras (libgphoto2)",
-        compiled: cfg!(feature = "gphoto2"),
-        packages: "libgphoto2-dev",
-    },
-    Backend {
-        name: "serial",
-        drives: "domes on a serial port",
-        compiled: cfg!(feature = "serial"),
-        packages: "libudev-dev",
-    },
-    Backend {
-        name: "usb",
-        drives: "domes on USB",
-        compiled: cfg!(feature = "usb"),
-        packages: "libudev-dev",
-    },
-];
+/// What building each feature backend needs.
+const FEATURE_BUILD_PACKAGES: [(&str, &str); 2] =
+    [("uvc", "libclang-dev"), ("serial", "no system package")];
+
+/// Every backend that needs something beyond Rust; the simulated dome and
+/// camera are always available.
+#[must_use]
+pub fn backends() -> Vec<Backend> {
+    let runtime = |name, drives, library, package, status: Result<(), String>| Backend {
+        name,
+        drives,
+        link: BackendLink::Runtime { library, package },
+        available: status.is_ok(),
+        missing: status.err(),
+    };
+    let feature = |name, drives, compiled: bool, build_packages| Backend {
+        name,
+        drives,
+        link: BackendLink::Feature {
+            feature: name,
+            build_packages,
+        },
+        available: compiled,
+        missing: (!compiled).then(|| left_out_reason(name, build_packages)),
+    };
+    vec![
+        feature(
+            "uvc",
+            "UVC (V4L2) cameras",
+            cfg!(feature = "uvc"),
+            FEATURE_BUILD_PACKAGES[0].1,
+        ),
+        runtime(
+            "genicam",
+            "GigE Vision and USB3 Vision cameras (Aravis)",
+            "libaravis-0.8.so.0",
+            "libaravis-0.8-0",
+            crate::genicam::library_status(),
+        ),
+        runtime(
+            "gphoto2",
+            "tethered DSLR and mirrorless cameras (libgphoto2)",
+            "libgphoto2.so.6",
+            "libgphoto2-6",
+            crate::gphoto2::library_status(),
+        ),
+        feature(
+            "serial",
+            "domes on a serial port",
+            cfg!(feature = "serial"),
+            FEATURE_BUILD_PACKAGES[1].1,
+        ),
+        runtime(
+            "usb",
+            "domes on USB (libusb)",
+            "libusb-1.0.so.0",
+            "libusb-1.0-0",
+            crate::usb::library_status(),
+        ),
+    ]
+}
+
+fn left_out_reason(backend: &str, build_packages: &str) -> String {
+    format!(
+        "this build of Wedgelight was made without the {backend} backend (rebuild with `--features {backend}`, which needs {build_packages})"
+    )
+}
 
 /// The error of opening a spec whose backend this build left out.
-#[cfg_attr(
-    all(
-        feature = "uvc",
-        feature = "genicam",
-        feature = "gphoto2",
-        feature = "serial",
-        feature = "usb"
-    ),
-    allow(dead_code)
-)]
+#[cfg_attr(all(feature = "uvc", feature = "serial"), allow(dead_code))]
 fn left_out(device: &str, backend: &str) -> DeviceError {
-    let packages = BACKENDS
+    let packages = FEATURE_BUILD_PACKAGES
         .iter()
-        .find(|b| b.name == backend)
-        .map_or("", |b| b.packages);
+        .find(|(name, _)| *name == backend)
+        .map_or("", |(_, p)| *p);
     DeviceError::new(
         crate::error::ErrorKind::Unsupported,
         device,
-        format!(
-            "this build of Wedgelight was made without the {backend} backend (it needs {packages} and `--features {backend}`)"
-        ),
+        left_out_reason(backend, packages),
     )
 }
 
@@ -353,7 +396,6 @@ impl DomeSpec {
     }
 
     /// Opens the dome; a simulated one joins `bench`.
-    #[cfg_attr(not(any(feature = "serial", feature = "usb")), allow(unused_variables))]
     pub fn open(&self, bench: &SimBench, options: ProtocolOptions) -> Result<DynDome, DeviceError> {
         Ok(match self {
             Self::Mock { leds, faults } => {
@@ -367,12 +409,7 @@ impl DomeSpec {
             Self::Serial(path) => Box::new(crate::serial::open_dome(path, options)?),
             #[cfg(not(feature = "serial"))]
             Self::Serial(path) => return Err(left_out(&format!("serial:{path}"), "serial")),
-            #[cfg(feature = "usb")]
             Self::Usb { vid, pid } => Box::new(crate::usb::open_dome(*vid, *pid, options)?),
-            #[cfg(not(feature = "usb"))]
-            Self::Usb { vid, pid } => {
-                return Err(left_out(&format!("usb:{vid:04x}:{pid:04x}"), "usb"))
-            }
         })
     }
 }
@@ -406,7 +443,6 @@ impl CameraSpec {
 
     /// As [`open`](Self::open); a tethered camera decodes the files it
     /// downloads (RAW) with `files`, JPEG only without it.
-    #[cfg_attr(not(feature = "gphoto2"), allow(unused_variables))]
     pub fn open_with(
         &self,
         bench: &SimBench,
@@ -423,27 +459,11 @@ impl CameraSpec {
             Self::Uvc(i) => Box::new(crate::uvc::UvcCamera::open(*i)?),
             #[cfg(not(feature = "uvc"))]
             Self::Uvc(i) => return Err(left_out(&format!("uvc:{i}"), "uvc")),
-            #[cfg(feature = "genicam")]
             Self::Genicam(id) => Box::new(crate::genicam::GenicamCamera::open(id.as_deref())?),
-            #[cfg(not(feature = "genicam"))]
-            Self::Genicam(id) => {
-                return Err(left_out(
-                    &format!("genicam:{}", id.as_deref().unwrap_or("first")),
-                    "genicam",
-                ))
-            }
-            #[cfg(feature = "gphoto2")]
             Self::Gphoto2(model) => Box::new(crate::gphoto2::TetheredCamera::open(
                 model.as_deref(),
                 files,
             )?),
-            #[cfg(not(feature = "gphoto2"))]
-            Self::Gphoto2(model) => {
-                return Err(left_out(
-                    &format!("gphoto2:{}", model.as_deref().unwrap_or("first")),
-                    "gphoto2",
-                ))
-            }
         })
     }
 }
@@ -461,11 +481,9 @@ pub struct Discovered {
 /// Looks for cameras and domes; never fails (a missing subsystem is an empty list).
 #[must_use]
 pub fn discover() -> Discovered {
-    #[allow(unused_mut)]
     let mut cameras = Vec::new();
     #[cfg(feature = "uvc")]
     cameras.extend(crate::uvc::list_cameras());
-    #[cfg(feature = "genicam")]
     cameras.extend(
         crate::genicam::list_cameras()
             .into_iter()
@@ -476,19 +494,15 @@ pub fn discover() -> Discovered {
                 description: format!("{} at {}", c.protocol, c.address),
             }),
     );
-    #[cfg(feature = "gphoto2")]
     cameras.extend(crate::gphoto2::list_cameras());
     Discovered {
-        backends: BACKENDS.to_vec(),
+        backends: backends(),
         cameras,
         #[cfg(feature = "serial")]
         serial_ports: crate::serial::list_ports(),
         #[cfg(not(feature = "serial"))]
         serial_ports: Vec::new(),
-        #[cfg(feature = "usb")]
         usb_domes: crate::usb::list_domes(),
-        #[cfg(not(feature = "usb"))]
-        usb_domes: Vec::new(),
     }
 }
 
@@ -600,19 +614,33 @@ mod tests {
         };
         for spec in ["uvc:7", "genicam:No-Such-Camera", "gphoto2:No Such Camera"] {
             let parsed: CameraSpec = spec.parse().expect("parses in every build");
-            let backend = BACKENDS
-                .iter()
+            let backend = backends()
+                .into_iter()
                 .find(|b| b.name == parsed.backend())
                 .expect("listed");
             let Err(e) = parsed.open(&bench, scene) else {
                 panic!("{spec}: there is no such camera here")
             };
             assert!(e.to_string().starts_with(&format!("{spec}: ")), "{e}");
+            // A feature left out says so; a library that is not installed
+            // says which package holds it; one that is installed looks for
+            // the camera and finds none.
+            let compiled_out =
+                matches!(backend.link, BackendLink::Feature { .. }) && !backend.available;
             assert_eq!(
                 e.message.contains("made without"),
-                !backend.compiled,
+                compiled_out,
                 "{spec}: {e}"
             );
+            let not_installed =
+                matches!(backend.link, BackendLink::Runtime { .. }) && !backend.available;
+            assert_eq!(
+                e.message
+                    .contains("is not installed on this machine (install the package"),
+                not_installed,
+                "{spec}: {e}"
+            );
+            assert!(backend.available || backend.missing.is_some(), "{spec}");
         }
     }
 }

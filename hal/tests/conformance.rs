@@ -5,7 +5,6 @@
 
 #[cfg(feature = "serial")]
 use std::io::{BufRead, BufReader};
-#[cfg(any(feature = "serial", feature = "genicam"))]
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
@@ -235,7 +234,6 @@ fn every_camera_backend_conforms() {
 
 /// The fake GigE Vision camera of Debian's aravis-tools, serving on the
 /// loopback interface for as long as this lives.
-#[cfg(feature = "genicam")]
 mod fake_gv {
     use super::*;
 
@@ -273,9 +271,11 @@ mod fake_gv {
     }
 }
 
-#[cfg(feature = "genicam")]
 #[test]
 fn the_fake_gige_vision_camera_conforms() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     let _one = fake_gv::ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(|e| e.into_inner());
@@ -342,9 +342,11 @@ fn the_fake_gige_vision_camera_conforms() {
     assert!(e.message.contains("GainRaw"), "{e}");
 }
 
-#[cfg(feature = "genicam")]
 #[test]
 fn a_fake_camera_that_dies_is_disconnected_and_lost_packets_are_corrupt_or_resent() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     let _one = fake_gv::ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(|e| e.into_inner());

@@ -1,8 +1,11 @@
-//! The hardware backends are cargo features: a build without them needs
-//! none of their system libraries (libclang, libudev, libusb, Aravis,
-//! libgphoto2), and the hal and the app compile that way. (That the lean
-//! binary runs the simulated bench was checked by hand: `cargo build
-//! --release -p wedgelight --no-default-features`, then `wedgelight demo`.)
+//! The default build needs only Rust and a C compiler: Aravis, libgphoto2
+//! and libusb are opened at run time, serial ports are listed from sysfs,
+//! and only the field build's `uvc` feature (nokhwa's V4L2 bindings, made by
+//! bindgen) needs a system package, libclang. `.ci/run` runs the whole test
+//! suite with pkg-config pointed at an empty folder, so that a default
+//! build which needed a `-dev` package would fail there; these tests check
+//! the dependency graph that makes it so, and that the backends left out by
+//! `--no-default-features` say so.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -29,14 +32,15 @@ fn cargo(args: &[&str]) -> String {
 }
 
 /// The crates that bind a system library or need one to build.
-const SYSTEM_BOUND: [&str; 7] = [
+const SYSTEM_BOUND: [&str; 8] = [
     "clang-sys",
+    "bindgen",
     "nokhwa",
     "libudev-sys",
     "libusb1-sys",
     "aravis-sys",
     "libgphoto2_sys",
-    "serialport",
+    "gphoto2",
 ];
 
 fn tree(features: &[&str]) -> String {
@@ -55,28 +59,24 @@ fn tree(features: &[&str]) -> String {
 }
 
 #[test]
-fn without_default_features_no_system_library_is_needed() {
-    let lean = tree(&["--no-default-features"]);
-    for c in SYSTEM_BOUND {
-        assert!(
-            !lean.lines().any(|l| l.starts_with(&format!("{c} "))),
-            "{c} is in the build without default features"
-        );
+fn the_default_build_links_no_system_library_and_uvc_is_the_one_that_does() {
+    for features in [&[][..], &["--no-default-features"][..]] {
+        let lean = tree(features);
+        for c in SYSTEM_BOUND {
+            assert!(
+                !lean.lines().any(|l| l.starts_with(&format!("{c} "))),
+                "{c} is in the build with {features:?}"
+            );
+        }
     }
-    // And each feature brings its own, so that the test above means something.
-    for (feature, brings) in [
-        ("uvc", "clang-sys"),
-        ("genicam", "aravis-sys"),
-        ("gphoto2", "libgphoto2_sys"),
-        ("usb", "libusb1-sys"),
-        ("serial", "libudev-sys"),
-    ] {
-        let one = tree(&["--no-default-features", "--features", feature]);
-        assert!(
-            one.lines().any(|l| l.starts_with(&format!("{brings} "))),
-            "feature {feature} does not bring {brings}"
-        );
-    }
+    // The runtime-loaded backends use libloading, and the field feature
+    // brings bindgen's libclang, so that the test above means something.
+    assert!(tree(&[]).lines().any(|l| l.starts_with("libloading ")));
+    let field = tree(&["--features", "uvc"]);
+    assert!(
+        field.lines().any(|l| l.starts_with("clang-sys ")),
+        "feature uvc does not bring clang-sys"
+    );
 }
 
 /// A folder removed when dropped.

@@ -62,13 +62,17 @@ fn taken(dir: &Path) -> usize {
 
 #[test]
 fn a_16_led_capture_through_the_fake_gige_vision_camera() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let _fake = fake_camera(&[]);
     let dir = tempfile::tempdir().expect("tmp");
     let out = dir.path().join("cap");
     let devices = ok(&run(&["devices"]));
     assert!(
-        devices.contains("genicam  GigE Vision") && devices.contains("built in"),
+        devices.contains("genicam  GigE Vision")
+            && devices.contains("ready (libaravis-0.8.so.0, loaded at run time)"),
         "{devices}"
     );
     let shown = ok(&run(&[
@@ -111,6 +115,9 @@ fn a_16_led_capture_through_the_fake_gige_vision_camera() {
 
 #[test]
 fn lost_packets_are_retaken_and_an_exposure_out_of_range_is_refused() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // Two packets in a thousand lost; the fake camera does not resend, so
     // about a third of the frames arrive incomplete and are taken again.
@@ -173,6 +180,9 @@ fn lost_packets_are_retaken_and_an_exposure_out_of_range_is_refused() {
 
 #[test]
 fn a_killed_fake_camera_is_disconnected_mid_capture_and_resume_alone_finishes() {
+    if !wedgelight_hal::genicam::fake_camera_can_run() {
+        return;
+    }
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let fake = fake_camera(&[]);
     let dir = tempfile::tempdir().expect("tmp");

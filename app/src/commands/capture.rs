@@ -326,15 +326,14 @@ pub fn devices(json: bool) -> Result<(), CliError> {
         println!("{text}");
         return Ok(());
     }
-    println!("Backends in this build:");
+    println!("Backends of this binary:");
     for b in &found.backends {
-        let state = if b.compiled {
-            "built in".to_owned()
-        } else {
-            format!(
-                "left out (needs {}; build with --features {})",
-                b.packages, b.name
-            )
+        let state = match (&b.missing, b.link) {
+            (Some(why), _) => format!("not available: {why}"),
+            (None, wedgelight_hal::spec::BackendLink::Runtime { library, .. }) => {
+                format!("ready ({library}, loaded at run time)")
+            }
+            (None, _) => "built in".to_owned(),
         };
         println!("  {:<8} {} — {state}", b.name, b.drives);
     }

@@ -92,19 +92,13 @@ impl KioskApp {
                                 self.save();
                             }
                         }
-                        let missing: Vec<&str> = found
-                            .backends
-                            .iter()
-                            .filter(|b| !b.compiled)
-                            .map(|b| b.drives)
-                            .collect();
-                        if !missing.is_empty() {
+                        // Each backend this machine cannot use, with what
+                        // to install for it.
+                        for b in found.backends.iter().filter(|b| !b.available) {
+                            let why = b.missing.as_deref().unwrap_or("it is not available");
                             ui.label(
-                                RichText::new(format!(
-                                    "This build cannot drive {}.",
-                                    missing.join(", ")
-                                ))
-                                .color(theme::MUTED),
+                                RichText::new(format!("No {}: {why}.", b.drives))
+                                    .color(theme::MUTED),
                             );
                         }
                         if theme::button(ui, "Look for devices again", self.side_job.is_none())

@@ -5,12 +5,18 @@
 //!   line, `\n` included;
 //! - IN, bmRequestType 0xC0, bRequest [`REQUEST_REPLY`], wLength 64: the
 //!   next bytes of the reply stream, or none yet.
+//!
+//! libusb is opened at run time ([`ffi`]), so the build needs no libusb or
+//! libudev; a machine without libusb gets one sentence saying what to
+//! install.
 
 use std::collections::VecDeque;
 use std::io;
 use std::time::{Duration, Instant};
 
-use rusb::{Context, UsbContext};
+mod ffi;
+
+use ffi::{Context, Handle, UsbError};
 
 use crate::error::{DeviceError, ErrorKind};
 use crate::protocol::{Link, ProtocolDome, ProtocolOptions};
@@ -100,35 +106,38 @@ impl<P: ControlPipe> Link for UsbLink<P> {
     }
 }
 
-fn to_io(e: rusb::Error) -> io::Error {
-    let kind = match e {
-        rusb::Error::Timeout => io::ErrorKind::TimedOut,
-        rusb::Error::NoDevice | rusb::Error::NotFound => io::ErrorKind::NotConnected,
-        rusb::Error::Busy => io::ErrorKind::ResourceBusy,
-        rusb::Error::Access => io::ErrorKind::PermissionDenied,
-        rusb::Error::Interrupted => io::ErrorKind::Interrupted,
-        _ => io::ErrorKind::Other,
-    };
-    io::Error::new(kind, e)
+/// The Debian package that holds the library.
+const RUNTIME_PACKAGE: &str = "libusb-1.0-0";
+
+/// Whether libusb can be used here: `Err` says what to install.
+pub fn library_status() -> Result<(), String> {
+    ffi::library().map(|_| ()).map_err(missing_library)
+}
+
+fn missing_library(e: &crate::dynlib::LoadError) -> String {
+    format!("libusb is not installed on this machine (install the package {RUNTIME_PACKAGE}; {e})")
 }
 
 /// A real device's control endpoint.
-pub struct RusbPipe {
-    handle: rusb::DeviceHandle<Context>,
+pub struct LibusbPipe {
+    handle: Handle,
 }
 
-impl std::fmt::Debug for RusbPipe {
+impl std::fmt::Debug for LibusbPipe {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("RusbPipe")
+        f.write_str("LibusbPipe")
     }
 }
 
-impl ControlPipe for RusbPipe {
+impl ControlPipe for LibusbPipe {
     fn send(&mut self, line: &[u8], timeout: Duration) -> io::Result<()> {
+        // An OUT transfer only reads the buffer; libusb's one signature
+        // takes it mutable.
+        let mut out = line.to_vec();
         let n = self
             .handle
-            .write_control(0x40, REQUEST_COMMAND, 0, 0, line, timeout)
-            .map_err(to_io)?;
+            .control(0x40, REQUEST_COMMAND, &mut out, timeout)
+            .map_err(UsbError::to_io)?;
         if n == line.len() {
             Ok(())
         } else {
@@ -140,12 +149,9 @@ impl ControlPipe for RusbPipe {
     }
 
     fn receive(&mut self, buf: &mut [u8], timeout: Duration) -> io::Result<usize> {
-        match self
-            .handle
-            .read_control(0xC0, REQUEST_REPLY, 0, 0, buf, timeout)
-        {
-            Err(rusb::Error::Timeout) => Ok(0),
-            other => other.map_err(to_io),
+        match self.handle.control(0xC0, REQUEST_REPLY, buf, timeout) {
+            Err(UsbError(ffi::ERROR_TIMEOUT)) => Ok(0),
+            other => other.map_err(UsbError::to_io),
         }
     }
 }
@@ -153,11 +159,13 @@ impl ControlPipe for RusbPipe {
 pub use crate::spec::parse_ids;
 
 fn context(device: &str) -> Result<Context, DeviceError> {
-    Context::new().map_err(|e| {
+    let lib = ffi::library()
+        .map_err(|e| DeviceError::new(ErrorKind::Unsupported, device, missing_library(e)))?;
+    Context::new(lib).map_err(|e| {
         DeviceError::new(
             ErrorKind::Io,
             device,
-            format!("USB is not available on this machine ({e})"),
+            format!("USB is not available on this machine ({})", e.to_io()),
         )
     })
 }
@@ -167,38 +175,31 @@ pub fn open_dome(
     vid: u16,
     pid: u16,
     options: ProtocolOptions,
-) -> Result<ProtocolDome<UsbLink<RusbPipe>>, DeviceError> {
+) -> Result<ProtocolDome<UsbLink<LibusbPipe>>, DeviceError> {
     let device = format!("usb:{vid:04x}:{pid:04x}");
     let ctx = context(&device)?;
-    let usb_err = |what: &str, e: rusb::Error| DeviceError::from_io(&device, what, &to_io(e));
-    let list = ctx
-        .devices()
-        .map_err(|e| usb_err("listing USB devices", e))?;
-    let found = list.iter().find(|d| {
-        d.device_descriptor()
-            .is_ok_and(|desc| desc.vendor_id() == vid && desc.product_id() == pid)
-    });
-    let Some(dev) = found else {
-        return Err(DeviceError::new(
-            ErrorKind::Disconnected,
-            &device,
-            "no USB device with these IDs is attached; is the dome plugged in?",
-        ));
-    };
-    let handle = dev.open().map_err(|e| match e {
-        rusb::Error::Access => DeviceError::new(
+    let usb_err = |what: &str, e: UsbError| DeviceError::from_io(&device, what, &e.to_io());
+    let opened = ctx.open(vid, pid).map_err(|e| match e {
+        UsbError(ffi::ERROR_ACCESS) => DeviceError::new(
             ErrorKind::Io,
             &device,
             "permission denied opening the device (install the udev rule from hal/PROTOCOL.md)",
         ),
         e => usb_err("opening the device", e),
     })?;
+    let Some(mut handle) = opened else {
+        return Err(DeviceError::new(
+            ErrorKind::Disconnected,
+            &device,
+            "no USB device with these IDs is attached; is the dome plugged in?",
+        ));
+    };
     // Vendor-class interface: no kernel driver should hold it, but detach if one does.
     let _ = handle.set_auto_detach_kernel_driver(true);
     handle
         .claim_interface(0)
         .map_err(|e| usb_err("claiming interface 0", e))?;
-    ProtocolDome::open(UsbLink::new(RusbPipe { handle }), &device, options)
+    ProtocolDome::open(UsbLink::new(LibusbPipe { handle }), &device, options)
 }
 
 pub use crate::spec::UsbDomeInfo;
@@ -206,22 +207,21 @@ pub use crate::spec::UsbDomeInfo;
 /// Known domes on the USB buses; empty when there is no USB at all.
 #[must_use]
 pub fn list_domes() -> Vec<UsbDomeInfo> {
-    let Ok(ctx) = Context::new() else {
+    let Ok(lib) = ffi::library() else {
         return Vec::new();
     };
-    let Ok(list) = ctx.devices() else {
+    let Ok(list) = Context::new(lib).and_then(|ctx| ctx.devices()) else {
         return Vec::new();
     };
     list.iter()
         .filter_map(|d| {
-            let desc = d.device_descriptor().ok()?;
-            let (vid, pid) = (desc.vendor_id(), desc.product_id());
+            let (vid, pid) = (d.vendor_id, d.product_id);
             let (_, _, name) = KNOWN_DOMES.iter().find(|k| k.0 == vid && k.1 == pid)?;
             Some(UsbDomeInfo {
                 spec: format!("usb:{vid:04x}:{pid:04x}"),
                 name: (*name).to_owned(),
-                bus: d.bus_number(),
-                address: d.address(),
+                bus: d.bus,
+                address: d.address,
             })
         })
         .collect()
@@ -297,7 +297,11 @@ mod tests {
         // There is no such device on any machine of ours: a clean error, no panic.
         let e = open_dome(0x1209, 0xd07f, ProtocolOptions::default()).expect_err("absent");
         assert!(
-            matches!(e.kind, ErrorKind::Disconnected | ErrorKind::Io),
+            // Unsupported where libusb is not installed.
+            matches!(
+                e.kind,
+                ErrorKind::Disconnected | ErrorKind::Io | ErrorKind::Unsupported
+            ),
             "{e}"
         );
         assert!(e.to_string().starts_with("usb:1209:d07f: "), "{e}");

@@ -1,6 +1,8 @@
 //! The GenICam camera backend (`genicam:ID`, `genicam:first`): GigE Vision
-//! and USB3 Vision machine-vision cameras, through Aravis 0.8. No Aravis
-//! type appears in a public signature.
+//! and USB3 Vision machine-vision cameras, through Aravis 0.8, which is
+//! opened at run time ([`ffi`]): the build needs no Aravis, and a machine
+//! without it gets one sentence saying what to install. No Aravis type
+//! appears in a public signature.
 //!
 //! - Exposure (`ExposureTime`, µs) and gain (`Gain` or `GainAbs`, in dB
 //!   unless the camera names another unit) are set with their automatic
@@ -15,11 +17,12 @@
 //!   timeout is `Disconnected` when the camera no longer answers a register
 //!   read, `Timeout` otherwise.
 
-use std::sync::{Mutex, OnceLock};
+use std::sync::Mutex;
 use std::time::Duration;
 
-use aravis::prelude::*;
-use aravis::{Aravis, Auto, BufferStatus, Stream};
+mod ffi;
+
+use ffi::{ArvBuffer, ArvCamera, ArvError, ArvStream};
 
 use crate::bayer::{self, BayerPattern};
 use crate::camera::{
@@ -33,8 +36,50 @@ const STREAM_BUFFERS: usize = 4;
 /// How long a frame may take beyond its exposure before it is a timeout.
 const FRAME_SLACK: Duration = Duration::from_secs(3);
 
-/// Aravis's global state (the device list) is initialised once a process.
-static ARAVIS: OnceLock<Option<Mutex<Aravis>>> = OnceLock::new();
+/// Serialises every use of Aravis's global device list.
+static DEVICE_LIST: Mutex<()> = Mutex::new(());
+
+/// The Debian package that holds the library.
+const RUNTIME_PACKAGE: &str = "libaravis-0.8-0";
+
+/// Whether Aravis can be used here: `Err` says what to install.
+pub fn library_status() -> Result<(), String> {
+    ffi::library().map(|_| ()).map_err(|e| {
+        format!(
+            "Aravis is not installed on this machine (install the package {RUNTIME_PACKAGE}; {e})"
+        )
+    })
+}
+
+/// For tests that drive Debian's fake GigE Vision camera
+/// (`arv-fake-gv-camera-0.8`, package aravis-tools): whether it and Aravis
+/// are here. When they are not, it prints why and returns `false`, so the
+/// test can skip; with `WEDGELIGHT_REQUIRE_GENICAM=1` (CI sets it) it
+/// panics instead, so that a test cannot pass by skipping.
+#[must_use]
+pub fn fake_camera_can_run() -> bool {
+    let why = match library_status() {
+        Err(why) => why,
+        Ok(()) => {
+            let on_path = std::env::var_os("PATH").is_some_and(|path| {
+                std::env::split_paths(&path).any(|dir| dir.join(FAKE_CAMERA).is_file())
+            });
+            if on_path {
+                return true;
+            }
+            format!("{FAKE_CAMERA} is not installed (Debian package aravis-tools)")
+        }
+    };
+    assert!(
+        std::env::var("WEDGELIGHT_REQUIRE_GENICAM").as_deref() != Ok("1"),
+        "WEDGELIGHT_REQUIRE_GENICAM=1 but {why}"
+    );
+    eprintln!("skipped: {why}");
+    false
+}
+
+/// Aravis's fake GigE Vision camera program.
+pub const FAKE_CAMERA: &str = "arv-fake-gv-camera-0.8";
 
 /// A camera Aravis lists.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
@@ -52,29 +97,21 @@ pub struct GenicamInfo {
 /// The GenICam cameras present; empty when there are none.
 #[must_use]
 pub fn list_cameras() -> Vec<GenicamInfo> {
-    let Some(aravis) = ARAVIS
-        .get_or_init(|| Aravis::initialize().ok().map(Mutex::new))
-        .as_ref()
-    else {
+    let Ok(lib) = ffi::library() else {
         return Vec::new();
     };
-    let Ok(aravis) = aravis.lock() else {
-        return Vec::new();
-    };
-    aravis
-        .get_device_list()
+    let _list = DEVICE_LIST
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    ffi::device_list(lib)
         .into_iter()
-        .map(|d| {
-            let s = |c: std::ffi::CString| c.to_string_lossy().into_owned();
-            let id = s(d.id);
-            GenicamInfo {
-                spec: format!("genicam:{id}"),
-                id,
-                vendor: s(d.vendor),
-                model: s(d.model),
-                protocol: s(d.protocol),
-                address: s(d.address),
-            }
+        .map(|d| GenicamInfo {
+            spec: format!("genicam:{}", d.id),
+            id: d.id,
+            vendor: d.vendor,
+            model: d.model,
+            protocol: d.protocol,
+            address: d.address,
         })
         .collect()
 }
@@ -212,7 +249,8 @@ fn samples(
 /// What one stream buffer held, copied out so the buffer can be requeued.
 #[derive(Debug)]
 struct Grabbed {
-    status: BufferStatus,
+    /// An `ArvBufferStatus`.
+    status: i32,
     bytes: Vec<u8>,
     width: i32,
     height: i32,
@@ -222,13 +260,13 @@ struct Grabbed {
 
 /// A buffer's contents. The image is read only from a complete buffer
 /// (Aravis holds none in another).
-fn read_buffer(buffer: &aravis::Buffer) -> Grabbed {
+fn read_buffer(buffer: &ArvBuffer) -> Grabbed {
     let status = buffer.status();
     // Chunk data (when chunk mode is on) travels beside the image.
-    let complete = status == BufferStatus::Success
+    let complete = status == ffi::BUFFER_STATUS_SUCCESS
         && matches!(
             buffer.payload_type(),
-            aravis::BufferPayloadType::Image | aravis::BufferPayloadType::ExtendedChunkData
+            ffi::PAYLOAD_IMAGE | ffi::PAYLOAD_EXTENDED_CHUNK_DATA
         );
     let (bytes, width, height) = if complete {
         (
@@ -245,19 +283,19 @@ fn read_buffer(buffer: &aravis::Buffer) -> Grabbed {
         width,
         height,
         frame_id: buffer.frame_id(),
-        timestamp_ns: buffer.timestamp(),
+        timestamp_ns: buffer.timestamp_ns(),
     }
 }
 
 /// A stream with its acquisition running.
 struct Streaming {
-    stream: Stream,
+    stream: ArvStream,
 }
 
 /// An opened GenICam camera.
 pub struct GenicamCamera {
     device: String,
-    camera: aravis::Camera,
+    camera: ArvCamera,
     caps: CameraCapabilities,
     /// The camera format behind each of ours.
     natives: Vec<(PixelFormat, Native)>,
@@ -280,7 +318,7 @@ impl std::fmt::Debug for GenicamCamera {
     }
 }
 
-fn err(kind: ErrorKind, device: &str, what: &str, e: &aravis::glib::Error) -> DeviceError {
+fn err(kind: ErrorKind, device: &str, what: &str, e: &ArvError) -> DeviceError {
     DeviceError::new(kind, device, format!("{what}: {}", e.message()))
 }
 
@@ -293,20 +331,14 @@ struct GainFeature {
 }
 
 impl GainFeature {
-    fn find(camera: &aravis::Camera) -> Option<Self> {
-        use aravis::glib::prelude::Cast;
-        let device = camera.device()?;
+    fn find(camera: &ArvCamera) -> Option<Self> {
         ["Gain", "GainAbs"].into_iter().find_map(|name| {
             if !camera.is_feature_available(name).unwrap_or(false) {
                 return None;
             }
-            let float = device
-                .feature(name)?
-                .dynamic_cast::<aravis::GcFloat>()
-                .ok()?;
-            let db = float
-                .unit()
-                .is_none_or(|u| u.trim().is_empty() || u.trim().eq_ignore_ascii_case("db"));
+            let unit = camera.float_unit(name)?;
+            let db =
+                unit.is_none_or(|u| u.trim().is_empty() || u.trim().eq_ignore_ascii_case("db"));
             Some(Self { name, db })
         })
     }
@@ -333,6 +365,13 @@ impl GenicamCamera {
     /// Opens the camera with Aravis id (or address) `id`, or the first one.
     pub fn open(id: Option<&str>) -> Result<Self, DeviceError> {
         let device = format!("genicam:{}", id.unwrap_or("first"));
+        let lib = ffi::library().map_err(|e| {
+            DeviceError::new(
+                ErrorKind::Unsupported,
+                &device,
+                format!("Aravis is not installed on this machine (install the package {RUNTIME_PACKAGE}; {e})"),
+            )
+        })?;
         // The device list must be current for an id to resolve.
         let listed = list_cameras();
         if id.is_none() && listed.is_empty() {
@@ -343,11 +382,10 @@ impl GenicamCamera {
             ));
         }
         // Aravis's device list is global: no discovery may update it meanwhile.
-        let guard = ARAVIS
-            .get()
-            .and_then(Option::as_ref)
-            .map(|m| m.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
-        let camera = aravis::Camera::new(id).map_err(|e| {
+        let guard = DEVICE_LIST
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let camera = ArvCamera::new(lib, id).map_err(|e| {
             DeviceError::new(
                 ErrorKind::Disconnected,
                 &device,
@@ -358,11 +396,8 @@ impl GenicamCamera {
         let camera = camera?;
         let dev = device.as_str();
         let names: Vec<String> = camera
-            .dup_available_pixel_formats_as_strings()
-            .map_err(|e| err(ErrorKind::Io, dev, "listing pixel formats", &e))?
-            .into_iter()
-            .map(|s| s.to_string())
-            .collect();
+            .available_pixel_formats()
+            .map_err(|e| err(ErrorKind::Io, dev, "listing pixel formats", &e))?;
         let natives = choose_natives(&names);
         let Some((_, preferred)) = natives.first().cloned() else {
             return Err(DeviceError::new(
@@ -388,14 +423,8 @@ impl GenicamCamera {
             let (lo, hi) = camera.float_bounds(g.name).ok()?;
             Some((g.to_factor(lo), g.to_factor(hi)))
         });
-        let vendor = camera
-            .vendor_name()
-            .map(|s| s.to_string())
-            .unwrap_or_default();
-        let model = camera
-            .model_name()
-            .map(|s| s.to_string())
-            .unwrap_or_default();
+        let vendor = camera.vendor_name().unwrap_or_default();
+        let model = camera.model_name().unwrap_or_default();
         let caps = CameraCapabilities {
             name: format!("{vendor} {model}").trim().to_owned(),
             width: width.max(0) as u32,
@@ -470,8 +499,15 @@ impl GenicamCamera {
             .camera
             .create_stream()
             .map_err(|e| err(ErrorKind::Disconnected, &dev, "opening the stream", &e))?;
+        let lib = ffi::library().map_err(|e| self.fail(ErrorKind::Unsupported, e.to_string()))?;
         for _ in 0..STREAM_BUFFERS {
-            stream.push_buffer(aravis::Buffer::new_allocate(payload as usize));
+            let buffer = ArvBuffer::new_allocate(lib, payload as usize).ok_or_else(|| {
+                self.fail(
+                    ErrorKind::Io,
+                    format!("no memory for a {payload}-byte frame buffer"),
+                )
+            })?;
+            stream.push_buffer(buffer);
         }
         self.camera.start_acquisition().map_err(|e| {
             err(
@@ -595,7 +631,7 @@ impl Camera for GenicamCamera {
                     ));
                 }
                 if self.camera.is_exposure_auto_available().unwrap_or(false) {
-                    self.camera.set_exposure_time_auto(Auto::Off).map_err(|e| {
+                    self.camera.set_exposure_time_auto(false).map_err(|e| {
                         err(
                             ErrorKind::InvalidConfiguration,
                             &dev,
@@ -623,7 +659,7 @@ impl Camera for GenicamCamera {
             }
             None => {
                 let auto = self.camera.is_exposure_auto_available().unwrap_or(false)
-                    && self.camera.set_exposure_time_auto(Auto::Continuous).is_ok();
+                    && self.camera.set_exposure_time_auto(true).is_ok();
                 self.applied.auto_exposure = auto;
                 // Without an automatic mode, the camera's own setting stands.
                 self.applied.exposure_ms = if auto {
@@ -643,7 +679,7 @@ impl Camera for GenicamCamera {
                     ));
                 }
                 if self.camera.is_gain_auto_available().unwrap_or(false) {
-                    self.camera.set_gain_auto(Auto::Off).map_err(|e| {
+                    self.camera.set_gain_auto_off().map_err(|e| {
                         err(
                             ErrorKind::InvalidConfiguration,
                             &dev,
@@ -714,10 +750,13 @@ impl Camera for GenicamCamera {
             frame_id,
             timestamp_ns,
         } = self.grab()?;
-        if status != BufferStatus::Success {
+        if status != ffi::BUFFER_STATUS_SUCCESS {
             return Err(self.fail(
                 ErrorKind::Corrupt,
-                format!("frame {frame_id} arrived incomplete ({status:?})"),
+                format!(
+                    "frame {frame_id} arrived incomplete ({})",
+                    ffi::buffer_status_name(status)
+                ),
             ));
         }
         let (width, height) = (w.max(0) as u32, h.max(0) as u32);
@@ -800,7 +839,12 @@ mod tests {
     #[test]
     fn no_camera_by_this_id_is_a_clean_error() {
         let e = GenicamCamera::open(Some("Wedgelight-No-Such-Camera")).expect_err("absent");
-        assert_eq!(e.kind, ErrorKind::Disconnected);
+        let expected = if library_status().is_ok() {
+            ErrorKind::Disconnected
+        } else {
+            ErrorKind::Unsupported
+        };
+        assert_eq!(e.kind, expected, "{e}");
         assert!(
             e.to_string()
                 .starts_with("genicam:Wedgelight-No-Such-Camera: "),

@@ -2,6 +2,11 @@
 //! mirrorless cameras over USB (PTP), through libgphoto2. No gphoto2 type
 //! appears in a public signature.
 //!
+//! libgphoto2 (`libgphoto2.so.6`, Debian's and Ubuntu's package
+//! `libgphoto2-6`) is opened at run time (module `ffi`), so that a build
+//! needs no `-dev` package; without it there are no tethered cameras, and
+//! opening one says what to install ([`library_status`]).
+//!
 //! Settings go through the camera's own configuration widgets, whose names
 //! differ by maker; each setting tries the names libgphoto2's drivers use:
 //! - exposure mode to manual (`autoexposuremode`, `expprogram`), focus to
@@ -17,19 +22,18 @@
 //! a bounded wait. RAW files are decoded by the app's [`FileDecoder`]
 //! (`processing`'s RAW path); without one, JPEG through the sRGB curve.
 
-use std::future::Future;
-use std::pin::Pin;
-use std::sync::Arc;
-use std::task::{Poll, Wake, Waker};
-use std::time::{Duration, Instant};
+mod ffi;
 
-use gphoto2::widget::RadioWidget;
-use gphoto2::Context;
+use std::ffi::c_int;
+use std::panic::AssertUnwindSafe;
+use std::sync::{mpsc, Arc, Mutex, OnceLock, PoisonError};
+use std::time::{Duration, Instant};
 
 use crate::camera::{
     AppliedSettings, Camera, CameraCapabilities, CameraSettings, CaptureRequest, DecodedFile,
     FileDecoder, Frame, FrameData, FrameMeta, PixelFormat,
 };
+use crate::dynlib::LoadError;
 use crate::error::{DeviceError, ErrorKind, ErrorType};
 use crate::spec::CameraInfo;
 
@@ -47,47 +51,113 @@ const ISO_KEYS: [&str; 2] = ["iso", "isospeed"];
 const APERTURE_KEYS: [&str; 3] = ["aperture", "f-number", "fnumber"];
 const FORMAT_KEYS: [&str; 2] = ["imageformat", "imagequality"];
 
-/// Wakes the thread that waits on a libgphoto2 task.
-struct ThreadWaker(std::thread::Thread);
+// Bounded waits. libgphoto2's calls block, and a driver waiting on a camera
+// that stopped answering may block for minutes (or for good); its USB
+// timeouts bound single transfers, not a call. So every call runs on one
+// worker thread and the caller waits for it at most its deadline: that bound
+// holds whatever the driver does. One thread, because libgphoto2 allows one
+// call at a time per camera and shares state (its driver and port lists)
+// between cameras; a late call keeps the worker, and the calls after it
+// queue behind it, as the camera itself would make them. Each context also
+// has a cancel function that answers "cancel" once the deadline has passed,
+// so that a late call gives up at the driver's next check rather than hold
+// the worker, and a call whose caller gave up before it started is skipped.
 
-impl Wake for ThreadWaker {
-    fn wake(self: Arc<Self>) {
-        self.0.unpark();
+type Job = Box<dyn FnOnce() + Send>;
+
+/// The worker thread's queue; `None` if the thread could not be started.
+fn worker() -> Option<&'static mpsc::Sender<Job>> {
+    static WORKER: OnceLock<Option<mpsc::Sender<Job>>> = OnceLock::new();
+    WORKER
+        .get_or_init(|| {
+            let (tx, rx) = mpsc::channel::<Job>();
+            std::thread::Builder::new()
+                .name("gphoto2".into())
+                .spawn(move || {
+                    for job in rx {
+                        // A panicking call must not take the worker with it;
+                        // its caller sees its channel close.
+                        let _ = std::panic::catch_unwind(AssertUnwindSafe(job));
+                    }
+                })
+                .ok()?;
+            Some(tx)
+        })
+        .as_ref()
+}
+
+/// Runs `job` on the worker, handing it the caller's deadline, and waits
+/// for it at most `wait`: `None` when it is late (it goes on, its result is
+/// dropped on the worker), or when its deadline passed before it started
+/// (it is skipped).
+fn on_worker<T: Send + 'static>(
+    wait: Duration,
+    job: impl FnOnce(Instant) -> T + Send + 'static,
+) -> Option<T> {
+    let deadline = Instant::now() + wait;
+    let (tx, rx) = mpsc::sync_channel(1);
+    worker()?
+        .send(Box::new(move || {
+            if Instant::now() < deadline {
+                let _ = tx.send(job(deadline));
+            }
+        }))
+        .ok()?;
+    rx.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+        .ok()
+}
+
+/// Runs `drop` of `value` on the worker, without waiting: after the calls
+/// queued before it, and never beside one.
+fn drop_on_worker<T: Send + 'static>(value: T) {
+    if let Some(worker) = worker() {
+        // If the worker is gone, the value comes back and drops here.
+        let _ = worker.send(Box::new(move || drop(value)));
     }
 }
 
-/// Waits for a libgphoto2 task at most `timeout`; on time out the task is
-/// asked to cancel and `None` returned.
-fn bounded<T: Send + 'static>(mut task: gphoto2::task::Task<T>, timeout: Duration) -> Option<T> {
-    let waker = Waker::from(Arc::new(ThreadWaker(std::thread::current())));
-    let mut cx = std::task::Context::from_waker(&waker);
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Poll::Ready(v) = Pin::new(&mut task).poll(&mut cx) {
-            return Some(v);
-        }
-        let now = Instant::now();
-        if now >= deadline {
-            task.cancel();
-            return None;
-        }
-        std::thread::park_timeout(deadline - now);
+/// A call cancelled at its deadline counts as late.
+fn in_time<T>(r: Option<Result<T, ffi::GpError>>) -> Option<Result<T, ffi::GpError>> {
+    match r {
+        Some(Err(e)) if e.cancelled() => None,
+        r => r,
     }
 }
 
-/// The cameras libgphoto2 detects; empty when there are none.
+/// What to tell a person whose machine lacks libgphoto2.
+fn not_installed(e: &LoadError) -> String {
+    format!("libgphoto2 is not installed on this machine (install the package libgphoto2-6; {e})")
+}
+
+/// `Ok` when libgphoto2 loads (tethered cameras can be used), else one
+/// sentence saying what to install.
+pub fn library_status() -> Result<(), String> {
+    ffi::library().map(drop).map_err(not_installed)
+}
+
+/// The attached cameras as (model, port); `None` when libgphoto2 is
+/// missing or detection timed out.
+fn detect() -> Option<Result<Vec<(String, String)>, ffi::GpError>> {
+    let gp = ffi::library().ok()?;
+    in_time(on_worker(CONFIG_WAIT, move |deadline| {
+        let context = ffi::Context::new(gp)?;
+        context.set_deadline(Some(deadline));
+        context.autodetect()
+    }))
+}
+
+/// The cameras libgphoto2 detects; empty when there are none (or when
+/// libgphoto2 is not installed: see [`library_status`]).
 #[must_use]
 pub fn list_cameras() -> Vec<CameraInfo> {
-    let Ok(ctx) = Context::new() else {
-        return Vec::new();
-    };
-    match bounded(ctx.list_cameras(), CONFIG_WAIT) {
+    match detect() {
         Some(Ok(list)) => list
-            .map(|d| CameraInfo {
-                spec: format!("gphoto2:{}", d.model),
+            .into_iter()
+            .map(|(model, port)| CameraInfo {
+                spec: format!("gphoto2:{model}"),
                 backend: "gphoto2".into(),
-                name: d.model,
-                description: format!("tethered on {}", d.port),
+                name: model,
+                description: format!("tethered on {port}"),
             })
             .collect(),
         _ => Vec::new(),
@@ -175,11 +245,39 @@ fn jpeg_linear(bytes: &[u8]) -> Result<DecodedFile, String> {
     })
 }
 
+/// The opened camera, shared with the worker's calls and dropped on the
+/// worker (closing a camera is a libgphoto2 call like any other).
+struct OnWorker(Option<Arc<Mutex<ffi::Camera>>>);
+
+impl OnWorker {
+    /// Runs `call` on the camera on the worker, waiting at most `wait`
+    /// (`None`: late).
+    fn call<R: Send + 'static>(
+        &self,
+        wait: Duration,
+        call: impl FnOnce(&ffi::Camera) -> R + Send + 'static,
+    ) -> Option<R> {
+        let camera = Arc::clone(self.0.as_ref()?);
+        on_worker(wait, move |deadline| {
+            let camera = camera.lock().unwrap_or_else(PoisonError::into_inner);
+            camera.context().set_deadline(Some(deadline));
+            call(&camera)
+        })
+    }
+}
+
+impl Drop for OnWorker {
+    fn drop(&mut self) {
+        if let Some(camera) = self.0.take() {
+            drop_on_worker(camera);
+        }
+    }
+}
+
 /// An opened tethered camera.
 pub struct TetheredCamera {
     device: String,
-    context: Context,
-    camera: gphoto2::Camera,
+    camera: OnWorker,
     files: Option<FileDecoder>,
     caps: CameraCapabilities,
     applied: AppliedSettings,
@@ -197,16 +295,26 @@ impl std::fmt::Debug for TetheredCamera {
     }
 }
 
-fn gp_kind(e: &gphoto2::Error) -> ErrorKind {
-    use gphoto2::error::ErrorKind as K;
-    match e.kind() {
-        K::Timeout => ErrorKind::Timeout,
+/// The kind of a libgphoto2 result code.
+fn gp_kind(code: c_int) -> ErrorKind {
+    match code {
+        ffi::GP_ERROR_TIMEOUT => ErrorKind::Timeout,
         // Another program (a desktop's automounter) holds the camera.
-        K::CameraBusy | K::IoUsbClaim | K::IoLock => ErrorKind::Busy,
-        K::IoUsbFind | K::ModelNotFound | K::UnknownPort => ErrorKind::Disconnected,
-        K::CorruptedData => ErrorKind::Corrupt,
-        K::Io | K::IoRead | K::IoWrite | K::IoUsbClearHalt | K::IoUpdate => ErrorKind::Io,
-        K::NotSupported | K::BadParameters => ErrorKind::InvalidConfiguration,
+        ffi::GP_ERROR_CAMERA_BUSY | ffi::GP_ERROR_IO_USB_CLAIM | ffi::GP_ERROR_IO_LOCK => {
+            ErrorKind::Busy
+        }
+        ffi::GP_ERROR_IO_USB_FIND | ffi::GP_ERROR_MODEL_NOT_FOUND | ffi::GP_ERROR_UNKNOWN_PORT => {
+            ErrorKind::Disconnected
+        }
+        ffi::GP_ERROR_CORRUPTED_DATA => ErrorKind::Corrupt,
+        ffi::GP_ERROR_IO
+        | ffi::GP_ERROR_IO_READ
+        | ffi::GP_ERROR_IO_WRITE
+        | ffi::GP_ERROR_IO_USB_CLEAR_HALT
+        | ffi::GP_ERROR_IO_UPDATE => ErrorKind::Io,
+        ffi::GP_ERROR_NOT_SUPPORTED | ffi::GP_ERROR_BAD_PARAMETERS => {
+            ErrorKind::InvalidConfiguration
+        }
         _ => ErrorKind::Other,
     }
 }
@@ -215,6 +323,8 @@ impl TetheredCamera {
     /// Opens camera `model` (as libgphoto2 names it), or the first detected.
     pub fn open(model: Option<&str>, files: Option<FileDecoder>) -> Result<Self, DeviceError> {
         let device = format!("gphoto2:{}", model.unwrap_or("first"));
+        let gp = ffi::library()
+            .map_err(|e| DeviceError::new(ErrorKind::Unsupported, &device, not_installed(e)))?;
         let none_found = |why: String| {
             DeviceError::new(
                 ErrorKind::Disconnected,
@@ -222,24 +332,36 @@ impl TetheredCamera {
                 format!("no camera was found ({why}); connect it by USB, switch it on, and close any program that mounts it"),
             )
         };
-        let context = Context::new().map_err(|e| none_found(e.to_string()))?;
         let opened = match model {
-            None => bounded(context.autodetect_camera(), CONFIG_WAIT),
+            None => in_time(on_worker(CONFIG_WAIT, move |deadline| {
+                let context = ffi::Context::new(gp)?;
+                context.set_deadline(Some(deadline));
+                let camera = ffi::Camera::autodetected(context)?;
+                let name = camera.model().unwrap_or_default();
+                Ok((camera, name))
+            })),
             Some(m) => {
-                let listed = bounded(context.list_cameras(), CONFIG_WAIT)
+                let listed = detect()
                     .ok_or_else(|| none_found("detection timed out".into()))?
                     .map_err(|e| none_found(e.to_string()))?;
-                let Some(desc) = listed.into_iter().find(|d| d.model.eq_ignore_ascii_case(m))
+                let Some((model, port)) = listed
+                    .into_iter()
+                    .find(|(model, _)| model.eq_ignore_ascii_case(m))
                 else {
                     return Err(none_found(format!("none named `{m}` is attached")));
                 };
-                bounded(context.get_camera(&desc), CONFIG_WAIT)
+                in_time(on_worker(CONFIG_WAIT, move |deadline| {
+                    let context = ffi::Context::new(gp)?;
+                    context.set_deadline(Some(deadline));
+                    let camera = ffi::Camera::at(context, &model, &port)?;
+                    let name = camera.model().unwrap_or(model);
+                    Ok((camera, name))
+                }))
             }
         };
-        let camera = opened
+        let (camera, name) = opened
             .ok_or_else(|| none_found("opening timed out".into()))?
             .map_err(|e| none_found(e.to_string()))?;
-        let name = camera.abilities().model().to_string();
         let caps = CameraCapabilities {
             name,
             // Learnt from the first frame, in `configure`.
@@ -263,8 +385,7 @@ impl TetheredCamera {
         };
         let mut cam = Self {
             device,
-            context,
-            camera,
+            camera: OnWorker(Some(Arc::new(Mutex::new(camera)))),
             files,
             caps,
             applied,
@@ -282,12 +403,12 @@ impl TetheredCamera {
 
     /// A libgphoto2 failure of `what`. An I/O error from a camera that is no
     /// longer detected is a pulled cable or a camera switched off.
-    fn gp_fail(&self, what: &str, e: &gphoto2::Error) -> DeviceError {
-        let mut kind = gp_kind(e);
+    fn gp_fail(&self, what: &str, e: &ffi::GpError) -> DeviceError {
+        let mut kind = gp_kind(e.code);
         if kind == ErrorKind::Io {
-            let still_there = bounded(self.context.list_cameras(), CONFIG_WAIT)
+            let still_there = detect()
                 .and_then(Result::ok)
-                .is_some_and(|mut l| l.any(|d| d.model == self.caps.name));
+                .is_some_and(|l| l.iter().any(|(model, _)| *model == self.caps.name));
             if !still_there {
                 kind = ErrorKind::Disconnected;
             }
@@ -308,40 +429,44 @@ impl TetheredCamera {
     }
 
     /// The first of `keys` the camera has, as a menu.
-    fn radio(&self, keys: &[&str]) -> Option<(String, RadioWidget)> {
-        keys.iter().find_map(|k| {
-            bounded(self.camera.config_key::<RadioWidget>(k), CONFIG_WAIT)
-                .and_then(Result::ok)
-                .map(|w| ((*k).to_owned(), w))
-        })
-    }
-
-    fn choices(w: &RadioWidget) -> Vec<String> {
-        w.choices_iter().collect()
+    fn radio(&self, keys: &[&str]) -> Option<(String, ffi::Menu)> {
+        let keys: Vec<String> = keys.iter().map(|k| (*k).to_owned()).collect();
+        let found = self.camera.call(CONFIG_WAIT, move |camera| {
+            keys.into_iter()
+                .find_map(|k| camera.menu(&k).ok().flatten().map(|w| (k, w)))
+        });
+        found.flatten()
     }
 
     /// Sets menu `key` to `choice` and writes it to the camera.
-    fn set(&self, key: &str, w: &RadioWidget, choice: &str) -> Result<(), DeviceError> {
-        w.set_choice(choice).map_err(|e| {
-            self.fail(
+    fn set(&self, key: &str, choice: &str) -> Result<(), DeviceError> {
+        let (k, c) = (key.to_owned(), choice.to_owned());
+        match self
+            .camera
+            .call(CONFIG_WAIT, move |camera| camera.set_menu(&k, &c))
+        {
+            None => Err(self.gone_quiet(&format!("setting {key}"), CONFIG_WAIT)),
+            Some(Err((_, e))) if e.cancelled() => {
+                Err(self.gone_quiet(&format!("setting {key}"), CONFIG_WAIT))
+            }
+            Some(Err((ffi::SetStep::Value, e))) => Err(self.fail(
                 ErrorKind::InvalidConfiguration,
                 format!("{key} = {choice}: {e}"),
-            )
-        })?;
-        match bounded(self.camera.set_config(w), CONFIG_WAIT) {
-            None => Err(self.gone_quiet(&format!("setting {key}"), CONFIG_WAIT)),
-            Some(Err(e)) => Err(self.gp_fail(&format!("setting {key} to {choice}"), &e)),
+            )),
+            Some(Err((ffi::SetStep::Write, e))) => {
+                Err(self.gp_fail(&format!("setting {key} to {choice}"), &e))
+            }
             Some(Ok(())) => Ok(()),
         }
     }
 
     fn learn_ranges(&mut self) {
         if let Some((_, w)) = self.radio(&SHUTTER_KEYS) {
-            self.caps.exposure_ms_range = span(&Self::choices(&w), shutter_ms);
+            self.caps.exposure_ms_range = span(&w.choices, shutter_ms);
         }
         if let Some((lo, hi)) = self
             .radio(&ISO_KEYS)
-            .and_then(|(_, w)| span(&Self::choices(&w), iso))
+            .and_then(|(_, w)| span(&w.choices, iso))
         {
             self.base_iso = Some(lo);
             self.caps.gain_range = Some((1.0, hi / lo));
@@ -352,17 +477,18 @@ impl TetheredCamera {
     /// frame to learn their size: a camera knows it only by taking one.
     fn prepare_files(&mut self) -> Result<(), DeviceError> {
         if let Some((key, w)) = self.radio(&["capturetarget"]) {
-            if let Some(ram) = Self::choices(&w)
-                .into_iter()
+            if let Some(ram) = w
+                .choices
+                .iter()
                 .find(|c| c.to_ascii_lowercase().contains("ram"))
             {
-                self.set(&key, &w, &ram)?;
+                self.set(&key, ram)?;
             }
         }
         if self.files.is_some() {
             if let Some((key, w)) = self.radio(&FORMAT_KEYS) {
-                if let Some(raw) = raw_choice(&Self::choices(&w)).map(str::to_owned) {
-                    self.set(&key, &w, &raw)?;
+                if let Some(raw) = raw_choice(&w.choices) {
+                    self.set(&key, raw)?;
                 }
             }
         }
@@ -382,28 +508,29 @@ impl TetheredCamera {
     fn shoot(&self) -> Result<DecodedFile, DeviceError> {
         let wait = CAPTURE_SLACK
             + Duration::from_secs_f64(self.applied.exposure_ms.unwrap_or(1000.0) / 1000.0);
-        let path = match bounded(self.camera.capture_image(), wait) {
+        let (folder, name) = match in_time(self.camera.call(wait, ffi::Camera::capture)) {
             None => return Err(self.gone_quiet("capturing", wait)),
             Some(Err(e)) => return Err(self.gp_fail("capturing", &e)),
             Some(Ok(p)) => p,
         };
-        let (folder, name) = (path.folder().into_owned(), path.name().into_owned());
-        let fs = self.camera.fs();
-        let file = match bounded(fs.download(&folder, &name), wait) {
+        let (f, n) = (folder.clone(), name.clone());
+        let downloaded = self.camera.call(wait, move |camera| {
+            camera.download(&f, &n).map(|file| file.data())
+        });
+        let bytes = match in_time(downloaded) {
             None => return Err(self.gone_quiet(&format!("downloading {name}"), wait)),
             Some(Err(e)) => return Err(self.gp_fail(&format!("downloading {name}"), &e)),
-            Some(Ok(f)) => f,
-        };
-        let bytes = match bounded(file.get_data(&self.context), wait) {
-            None => return Err(self.gone_quiet(&format!("reading {name}"), wait)),
             // A transfer cut short: taking the frame again may mend it.
-            Some(Err(e)) => {
+            Some(Ok(Err(e))) => {
                 return Err(self.fail(ErrorKind::Corrupt, format!("reading {name}: {e}")))
             }
-            Some(Ok(b)) => b,
+            Some(Ok(Ok(b))) => b,
         };
         // The card or RAM must not fill up over 256 frames.
-        let _ = bounded(fs.delete_file(&folder, &name), CONFIG_WAIT);
+        let n = name.clone();
+        let _ = self
+            .camera
+            .call(CONFIG_WAIT, move |camera| camera.delete(&folder, &n));
         let decoded = match &self.files {
             Some(decode) => decode(&bytes, &name),
             None if name.to_ascii_lowercase().ends_with(".jpg") => jpeg_linear(&bytes),
@@ -439,38 +566,38 @@ impl Camera for TetheredCamera {
         }
         // Manual exposure and focus for the whole capture.
         if let Some((key, w)) = self.radio(&MODE_KEYS) {
-            let choices = Self::choices(&w);
-            let manual = choices
+            let manual = w
+                .choices
                 .iter()
                 .find(|c| MANUAL_MODES.contains(&c.to_ascii_lowercase().as_str()));
-            let now_manual = MANUAL_MODES.contains(&w.choice().to_ascii_lowercase().as_str());
+            let now_manual = MANUAL_MODES.contains(&w.choice.to_ascii_lowercase().as_str());
             match manual {
-                Some(m) if !now_manual && !w.readonly() => self.set(&key, &w, m)?,
+                Some(m) if !now_manual && !w.readonly => self.set(&key, m)?,
                 _ if now_manual => {}
                 _ => {
                     return Err(self.fail(
                         ErrorKind::InvalidConfiguration,
                         format!(
                             "the camera is in {} mode; turn its mode dial to M (manual)",
-                            w.choice()
+                            w.choice
                         ),
                     ))
                 }
             }
         }
         if let Some((key, w)) = self.radio(&FOCUS_KEYS) {
-            let mf = Self::choices(&w)
-                .into_iter()
+            let mf = w
+                .choices
+                .iter()
                 .find(|c| MANUAL_FOCUS.contains(&c.to_ascii_lowercase().as_str()));
             // Many lenses set focus with a switch that software cannot move.
-            if let (Some(mf), false) = (mf, w.readonly()) {
-                let _ = self.set(&key, &w, &mf);
+            if let (Some(mf), false) = (mf, w.readonly) {
+                let _ = self.set(&key, mf);
             }
         }
         match (settings.exposure_ms, self.radio(&SHUTTER_KEYS)) {
             (Some(ms), Some((key, w))) => {
-                let choices = Self::choices(&w);
-                let Some((choice, got)) = nearest(&choices, ms, shutter_ms) else {
+                let Some((choice, got)) = nearest(&w.choices, ms, shutter_ms) else {
                     return Err(self.fail(
                         ErrorKind::InvalidConfiguration,
                         "the camera lists no shutter speeds",
@@ -484,7 +611,7 @@ impl Camera for TetheredCamera {
                         ));
                     }
                 }
-                self.set(&key, &w, choice)?;
+                self.set(&key, choice)?;
                 self.applied.exposure_ms = Some(got);
                 self.applied.auto_exposure = false;
             }
@@ -496,7 +623,7 @@ impl Camera for TetheredCamera {
             }
             (None, shutter) => {
                 // Manual mode: the shutter speed set on the camera stands.
-                self.applied.exposure_ms = shutter.and_then(|(_, w)| shutter_ms(&w.choice()));
+                self.applied.exposure_ms = shutter.and_then(|(_, w)| shutter_ms(&w.choice));
                 self.applied.auto_exposure = false;
             }
         }
@@ -520,9 +647,8 @@ impl Camera for TetheredCamera {
             }
         }
         if let (Some(base), Some((key, w))) = (self.base_iso, self.radio(&ISO_KEYS)) {
-            let choices = Self::choices(&w);
-            if let Some((choice, got)) = nearest(&choices, base * settings.gain, iso) {
-                self.set(&key, &w, choice)?;
+            if let Some((choice, got)) = nearest(&w.choices, base * settings.gain, iso) {
+                self.set(&key, choice)?;
                 self.applied.gain = got / base;
             }
         } else if (settings.gain - 1.0).abs() > 1e-9 {
@@ -538,19 +664,18 @@ impl Camera for TetheredCamera {
                     "the camera cannot set its aperture (a manual lens?); set it on the lens and leave --f-number out",
                 ));
             };
-            let choices = Self::choices(&w);
-            let Some((choice, got)) = nearest(&choices, want, f_number) else {
+            let Some((choice, got)) = nearest(&w.choices, want, f_number) else {
                 return Err(self.fail(
                     ErrorKind::InvalidConfiguration,
                     "the camera lists no apertures",
                 ));
             };
-            self.set(&key, &w, choice)?;
+            self.set(&key, choice)?;
             self.applied.f_number = Some(got);
         } else {
             self.applied.f_number = self
                 .radio(&APERTURE_KEYS)
-                .and_then(|(_, w)| f_number(&w.choice()));
+                .and_then(|(_, w)| f_number(&w.choice));
         }
         Ok(self.applied)
     }
@@ -607,7 +732,12 @@ mod tests {
     #[test]
     fn no_camera_here_is_a_clean_error() {
         // The build machines have no camera attached.
-        if list_cameras().is_empty() {
+        if library_status().is_err() {
+            let e = TetheredCamera::open(None, None).expect_err("no libgphoto2");
+            assert_eq!(e.kind, ErrorKind::Unsupported);
+            assert!(e.to_string().starts_with("gphoto2:first: "), "{e}");
+            assert!(list_cameras().is_empty());
+        } else if list_cameras().is_empty() {
             let e = TetheredCamera::open(None, None).expect_err("no camera");
             assert_eq!(e.kind, ErrorKind::Disconnected);
             assert!(e.to_string().starts_with("gphoto2:first: "), "{e}");
@@ -633,5 +763,104 @@ mod tests {
         // sRGB 128 is 21.6 % linear.
         assert!((f64::from(v[0]) / 65535.0 - 0.216).abs() < 0.01, "{}", v[0]);
         assert!(jpeg_linear(b"not a jpeg").is_err());
+    }
+
+    /// Whether libgphoto2 is here; when it is not, the test that needs it
+    /// says so and passes, unless `WEDGELIGHT_REQUIRE_GPHOTO2` is set.
+    fn gphoto2_here(test: &str) -> bool {
+        match library_status() {
+            Ok(()) => true,
+            Err(why) => {
+                assert!(
+                    std::env::var_os("WEDGELIGHT_REQUIRE_GPHOTO2").is_none(),
+                    "WEDGELIGHT_REQUIRE_GPHOTO2 is set: {why}"
+                );
+                println!("{test}: skipped: {why}");
+                false
+            }
+        }
+    }
+
+    #[test]
+    fn the_system_libgphoto2_loads_and_finds_no_camera() {
+        if !gphoto2_here("the_system_libgphoto2_loads_and_finds_no_camera") {
+            return;
+        }
+        assert_eq!(library_status(), Ok(()));
+        if !list_cameras().is_empty() {
+            println!("a camera is attached: the no-camera half is skipped");
+            return;
+        }
+        let started = Instant::now();
+        let e = TetheredCamera::open(None, None).expect_err("no camera");
+        println!("{e}");
+        assert!(e.to_string().starts_with("gphoto2:first: "), "{e}");
+        assert_eq!(e.kind, ErrorKind::Disconnected, "{e}");
+        assert!(e.message.starts_with("no camera was found ("), "{e}");
+        assert!(started.elapsed() < CONFIG_WAIT, "{:?}", started.elapsed());
+        let e = TetheredCamera::open(Some("Nikon DSC D850"), None).expect_err("no camera");
+        assert!(
+            e.message
+                .contains("none named `Nikon DSC D850` is attached"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_missing_library_says_what_to_install() {
+        let e = LoadError {
+            tried: vec!["libgphoto2.so.6"],
+            reason: "libgphoto2.so.6: cannot open shared object file".into(),
+        };
+        assert_eq!(
+            not_installed(&e),
+            "libgphoto2 is not installed on this machine (install the package libgphoto2-6; \
+             libgphoto2.so.6 could not be loaded (libgphoto2.so.6: cannot open shared object file))"
+        );
+    }
+
+    #[test]
+    fn result_codes_map_to_kinds() {
+        assert_eq!(gp_kind(ffi::GP_ERROR_TIMEOUT), ErrorKind::Timeout);
+        assert_eq!(gp_kind(ffi::GP_ERROR_IO_USB_CLAIM), ErrorKind::Busy);
+        assert_eq!(gp_kind(ffi::GP_ERROR_CAMERA_BUSY), ErrorKind::Busy);
+        assert_eq!(
+            gp_kind(ffi::GP_ERROR_MODEL_NOT_FOUND),
+            ErrorKind::Disconnected
+        );
+        assert_eq!(gp_kind(ffi::GP_ERROR_CORRUPTED_DATA), ErrorKind::Corrupt);
+        assert_eq!(gp_kind(ffi::GP_ERROR_IO_READ), ErrorKind::Io);
+        assert_eq!(
+            gp_kind(ffi::GP_ERROR_NOT_SUPPORTED),
+            ErrorKind::InvalidConfiguration
+        );
+        assert_eq!(gp_kind(ffi::GP_ERROR_CANCEL), ErrorKind::Other);
+        assert_eq!(gp_kind(-1), ErrorKind::Other);
+    }
+
+    #[test]
+    fn a_late_call_is_given_up_and_a_stale_one_skipped() {
+        let started = Instant::now();
+        let late = on_worker(Duration::from_millis(50), |_| {
+            std::thread::sleep(Duration::from_millis(300));
+        });
+        assert_eq!(late, None);
+        assert!(
+            started.elapsed() < Duration::from_millis(250),
+            "{:?}",
+            started.elapsed()
+        );
+        // Queued behind the late call, past its own deadline when it starts.
+        let ran = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = Arc::clone(&ran);
+        let stale = on_worker(Duration::from_millis(10), move |_| {
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+        assert_eq!(stale, None);
+        assert_eq!(
+            on_worker(CONFIG_WAIT, |deadline| deadline > Instant::now()),
+            Some(true)
+        );
+        assert!(!ran.load(std::sync::atomic::Ordering::SeqCst));
     }
 }
