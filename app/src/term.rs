@@ -53,3 +53,15 @@ impl Bar {
         self.bar.finish_and_clear();
     }
 }
+
+/// The CLI's progress for a pipeline run: the bar, cleared once the solve
+/// is over (the writes that follow report nothing).
+impl crate::pipeline::ProgressSink for Bar {
+    fn update(&self, stage: &str, done: usize, total: usize) {
+        Bar::update(self, stage, done, total);
+    }
+
+    fn solved(&self) {
+        self.finish();
+    }
+}

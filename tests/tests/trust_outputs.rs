@@ -824,7 +824,6 @@ fn a_head_start_skips_the_hash_only_when_its_store_is_used() {
     let options = |out: &str| Options {
         input: capture.clone(),
         out: dir.path().join(out),
-        quiet: true,
         ..Default::default()
     };
     // Its own store: the files are not read, so not hashed either.
@@ -864,4 +863,58 @@ fn a_head_start_skips_the_hash_only_when_its_store_is_used() {
         "{e}"
     );
     assert!(!dir.path().join("fallback").join("report.json").exists());
+}
+
+/// The pipeline draws nothing itself: its progress goes to the caller's
+/// sink, stage by stage, and `solved` comes once, before the writes.
+#[test]
+fn a_run_reports_its_stages_to_the_callers_progress_sink_and_draws_nothing() {
+    use std::sync::{Arc, Mutex};
+    use wedgelight::pipeline::{run, Options, ProgressSink};
+
+    #[derive(Default)]
+    struct Recorder {
+        updates: Mutex<Vec<(String, usize, usize)>>,
+        solved: Mutex<usize>,
+    }
+    impl ProgressSink for Recorder {
+        fn update(&self, stage: &str, done: usize, total: usize) {
+            self.updates
+                .lock()
+                .unwrap()
+                .push((stage.to_owned(), done, total));
+        }
+        fn solved(&self) {
+            *self.solved.lock().unwrap() += 1;
+        }
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let capture = capture_folder(dir.path());
+    let recorder = Arc::new(Recorder::default());
+    let outcome = run(&Options {
+        input: capture,
+        out: dir.path().join("results"),
+        progress: Some(recorder.clone()),
+        ..Default::default()
+    })
+    .expect("processed");
+    assert!(outcome.result.stats.solved > 0);
+    let updates = recorder.updates.lock().unwrap().clone();
+    let stages: std::collections::BTreeSet<&str> =
+        updates.iter().map(|(s, _, _)| s.as_str()).collect();
+    assert!(stages.contains("solve"), "{stages:?}");
+    assert!(
+        updates.iter().all(|(_, done, total)| done <= total),
+        "{updates:?}"
+    );
+    assert_eq!(*recorder.solved.lock().unwrap(), 1);
+    // A run without a sink reports to no one, and gives the same result.
+    let quiet = run(&Options {
+        input: dir.path().join("capture"),
+        out: dir.path().join("results-quiet"),
+        ..Default::default()
+    })
+    .expect("processed");
+    assert_eq!(quiet.result.normals, outcome.result.normals);
 }

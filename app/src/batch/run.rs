@@ -37,8 +37,8 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
     if !plan.redo && plan::standing(&out, &fp.digest, &plan.options_digest) == Standing::UpToDate {
         return (Outcome::Skipped, Some("up to date".to_owned()), 0);
     }
+    // No progress: many units run at once, and the batch draws its own bar.
     let mut opts = plan.process.to_options(&unit.input, &out);
-    opts.quiet = true;
     opts.memory_limit_bytes = Some(plan.memory_limit_bytes);
     // Units running at once must not share a band store (a run removes
     // the stale stores it finds in its scratch folder): each has a folder

@@ -491,13 +491,16 @@ fn ground_truth(folders: &Folders, args: &DemoArgs) -> Result<TabletScene, CliEr
 /// Step 3: the capture folder processed with ps-robust, then ps-l2.
 fn process(folders: &Folders, quiet: bool, say: &dyn Fn(String)) -> Result<Processed, CliError> {
     let run_one = |dir: &Path, solver: &str| {
-        pipeline::run(&Options {
+        let bar = std::sync::Arc::new(Bar::new(quiet));
+        let outcome = pipeline::run(&Options {
             input: folders.capture.clone(),
             out: dir.to_path_buf(),
             solver: Some(solver.to_owned()),
-            quiet,
+            progress: Some(bar.clone()),
             ..Options::default()
-        })
+        });
+        bar.finish();
+        outcome
     };
     say("3. Processing the capture folder (ps-robust)...".to_owned());
     let robust = run_one(&folders.results, "ps-robust")?;

@@ -166,7 +166,6 @@ impl ProcessFlags {
             dome_geometry: self.dome_geometry.clone(),
             raw_half: self.raw_half,
             plugins: self.plugins.clone(),
-            quiet: self.quiet,
             progress: None,
             batch: None,
             force: self.force,
@@ -176,7 +175,12 @@ impl ProcessFlags {
 
 /// Runs `process` with these flags.
 pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
-    pipeline::run(&args.to_options())
+    let bar = std::sync::Arc::new(crate::term::Bar::new(args.flags.quiet));
+    let mut opts = args.to_options();
+    opts.progress = Some(bar.clone());
+    let outcome = pipeline::run(&opts);
+    bar.finish();
+    outcome
 }
 
 fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRequest, String> {

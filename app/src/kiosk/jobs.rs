@@ -873,7 +873,6 @@ pub fn process<S: EventSink + Clone + Sync + 'static>(
     let options = crate::pipeline::Options {
         input: capture.to_path_buf(),
         out: results.to_path_buf(),
-        quiet: true,
         progress: Some(Arc::new(hook)),
         ..Default::default()
     };
