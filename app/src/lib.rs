@@ -12,7 +12,6 @@ pub mod commands;
 pub mod csv;
 pub mod error;
 pub mod fatcross;
-pub mod gpu;
 pub mod kiosk;
 pub mod outputs;
 pub mod pipeline;

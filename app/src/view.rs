@@ -101,7 +101,7 @@ pub fn load_preset(name: &str) -> Result<Preset, CliError> {
 /// `npr` filter plugin, else the built-in one (the same formulas).
 pub struct ViewRenderer {
     host: std::sync::Arc<wedgelight_plugin_api::PluginHost>,
-    gpu: Option<crate::gpu::GpuRelighter>,
+    gpu: Option<wedgelight_gpu::GpuRelighter>,
     use_plugin: bool,
 }
 
@@ -117,7 +117,7 @@ impl std::fmt::Debug for ViewRenderer {
 impl ViewRenderer {
     pub fn new(plugins: &PluginArgs, gpu: bool) -> Result<Self, CliError> {
         let gpu = if gpu {
-            Some(crate::gpu::GpuRelighter::new().map_err(|e| {
+            Some(wedgelight_gpu::GpuRelighter::new().map_err(|e| {
                 CliError::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
             })?)
         } else {

@@ -241,7 +241,7 @@ fn bad_relight_input_is_one_sentence() {
 
 #[test]
 fn relight_on_the_gpu_matches_the_cpu_where_an_adapter_exists() {
-    if let Err(why) = wedgelight::gpu::GpuRelighter::new() {
+    if let Err(why) = wedgelight_gpu::GpuRelighter::new() {
         // CI sets the switch where Mesa's lavapipe is installed: there a
         // missing adapter is a failure, not a silent pass.
         assert!(

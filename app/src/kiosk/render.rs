@@ -111,7 +111,7 @@ fn worker(shared: &(Mutex<Pending>, Condvar), tx: &SyncSender<Rendered>, waker: 
     let (lock, cv) = shared;
     // A real GPU renders the live view; a software adapter (lavapipe) is
     // slower than the CPU renderer, so then the CPU does.
-    let gpu = crate::gpu::GpuRelighter::new().ok().filter(|g| !g.software);
+    let gpu = wedgelight_gpu::GpuRelighter::new().ok().filter(|g| !g.software);
     loop {
         let batch: Vec<(usize, (u64, ViewRequest))> = {
             let mut p = lock.lock().unwrap_or_else(PoisonError::into_inner);
@@ -164,7 +164,7 @@ pub fn render_view(req: &ViewRequest) -> Result<egui::ColorImage, String> {
 
 /// [`render_view`] on the GPU (the same model; `processing`'s encoding).
 pub fn render_view_gpu(
-    gpu: &crate::gpu::GpuRelighter,
+    gpu: &wedgelight_gpu::GpuRelighter,
     req: &ViewRequest,
 ) -> Result<egui::ColorImage, String> {
     let style = Style::parse(&req.style).map_err(|e| e.to_string())?;

@@ -66,7 +66,7 @@ pub fn relight_fps(args: &BenchArgs, frames: usize) -> Result<(), CliError> {
     }
     std::hint::black_box(&rgba);
     // The GPU path, where an adapter exists (a software one counts, and says so).
-    let gpu_line = match crate::gpu::GpuRelighter::new() {
+    let gpu_line = match wedgelight_gpu::GpuRelighter::new() {
         Ok(gpu) => {
             let mut gt = Vec::new();
             for f in 0..=frames.min(10) {

@@ -3,7 +3,7 @@
 //! test says why and passes, unless `WEDGELIGHT_REQUIRE_GPU=1` (CI sets it
 //! where lavapipe is installed), which makes a missing adapter a failure.
 
-use wedgelight::gpu::GpuRelighter;
+use wedgelight_gpu::GpuRelighter;
 use wedgelight_processing::relight::{self, Light, LightSetup, Style, StyleOptions};
 use wedgelight_processing::sim::{TabletSpec, VirtualTablet};
 
