@@ -111,7 +111,9 @@ fn worker(shared: &(Mutex<Pending>, Condvar), tx: &SyncSender<Rendered>, waker: 
     let (lock, cv) = shared;
     // A real GPU renders the live view; a software adapter (lavapipe) is
     // slower than the CPU renderer, so then the CPU does.
-    let gpu = wedgelight_gpu::GpuRelighter::new().ok().filter(|g| !g.software);
+    let gpu = wedgelight_gpu::GpuRelighter::new()
+        .ok()
+        .filter(|g| !g.software);
     loop {
         let batch: Vec<(usize, (u64, ViewRequest))> = {
             let mut p = lock.lock().unwrap_or_else(PoisonError::into_inner);
