@@ -19,7 +19,8 @@ pub enum ErrorKind {
     InvalidConfiguration,
     /// The device sent damaged data (lost packets, a cut transfer): take it again.
     Corrupt,
-    /// This build cannot drive the device (its backend was left out).
+    /// This binary cannot drive the device here: its backend was left out of
+    /// the build, or the system library it opens is not installed.
     Unsupported,
     /// The operating system failed to talk to the device.
     Io,
@@ -42,7 +43,9 @@ impl ErrorKind {
             Self::Busy => "close the other program using the device, then retry",
             Self::InvalidConfiguration => "change the settings to ones the device supports",
             Self::Corrupt => "retry; if it keeps happening, check the cable and the network",
-            Self::Unsupported => "choose a device this build supports, or rebuild with its backend",
+            Self::Unsupported => {
+                "install what the message names, or choose a device this machine supports"
+            }
             Self::Io => "reconnect the device; check its permissions",
             Self::Other => "retry; if it keeps happening, reconnect the device",
         }
@@ -62,7 +65,7 @@ impl ErrorKind {
             }
             Self::Busy => "Another program is using the device. Close it, then press Retry.",
             Self::Unsupported => {
-                "This kiosk was built without the software for that device. Choose another on the Hardware screen."
+                "This kiosk cannot drive that device yet: the message says what to install. Choose another on the Hardware screen."
             }
             Self::Corrupt => {
                 "The camera kept sending damaged frames. Check its cable (or network link), then press Retry."
