@@ -134,8 +134,8 @@ impl Context {
             .ok_or(UsbError(-99))
     }
 
-    /// The attached devices, and for the first that `wanted` accepts, an
-    /// opened handle (which takes over the context).
+    /// Calls `each` with every attached device (its listing and its raw
+    /// pointer, valid only during the call) until one returns `Some`.
     fn with_devices<T>(
         &self,
         mut each: impl FnMut(Listed, *mut c_void) -> Option<T>,
