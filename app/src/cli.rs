@@ -96,7 +96,7 @@ pub enum Command {
     /// The plugins found (solvers, PTM fitters, filters, annotation stores) and any refused.
     Plugins {
         #[command(flatten)]
-        plugins: crate::plugins::PluginArgs,
+        plugins: crate::cli::PluginArgs,
         /// As JSON.
         #[arg(long)]
         json: bool,
@@ -338,5 +338,33 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
                 (None, None, None) => bench::run(&args).map(|_| ()),
             }
         }
+    }
+}
+
+/// `--plugins DIR`, shared by every command that loads plugins.
+#[derive(
+    Debug, Clone, Default, PartialEq, Eq, clap::Args, serde::Serialize, serde::Deserialize,
+)]
+pub struct PluginArgs {
+    /// A folder of plugins, searched before $WEDGELIGHT_PLUGINS and the
+    /// executable's folder (repeatable). Every shared library in it is
+    /// tried, whatever its name; `wedgelight plugins` lists each refused.
+    #[arg(long = "plugins", value_name = "DIR")]
+    pub plugin_dirs: Vec<PathBuf>,
+}
+
+impl PluginArgs {
+    /// The folders, as the core takes them.
+    #[must_use]
+    pub fn dirs(&self) -> wedgelight_core::plugins::PluginDirs {
+        wedgelight_core::plugins::PluginDirs {
+            plugin_dirs: self.plugin_dirs.clone(),
+        }
+    }
+
+    /// This process's plugin host for these folders.
+    #[must_use]
+    pub fn host(&self) -> std::sync::Arc<wedgelight_plugin_api::PluginHost> {
+        self.dirs().host()
     }
 }

@@ -74,3 +74,21 @@ from_display!(
     wedgelight_processing::bands::BandError,
     wedgelight_processing::dome::DomeError
 );
+
+/// The core's errors: a request that makes no sense is a usage error
+/// (status 2), anything else a failure of the input (status 1).
+impl From<wedgelight_core::Error> for CliError {
+    fn from(e: wedgelight_core::Error) -> Self {
+        if e.is_options() {
+            Self::usage(e.to_string())
+        } else {
+            Self::new(e.to_string())
+        }
+    }
+}
+
+impl From<wedgelight_core::capture::session::SessionError> for CliError {
+    fn from(e: wedgelight_core::capture::session::SessionError) -> Self {
+        wedgelight_core::Error::from(e).into()
+    }
+}

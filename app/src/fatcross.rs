@@ -10,7 +10,7 @@ use std::sync::Arc;
 use image::RgbImage;
 use wedgelight_processing::fatcross::{self, Layout, Side, SideSize};
 
-use crate::plugins::PluginArgs;
+use crate::cli::PluginArgs;
 use crate::view::{ViewRenderer, ViewSpec};
 use crate::CliError;
 
@@ -351,8 +351,8 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         .iter()
         .flat_map(|(_, dir)| crate::view::result_inputs(dir))
         .collect();
-    crate::outputs::check_named(&req.out, &inputs)?;
-    crate::outputs::check_sidecar(
+    wedgelight_core::outputs::check_named(&req.out, &inputs)?;
+    wedgelight_core::outputs::check_sidecar(
         &crate::view::sidecar_path(&req.out),
         SIDECAR_FORMAT,
         &inputs,
@@ -460,7 +460,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
     footer.draw(&mut canvas, &layout);
     // Never a half-written picture, nor one written through a link: a
     // temporary of our own, synced and renamed when complete.
-    crate::outputs::write_named(&req.out, &inputs, |p| {
+    wedgelight_core::outputs::write_named(&req.out, &inputs, |p| {
         wedgelight_processing::maps::save_image(p, &canvas)
     })?;
     let sidecar = Sidecar {

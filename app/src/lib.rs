@@ -5,22 +5,14 @@
 //! sentence on stderr and a non-zero status; never a panic or a backtrace.
 
 pub mod batch;
-pub mod calibration;
-pub mod capture;
 pub mod cli;
 pub mod commands;
-pub mod csv;
 pub mod error;
 pub mod fatcross;
 pub mod kiosk;
-pub mod outputs;
-pub mod pipeline;
-pub mod plugins;
 pub mod publish;
-pub mod store;
 pub mod term;
 pub mod view;
-pub mod w3c;
 
 use std::process::ExitCode;
 
@@ -40,14 +32,7 @@ pub fn main_entry() -> ExitCode {
     }
 }
 
-/// What a panic said: its `&str` or `String` payload.
-pub(crate) fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
-    payload
-        .downcast_ref::<&str>()
-        .map(|s| (*s).to_owned())
-        .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown failure".to_owned())
-}
+pub(crate) use wedgelight_core::panic_text;
 
 /// A bug must still end in one sentence, not a backtrace.
 fn install_panic_hook() {

@@ -56,7 +56,7 @@ impl Bar {
 
 /// The CLI's progress for a pipeline run: the bar, cleared once the solve
 /// is over (the writes that follow report nothing).
-impl crate::pipeline::ProgressSink for Bar {
+impl wedgelight_core::pipeline::ProgressSink for Bar {
     fn update(&self, stage: &str, done: usize, total: usize) {
         Bar::update(self, stage, done, total);
     }

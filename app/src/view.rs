@@ -11,7 +11,7 @@ use wedgelight_plugin_api::Kind;
 use wedgelight_processing::maps::{Maps, MapsRef};
 use wedgelight_processing::relight::{self, LightSetup, Preset, RelightError, Style, StyleOptions};
 
-use crate::plugins::PluginArgs;
+use crate::cli::PluginArgs;
 use crate::CliError;
 
 /// Pixels a band of the full-resolution render holds (about 12 MB of linear RGB).
@@ -188,7 +188,7 @@ impl ViewRenderer {
                     .map_err(|e| CliError::new(format!("--gpu ({}): {e}", gpu.adapter)))?
             } else if let Some(p) = plugin {
                 let b = band_maps;
-                crate::plugins::filter(p, b.normals, b.albedo, w, b.height, &params)?
+                wedgelight_core::plugins::filter(p, b.normals, b.albedo, w, b.height, &params)?
             } else {
                 relight::render(band_maps, &view.setup, &view.style, &band_opts)
                     .map_err(|e| CliError::new(e.to_string()))?
@@ -359,10 +359,10 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
     // Checked before the long part: never an input, nor a file beside it
     // that Wedgelight did not write.
     let inputs = result_inputs(&req.results);
-    crate::outputs::check_named(&req.out, &inputs)?;
-    crate::outputs::check_sidecar(&sidecar_path(&req.out), VIEW_FORMAT, &inputs)?;
+    wedgelight_core::outputs::check_named(&req.out, &inputs)?;
+    wedgelight_core::outputs::check_sidecar(&sidecar_path(&req.out), VIEW_FORMAT, &inputs)?;
     if let Some(p) = &req.save_preset {
-        crate::outputs::check_named(p, &inputs)?;
+        wedgelight_core::outputs::check_named(p, &inputs)?;
     }
     let maps = read_maps(&req.results)?;
     let renderer = ViewRenderer::new(&req.plugins, req.gpu)?;
@@ -371,12 +371,12 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
     }
     if req.linear {
         let img16 = renderer.render_rgb16_linear(maps.view(), view)?;
-        crate::outputs::write_named(&req.out, &inputs, |p| {
+        wedgelight_core::outputs::write_named(&req.out, &inputs, |p| {
             wedgelight_processing::maps::save_image(p, &img16)
         })?;
     } else {
         let img8 = renderer.render_rgb8(maps.view(), view)?;
-        crate::outputs::write_named(&req.out, &inputs, |p| {
+        wedgelight_core::outputs::write_named(&req.out, &inputs, |p| {
             wedgelight_processing::maps::save_image(p, &img8)
         })?;
     }
@@ -397,7 +397,7 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
             .file_stem()
             .map_or_else(|| "preset".to_owned(), |s| s.to_string_lossy().into_owned());
         let text = Preset::new(&name, view.setup.clone()).to_json();
-        crate::outputs::write_named(p, &inputs, |t| std::fs::write(t, &text))?;
+        wedgelight_core::outputs::write_named(p, &inputs, |t| std::fs::write(t, &text))?;
     }
     Ok(side)
 }
@@ -407,10 +407,10 @@ const VIEW_FORMAT: &str = "wedgelight-view";
 
 /// The files of a result folder a view is made from.
 #[must_use]
-pub fn result_inputs(results: &Path) -> Vec<crate::outputs::InputFile> {
+pub fn result_inputs(results: &Path) -> Vec<wedgelight_core::outputs::InputFile> {
     ["normals.exr", "albedo.exr", "report.json"]
         .into_iter()
-        .map(|name| crate::outputs::InputFile {
+        .map(|name| wedgelight_core::outputs::InputFile {
             path: results.join(name),
             what: format!("the result {name}"),
         })

@@ -931,7 +931,7 @@ fn kiosk_session_in_this_process() {
         a.annotate().side_id.is_some()
     });
     assert!(h.state().error().is_none(), "{}", describe(h.state()));
-    let shared = wedgelight::plugins::PluginArgs::default().host();
+    let shared = wedgelight_core::plugins::PluginDirs::default().host();
     assert!(
         shared.find(Kind::Filter, "test-count-init").is_some(),
         "the count-init plugin is in the shared host: {:?}",
@@ -969,7 +969,7 @@ fn kiosk_session_in_this_process() {
         "the reload did not show the new plugins"
     );
     check_touch_sizes(&h, "Hardware, after a reload");
-    let reloaded = wedgelight::plugins::PluginArgs::default().host();
+    let reloaded = wedgelight_core::plugins::PluginDirs::default().host();
     assert!(reloaded.find(Kind::Solver, "test-fails").is_some());
     assert!(reloaded.find(Kind::Filter, "test-count-init").is_some());
 }

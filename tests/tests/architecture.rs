@@ -179,3 +179,51 @@ fn the_kiosk_never_calls_into_the_command_line_front_end() {
         "these kiosk files use `commands::`: {offenders:?}"
     );
 }
+
+/// The core is what Slurm nodes, batch and every headless run link: none of
+/// the GUI stack, the GPU or the command line may reach it, even through
+/// another crate.
+#[test]
+fn the_core_links_no_gui_gpu_or_command_line_crate() {
+    let out = Command::new(env!("CARGO"))
+        .args([
+            "tree",
+            "-p",
+            "wedgelight-core",
+            "-e",
+            "normal",
+            "--prefix",
+            "none",
+            "--offline",
+        ])
+        .current_dir(workspace())
+        .output()
+        .expect("cargo tree runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tree = String::from_utf8_lossy(&out.stdout);
+    let names: std::collections::BTreeSet<&str> = tree
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    assert!(
+        names.contains("wedgelight-processing") && names.contains("wedgelight-hal"),
+        "the tree of wedgelight-core was not read: {names:?}"
+    );
+    let forbidden = [
+        "eframe",
+        "egui",
+        "egui-wgpu",
+        "wgpu",
+        "winit",
+        "clap",
+        "indicatif",
+        "wedgelight",
+        "wedgelight-gpu",
+    ];
+    let found: Vec<&&str> = forbidden.iter().filter(|f| names.contains(**f)).collect();
+    assert!(found.is_empty(), "wedgelight-core links {found:?}");
+}

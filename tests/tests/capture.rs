@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use wedgelight::capture::bench::TabletScene;
+use wedgelight_core::capture::bench::TabletScene;
 use wedgelight_processing::capture::{FrameState, Manifest};
 use wedgelight_processing::ps::angular_error_deg;
 use wedgelight_tests::{assert_one_sentence_error, binary, ok, run_str as run, s, Emulator};

@@ -389,7 +389,7 @@ fn the_ptm_plugin_fits_exactly_what_processing_fits() {
         wedgelight_processing::ptm::PtmFormat::Lrgb,
         wedgelight_processing::ptm::PtmFormat::Rgb,
     ] {
-        let via = wedgelight::plugins::fit_ptm(
+        let via = wedgelight_core::plugins::fit_ptm(
             plugin,
             stack.view(),
             &lights.directions(),
@@ -446,8 +446,8 @@ fn the_npr_plugin_renders_what_processing_renders() {
         let plugin = host
             .find(Kind::Filter, id)
             .unwrap_or_else(|| panic!("{id} loads"));
-        let via =
-            wedgelight::plugins::filter(plugin, &normals, &albedo, w, h, params).expect("filter");
+        let via = wedgelight_core::plugins::filter(plugin, &normals, &albedo, w, h, params)
+            .expect("filter");
         let direct = relight::render(
             wedgelight_processing::maps::MapsRef::new(&normals, &albedo, w, h),
             &LightSetup::default(),
@@ -458,7 +458,7 @@ fn the_npr_plugin_renders_what_processing_renders() {
         assert!(same_bits(&via, &direct), "{id} {style}");
     }
     let plugin = host.find(Kind::Filter, "npr-relight").expect("loads");
-    let e = wedgelight::plugins::filter(
+    let e = wedgelight_core::plugins::filter(
         plugin,
         &normals,
         &albedo,

@@ -810,7 +810,7 @@ fn band_store_of(paths: &[PathBuf], scratch: &Path) -> wedgelight_processing::ba
 
 #[test]
 fn a_head_start_skips_the_hash_only_when_its_store_is_used() {
-    use wedgelight::pipeline::{run_with_head_start, HeadStart, Options};
+    use wedgelight_core::pipeline::{run_with_head_start, HeadStart, Options};
     let dir = tempfile::tempdir().unwrap();
     let capture = capture_folder(dir.path());
     let frames = wedgelight_processing::lp::LightFile::read(&capture.join("capture.lp"))
@@ -870,7 +870,7 @@ fn a_head_start_skips_the_hash_only_when_its_store_is_used() {
 #[test]
 fn a_run_reports_its_stages_to_the_callers_progress_sink_and_draws_nothing() {
     use std::sync::{Arc, Mutex};
-    use wedgelight::pipeline::{run, Options, ProgressSink};
+    use wedgelight_core::pipeline::{run, Options, ProgressSink};
 
     #[derive(Default)]
     struct Recorder {

@@ -144,7 +144,7 @@ fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, CliError> {
     let budget = process.memory_limit.unwrap_or_else(|| {
         match (args.slurm, wedgelight_processing::stack::total_memory()) {
             (false, Some(total)) => total / 2,
-            _ => crate::pipeline::default_memory_limit(),
+            _ => wedgelight_core::pipeline::default_memory_limit(),
         }
     });
     let (threads, memory_limit_bytes) = if args.slurm {
@@ -246,7 +246,7 @@ fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), Cl
     let todo = plan.todo().len();
     let files: usize = plan.units.iter().map(|u| u.files).sum();
     let bytes: u64 = plan.units.iter().map(|u| u.bytes).sum();
-    let peak = crate::pipeline::report::peak_memory_note();
+    let peak = wedgelight_core::pipeline::report::peak_memory_note();
     writeln!(
         w,
         "Dry run: {} units ({files} input files, {:.1} GB) in {}: {todo} would be processed, {} skipped as up to date; nothing was written (planned in {planned_s:.1} s{peak}).",

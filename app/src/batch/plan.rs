@@ -179,7 +179,7 @@ pub fn options_digest(flags: &ProcessFlags, host: &wedgelight_plugin_api::Plugin
         }
     }
     if let Some(white) = white {
-        let lp = crate::pipeline::resolve_lp(&white, "white-sheet folder");
+        let lp = wedgelight_core::pipeline::resolve_lp(&white, "white-sheet folder");
         let fp = lp.map(|lp| fingerprint::of_light_file(&lp).digest);
         text.push_str(&format!("white {:?}\n", fp.ok()));
     }

@@ -14,8 +14,8 @@ use wedgelight_processing::capture::sha256_hex;
 use super::fingerprint;
 use super::plan::{self, Plan, Standing};
 use super::state::{Outcome, Writer};
-use crate::pipeline::report::BatchStamp;
 use crate::CliError;
+use wedgelight_core::pipeline::report::BatchStamp;
 
 /// Counts of a run of units.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -62,7 +62,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
         input_fingerprint: fp.digest,
         options_digest: plan.options_digest.clone(),
     });
-    let ran = std::panic::catch_unwind(AssertUnwindSafe(|| crate::pipeline::run(&opts)));
+    let ran = std::panic::catch_unwind(AssertUnwindSafe(|| wedgelight_core::pipeline::run(&opts)));
     if let Some(dir) = &scratch {
         // Empty once the run has removed its band store.
         let _ = std::fs::remove_dir(dir);

@@ -6,10 +6,10 @@ use wedgelight_hal::PixelFormat;
 use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::capture::{Manifest, Subject};
 
-use crate::capture::session::{self, Control, Event, SessionOptions, Summary};
-use crate::capture::{hal_subject, open_devices};
 use crate::term::Bar;
 use crate::CliError;
+use wedgelight_core::capture::session::{self, Control, Event, SessionOptions, Summary};
+use wedgelight_core::capture::{hal_subject, open_devices};
 
 /// The options `capture` and `calibrate` share. With `--resume`, every one
 /// of them comes from the capture's manifest; a setting given must agree
@@ -267,15 +267,15 @@ pub fn default_frames_dir(out: &Path) -> PathBuf {
 }
 
 /// The calibration of a complete white-sheet capture folder (see
-/// [`crate::calibration::from_folder`]).
-pub use crate::calibration::from_folder as calibration_from_folder;
+/// [`wedgelight_core::calibration::from_folder`]).
+pub use wedgelight_core::calibration::from_folder as calibration_from_folder;
 
 /// Every file in the white-sheet folder `frames` (its frames and manifest).
-fn white_sheet_files(frames: &Path) -> Vec<crate::outputs::InputFile> {
+fn white_sheet_files(frames: &Path) -> Vec<wedgelight_core::outputs::InputFile> {
     std::fs::read_dir(frames)
         .map(|d| {
             d.filter_map(Result::ok)
-                .map(|e| crate::outputs::InputFile {
+                .map(|e| wedgelight_core::outputs::InputFile {
                     path: e.path(),
                     what: format!("the white-sheet capture in {}", frames.display()),
                 })
@@ -297,13 +297,16 @@ pub fn calibrate(args: &CalibrateArgs) -> Result<LightCalibration, CliError> {
         .unwrap_or_else(|| default_frames_dir(&args.out));
     // Before the frames are taken, and again with those taken: never a
     // file of the white-sheet folder.
-    crate::outputs::check_named(&args.out, &white_sheet_files(&frames))?;
+    wedgelight_core::outputs::check_named(&args.out, &white_sheet_files(&frames))?;
     let opts = session_options(&args.devices, &frames, Subject::WhiteSheet)?;
     let summary = run_session(&args.devices, &opts)?;
     print_summary(&summary, "White sheet");
-    let cal = calibration_from_folder(&frames, !args.no_falloff, args.devices.quiet)?;
+    let bar = crate::term::Bar::new(args.devices.quiet);
+    let cal = calibration_from_folder(&frames, !args.no_falloff, Some(&bar));
+    bar.finish();
+    let cal = cal?;
     let text = cal.to_json();
-    crate::outputs::write_named(&args.out, &white_sheet_files(&frames), |p| {
+    wedgelight_core::outputs::write_named(&args.out, &white_sheet_files(&frames), |p| {
         std::fs::write(p, &text)
     })?;
     for w in &cal.warnings {

@@ -15,9 +15,11 @@ use wedgelight_plugin_api::store::{
 };
 use wedgelight_plugin_api::PluginHost;
 
-use crate::plugins::PluginArgs;
-use crate::store::{record_id, Store, StoreError};
-use crate::{csv, w3c, CliError};
+use crate::cli::PluginArgs;
+use wedgelight_core::store::{record_id, Store, StoreError};
+use wedgelight_core::{csv, w3c};
+
+use crate::CliError;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct DbArgs {
@@ -251,12 +253,14 @@ fn write_atomic(store: &Store<'_>, path: &Path, text: &str) -> Result<(), CliErr
     let db = store.db();
     let inputs: Vec<_> = ["", "-wal", "-shm", "-journal"]
         .iter()
-        .map(|end| crate::outputs::InputFile {
+        .map(|end| wedgelight_core::outputs::InputFile {
             path: PathBuf::from(format!("{db}{end}")),
             what: "the annotation database".to_owned(),
         })
         .collect();
-    crate::outputs::write_named(path, &inputs, |t| std::fs::write(t, text))
+    Ok(wedgelight_core::outputs::write_named(path, &inputs, |t| {
+        std::fs::write(t, text)
+    })?)
 }
 
 fn import(

@@ -21,12 +21,12 @@ use wedgelight_processing::stack::SampleDepth;
 use wedgelight_hal::PixelFormat;
 use wedgelight_processing::capture::{Manifest, Subject};
 
-use crate::capture::bench::TabletScene;
-use crate::capture::session::{self, Control, Event, SessionOptions};
-use crate::capture::{hal_subject, open_devices};
-use crate::pipeline::{self, Options};
 use crate::term::Bar;
 use crate::CliError;
+use wedgelight_core::capture::bench::TabletScene;
+use wedgelight_core::capture::session::{self, Control, Event, SessionOptions};
+use wedgelight_core::capture::{hal_subject, open_devices};
+use wedgelight_core::pipeline::{self, Options};
 
 #[derive(Debug, Clone)]
 pub struct DemoArgs {
@@ -377,7 +377,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     // The demo's own files beside its capture and result folders: replaced
     // only where an earlier demo wrote them.
     let loose: Vec<String> = LOOSE_FILES.iter().map(|n| (*n).to_owned()).collect();
-    let foreign = crate::outputs::foreign_among(&args.out, &loose);
+    let foreign = wedgelight_core::outputs::foreign_among(&args.out, &loose);
     if !foreign.is_empty() {
         return Err(CliError::usage(format!(
             "--out {} holds {}, which the demo did not write; choose a new or empty folder",
@@ -406,7 +406,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     say("1. White-sheet calibration: the sheet under every LED...".to_owned());
     let lights = calibrate(&bench, &folders, &bar, args.quiet)?;
     // Recorded as each step ends, so a demo stopped part-way knows its own.
-    crate::outputs::record_files(&args.out, &loose)?;
+    wedgelight_core::outputs::record_files(&args.out, &loose)?;
     say(format!(
         "   calibration of {lights} LEDs: {}",
         folders.calibration.display()
@@ -415,11 +415,11 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
     capture_tablet(&bench, &folders, &bar)?;
     say(format!("   capture folder: {}", folders.capture.display()));
     let scene = ground_truth(&folders, args)?;
-    crate::outputs::record_files(&args.out, &loose)?;
+    wedgelight_core::outputs::record_files(&args.out, &loose)?;
     let processed = process(&folders, args.quiet, &say)?;
     let report = accuracy_report(&folders, &processed, &scene.tablet);
     let relit = relight_views(&folders)?;
-    crate::outputs::record_files(&args.out, &loose)?;
+    wedgelight_core::outputs::record_files(&args.out, &loose)?;
     let json = serde_json::to_string_pretty(&report).unwrap_or_default();
     wedgelight_processing::capture::write_atomic(&folders.accuracy, json.as_bytes()).map_err(
         |e| {
@@ -429,7 +429,7 @@ pub fn run(args: &DemoArgs) -> Result<DemoReport, CliError> {
             ))
         },
     )?;
-    crate::outputs::record_files(&args.out, &loose)?;
+    wedgelight_core::outputs::record_files(&args.out, &loose)?;
     print_summary(&report, &processed, &relit, &folders.accuracy);
     Ok(report)
 }
@@ -459,7 +459,11 @@ fn calibrate(bench: &Bench, folders: &Folders, bar: &Bar, quiet: bool) -> Result
         "white sheet",
         bar,
     )?;
-    let cal = super::capture::calibration_from_folder(&folders.white, true, quiet)?;
+    let cal = super::capture::calibration_from_folder(
+        &folders.white,
+        true,
+        (!quiet).then_some(bar as &dyn wedgelight_core::pipeline::ProgressSink),
+    )?;
     let cal_path = &folders.calibration;
     wedgelight_processing::capture::write_atomic(cal_path, cal.to_json().as_bytes())
         .map_err(|e| CliError::new(format!("cannot write {}: {e}", cal_path.display())))?;
@@ -582,7 +586,7 @@ fn relight_views(folders: &Folders) -> Result<Vec<PathBuf>, CliError> {
             save_preset: None,
             linear: false,
             gpu: false,
-            plugins: crate::plugins::PluginArgs::default(),
+            plugins: crate::cli::PluginArgs::default(),
         };
         super::relight::run(&args)?;
         relit.push(args.out);

@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use wedgelight_processing::fatcross::Side;
 
 use super::relight::ViewArgs;
+use crate::cli::PluginArgs;
 use crate::fatcross::FatcrossRequest;
-use crate::plugins::PluginArgs;
 use crate::CliError;
 
 #[derive(Debug, Clone, clap::Args)]

@@ -1,6 +1,6 @@
 //! `wedgelight plugins`: what the plugin host finds, and what it refuses.
 
-use crate::plugins::PluginArgs;
+use crate::cli::PluginArgs;
 use crate::CliError;
 
 /// Lists every plugin found and every file refused; exits 0 either way.

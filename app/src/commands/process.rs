@@ -1,12 +1,12 @@
 //! `wedgelight process INPUT --out DIR`: images and lights to normal and
-//! albedo maps. Parses the flags; the work is [`crate::pipeline`].
+//! albedo maps. Parses the flags; the work is [`wedgelight_core::pipeline`].
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::pipeline::{self, Options, Outcome};
 use crate::CliError;
+use wedgelight_core::pipeline::{self, Options, Outcome};
 
 /// The arguments of `process` (clap reads them straight into this struct).
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -122,7 +122,7 @@ pub struct ProcessFlags {
     #[serde(default)]
     pub force: bool,
     #[command(flatten)]
-    pub plugins: crate::plugins::PluginArgs,
+    pub plugins: crate::cli::PluginArgs,
 }
 
 impl ProcessArgs {
@@ -165,7 +165,7 @@ impl ProcessFlags {
             input_transfer: self.input_transfer,
             dome_geometry: self.dome_geometry.clone(),
             raw_half: self.raw_half,
-            plugins: self.plugins.clone(),
+            plugins: self.plugins.dirs(),
             progress: None,
             batch: None,
             force: self.force,
@@ -180,7 +180,7 @@ pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
     opts.progress = Some(bar.clone());
     let outcome = pipeline::run(&opts);
     bar.finish();
-    outcome
+    Ok(outcome?)
 }
 
 fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRequest, String> {

@@ -79,11 +79,11 @@ pub fn run(cmd: &PtmCommand) -> Result<(), CliError> {
         PtmCommand::Render { file, light, out } => {
             let (_, fit) = ptm_file::read(file).map_err(|e| CliError::new(e.to_string()))?;
             let img = render(&fit, light.0, light.1);
-            let input = crate::outputs::InputFile {
+            let input = wedgelight_core::outputs::InputFile {
                 path: file.clone(),
                 what: "the PTM rendered".to_owned(),
             };
-            crate::outputs::write_named(out, &[input], |p| save(p, &img))?;
+            wedgelight_core::outputs::write_named(out, &[input], |p| save(p, &img))?;
             println!(
                 "Rendered {} under light ({}, {}) into {}.",
                 file.display(),

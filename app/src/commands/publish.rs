@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
-use crate::plugins::PluginArgs;
+use crate::cli::PluginArgs;
 use crate::publish::{self, PublishOptions, SideInput};
 use crate::CliError;
 
@@ -115,7 +115,7 @@ fn annotations(
                 // The region as the database holds it, beside the selector as
                 // imported: the viewer draws that, whatever the SVG's spelling.
                 items.extend(records.iter().map(|a| {
-                    let mut item = crate::w3c::to_w3c(a, &source);
+                    let mut item = wedgelight_core::w3c::to_w3c(a, &source);
                     if let (Some(region), Some(obj)) = (a.get("region"), item.as_object_mut()) {
                         let ours = obj
                             .entry("wedgelight")
@@ -157,7 +157,7 @@ pub fn run(args: &PublishArgs) -> Result<PathBuf, CliError> {
     let started = std::time::Instant::now();
     let published = publish::publish(&opts, &mut |what| eprintln!("{what}"))?;
     let names: Vec<&str> = published.sides.iter().map(|s| s.name.as_str()).collect();
-    let peak = crate::pipeline::report::peak_memory_note();
+    let peak = wedgelight_core::pipeline::report::peak_memory_note();
     println!(
         "Published {} ({}) to {}: {} tiles, {:.1} MB, {} annotations, in {:.1} s{peak}. Open it with `wedgelight serve {}`.",
         names.len(),

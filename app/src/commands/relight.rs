@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use wedgelight_processing::relight::{Light, LightSetup, Style, StyleOptions, MAX_LIGHTS};
 
-use crate::plugins::PluginArgs;
+use crate::cli::PluginArgs;
 pub use crate::view::sidecar_path;
 use crate::view::{load_preset, ExportRequest, ViewSpec};
 use crate::CliError;
@@ -143,13 +143,13 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
     // A preset file read is an input: neither the image nor the saved preset replaces it.
     if let Some(p) = args.view.preset.as_deref().map(std::path::Path::new) {
         if p.is_file() {
-            let input = [crate::outputs::InputFile {
+            let input = [wedgelight_core::outputs::InputFile {
                 path: p.to_path_buf(),
                 what: "--preset".to_owned(),
             }];
-            crate::outputs::check_named(&args.out, &input)?;
+            wedgelight_core::outputs::check_named(&args.out, &input)?;
             if let Some(save) = &args.save_preset {
-                crate::outputs::check_named(save, &input)?;
+                wedgelight_core::outputs::check_named(save, &input)?;
             }
         }
     }

@@ -12,7 +12,7 @@ use egui::{pos2, vec2, Color32, Rect, RichText, Sense, Stroke};
 use serde_json::{json, Value};
 use wedgelight_plugin_api::store::{Table, TabletQuery};
 
-use crate::store::{record_id, Store, StoreError};
+use wedgelight_core::store::{record_id, Store, StoreError};
 
 use super::theme;
 use super::{KioskApp, Screen};
@@ -91,7 +91,7 @@ fn serve(
     tx: &Sender<DbAnswer>,
     waker: &super::jobs::Waker,
 ) {
-    let host = crate::plugins::PluginArgs::default().host();
+    let host = wedgelight_core::plugins::PluginDirs::default().host();
     let Some(plugin) = Store::plugin(&host) else {
         let _ = tx.send(DbAnswer::Failed(
             "the annotation store plugin `annotations` was not found beside the kiosk; annotations cannot be saved".into(),

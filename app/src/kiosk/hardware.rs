@@ -157,7 +157,9 @@ fn reload_plugins(ui: &mut egui::Ui) {
         let started = std::thread::Builder::new()
             .name("wedgelight-reload-plugins".into())
             .spawn(move || {
-                let summary = crate::plugins::PluginArgs::default().reload().summary();
+                let summary = wedgelight_core::plugins::PluginDirs::default()
+                    .reload()
+                    .summary();
                 let mut s = state.lock().unwrap_or_else(PoisonError::into_inner);
                 s.summary = Some(summary);
                 s.running = false;

@@ -13,8 +13,8 @@ use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::capture::{self as folder, FrameState, Manifest, Subject};
 
 use super::live::{LiveStack, Maps, OnlineFeed};
-use crate::capture::session::{self, Control, Event, SessionOptions, Summary};
-use crate::capture::{hal_subject, open_devices};
+use wedgelight_core::capture::session::{self, Control, Event, SessionOptions, Summary};
+use wedgelight_core::capture::{hal_subject, open_devices};
 
 /// What a job tells the UI.
 #[derive(Debug)]
@@ -340,7 +340,7 @@ pub fn check_exposure(hw: &Hardware, tx: &Events) {
             })
             .map_err(dev)?;
         d.dome.light(top, 255).map_err(dev)?;
-        let frame = crate::capture::session::take_frame(
+        let frame = wedgelight_core::capture::session::take_frame(
             &mut d.camera,
             &CaptureRequest {
                 led: Some(top),
@@ -348,7 +348,7 @@ pub fn check_exposure(hw: &Hardware, tx: &Events) {
             },
             3,
             &hw.camera,
-            &crate::capture::session::Control::default(),
+            &wedgelight_core::capture::session::Control::default(),
             &mut |_| {},
         );
         let off = d.dome.all_off();
@@ -479,7 +479,7 @@ pub fn calibrate(
         total: 1,
         eta_s: None,
     });
-    let cal = match crate::calibration::from_folder(frames, true, true) {
+    let cal = match wedgelight_core::calibration::from_folder(frames, true, None) {
         Ok(c) => c,
         Err(e) => return failed(tx, e.to_string(), None),
     };
@@ -618,7 +618,7 @@ pub fn capture(job: CaptureJob, handoff: &StackHandoff, tx: &Events, control: &C
     drop(feed);
     handoff.put(
         out,
-        crate::pipeline::HeadStart {
+        wedgelight_core::pipeline::HeadStart {
             stack: full.finish(),
             heights_mm,
         },
@@ -699,7 +699,7 @@ fn spawn_decoder(
 /// The online solve of a capture on these devices: the dome's directions,
 /// its near-light geometry (as the session records it) and the calibration.
 fn online_feed(
-    devices: &crate::capture::Devices,
+    devices: &wedgelight_core::capture::Devices,
     directions: Option<&[[f64; 3]]>,
     calibration: Option<&Path>,
 ) -> OnlineFeed {
@@ -776,9 +776,9 @@ impl FullStack {
                 return;
             }
             let budget = bands::Budget {
-                limit_bytes: crate::pipeline::default_memory_limit(),
-                per_pixel_bytes: crate::pipeline::per_pixel_bytes(
-                    &crate::pipeline::Options::default(),
+                limit_bytes: wedgelight_core::pipeline::default_memory_limit(),
+                per_pixel_bytes: wedgelight_core::pipeline::per_pixel_bytes(
+                    &wedgelight_core::pipeline::Options::default(),
                 ),
                 force_bands: true,
             };
@@ -825,10 +825,12 @@ impl FullStack {
 /// heights of its first maps), passed from the capture job to the
 /// full-resolution job through the app (which starts the latter).
 #[derive(Debug, Clone, Default)]
-pub struct StackHandoff(Arc<std::sync::Mutex<Option<(PathBuf, crate::pipeline::HeadStart)>>>);
+pub struct StackHandoff(
+    Arc<std::sync::Mutex<Option<(PathBuf, wedgelight_core::pipeline::HeadStart)>>>,
+);
 
 impl StackHandoff {
-    fn put(&self, capture: &Path, start: crate::pipeline::HeadStart) {
+    fn put(&self, capture: &Path, start: wedgelight_core::pipeline::HeadStart) {
         let mut slot = self
             .0
             .lock()
@@ -837,14 +839,14 @@ impl StackHandoff {
     }
 
     /// The head start of `capture`, if the capture job left one (else none).
-    pub fn take(&self, capture: &Path) -> crate::pipeline::HeadStart {
+    pub fn take(&self, capture: &Path) -> wedgelight_core::pipeline::HeadStart {
         let mut slot = self
             .0
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         match slot.take() {
             Some((c, s)) if c == capture => s,
-            _ => crate::pipeline::HeadStart::default(),
+            _ => wedgelight_core::pipeline::HeadStart::default(),
         }
     }
 }
@@ -855,7 +857,7 @@ impl StackHandoff {
 pub fn process<S: EventSink + Clone + Sync + 'static>(
     capture: &Path,
     results: &Path,
-    start: crate::pipeline::HeadStart,
+    start: wedgelight_core::pipeline::HeadStart,
     tx: &S,
 ) {
     let progress_tx = tx.clone();
@@ -870,13 +872,13 @@ pub fn process<S: EventSink + Clone + Sync + 'static>(
                 .then(|| elapsed / done as f64 * (total - done) as f64),
         });
     };
-    let options = crate::pipeline::Options {
+    let options = wedgelight_core::pipeline::Options {
         input: capture.to_path_buf(),
         out: results.to_path_buf(),
         progress: Some(Arc::new(hook)),
         ..Default::default()
     };
-    match crate::pipeline::run_with_head_start(&options, start) {
+    match wedgelight_core::pipeline::run_with_head_start(&options, start) {
         // The maps the run wrote, as it solved them: not read back.
         Ok(outcome) => {
             tx.send_event(JobEvent::Processed {

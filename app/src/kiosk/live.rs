@@ -437,7 +437,7 @@ impl OnlineFeed {
     fn heights_of(&self, normals: &[[f32; 3]], width: usize, height: usize) -> Option<Vec<f32>> {
         let near = self.near.as_ref()?;
         let mm = near.mm_per_px(width);
-        let grid = crate::pipeline::near::Grid::new(width, height);
+        let grid = wedgelight_core::pipeline::near::Grid::new(width, height);
         grid.heights_mm(normals, mm).ok()
     }
 

@@ -275,7 +275,7 @@ impl KioskApp {
     fn spawn(
         &mut self,
         name: &'static str,
-        work: impl FnOnce(&jobs::Events, &crate::capture::session::Control) + Send + 'static,
+        work: impl FnOnce(&jobs::Events, &wedgelight_core::capture::session::Control) + Send + 'static,
     ) -> Option<Job> {
         match Job::spawn_waking(name, &self.waker, work) {
             Ok(j) => Some(j),

@@ -273,7 +273,8 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliErro
         )));
     }
     // Replacing the site replaces all of it: never a file put in it since.
-    if let Some(foreign) = crate::outputs::foreign_in_tree(out).filter(|f| !f.is_empty()) {
+    if let Some(foreign) = wedgelight_core::outputs::foreign_in_tree(out).filter(|f| !f.is_empty())
+    {
         return Err(CliError::usage(format!(
             "--out {} holds {}, which publish did not write (or which changed since); move them out of the site, or choose another folder",
             out.display(),
@@ -321,7 +322,7 @@ pub fn publish(
     std::fs::create_dir(&staging)
         .map_err(|e| CliError::new(format!("{} cannot be made: {e}", staging.display())))?;
     let result = build(opts, &staging, progress)
-        .and_then(|p| crate::outputs::record_tree(&staging).map(|()| p));
+        .and_then(|p| Ok(wedgelight_core::outputs::record_tree(&staging).map(|()| p)?));
     match result {
         Ok(mut published) => {
             if let Err(e) = swap_in(&staging, &out) {
@@ -553,7 +554,7 @@ fn build(
     let json = serde_json::to_string_pretty(&manifest)
         .map_err(|e| CliError::new(format!("tablet.json cannot be made: {e}")))?;
     write_text(&dir.join("tablet.json"), &(json + "\n"))?;
-    let page = crate::w3c::page(opts.annotations.clone());
+    let page = wedgelight_core::w3c::page(opts.annotations.clone());
     let text = serde_json::to_string_pretty(&page)
         .map_err(|e| CliError::new(format!("annotations.json cannot be made: {e}")))?;
     write_text(&dir.join("annotations.json"), &(text + "\n"))?;

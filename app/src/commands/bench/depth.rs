@@ -25,7 +25,7 @@ pub fn depth_at_size(args: &BenchArgs) -> Result<(), CliError> {
     let mask = tablet.tablet_mask.clone();
     drop(tablet);
     let gib = |b: Option<u64>| b.map_or(f64::NAN, |b| b as f64 / (1u64 << 30) as f64);
-    let base = crate::pipeline::peak_memory_bytes();
+    let base = wedgelight_core::pipeline::peak_memory_bytes();
     println!(
         "Normal integration, {w}x{h} ({} cores, {}); peak before: {:.2} GiB",
         std::thread::available_parallelism().map_or(1, usize::from),
@@ -40,7 +40,7 @@ pub fn depth_at_size(args: &BenchArgs) -> Result<(), CliError> {
     println!(
         "  Poisson (DCT), whole rectangle: {:.1} s, peak {:.2} GiB",
         t.elapsed().as_secs_f64(),
-        gib(crate::pipeline::peak_memory_bytes())
+        gib(wedgelight_core::pipeline::peak_memory_bytes())
     );
     let t = Instant::now();
     let z =
@@ -51,7 +51,7 @@ pub fn depth_at_size(args: &BenchArgs) -> Result<(), CliError> {
         "  masked (CG, coarse to fine), {} pixels: {:.1} s, peak {:.2} GiB",
         mask.iter().filter(|m| **m).count(),
         t.elapsed().as_secs_f64(),
-        gib(crate::pipeline::peak_memory_bytes())
+        gib(wedgelight_core::pipeline::peak_memory_bytes())
     );
     Ok(())
 }
@@ -70,14 +70,14 @@ pub fn ptm_and_depth(args: &BenchArgs, rounds: usize) -> Result<(), CliError> {
     let directions = lp.directions();
     eprintln!("Decoding {} images...", lp.entries.len());
     let stack = wedgelight_processing::stack::ImageStack::load(&lp.images(), &Progress::none())?;
-    let host = crate::plugins::PluginArgs::default().host();
+    let host = crate::cli::PluginArgs::default().host();
     let fitter = host
         .find(Kind::PtmFitter, "ptm")
         .ok_or_else(|| CliError::new("the ptm plugin was not found beside the executable"))?;
     let mut fit_s = Vec::new();
     for _ in 0..rounds {
         let t = Instant::now();
-        let fit = crate::plugins::fit_ptm(
+        let fit = wedgelight_core::plugins::fit_ptm(
             fitter,
             stack.view(),
             &directions,

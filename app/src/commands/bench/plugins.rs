@@ -41,7 +41,7 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
             args.solver
         ))
     })?;
-    let host = crate::plugins::PluginArgs::default().host();
+    let host = crate::cli::PluginArgs::default().host();
     let plugin = host.find(Kind::Solver, &args.solver).ok_or_else(|| {
         CliError::new(format!(
             "the solver plugin {} was not found beside the executable",
@@ -70,9 +70,9 @@ pub fn plugin_overhead(args: &BenchArgs, rounds: usize) -> Result<(), CliError> 
         };
         let time_plugin = || -> Result<f64, CliError> {
             let t = Instant::now();
-            let r = crate::plugins::solve_with(
+            let r = wedgelight_core::plugins::solve_with(
                 plugin,
-                &crate::plugins::SolveCall {
+                &wedgelight_core::plugins::SolveCall {
                     solver,
                     view: stack.view(),
                     directions: &directions,

@@ -136,7 +136,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
             .map_err(|e| CliError::new(format!("{} cannot be cleared: {e}", yard_out.display())))?;
     }
     let t = Instant::now();
-    let yard = crate::pipeline::run(&crate::pipeline::Options {
+    let yard = wedgelight_core::pipeline::run(&wedgelight_core::pipeline::Options {
         input: capture_dir.clone(),
         out: yard_out,
         ..Default::default()
@@ -145,7 +145,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
     // The kiosk's final maps start from the capture's work (its heights
     // under near lights): how far that leaves them from `process`'s own.
     let final_vs_process_deg =
-        crate::pipeline::near::mean_change_deg(&final_maps.normals, &yard.result.normals);
+        wedgelight_core::pipeline::near::mean_change_deg(&final_maps.normals, &yard.result.normals);
     let times = PreviewTimes {
         capture_s,
         quick: (maps.width, maps.height, after),

@@ -60,7 +60,7 @@ pub(super) fn settle_near(
     geometry: &NearGeometry,
     from: &str,
     progress: &Progress<'_>,
-) -> Result<Settled, CliError> {
+) -> Result<Settled, Error> {
     use wedgelight_processing::ps;
     const STAGE: &str = "near-light heights";
     let info = pass.source.info();

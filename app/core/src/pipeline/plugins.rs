@@ -16,7 +16,7 @@ pub(super) struct Plugins<'h> {
 impl<'h> Plugins<'h> {
     /// Looks up the solver (refusing an id neither a plugin nor built in)
     /// and the PTM and HSH fitters.
-    pub(super) fn find(opts: &Options, host: &'h PluginHost) -> Result<Self, CliError> {
+    pub(super) fn find(opts: &Options, host: &'h PluginHost) -> Result<Self, Error> {
         let solver_id = opts
             .solver
             .clone()
@@ -120,10 +120,7 @@ impl<'h> Plugins<'h> {
     }
 }
 
-pub(super) fn unknown_solver(
-    host: &wedgelight_plugin_api::PluginHost,
-    solver_id: &str,
-) -> CliError {
+pub(super) fn unknown_solver(host: &wedgelight_plugin_api::PluginHost, solver_id: &str) -> Error {
     let refused: Vec<String> = host
         .refused
         .iter()
@@ -135,7 +132,7 @@ pub(super) fn unknown_solver(
             ids.push(b);
         }
     }
-    CliError::usage(format!(
+    Error::options(format!(
         "solver {solver_id:?} is not known; the solvers are {}{}",
         ids.join(", "),
         if refused.is_empty() {

@@ -8,7 +8,7 @@ use wedgelight_processing::bands::{format_bytes, Layout};
 use wedgelight_processing::rows::{self, Streams};
 use wedgelight_processing::transfer::Decoding;
 
-use crate::CliError;
+use crate::Error;
 
 /// The most scratch a band store may take by default: above it, PNG frames
 /// are read straight from their files (24 MP x 256 at 16 bits would need
@@ -37,14 +37,14 @@ pub fn free_bytes(dir: &Path) -> Option<u64> {
 
 /// Refuses, in one sentence, a band store of `need_bytes` in `dir` that
 /// its filesystem has no room for; `png` adds the way without a store.
-pub fn check_room(dir: &Path, need_bytes: u64, png: bool) -> Result<(), CliError> {
+pub fn check_room(dir: &Path, need_bytes: u64, png: bool) -> Result<(), Error> {
     let Some(free) = free_bytes(dir) else {
         return Ok(());
     };
     if need_bytes <= free {
         return Ok(());
     }
-    Err(CliError::new(format!(
+    Err(Error::new(format!(
         "the scratch folder {} has {} free but the band store of this stack needs {}: point --scratch-dir at a folder with room{}",
         dir.display(),
         format_bytes(free),
@@ -67,7 +67,7 @@ pub fn choose(
     decoding: &Decoding,
     scratch_dir: &Path,
     scratch_limit_bytes: u64,
-) -> Result<Option<Streams>, CliError> {
+) -> Result<Option<Streams>, Error> {
     let Layout::Banded(plan) = layout else {
         return Ok(None);
     };

@@ -48,7 +48,7 @@ impl DecodeRequest<'_> {
         preloaded: Option<bands::BandStore>,
         warnings: &mut Vec<String>,
         progress: &Progress<'_>,
-    ) -> Result<Decoded, CliError> {
+    ) -> Result<Decoded, Error> {
         let (opts, lp_path) = (self.opts, &self.input.lp_path);
         let paths = self.input.lights.images();
         let first = paths.first().ok_or(StackError::Empty)?;
@@ -91,14 +91,14 @@ impl DecodeRequest<'_> {
             .flatten();
         let directions = &self.lit.directions;
         if directions.len() < 3 {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "light file {} lists only {} lights, and photometric stereo needs at least 3",
                 lp_path.display(),
                 directions.len()
             )));
         }
         if opts.ptm && opts.ptm_jpeg.is_some() && !info.width.is_multiple_of(8) {
-            return Err(CliError::usage(format!(
+            return Err(Error::options(format!(
                 "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
                 info.width
             )));
@@ -138,7 +138,7 @@ impl DecodeRequest<'_> {
                     None => {
                         bands::load(&paths, layout, self.scratch_dir, &survey.decoding, progress)
                             .map_err(|e| match e {
-                                bands::BandError::Stack(StackError::TooLarge(..)) => CliError::new(
+                                bands::BandError::Stack(StackError::TooLarge(..)) => Error::new(
                                     format!("the images of light file {}: {e}", lp_path.display()),
                                 ),
                                 other => other.into(),

@@ -7,18 +7,25 @@ use wedgelight_processing::calibration::{LightCalibration, WhiteSheetOptions};
 use wedgelight_processing::capture::{self, Manifest};
 use wedgelight_processing::Progress;
 
-use crate::term::Bar;
-use crate::CliError;
+use crate::pipeline::ProgressSink;
+use crate::Error;
 
 /// The calibration of a complete white-sheet capture folder: under the
 /// near-light model when its manifest records where the LEDs are, with a
-/// fall-off field when `falloff`, a progress bar on the terminal unless
-/// `quiet`, and a warning for every LED that gave no frame.
-pub fn from_folder(dir: &Path, falloff: bool, quiet: bool) -> Result<LightCalibration, CliError> {
+/// fall-off field when `falloff`, its progress sent to `progress` when
+/// given, and a warning for every LED that gave no frame.
+pub fn from_folder(
+    dir: &Path,
+    falloff: bool,
+    progress: Option<&dyn ProgressSink>,
+) -> Result<LightCalibration, Error> {
     let manifest = Manifest::read(dir)?;
     let lights = manifest.light_file(dir);
-    let bar = Bar::new(quiet);
-    let callback = |stage: &str, done: usize, total: usize| bar.update(stage, done, total);
+    let callback = |stage: &str, done: usize, total: usize| {
+        if let Some(sink) = progress {
+            sink.update(stage, done, total);
+        }
+    };
     let progress = Progress::new(&callback);
     let dome = wedgelight_processing::calibration::DomeIdentity {
         model: manifest.dome.model.clone(),
@@ -45,10 +52,9 @@ pub fn from_folder(dir: &Path, falloff: bool, quiet: bool) -> Result<LightCalibr
         &progress,
     )
     .map_err(|e| match e {
-        wedgelight_processing::calibration::WhiteSheetError::Image(e) => CliError::from(e),
-        other => CliError::new(format!("white-sheet capture {}: {other}", dir.display())),
+        wedgelight_processing::calibration::WhiteSheetError::Image(e) => Error::from(e),
+        other => Error::new(format!("white-sheet capture {}: {other}", dir.display())),
     })?;
-    bar.finish();
     let (_, dark, faulty, _) = manifest.counts();
     if dark + faulty > 0 {
         cal.warnings.push(format!(

@@ -13,7 +13,7 @@ use wedgelight_processing::Vec3;
 use super::report::ExcludedLed;
 use super::Options;
 use crate::outputs::InputFile;
-use crate::CliError;
+use crate::Error;
 
 /// What INPUT resolved to.
 pub(crate) struct Input {
@@ -51,11 +51,11 @@ pub(crate) enum FrameCheck {
 /// A capture folder through its manifest: complete, each usable frame
 /// present at its recorded size (the PNG decoder checks the rest), and
 /// with `check`, each frame hashed.
-fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, CliError> {
+fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, Error> {
     let manifest = Manifest::read(dir)?;
     let (ok, dark, faulty, pending) = manifest.counts();
     if manifest.state != CaptureState::Complete || pending > 0 {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "capture folder {} is incomplete ({} of {} frames); finish it with `wedgelight capture ... --out {} --resume`",
             dir.display(),
             ok + dark + faulty,
@@ -66,14 +66,14 @@ fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, CliError>
     for f in manifest.frames.iter().filter(|f| f.state == FrameState::Ok) {
         let path = dir.join(&f.file);
         let len = std::fs::metadata(&path).map(|m| m.len()).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "capture folder {}: frame {} is missing ({e})",
                 dir.display(),
                 path.display()
             ))
         })?;
         if Some(len) != f.bytes {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "capture folder {}: frame {} has {len} bytes but the manifest recorded {:?}; it was changed or damaged after capture",
                 dir.display(),
                 path.display(),
@@ -123,7 +123,7 @@ fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, CliError>
 
 /// The frames of capture folder `dir` hashed against its manifest (see
 /// [`verify_frames`]), for a run that skipped it at first ([`FrameCheck::SizesOnly`]).
-pub(crate) fn verify_capture_frames(dir: &Path) -> Result<(), CliError> {
+pub(crate) fn verify_capture_frames(dir: &Path) -> Result<(), Error> {
     verify_frames(dir, &Manifest::read(dir)?)
 }
 
@@ -131,7 +131,7 @@ pub(crate) fn verify_capture_frames(dir: &Path) -> Result<(), CliError> {
 /// that a frame changed since the capture is named before any is used.
 /// Reading ahead of the decoder costs little: it fills the page cache
 /// the decoder then reads from.
-fn verify_frames(dir: &Path, manifest: &Manifest) -> Result<(), CliError> {
+fn verify_frames(dir: &Path, manifest: &Manifest) -> Result<(), Error> {
     use rayon::prelude::*;
     manifest
         .frames
@@ -140,7 +140,7 @@ fn verify_frames(dir: &Path, manifest: &Manifest) -> Result<(), CliError> {
         .try_for_each(|f| {
             let path = dir.join(&f.file);
             let (_, sum) = wedgelight_processing::capture::sha256_file(&path).map_err(|e| {
-                CliError::new(format!(
+                Error::new(format!(
                     "capture folder {}: frame {} cannot be read ({e})",
                     dir.display(),
                     path.display()
@@ -149,7 +149,7 @@ fn verify_frames(dir: &Path, manifest: &Manifest) -> Result<(), CliError> {
             if f.sha256.as_deref().is_some_and(|s| s.eq_ignore_ascii_case(&sum)) {
                 Ok(())
             } else {
-                Err(CliError::new(format!(
+                Err(Error::new(format!(
                     "capture folder {}: frame {} does not match the SHA-256 its manifest recorded; it was changed or damaged after capture",
                     dir.display(),
                     path.display()
@@ -160,7 +160,7 @@ fn verify_frames(dir: &Path, manifest: &Manifest) -> Result<(), CliError> {
 
 /// The manifest's calibration file, which must lie in the capture folder
 /// (the manifest gives a plain name; a link must not lead elsewhere).
-fn calibration_inside(dir: &Path, file: &str) -> Result<PathBuf, CliError> {
+fn calibration_inside(dir: &Path, file: &str) -> Result<PathBuf, Error> {
     let path = dir.join(file);
     let (Ok(resolved), Ok(folder)) = (std::fs::canonicalize(&path), std::fs::canonicalize(dir))
     else {
@@ -170,7 +170,7 @@ fn calibration_inside(dir: &Path, file: &str) -> Result<PathBuf, CliError> {
     if resolved.parent() == Some(folder.as_path()) {
         Ok(path)
     } else {
-        Err(CliError::new(format!(
+        Err(Error::new(format!(
             "capture folder {}: its calibration file {} leads outside the folder (to {}); a capture folder carries its own calibration",
             dir.display(),
             path.display(),
@@ -239,7 +239,7 @@ pub(crate) fn frames_transfer(
     given: TransferRequest,
     capture: Option<&CaptureInput>,
     manifest: &Path,
-) -> Result<(TransferRequest, String), CliError> {
+) -> Result<(TransferRequest, String), Error> {
     if given != TransferRequest::Auto {
         return Ok((given, format!("--input-transfer {given}")));
     }
@@ -249,7 +249,7 @@ pub(crate) fn frames_transfer(
     match &c.transfer {
         Some(t) => {
             let request = t.parse::<TransferRequest>().map_err(|_| {
-                CliError::new(format!(
+                Error::new(format!(
                     "capture manifest {} records the frames' transfer as {t:?}, which is not auto, linear, srgb or gamma:G",
                     manifest.display()
                 ))
@@ -264,7 +264,7 @@ pub(crate) fn frames_transfer(
     }
 }
 
-pub(crate) fn resolve_input(input: &Path, check: FrameCheck) -> Result<Input, CliError> {
+pub(crate) fn resolve_input(input: &Path, check: FrameCheck) -> Result<Input, Error> {
     if input.is_dir() && Manifest::exists_in(input) {
         return read_capture_folder(input, check);
     }
@@ -278,12 +278,12 @@ pub(crate) fn resolve_input(input: &Path, check: FrameCheck) -> Result<Input, Cl
 }
 
 /// Finds the `.lp` file for INPUT: the file itself or the only one in a folder.
-pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
+pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, Error> {
     if input.is_file() {
         return Ok(input.to_path_buf());
     }
     if !input.exists() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{what} {} does not exist",
             input.display()
         )));
@@ -291,7 +291,7 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
     if let Ok(meta) = std::fs::metadata(input) {
         if !meta.is_dir() {
             // A device or FIFO: say what it is, not the OS's "Not a directory".
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{what} {} is {}, not a folder or a .lp light file",
                 input.display(),
                 wedgelight_processing::small_file::kind_of(meta.file_type())
@@ -299,7 +299,7 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
         }
     }
     let entries = std::fs::read_dir(input)
-        .map_err(|e| CliError::new(format!("{what} {} cannot be read: {e}", input.display())))?;
+        .map_err(|e| Error::new(format!("{what} {} cannot be read: {e}", input.display())))?;
     let mut lps: Vec<PathBuf> = entries
         .filter_map(Result::ok)
         .map(|e| e.path())
@@ -308,11 +308,11 @@ pub fn resolve_lp(input: &Path, what: &str) -> Result<PathBuf, CliError> {
     lps.sort();
     match lps.len() {
         1 => Ok(lps.remove(0)),
-        0 => Err(CliError::new(format!(
+        0 => Err(Error::new(format!(
             "{what} {} holds no .lp light file",
             input.display()
         ))),
-        n => Err(CliError::new(format!(
+        n => Err(Error::new(format!(
             "{what} {} holds {n} .lp light files ({}); name the one to use",
             input.display(),
             lps.iter()
@@ -327,9 +327,9 @@ pub(crate) fn check_same_lights(
     white: &[Vec3],
     capture: &[Vec3],
     white_lp: &Path,
-) -> Result<(), CliError> {
+) -> Result<(), Error> {
     if white.len() != capture.len() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "white-sheet light file {} has {} lights but the capture has {}",
             white_lp.display(),
             white.len(),
@@ -339,7 +339,7 @@ pub(crate) fn check_same_lights(
     for (j, (a, b)) in white.iter().zip(capture).enumerate() {
         let angle = angle_deg(*a, *b);
         if angle > calibration::DIRECTION_TOLERANCE_DEG {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "white-sheet light file {} differs from the capture's at light {j} by {angle:.1} degrees; use a white sheet taken with the same dome",
                 white_lp.display()
             )));

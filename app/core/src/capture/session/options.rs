@@ -147,7 +147,7 @@ impl std::fmt::Display for SessionError {
 
 impl std::error::Error for SessionError {}
 
-impl From<SessionError> for crate::CliError {
+impl From<SessionError> for crate::Error {
     fn from(e: SessionError) -> Self {
         Self::new(e.message)
     }

@@ -15,7 +15,7 @@ mod depth;
 mod finished;
 mod input;
 mod inputs;
-pub(crate) mod near;
+pub mod near;
 mod plugins;
 pub mod report;
 mod settle;
@@ -45,7 +45,7 @@ pub use report::{compare_normals, peak_memory_bytes, Report};
 use report::{CalibrationSummary, InputTransfer, LightModel, MemorySummary, Timings};
 
 use crate::outputs::Staged;
-use crate::CliError;
+use crate::Error;
 use decode::{DecodeRequest, DecodedInfo};
 use finished::Finished;
 use inputs::{calibrate_lights, Inputs, Lit};
@@ -126,7 +126,7 @@ pub struct Options {
     pub dome_geometry: Option<PathBuf>,
     /// `--raw-half`: camera RAW frames binned 2x2 instead of demosaiced.
     pub raw_half: bool,
-    pub plugins: crate::plugins::PluginArgs,
+    pub plugins: crate::plugins::PluginDirs,
     /// Where progress goes; `None`: nowhere.
     pub progress: Option<Arc<dyn ProgressSink>>,
     /// From `wedgelight batch`: recorded in `report.json`.
@@ -190,7 +190,7 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
 }
 
 /// Runs the whole pipeline; outputs appear only when all are complete.
-pub fn run(opts: &Options) -> Result<Outcome, CliError> {
+pub fn run(opts: &Options) -> Result<Outcome, Error> {
     run_with_head_start(opts, HeadStart::default())
 }
 
@@ -210,7 +210,7 @@ pub struct HeadStart {
 }
 
 /// [`run`], with a [`HeadStart`].
-pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, CliError> {
+pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, Error> {
     let HeadStart {
         stack: preloaded,
         heights_mm: given_heights,
@@ -318,7 +318,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         sink.solved();
     }
     if result.stats.solved == 0 {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "no pixel of the capture in {} could be solved: every pixel had fewer than three usable lights (over- or under-exposed, or a wrong mask)",
             input.lp_path.display()
         )));
@@ -372,7 +372,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
     let outputs = staged.commit_with_report(|provenance| {
         report.provenance = Some(provenance);
         serde_json::to_string_pretty(&report)
-            .map_err(|e| CliError::new(format!("the report cannot be encoded: {e}")))
+            .map_err(|e| Error::new(format!("the report cannot be encoded: {e}")))
     })?;
     Ok(Outcome {
         result,
@@ -383,11 +383,11 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
 
 /// The scratch folder for a band store (created when it is given); a killed
 /// earlier run's band store left there is removed.
-fn scratch_folder(opts: &Options) -> Result<std::path::PathBuf, CliError> {
+fn scratch_folder(opts: &Options) -> Result<std::path::PathBuf, Error> {
     let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
     if opts.scratch_dir.is_some() {
         std::fs::create_dir_all(&scratch_dir).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
                 scratch_dir.display()
             ))
@@ -405,7 +405,7 @@ fn encode_fits(
     result: &PsResult,
     fits: solve::Fits,
     timings: &mut Timings,
-) -> Result<(Option<write::EncodedPtm>, Option<Vec<u8>>), CliError> {
+) -> Result<(Option<write::EncodedPtm>, Option<Vec<u8>>), Error> {
     let t_ptm = Instant::now();
     let ptm = match fits.ptm {
         Some(fit) => Some(write::encode_ptm(
@@ -426,14 +426,14 @@ fn encode_fits(
 }
 
 /// The PTM flags that need each other.
-fn check_ptm_flags(opts: &Options) -> Result<(), CliError> {
+fn check_ptm_flags(opts: &Options) -> Result<(), Error> {
     if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
         ));
     }
     if opts.ptm_references && opts.ptm_jpeg.is_none() {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
         ));
     }
@@ -441,13 +441,13 @@ fn check_ptm_flags(opts: &Options) -> Result<(), CliError> {
 }
 
 /// At most one source of the light calibration.
-fn check_calibration_flags(opts: &Options) -> Result<(), CliError> {
+fn check_calibration_flags(opts: &Options) -> Result<(), Error> {
     let given = [&opts.white, &opts.calibration, &opts.light_intensities]
         .iter()
         .filter(|o| o.is_some())
         .count();
     if given > 1 {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "--white, --calibration and --light-intensities each give the light calibration; use only one",
         ));
     }

@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use wedgelight_processing::capture::{replace_atomic, sha256_file};
 
-use crate::CliError;
+use crate::Error;
 
 /// The report, which goes in last: its presence means a complete set.
 pub const REPORT_NAME: &str = "report.json";
@@ -143,10 +143,10 @@ impl Staged {
     /// Creates `dir` if needed, checks that it can be written and that the
     /// outputs `guard` names may go there, before any long computation
     /// starts.
-    pub fn new(dir: &Path, guard: Guard) -> Result<Self, CliError> {
+    pub fn new(dir: &Path, guard: Guard) -> Result<Self, Error> {
         let created = fs::symlink_metadata(dir).is_err();
         fs::create_dir_all(dir).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "output folder {} cannot be created: {e}",
                 dir.display()
             ))
@@ -158,14 +158,14 @@ impl Staged {
             .create_new(true)
             .open(&probe)
             .map_err(|e| {
-                CliError::new(format!(
+                Error::new(format!(
                     "output folder {} cannot be written: {e}",
                     dir.display()
                 ))
             })?;
         let _ = fs::remove_file(&probe);
         let canonical_dir = fs::canonicalize(dir).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "output folder {} cannot be found: {e}",
                 dir.display()
             ))
@@ -207,9 +207,9 @@ impl Staged {
         &mut self,
         name: &str,
         write: impl FnOnce(&Path) -> Result<(), E>,
-    ) -> Result<(), CliError> {
+    ) -> Result<(), Error> {
         if name == REPORT_NAME {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is written by the commit, not staged; this is a bug, please report it",
                 self.dir.join(name).display()
             )));
@@ -218,7 +218,7 @@ impl Staged {
     }
 
     /// Stages a text file.
-    pub fn stage_text(&mut self, name: &str, text: &str) -> Result<(), CliError> {
+    pub fn stage_text(&mut self, name: &str, text: &str) -> Result<(), Error> {
         self.stage(name, |p| fs::write(p, text))
     }
 
@@ -226,10 +226,10 @@ impl Staged {
         &mut self,
         name: &str,
         write: impl FnOnce(&Path) -> Result<(), E>,
-    ) -> Result<(), CliError> {
+    ) -> Result<(), Error> {
         let final_path = self.dir.join(name);
         if !OUTPUT_NAMES.contains(&name) || self.files.iter().any(|f| f.name == name) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is not an output Wedgelight writes once per run; this is a bug, please report it",
                 final_path.display()
             )));
@@ -255,7 +255,7 @@ impl Staged {
                 &final_path.display().to_string(),
             );
             let inner = inner.strip_prefix(&prefix).unwrap_or(&inner).to_owned();
-            return Err(CliError::new(format!("{prefix}{inner}")));
+            return Err(Error::new(format!("{prefix}{inner}")));
         }
         self.files.push(Staging {
             name: name.to_owned(),
@@ -270,8 +270,8 @@ impl Staged {
     /// and renames everything into place, the report last.
     pub fn commit_with_report(
         mut self,
-        report: impl FnOnce(Provenance) -> Result<String, CliError>,
-    ) -> Result<Vec<PathBuf>, CliError> {
+        report: impl FnOnce(Provenance) -> Result<String, Error>,
+    ) -> Result<Vec<PathBuf>, Error> {
         let files = self
             .files
             .par_iter()
@@ -293,7 +293,7 @@ impl Staged {
     /// replaced, and the new one goes in last; just before it, the
     /// outputs of the earlier run that this one does not write are removed
     /// when they are still ours and no input of this run.
-    fn commit(mut self, new: Vec<FileRecord>) -> Result<Vec<PathBuf>, CliError> {
+    fn commit(mut self, new: Vec<FileRecord>) -> Result<Vec<PathBuf>, Error> {
         let names: Vec<String> = self.files.iter().map(|f| f.name.clone()).collect();
         let owned = self.check(&names)?;
         let mut journal = new;
@@ -311,9 +311,8 @@ impl Staged {
         self.write_journal(journal)?;
         let report = self.dir.join(REPORT_NAME);
         if fs::symlink_metadata(&report).is_ok() {
-            fs::remove_file(&report).map_err(|e| {
-                CliError::new(format!("{} cannot be replaced: {e}", report.display()))
-            })?;
+            fs::remove_file(&report)
+                .map_err(|e| Error::new(format!("{} cannot be replaced: {e}", report.display())))?;
         }
         let mut done = Vec::new();
         for f in &self.files {
@@ -321,9 +320,8 @@ impl Staged {
                 remove_stale(&stale)?;
             }
             // Synced, renamed, the folder synced: a capture kit loses power.
-            replace_atomic(&f.tmp, &f.fin).map_err(|e| {
-                CliError::new(format!("{} cannot be written: {e}", f.fin.display()))
-            })?;
+            replace_atomic(&f.tmp, &f.fin)
+                .map_err(|e| Error::new(format!("{} cannot be written: {e}", f.fin.display())))?;
             done.push(f.fin.clone());
         }
         self.committed = true;
@@ -334,7 +332,7 @@ impl Staged {
 
     /// Writes the journal of a commit: the files it puts in place and
     /// those of ours already there.
-    fn write_journal(&self, files: Vec<FileRecord>) -> Result<(), CliError> {
+    fn write_journal(&self, files: Vec<FileRecord>) -> Result<(), Error> {
         let path = self.dir.join(JOURNAL_NAME);
         let text = serde_json::json!({ "provenance": Provenance {
             writer: WRITER.to_owned(),
@@ -352,14 +350,14 @@ impl Staged {
             .and_then(|()| replace_atomic(&tmp, &path));
         written.map_err(|e| {
             let _ = fs::remove_file(&tmp);
-            CliError::new(format!("{} cannot be written: {e}", path.display()))
+            Error::new(format!("{} cannot be written: {e}", path.display()))
         })
     }
 
     /// Refuses, in one sentence, outputs `names` that would replace an
     /// input of this run or a folder, or (without `--force`) files that
     /// Wedgelight did not write; returns what the folder holds of ours.
-    fn check(&self, names: &[String]) -> Result<Owned, CliError> {
+    fn check(&self, names: &[String]) -> Result<Owned, Error> {
         let owned = Owned::read(&self.dir);
         let mut foreign = Vec::new();
         for name in names {
@@ -376,17 +374,17 @@ impl Staged {
         } else {
             ("them", "were")
         };
-        Err(CliError::new(format!(
+        Err(Error::new(format!(
             "output folder {} already holds {}, which Wedgelight did not write (or which {were} changed since); move {them} away, choose another --out folder, or give --force to replace {them}",
             self.dir.display(),
             join_and(&foreign)
         )))
     }
 
-    fn standing(&self, owned: &Owned, name: &str) -> Result<Standing, CliError> {
+    fn standing(&self, owned: &Owned, name: &str) -> Result<Standing, Error> {
         let path = self.dir.join(name);
         if let Some(input) = self.input_at(&path) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is read by this run ({}) and the output {name} would replace it; choose another --out folder",
                 input.path.display(),
                 input.what
@@ -396,7 +394,7 @@ impl Staged {
             return Ok(Standing::Absent);
         };
         if meta.is_dir() {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} cannot be written: a folder of that name is in the way",
                 path.display()
             )));
@@ -503,9 +501,9 @@ fn read_provenance(path: &Path) -> Option<Provenance> {
 }
 
 /// The record of a staged temporary, under its final name.
-fn record(tmp: &Path, name: &str, fin: &Path) -> Result<FileRecord, CliError> {
+fn record(tmp: &Path, name: &str, fin: &Path) -> Result<FileRecord, Error> {
     let failed =
-        |e: std::io::Error| CliError::new(format!("{} cannot be written: {e}", fin.display()));
+        |e: std::io::Error| Error::new(format!("{} cannot be written: {e}", fin.display()));
     let meta = fs::metadata(tmp).map_err(failed)?;
     let (bytes, sha256) = sha256_file(tmp).map_err(failed)?;
     Ok(FileRecord {
@@ -517,13 +515,13 @@ fn record(tmp: &Path, name: &str, fin: &Path) -> Result<FileRecord, CliError> {
 }
 
 /// Removes earlier outputs (checked as ours just before); one already gone is fine.
-fn remove_stale(paths: &[PathBuf]) -> Result<(), CliError> {
+fn remove_stale(paths: &[PathBuf]) -> Result<(), Error> {
     for path in paths {
         match fs::remove_file(path) {
             Ok(()) => {}
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => {
-                return Err(CliError::new(format!(
+                return Err(Error::new(format!(
                     "{} is left from an earlier run and cannot be removed: {e}",
                     path.display()
                 )))
@@ -602,9 +600,9 @@ fn join_and(items: &[String]) -> String {
 /// a hard link), or an output of a `process` result folder that its report
 /// vouches for (replacing it would leave the set unlike its report). Any
 /// other file there the user asked for by name, and may be replaced.
-pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), CliError> {
+pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), Error> {
     if fs::symlink_metadata(path).is_ok_and(|m| m.is_dir()) {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} is a folder; give the file to write",
             path.display()
         )));
@@ -622,7 +620,7 @@ pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), CliError> {
             .flatten()
             .any(|m| ids.contains(&identity(&m)));
         if same_place || same_file {
-            return Err(CliError::usage(format!(
+            return Err(Error::options(format!(
                 "{} is read by this run ({}) and would be replaced by its output; choose another --out",
                 path.display(),
                 input.what
@@ -654,7 +652,7 @@ pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), CliError> {
         owned.record_of(dir, output).is_some()
     };
     if ours {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "{} is a result of `wedgelight process` listed in the report.json beside it, and replacing it would leave that result unlike its report; choose another --out",
             path.display()
         )));
@@ -670,7 +668,7 @@ pub fn write_named<E: std::fmt::Display>(
     path: &Path,
     inputs: &[InputFile],
     write: impl FnOnce(&Path) -> Result<(), E>,
-) -> Result<(), CliError> {
+) -> Result<(), Error> {
     check_named(path, inputs)?;
     let name = path
         .file_name()
@@ -691,14 +689,14 @@ pub fn write_named<E: std::fmt::Display>(
         let prefix = format!("{} cannot be written: ", path.display());
         let inner = e.replace(&tmp.display().to_string(), &path.display().to_string());
         let inner = inner.strip_prefix(&prefix).unwrap_or(&inner).to_owned();
-        CliError::new(format!("{prefix}{inner}"))
+        Error::new(format!("{prefix}{inner}"))
     })
 }
 
 /// Refuses a sidecar (`IMAGE.json`, written beside the image the user
 /// named but not named itself) where a file is that Wedgelight did not
 /// write: ours is a plain JSON file whose `format` is `format`.
-pub fn check_sidecar(path: &Path, format: &str, inputs: &[InputFile]) -> Result<(), CliError> {
+pub fn check_sidecar(path: &Path, format: &str, inputs: &[InputFile]) -> Result<(), Error> {
     check_named(path, inputs)?;
     let Ok(meta) = fs::symlink_metadata(path) else {
         return Ok(());
@@ -712,7 +710,7 @@ pub fn check_sidecar(path: &Path, format: &str, inputs: &[InputFile]) -> Result<
     if ours {
         return Ok(());
     }
-    Err(CliError::usage(format!(
+    Err(Error::options(format!(
         "{} is where the sidecar of this --out goes, and Wedgelight did not write it; move it away or choose another --out",
         path.display()
     )))
@@ -745,14 +743,14 @@ fn tree_files(dir: &Path) -> std::io::Result<Vec<(String, Option<u64>)>> {
 
 /// Records in `dir` the files it holds now (all written by this run), so
 /// that a later run that replaces the whole folder knows them as ours.
-pub fn record_tree(dir: &Path) -> Result<(), CliError> {
+pub fn record_tree(dir: &Path) -> Result<(), Error> {
     let files = tree_files(dir)
-        .map_err(|e| CliError::new(format!("{} cannot be listed: {e}", dir.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be listed: {e}", dir.display())))?;
     write_tree_list(dir, files)
 }
 
 /// Records in `dir` which of `names` (paths under it) this run wrote.
-pub fn record_files(dir: &Path, names: &[String]) -> Result<(), CliError> {
+pub fn record_files(dir: &Path, names: &[String]) -> Result<(), Error> {
     let files = names
         .iter()
         .filter_map(|n| {
@@ -763,7 +761,7 @@ pub fn record_files(dir: &Path, names: &[String]) -> Result<(), CliError> {
     write_tree_list(dir, files)
 }
 
-fn write_tree_list(dir: &Path, files: Vec<(String, Option<u64>)>) -> Result<(), CliError> {
+fn write_tree_list(dir: &Path, files: Vec<(String, Option<u64>)>) -> Result<(), Error> {
     let path = dir.join(TREE_LIST_NAME);
     let files: Vec<serde_json::Value> = files
         .into_iter()
@@ -771,7 +769,7 @@ fn write_tree_list(dir: &Path, files: Vec<(String, Option<u64>)>) -> Result<(), 
         .collect();
     let text = serde_json::json!({ "format": TREE_FORMAT, "writer": WRITER, "files": files });
     wedgelight_processing::capture::write_atomic(&path, text.to_string().as_bytes())
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+        .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))
 }
 
 /// The files `dir`'s list records as ours, with their sizes; `None`
@@ -874,7 +872,7 @@ mod tests {
     }
 
     /// One run writing `names` (their own names as contents) into `dir`.
-    fn run(dir: &Path, names: &[&str], guard: Guard) -> Result<Vec<PathBuf>, CliError> {
+    fn run(dir: &Path, names: &[&str], guard: Guard) -> Result<Vec<PathBuf>, Error> {
         let mut staged = Staged::new(dir, guard)?;
         for name in names {
             staged.stage_text(name, name)?;

@@ -16,7 +16,7 @@ use wedgelight_processing::stack::{ImageStack, StackView, TILE_PIXELS};
 use wedgelight_processing::transfer::DisplayEncoder;
 use wedgelight_processing::{Progress, Vec3};
 
-use crate::CliError;
+use crate::Error;
 
 /// Which solver runs: a plugin, or the built-in one standing in for it.
 #[derive(Clone, Copy)]
@@ -81,7 +81,7 @@ pub(crate) fn run(
     fits: &FitRequest<'_>,
     near: Option<Near<'_>>,
     progress: &Progress<'_>,
-) -> Result<(PsResult, Fits), CliError> {
+) -> Result<(PsResult, Fits), Error> {
     let Pass {
         source,
         directions,
@@ -132,9 +132,9 @@ pub(crate) fn run(
     let mut saturated = vec![0u64; bands];
     let mut ptm_fit_s = 0.0;
     source.for_each_band(
-        |b, rows: Range<usize>, band: &ImageStack| -> Result<(), CliError> {
+        |b, rows: Range<usize>, band: &ImageStack| -> Result<(), Error> {
             if progress.is_cancelled() {
-                return Err(CliError::new("processing was cancelled"));
+                return Err(Error::new("processing was cancelled"));
             }
             let px = rows.start * w..rows.end * w;
             let (chunks, copy) = plugin_chunks(band, pass, near.is_some());
@@ -188,7 +188,7 @@ pub(crate) fn run(
                 let part = match plugin {
                     Some(p) => crate::plugins::fit_ptm(p, fit_view, directions, format, inner)?,
                     None => ptm::fit(fit_view, directions, format, inner).map_err(|e| {
-                        CliError::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
+                        Error::new(format!("the PTM of {lp_name} cannot be fitted: {e}"))
                     })?,
                 };
                 let per = part.coefficients.len() / px.len().max(1);
@@ -202,7 +202,7 @@ pub(crate) fn run(
                 let part = match plugin {
                     Some(p) => crate::plugins::fit_hsh(p, fit_view, directions)?,
                     None => hsh::fit(fit_view, directions).map_err(|e| {
-                        CliError::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
+                        Error::new(format!("the RTI of {lp_name} cannot be fitted: {e}"))
                     })?,
                 };
                 let per = 3 * hsh::TERMS;
@@ -270,7 +270,7 @@ fn solve_band(
     pass: &Pass<'_>,
     part: BandInputs<'_>,
     progress: &Progress<'_>,
-) -> Result<PsResult, CliError> {
+) -> Result<PsResult, Error> {
     let BandInputs {
         calibration,
         mask,
@@ -300,7 +300,7 @@ fn solve_band(
                 near,
                 cfa,
             };
-            ps::solve(&input, options, progress).map_err(CliError::from)
+            ps::solve(&input, options, progress).map_err(Error::from)
         }
     }
 }

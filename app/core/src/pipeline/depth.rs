@@ -6,7 +6,7 @@ use wedgelight_processing::ps::PsResult;
 
 use super::report::DepthSummary;
 use super::{Options, MESH_VERTEX_BUDGET};
-use crate::CliError;
+use crate::Error;
 
 pub(crate) struct Surface {
     pub(crate) heights: Vec<f32>,
@@ -34,7 +34,7 @@ pub(crate) fn run(
     mask: Option<&[bool]>,
     mm: Option<f64>,
     lp_name: &str,
-) -> Result<Option<Surface>, CliError> {
+) -> Result<Option<Surface>, Error> {
     if !(opts.depth || opts.mesh) {
         return Ok(None);
     }
@@ -62,7 +62,7 @@ pub(crate) fn run(
         }
     }
     .map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "the normals of {lp_name} cannot be integrated: {e}"
         ))
     })?;

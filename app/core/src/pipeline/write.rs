@@ -11,7 +11,7 @@ use super::depth::Surface;
 use super::report::{compare_normals, PtmSummary};
 use super::Options;
 use crate::outputs::Staged;
-use crate::CliError;
+use crate::Error;
 
 pub(crate) struct EncodedPtm {
     pub(crate) bytes: Vec<u8>,
@@ -25,13 +25,13 @@ pub(crate) fn encode_ptm(
     plugin: Option<&LoadedPlugin>,
     result: &PsResult,
     fit_s: f64,
-) -> Result<EncodedPtm, CliError> {
+) -> Result<EncodedPtm, Error> {
     let layout = wedgelight_processing::ptm_file::EncodeOptions {
         jpeg_quality: opts.ptm_jpeg,
         references: opts.ptm_references,
     };
     let bytes = wedgelight_processing::ptm_file::encode_with(fit, &layout)
-        .map_err(|m| CliError::new(format!("tablet.ptm cannot be written: {m}")))?;
+        .map_err(|m| Error::new(format!("tablet.ptm cannot be written: {m}")))?;
     let normals = fit.normals();
     let (mean, median, n) = compare_normals(&normals, &result.normals);
     let summary = PtmSummary {
@@ -93,7 +93,7 @@ pub(crate) fn stage_all(
     surface: Option<&Surface>,
     ptm: Option<&EncodedPtm>,
     rti: Option<&[u8]>,
-) -> Result<Written, CliError> {
+) -> Result<Written, Error> {
     let (w, h) = (result.width, result.height);
     let defined = result.defined_mask();
     let scale = maps::albedo_display_scale(&result.albedo);

@@ -13,7 +13,7 @@ use wedgelight_processing::{Progress, Vec3};
 use super::input::{check_same_lights, resolve_lp, CaptureInput};
 use super::report::ExcludedLed;
 use super::Options;
-use crate::CliError;
+use crate::Error;
 
 /// What calibration gave the rest of the pipeline.
 pub(crate) struct Calibrated {
@@ -35,7 +35,7 @@ pub(crate) fn run(
     near: Option<&NearGeometry>,
     warnings: &mut Vec<String>,
     progress: &Progress<'_>,
-) -> Result<Calibrated, CliError> {
+) -> Result<Calibrated, Error> {
     let directions = lights.directions();
     let mut excluded = Vec::new();
     let mut kept = None;
@@ -76,7 +76,7 @@ pub(crate) fn run(
                         .map(|i| c.leds[i])
                         .collect();
                     if keep.is_empty() {
-                        return Err(CliError::new(format!(
+                        return Err(Error::new(format!(
                             "calibration {} matches none of the capture's LEDs; it belongs to another dome",
                             path.display()
                         )));
@@ -127,7 +127,7 @@ fn white_sheet(
     near: Option<&NearGeometry>,
     warnings: &mut Vec<String>,
     progress: &Progress<'_>,
-) -> Result<(LightCalibration, TransferSummary), CliError> {
+) -> Result<(LightCalibration, TransferSummary), Error> {
     let white_lp = resolve_lp(white, "white-sheet folder")?;
     let white_lights = LightFile::read(&white_lp)?;
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
@@ -167,7 +167,7 @@ fn white_sheet(
         progress,
     )
     .map_err(|e| match e {
-        WhiteSheetError::Image(e) => CliError::from(e),
+        WhiteSheetError::Image(e) => Error::from(e),
         WhiteSheetError::Sheet(
             e @ (calibration::CalibrationError::DarkLight(j)
             | calibration::CalibrationError::OverExposed(j)),
@@ -176,10 +176,10 @@ fn white_sheet(
                 .entries
                 .get(j)
                 .map_or_else(String::new, |e| e.image.display().to_string());
-            CliError::new(format!("{image}: {e}"))
+            Error::new(format!("{image}: {e}"))
         }
         WhiteSheetError::Sheet(other) => {
-            CliError::new(format!("white-sheet folder {}: {other}", white.display()))
+            Error::new(format!("white-sheet folder {}: {other}", white.display()))
         }
     })
     .map(|cal| (cal, survey.summary))

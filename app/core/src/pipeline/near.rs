@@ -13,7 +13,7 @@ use wedgelight_processing::transfer::CodeTable;
 use wedgelight_processing::Vec3;
 
 use super::input::CaptureInput;
-use crate::CliError;
+use crate::Error;
 
 /// The near-light geometry and where it came from, with notes for the
 /// report's warnings.
@@ -31,7 +31,7 @@ pub(crate) fn light_model(
     lights: &[Vec3],
     light_file: &Path,
     capture: Option<&CaptureInput>,
-) -> Result<LightModel, CliError> {
+) -> Result<LightModel, Error> {
     let Some(path) = dome_file else {
         return Ok(LightModel {
             near: capture.and_then(|c| {
@@ -47,7 +47,7 @@ pub(crate) fn light_model(
     dome.check_count(path, capture.map_or(lights.len(), |c| c.dome_leds))?;
     let dome = match capture {
         Some(c) => dome.subset(&c.leds).ok_or_else(|| {
-            CliError::new(format!(
+            Error::new(format!(
                 "dome file {} has fewer LEDs than the capture uses",
                 path.display()
             ))
@@ -90,13 +90,13 @@ pub(crate) fn light_model(
 pub(crate) fn manifest_geometry(
     manifest: &Manifest,
     dir: &Path,
-) -> Result<Option<NearGeometry>, CliError> {
+) -> Result<Option<NearGeometry>, Error> {
     let Some(g) = &manifest.dome.geometry else {
         return Ok(None);
     };
     let path = dir.join(wedgelight_processing::capture::MANIFEST_NAME);
     let refuse = |why: String| {
-        CliError::new(format!(
+        Error::new(format!(
             "capture manifest {} records a dome geometry that {why}; remove its dome.geometry to process with distant lights",
             path.display()
         ))
@@ -135,7 +135,7 @@ pub(crate) fn manifest_geometry(
 pub(crate) fn surface_heights_mm(
     result: &wedgelight_processing::ps::PsResult,
     mm_per_px: f64,
-) -> Result<Vec<f32>, CliError> {
+) -> Result<Vec<f32>, Error> {
     heights_mm(&result.normals, result.width, result.height, mm_per_px)
 }
 
@@ -146,10 +146,10 @@ fn heights_mm(
     width: usize,
     height: usize,
     mm_per_px: f64,
-) -> Result<Vec<f32>, CliError> {
+) -> Result<Vec<f32>, Error> {
     let z =
         wedgelight_processing::depth::integrate_poisson(normals, width, height).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "the normals cannot be integrated for the near-light model: {e}"
             ))
         })?;
@@ -177,7 +177,7 @@ fn heights_mm(
 /// the image). The heights only change the LEDs' directions and distances
 /// smoothly, so they are found on this grid and upsampled.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Grid {
+pub struct Grid {
     pub(crate) stride: usize,
     width: usize,
     height: usize,
@@ -188,7 +188,7 @@ pub(crate) struct Grid {
 impl Grid {
     /// The grid of an image: [`REDUCED_STRIDE`], less where the short side
     /// would keep under [`REDUCED_MIN_SIDE`] cells.
-    pub(crate) fn new(width: usize, height: usize) -> Self {
+    pub fn new(width: usize, height: usize) -> Self {
         Self::for_stack(width, height, 0)
     }
 
@@ -242,11 +242,7 @@ impl Grid {
 
     /// The heights in mm of a whole-image normal map, found on the grid:
     /// its cells' normals integrated, upsampled to the image.
-    pub(crate) fn heights_mm(
-        &self,
-        normals: &[[f32; 3]],
-        mm_per_px: f64,
-    ) -> Result<Vec<f32>, CliError> {
+    pub fn heights_mm(&self, normals: &[[f32; 3]], mm_per_px: f64) -> Result<Vec<f32>, Error> {
         let cells = self.sample(normals, [f32::NAN; 3]);
         Ok(self.upsample(&self.cell_heights_mm(&cells, mm_per_px)?))
     }
@@ -257,7 +253,7 @@ impl Grid {
         &self,
         normals: &[[f32; 3]],
         mm_per_px: f64,
-    ) -> Result<Vec<f32>, CliError> {
+    ) -> Result<Vec<f32>, Error> {
         heights_mm(
             normals,
             self.cols,
@@ -331,14 +327,14 @@ enum GridSamples {
 }
 
 impl GridStack {
-    pub(crate) fn gather(source: &Source, grid: Grid) -> Result<Self, CliError> {
+    pub(crate) fn gather(source: &Source, grid: Grid) -> Result<Self, Error> {
         let (channels, count) = (source.info().channels, source.len());
         let per = channels * count;
         let len = (grid.cols * grid.rows).div_ceil(TILE_PIXELS) * TILE_PIXELS * per;
         let (xs, ys) = (grid.xs(), grid.ys());
         let mut out: Option<Self> = None;
         // Only the grid's rows are read from a band store.
-        source.for_each_band_rows(&ys, |held, band| -> Result<(), CliError> {
+        source.for_each_band_rows(&ys, |held, band| -> Result<(), Error> {
             let view = band.view();
             let st = out.get_or_insert_with(|| Self {
                 grid,
@@ -370,16 +366,16 @@ impl GridStack {
                         (Samples::F32(s), GridSamples::F32(d)) => {
                             d[dst][..per].copy_from_slice(&s[src][..per]);
                         }
-                        _ => return Err(CliError::new("the bands of the stack differ in depth")),
+                        _ => return Err(Error::new("the bands of the stack differ in depth")),
                     }
                 }
             }
             Ok(())
         })?;
-        out.ok_or_else(|| CliError::new("the stack has no bands"))
+        out.ok_or_else(|| Error::new("the stack has no bands"))
     }
 
-    pub(crate) fn view(&self) -> Result<StackView<'_>, CliError> {
+    pub(crate) fn view(&self) -> Result<StackView<'_>, Error> {
         let g = &self.grid;
         let samples = match &self.samples {
             GridSamples::U8(v) => Samples::U8(v),
@@ -398,9 +394,7 @@ impl GridStack {
             Some(t) => view.and_then(|v| v.with_table(t)),
             None => view,
         };
-        view.ok_or_else(|| {
-            CliError::new("the reduced stack of the near-light passes does not add up")
-        })
+        view.ok_or_else(|| Error::new("the reduced stack of the near-light passes does not add up"))
     }
 }
 
@@ -442,7 +436,7 @@ pub(crate) fn reconcile(
 }
 
 /// Mean angle in degrees between two normal maps, over pixels defined in both.
-pub(crate) fn mean_change_deg(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+pub fn mean_change_deg(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
     let (mut sum, mut n) = (0.0f64, 0usize);
     for (p, q) in a.iter().zip(b) {
         if p[0].is_nan() || q[0].is_nan() {

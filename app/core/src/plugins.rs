@@ -3,14 +3,14 @@
 //! annotation thread), and the calls into plugins with `processing`'s
 //! types, converted by `wedgelight_plugin_bridge`.
 //!
-//! Loading happens once: the first [`PluginArgs::host`] of a process scans
+//! Loading happens once: the first [`PluginDirs::host`] of a process scans
 //! the folders and loads the libraries (each `init` runs then); later calls
 //! get the same [`Arc<PluginHost>`]. A call naming other `--plugins`
 //! folders (which a one-shot command never makes, but a test or a library
 //! user may) gets its own host for that search path, scanned once too; it
 //! loads only libraries no host of this process has loaded, since
 //! `PluginHost` keeps one registry of opened libraries per process. Looking
-//! again is explicit: [`PluginArgs::reload`] (the kiosk's "Reload plugins").
+//! again is explicit: [`PluginDirs::reload`] (the kiosk's "Reload plugins").
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, PoisonError};
@@ -24,17 +24,14 @@ use wedgelight_processing::ps::{PsResult, RobustOptions, SolverId};
 use wedgelight_processing::stack::StackView;
 use wedgelight_processing::{Progress, Vec3};
 
-use crate::CliError;
+use crate::Error;
 
-/// `--plugins DIR`, shared by every command that loads plugins.
-#[derive(
-    Debug, Clone, Default, PartialEq, Eq, clap::Args, serde::Serialize, serde::Deserialize,
-)]
-pub struct PluginArgs {
-    /// A folder of plugins, searched before $WEDGELIGHT_PLUGINS and the
-    /// executable's folder (repeatable). Every shared library in it is
-    /// tried, whatever its name; `wedgelight plugins` lists each refused.
-    #[arg(long = "plugins", value_name = "DIR")]
+/// The folders searched for plugins before `$WEDGELIGHT_PLUGINS` and the
+/// executable's folder (the CLI's `--plugins DIR`, repeatable). Every
+/// shared library in them is tried, whatever its name; the host lists each
+/// one it refused.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PluginDirs {
     pub plugin_dirs: Vec<PathBuf>,
 }
 
@@ -42,7 +39,7 @@ pub struct PluginArgs {
 /// for (in practice one: a process has one set of flags).
 static HOSTS: Mutex<Vec<(Vec<PathBuf>, Arc<PluginHost>)>> = Mutex::new(Vec::new());
 
-impl PluginArgs {
+impl PluginDirs {
     /// This process's plugin host for these folders (then
     /// `$WEDGELIGHT_PLUGINS` and the executable's folder): loaded by the
     /// first call, shared by every later one. Cheap after the first.
@@ -161,7 +158,7 @@ pub fn solve_with(
     plugin: &LoadedPlugin,
     call: &SolveCall<'_>,
     progress: &Progress<'_>,
-) -> Result<PsResult, CliError> {
+) -> Result<PsResult, Error> {
     let view = call.view;
     let dirs = lights::flat_directions(call.directions);
     let mask_bytes = lights::mask_bytes(call.mask);
@@ -183,16 +180,16 @@ pub fn solve_with(
             Some(cancelled),
         )
     })
-    .map_err(|e| CliError::new(call_failed("solver", plugin, &e)))?;
+    .map_err(|e| Error::new(call_failed("solver", plugin, &e)))?;
     let answer: SolveAnswer = serde_json::from_str(&json).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "solver plugin {} ({}) returned statistics that are not valid: {e}",
             plugin.id,
             plugin.path.display()
         ))
     })?;
     if answer.version != wedgelight_plugin_api::JSON_VERSION {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "solver plugin {} ({}) answers in JSON version {}, not {}",
             plugin.id,
             plugin.path.display(),
@@ -231,7 +228,7 @@ pub fn fit_ptm(
     directions: &[Vec3],
     format: wedgelight_processing::ptm::PtmFormat,
     progress: &Progress<'_>,
-) -> Result<wedgelight_processing::ptm::PtmFit, CliError> {
+) -> Result<wedgelight_processing::ptm::PtmFit, Error> {
     use wedgelight_processing::ptm::PtmFormat;
     let pixels = view.width() * view.height();
     let dirs = lights::flat_directions(directions);
@@ -252,7 +249,7 @@ pub fn fit_ptm(
             Some(on_progress),
         )
     })
-    .map_err(|e| CliError::new(call_failed("PTM fitter", plugin, &e)))?;
+    .map_err(|e| Error::new(call_failed("PTM fitter", plugin, &e)))?;
     Ok(wedgelight_processing::ptm::PtmFit {
         width: view.width(),
         height: view.height(),
@@ -270,12 +267,12 @@ pub fn filter(
     width: usize,
     height: usize,
     params_json: &str,
-) -> Result<Vec<[f32; 3]>, CliError> {
+) -> Result<Vec<[f32; 3]>, Error> {
     let mut rgb = vec![[0f32; 3]; width * height];
     let request = bridge_maps::filter_request(normals, albedo, width, height, params_json);
     plugin
         .filter(&request, rgb.as_flattened_mut())
-        .map_err(|e| CliError::new(call_failed("filter", plugin, &e)))?;
+        .map_err(|e| Error::new(call_failed("filter", plugin, &e)))?;
     Ok(rgb)
 }
 
@@ -284,7 +281,7 @@ pub fn fit_hsh(
     plugin: &LoadedPlugin,
     view: StackView<'_>,
     directions: &[Vec3],
-) -> Result<wedgelight_processing::hsh::HshFit, CliError> {
+) -> Result<wedgelight_processing::hsh::HshFit, Error> {
     let pixels = view.width() * view.height();
     let dirs = lights::flat_directions(directions);
     let options_json =
@@ -297,7 +294,7 @@ pub fn fit_hsh(
     let mut coefficients = vec![0f32; pixels * 3 * wedgelight_processing::hsh::TERMS];
     plugin
         .fit(&request, &mut coefficients, &mut [], None)
-        .map_err(|e| CliError::new(call_failed("RTI fitter", plugin, &e)))?;
+        .map_err(|e| Error::new(call_failed("RTI fitter", plugin, &e)))?;
     Ok(wedgelight_processing::hsh::HshFit {
         width: view.width(),
         height: view.height(),
@@ -314,7 +311,7 @@ mod tests {
         let dir =
             std::env::temp_dir().join(format!("wedgelight-shared-host-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("folder");
-        let args = PluginArgs {
+        let args = PluginDirs {
             plugin_dirs: vec![dir.clone()],
         };
         let first = args.host();

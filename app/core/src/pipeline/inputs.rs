@@ -16,7 +16,7 @@ pub(super) struct Inputs {
 }
 
 impl Inputs {
-    pub(super) fn read(opts: &Options, check: input::FrameCheck) -> Result<Self, CliError> {
+    pub(super) fn read(opts: &Options, check: input::FrameCheck) -> Result<Self, Error> {
         let input::Input {
             path: lp_path,
             lights,
@@ -25,7 +25,7 @@ impl Inputs {
         // Directions that cannot give a normal are refused before anything is solved.
         lights.check_spread().map_err(|mut e| {
             e.path = Some(lp_path.clone());
-            CliError::from(e)
+            Error::from(e)
         })?;
         let model = near::light_model(
             opts.dome_geometry.as_deref(),
@@ -73,7 +73,7 @@ pub(super) fn calibrate_lights(
     input: &mut Inputs,
     warnings: &mut Vec<String>,
     progress: &Progress<'_>,
-) -> Result<Lit, CliError> {
+) -> Result<Lit, Error> {
     let calibrated = calibrate::run(
         opts,
         &mut input.lights,

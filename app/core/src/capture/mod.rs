@@ -10,7 +10,7 @@ use wedgelight_hal::protocol::ProtocolOptions;
 use wedgelight_hal::sim::{SimBench, Subject};
 use wedgelight_hal::{CameraSpec, Dome, DomeSpec, DynCamera, DynDome};
 
-use crate::CliError;
+use crate::Error;
 
 /// A dome and a camera, opened from their specs.
 pub struct Devices {
@@ -37,13 +37,13 @@ pub fn open_devices(
     dome_spec: &str,
     camera_spec: &str,
     subject: Subject,
-) -> Result<Devices, CliError> {
+) -> Result<Devices, Error> {
     let dome_parsed: DomeSpec = dome_spec
         .parse()
-        .map_err(|e: wedgelight_hal::spec::SpecError| CliError::usage(e.0))?;
+        .map_err(|e: wedgelight_hal::spec::SpecError| Error::options(e.0))?;
     let camera_parsed: CameraSpec = camera_spec
         .parse()
-        .map_err(|e: wedgelight_hal::spec::SpecError| CliError::usage(e.0))?;
+        .map_err(|e: wedgelight_hal::spec::SpecError| Error::options(e.0))?;
     let bench = SimBench::new();
     bench.set_subject(subject);
     let options = ProtocolOptions {
@@ -52,17 +52,15 @@ pub fn open_devices(
     };
     let dome = dome_parsed
         .open(&bench, options)
-        .map_err(|e| CliError::new(format!("{e}; {}", e.kind.advice())))?;
-    let directions = dome
-        .directions()
-        .map_err(|e| CliError::new(e.to_string()))?;
+        .map_err(|e| Error::new(format!("{e}; {}", e.kind.advice())))?;
+    let directions = dome.directions().map_err(|e| Error::new(e.to_string()))?;
     let camera = camera_parsed
         .open_with(
             &bench,
             |w, h| bench::TabletScene::shared(w, h, &directions),
             Some(camera_file_decoder()),
         )
-        .map_err(|e| CliError::new(format!("{e}; {}", e.kind.advice())))?;
+        .map_err(|e| Error::new(format!("{e}; {}", e.kind.advice())))?;
     Ok(Devices {
         dome,
         camera,
