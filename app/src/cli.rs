@@ -47,12 +47,12 @@ pub struct KioskArgs {
 
 impl KioskArgs {
     #[must_use]
-    pub fn options(&self) -> crate::kiosk::KioskOptions {
-        crate::kiosk::KioskOptions {
+    pub fn options(&self) -> wedgelight_kiosk::KioskOptions {
+        wedgelight_kiosk::KioskOptions {
             dir: self
                 .dir
                 .clone()
-                .unwrap_or_else(crate::kiosk::KioskOptions::default_dir),
+                .unwrap_or_else(wedgelight_kiosk::KioskOptions::default_dir),
             dome: self.dome.clone(),
             camera: self.camera.clone(),
             windowed: self.windowed,
@@ -229,8 +229,8 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         }
     };
     match cli.command {
-        None => crate::kiosk::run(KioskArgs::default().options()),
-        Some(Command::Kiosk(k)) => crate::kiosk::run(k.options()),
+        None => Ok(wedgelight_kiosk::run(KioskArgs::default().options())?),
+        Some(Command::Kiosk(k)) => Ok(wedgelight_kiosk::run(k.options())?),
         Some(Command::Demo {
             out,
             size,

@@ -8,11 +8,7 @@ pub mod batch;
 pub mod cli;
 pub mod commands;
 pub mod error;
-pub mod fatcross;
-pub mod kiosk;
-pub mod publish;
 pub mod term;
-pub mod view;
 
 use std::process::ExitCode;
 

@@ -163,7 +163,7 @@ fn sources(dir: &Path, found: &mut Vec<PathBuf>) {
 #[test]
 fn the_kiosk_never_calls_into_the_command_line_front_end() {
     let mut files = Vec::new();
-    sources(&workspace().join("app/src/kiosk"), &mut files);
+    sources(&workspace().join("app/kiosk/src"), &mut files);
     assert!(files.len() > 5, "the kiosk's files: {files:?}");
     let offenders: Vec<String> = files
         .iter()

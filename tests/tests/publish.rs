@@ -159,7 +159,7 @@ fn the_full_level_reassembles_the_maps() {
         for (x, y, p) in tile.enumerate_pixels() {
             let (ix, iy) = (x0 + x, y0 + y);
             assembled.put_pixel(ix, iy, *p);
-            let n = wedgelight::publish::tiles::unpack_normal(packed.get_pixel(x, y).0);
+            let n = wedgelight_publish::tiles::unpack_normal(packed.get_pixel(x, y).0);
             let truth =
                 wedgelight_processing::maps::normal_from_png16(normals16.get_pixel(ix, iy).0);
             match (n, truth) {

@@ -73,7 +73,8 @@ from_display!(
     wedgelight_processing::maps::MapError,
     wedgelight_processing::capture::CaptureFolderError,
     wedgelight_processing::bands::BandError,
-    wedgelight_processing::dome::DomeError
+    wedgelight_processing::dome::DomeError,
+    wedgelight_processing::pyramid::PyramidError
 );
 
 #[cfg(test)]

@@ -3,7 +3,9 @@
 //! method per operation, over the shared messages of
 //! [`wedgelight_plugin_api::store`].
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use crate::Error;
 
 use serde::de::DeserializeOwned;
 use serde_json::Value;
@@ -164,4 +166,87 @@ impl<'h> Store<'h> {
 #[must_use]
 pub fn record_id(record: &Value) -> Option<i64> {
     record.get("id").and_then(Value::as_i64)
+}
+/// The store of the database file `db`, opened (made when new, upgraded
+/// when older) through the `annotations` plugin of `host`.
+pub fn open_store<'h>(host: &'h PluginHost, db: &Path) -> Result<Store<'h>, Error> {
+    let plugin = Store::plugin(host).ok_or_else(|| {
+        let searched: Vec<String> = host
+            .searched
+            .iter()
+            .map(|(d, _)| d.display().to_string())
+            .collect();
+        Error::new(format!(
+            "the annotation store plugin `annotations` was not found in {}; build the workspace, or add the folder that holds it to the plugin folders",
+            searched.join(", ")
+        ))
+    })?;
+    let db = db
+        .to_str()
+        .ok_or_else(|| Error::new(format!("database path {} is not valid UTF-8", db.display())))?
+        .to_owned();
+    let store = Store::new(plugin, db);
+    store.open()?;
+    Ok(store)
+}
+
+/// A tablet by museum number, or else by id.
+pub fn tablet(store: &Store<'_>, key: &str) -> Result<Value, Error> {
+    let found = store.find_tablets(TabletQuery {
+        museum_number: Some(key.to_owned()),
+        ..TabletQuery::default()
+    })?;
+    if let Some(t) = found.into_iter().next() {
+        return Ok(t);
+    }
+    if let Ok(id) = key.parse::<i64>() {
+        if let Some(t) = store.get(Table::Tablets, id)? {
+            return Ok(t);
+        }
+    }
+    Err(Error::new(format!(
+        "{} has no tablet with museum number or id {key:?}",
+        store.db()
+    )))
+}
+
+/// A record's id, which every record the store gives has.
+pub fn id_of(store: &Store<'_>, record: &Value, what: &str) -> Result<i64, Error> {
+    record_id(record).ok_or_else(|| {
+        Error::new(format!(
+            "annotation database {}: a {what} record has no id",
+            store.db()
+        ))
+    })
+}
+
+/// A side record and its annotations.
+pub type SideAnnotations = (Value, Vec<Value>);
+
+/// A tablet (by museum number or id) with each side's annotations, for `publish`.
+pub fn tablet_sides(
+    host: &PluginHost,
+    db: &Path,
+    tablet: &str,
+) -> Result<(Value, Vec<SideAnnotations>), Error> {
+    if !db.is_file() {
+        return Err(Error::new(format!(
+            "annotation database {} does not exist",
+            db.display()
+        )));
+    }
+    let store = open_store(host, db)?;
+    let t = self::tablet(&store, tablet)?;
+    let mut out = Vec::new();
+    for side in store.list_sides(record_id(&t))? {
+        let annotations = store.side_annotations(id_of(&store, &side, "side")?)?;
+        out.push((side, annotations));
+    }
+    Ok((t, out))
+}
+
+impl From<StoreError> for crate::Error {
+    fn from(e: StoreError) -> Self {
+        Self::new(e.to_string())
+    }
 }

@@ -176,7 +176,7 @@ fn found_tablets(plan: &Plan) -> BTreeMap<String, Found> {
         else {
             continue;
         };
-        let museum = crate::publish::capture_metadata(&report)
+        let museum = wedgelight_publish::capture_metadata(&report)
             .get("museum-number")
             .and_then(Value::as_str)
             .map(str::trim)
@@ -191,7 +191,7 @@ fn found_tablets(plan: &Plan) -> BTreeMap<String, Found> {
             }
         };
         let entry = found.entry(key).or_insert_with(|| Found {
-            wanted: crate::publish::slug(&wanted),
+            wanted: wedgelight_publish::slug(&wanted),
             sides: Vec::new(),
             done: false,
         });

@@ -13,10 +13,11 @@ use serde_json::{json, Map, Value};
 use wedgelight_plugin_api::store::{
     AnnotationQuery, HistoryEntry, Import, ImportAnnotation, Table, TabletQuery,
 };
-use wedgelight_plugin_api::PluginHost;
 
 use crate::cli::PluginArgs;
-use wedgelight_core::store::{record_id, Store, StoreError};
+use wedgelight_core::store::{
+    self as store_client, id_of, open_store, record_id, Store, StoreError,
+};
 use wedgelight_core::{csv, w3c};
 
 use crate::CliError;
@@ -139,57 +140,6 @@ impl From<StoreError> for CliError {
 }
 
 /// The database `db`, opened (made or upgraded) through the annotation store plugin.
-fn open_store<'h>(host: &'h PluginHost, db: &Path) -> Result<Store<'h>, CliError> {
-    let plugin = Store::plugin(host).ok_or_else(|| {
-        let searched: Vec<String> = host
-            .searched
-            .iter()
-            .map(|(d, _)| d.display().to_string())
-            .collect();
-        CliError::new(format!(
-            "the annotation store plugin `annotations` was not found in {}; build the workspace or give --plugins DIR",
-            searched.join(", ")
-        ))
-    })?;
-    let db = db
-        .to_str()
-        .ok_or_else(|| CliError::new(format!("database path {} is not valid UTF-8", db.display())))?
-        .to_owned();
-    let store = Store::new(plugin, db);
-    store.open()?;
-    Ok(store)
-}
-
-/// A tablet by museum number, or else by id.
-fn tablet(store: &Store<'_>, key: &str) -> Result<Value, CliError> {
-    let found = store.find_tablets(TabletQuery {
-        museum_number: Some(key.to_owned()),
-        ..TabletQuery::default()
-    })?;
-    if let Some(t) = found.into_iter().next() {
-        return Ok(t);
-    }
-    if let Ok(id) = key.parse::<i64>() {
-        if let Some(t) = store.get(Table::Tablets, id)? {
-            return Ok(t);
-        }
-    }
-    Err(CliError::new(format!(
-        "{} has no tablet with museum number or id {key:?}",
-        store.db()
-    )))
-}
-
-/// A record's id, which every record the store gives has.
-fn id_of(store: &Store<'_>, record: &Value, what: &str) -> Result<i64, CliError> {
-    record_id(record).ok_or_else(|| {
-        CliError::new(format!(
-            "annotation database {}: a {what} record has no id",
-            store.db()
-        ))
-    })
-}
-
 /// Runs one `db` command.
 pub fn run(args: &DbArgs) -> Result<(), CliError> {
     let host = args.plugins.host();
@@ -301,7 +251,7 @@ fn import(
         return Err(CliError::new(format!("{name}: {first}{more}; {none}")));
     }
     let tablet_id = match tablet {
-        Some(key) => record_id(&self::tablet(store, key)?),
+        Some(key) => record_id(&store_client::tablet(store, key)?),
         None => None,
     };
     let req = Import {
@@ -648,7 +598,7 @@ fn list(
 }
 
 fn show_tablet(store: &Store<'_>, key: &str, json: bool) -> Result<(), CliError> {
-    let tablet = self::tablet(store, key)?;
+    let tablet = store_client::tablet(store, key)?;
     let mut sides = Vec::new();
     for side in store.list_sides(record_id(&tablet))? {
         let side_id = id_of(store, &side, "side")?;
@@ -776,29 +726,4 @@ fn history_line(e: &HistoryEntry) -> String {
         dash(&e.action),
         dash(e.author.as_deref().unwrap_or(""))
     )
-}
-
-/// A side record and its annotations.
-pub(crate) type SideAnnotations = (Value, Vec<Value>);
-
-/// A tablet (by museum number or id) with each side's annotations, for `publish`.
-pub(crate) fn tablet_sides(
-    host: &PluginHost,
-    db: &Path,
-    tablet: &str,
-) -> Result<(Value, Vec<SideAnnotations>), CliError> {
-    if !db.is_file() {
-        return Err(CliError::new(format!(
-            "annotation database {} does not exist",
-            db.display()
-        )));
-    }
-    let store = open_store(host, db)?;
-    let t = self::tablet(&store, tablet)?;
-    let mut out = Vec::new();
-    for side in store.list_sides(record_id(&t))? {
-        let annotations = store.side_annotations(id_of(&store, &side, "side")?)?;
-        out.push((side, annotations));
-    }
-    Ok((t, out))
 }

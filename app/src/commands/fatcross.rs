@@ -1,7 +1,7 @@
 //! `wedgelight fatcross --obverse DIR --reverse DIR [--top ...] --out FILE`:
 //! every side of a tablet in one picture, the CDLI's "fatcross", each side
 //! relit exactly as `wedgelight relight` renders it. The picture is
-//! [`crate::fatcross`]'s.
+//! [`wedgelight_publish::fatcross`]'s.
 
 use std::path::PathBuf;
 
@@ -9,8 +9,8 @@ use wedgelight_processing::fatcross::Side;
 
 use super::relight::ViewArgs;
 use crate::cli::PluginArgs;
-use crate::fatcross::FatcrossRequest;
 use crate::CliError;
+use wedgelight_publish::fatcross::FatcrossRequest;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct FatcrossArgs {
@@ -86,14 +86,15 @@ impl FatcrossArgs {
             mm_per_pixel: self.mm_per_pixel,
             museum_number: self.museum_number.clone(),
             gpu: self.gpu,
-            plugins: self.plugins.clone(),
+            plugins: self.plugins.dirs(),
         })
     }
 }
 
 /// The command: warnings on stderr; returns the sidecar's path.
 pub fn run(args: &FatcrossArgs) -> Result<PathBuf, CliError> {
-    let outcome = crate::fatcross::make(&args.request()?, &mut |w| eprintln!("warning: {w}"))?;
+    let outcome =
+        wedgelight_publish::fatcross::make(&args.request()?, &mut |w| eprintln!("warning: {w}"))?;
     let l = &outcome.layout;
     println!(
         "Wrote {} ({}x{} pixels, {} sides, {}); layout in {}.",

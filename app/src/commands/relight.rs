@@ -1,16 +1,16 @@
 //! `wedgelight relight RESULT_DIR --out IMAGE`: a view of the relit tablet
 //! at full resolution, the way the kiosk renders it (through the `npr`
 //! filter plugin), with the light setup saved beside it. The rendering and
-//! the export are [`crate::view`]'s.
+//! the export are [`wedgelight_publish::view`]'s.
 
 use std::path::PathBuf;
 
 use wedgelight_processing::relight::{Light, LightSetup, Style, StyleOptions, MAX_LIGHTS};
 
 use crate::cli::PluginArgs;
-pub use crate::view::sidecar_path;
-use crate::view::{load_preset, ExportRequest, ViewSpec};
 use crate::CliError;
+pub use wedgelight_publish::view::sidecar_path;
+use wedgelight_publish::view::{load_preset, ExportRequest, ViewSpec};
 
 /// How a view is lit and drawn: the flags `relight` and `fatcross` share.
 #[derive(Debug, Clone, clap::Args)]
@@ -153,13 +153,13 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
             }
         }
     }
-    crate::view::export(&ExportRequest {
+    Ok(wedgelight_publish::view::export(&ExportRequest {
         results: args.results.clone(),
         out: args.out.clone(),
         view: args.view.spec()?,
         linear: args.linear,
         gpu: args.gpu,
-        plugins: args.plugins.clone(),
+        plugins: args.plugins.dirs(),
         save_preset: args.save_preset.clone(),
-    })
+    })?)
 }

@@ -1,5 +1,5 @@
 //! The bridge between `wedgelight-processing`'s types and the plugin API's,
-//! used by both sides of the boundary: the host (`app/src/plugins.rs`) and
+//! used by both sides of the boundary: the host (`app/core/src/plugins.rs`) and
 //! the plugin shims (`plugins/ps`, `ptm`, `npr`).
 //!
 //! - [`stack`]: `StackView` ⇄ `StackRef`;

@@ -16,7 +16,7 @@ use crate::CliError;
 /// `process` on the same capture folder, the yardstick. With `json`, one
 /// JSON object on stdout and the text on stderr.
 pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
-    use crate::kiosk::jobs::{self, Hardware, JobEvent};
+    use wedgelight_kiosk::jobs::{self, Hardware, JobEvent};
     let say = |line: String| {
         if json {
             eprintln!("{line}");
@@ -58,7 +58,7 @@ pub fn preview_latency(args: &BenchArgs, json: bool) -> Result<(), CliError> {
     })
     .map_err(CliError::new)?;
     let mut capture_s = None;
-    let mut first: Option<(crate::kiosk::live::SharedMaps, f64)> = None;
+    let mut first: Option<(wedgelight_kiosk::live::SharedMaps, f64)> = None;
     let mut final_job = None;
     let start_final = || {
         let (dir, res, stack) = (
@@ -266,8 +266,8 @@ fn print_preview(t: &PreviewTimes, args: &BenchArgs, capture_dir: &Path, json: b
 }
 
 /// Seconds to the first relit picture of `maps` (four lights, wet), as the kiosk renders it.
-fn first_relit_s(maps: &crate::kiosk::live::SharedMaps) -> Result<f64, CliError> {
-    use crate::kiosk::render::{render_view, ViewRequest};
+fn first_relit_s(maps: &wedgelight_kiosk::live::SharedMaps) -> Result<f64, CliError> {
+    use wedgelight_kiosk::render::{render_view, ViewRequest};
     use wedgelight_processing::relight::StyleOptions;
     let request = ViewRequest {
         maps: maps.clone(),

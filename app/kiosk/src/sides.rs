@@ -9,7 +9,7 @@ use egui::{Color32, RichText};
 use wedgelight_processing::fatcross::Side;
 use wedgelight_processing::relight::StyleOptions;
 
-use crate::fatcross::FatcrossRequest;
+use wedgelight_publish::fatcross::FatcrossRequest;
 
 use super::jobs::{self, Job, JobEvent};
 use super::live::Maps;

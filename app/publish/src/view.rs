@@ -11,8 +11,8 @@ use wedgelight_plugin_api::Kind;
 use wedgelight_processing::maps::{Maps, MapsRef};
 use wedgelight_processing::relight::{self, LightSetup, Preset, RelightError, Style, StyleOptions};
 
-use crate::cli::PluginArgs;
-use crate::CliError;
+use wedgelight_core::plugins::PluginDirs;
+use wedgelight_core::Error;
 
 /// Pixels a band of the full-resolution render holds (about 12 MB of linear RGB).
 const BAND_PIXELS: usize = 1 << 20;
@@ -65,7 +65,7 @@ impl ViewSpec {
 }
 
 /// A built-in preset by name, or a preset file.
-pub fn load_preset(name: &str) -> Result<Preset, CliError> {
+pub fn load_preset(name: &str) -> Result<Preset, Error> {
     if let Some(p) = relight::builtin_presets()
         .into_iter()
         .find(|p| p.name == name)
@@ -74,7 +74,7 @@ pub fn load_preset(name: &str) -> Result<Preset, CliError> {
     }
     let path = Path::new(name);
     if !path.exists() {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "preset {name:?} is neither a built-in preset ({}) nor a file",
             relight::builtin_presets()
                 .iter()
@@ -86,15 +86,14 @@ pub fn load_preset(name: &str) -> Result<Preset, CliError> {
     // Size-capped, and a device or FIFO refused (`/dev/zero` would be read
     // until memory runs out); a preset is a few hundred bytes.
     let bytes = wedgelight_processing::small_file::read(path, 1 << 20)
-        .map_err(|e| CliError::new(format!("preset file {} {e}.", path.display())))?;
+        .map_err(|e| Error::new(format!("preset file {} {e}.", path.display())))?;
     let text = String::from_utf8(bytes).map_err(|_| {
-        CliError::new(format!(
+        Error::new(format!(
             "preset file {} is not a preset: it is not UTF-8 text.",
             path.display()
         ))
     })?;
-    Preset::from_json(&text)
-        .map_err(|e| CliError::new(format!("preset file {}: {e}", path.display())))
+    Preset::from_json(&text).map_err(|e| Error::new(format!("preset file {}: {e}", path.display())))
 }
 
 /// The renderer of full-resolution views: the GPU when asked, else the
@@ -115,10 +114,10 @@ impl std::fmt::Debug for ViewRenderer {
 }
 
 impl ViewRenderer {
-    pub fn new(plugins: &PluginArgs, gpu: bool) -> Result<Self, CliError> {
+    pub fn new(plugins: &PluginDirs, gpu: bool) -> Result<Self, Error> {
         let gpu = if gpu {
             Some(wedgelight_gpu::GpuRelighter::new().map_err(|e| {
-                CliError::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
+                Error::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
             })?)
         } else {
             None
@@ -156,10 +155,10 @@ impl ViewRenderer {
         maps: MapsRef<'_>,
         view: &ViewSpec,
         sink: &mut dyn FnMut(usize, &[[f32; 3]]),
-    ) -> Result<(), CliError> {
+    ) -> Result<(), Error> {
         let (w, h) = (maps.width, maps.height);
         if !maps.sizes_match() {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "the maps have {} and {} pixels but the view is {w}x{h}",
                 maps.normals.len(),
                 maps.albedo.len()
@@ -181,17 +180,17 @@ impl ViewRenderer {
             let end = (y + rows_per_band).min(h);
             let (r0, r1) = (y.saturating_sub(halo), (end + halo).min(h));
             let band_maps = maps.rows(r0..r1).ok_or_else(|| {
-                CliError::new(format!("rows {r0}..{r1} are not inside a {w}x{h} view"))
+                Error::new(format!("rows {r0}..{r1} are not inside a {w}x{h} view"))
             })?;
             let band = if let Some(gpu) = &self.gpu {
                 gpu.render(band_maps, &view.setup, &view.style, &band_opts)
-                    .map_err(|e| CliError::new(format!("--gpu ({}): {e}", gpu.adapter)))?
+                    .map_err(|e| Error::new(format!("--gpu ({}): {e}", gpu.adapter)))?
             } else if let Some(p) = plugin {
                 let b = band_maps;
                 wedgelight_core::plugins::filter(p, b.normals, b.albedo, w, b.height, &params)?
             } else {
                 relight::render(band_maps, &view.setup, &view.style, &band_opts)
-                    .map_err(|e| CliError::new(e.to_string()))?
+                    .map_err(|e| Error::new(e.to_string()))?
             };
             sink(y, &band[(y - r0) * w..(end - r0) * w]);
             y = end;
@@ -206,7 +205,7 @@ impl ViewRenderer {
         maps: MapsRef<'_>,
         view: &ViewSpec,
         encode: impl Fn(f32) -> T,
-    ) -> Result<ImageBuffer<Rgb<T>, Vec<T>>, CliError>
+    ) -> Result<ImageBuffer<Rgb<T>, Vec<T>>, Error>
     where
         Rgb<T>: image::Pixel<Subpixel = T>,
     {
@@ -229,7 +228,7 @@ impl ViewRenderer {
         &self,
         maps: MapsRef<'_>,
         view: &ViewSpec,
-    ) -> Result<image::RgbImage, CliError> {
+    ) -> Result<image::RgbImage, Error> {
         self.render_image(maps, view, wedgelight_processing::maps::srgb8)
     }
 
@@ -239,7 +238,7 @@ impl ViewRenderer {
         &self,
         maps: MapsRef<'_>,
         view: &ViewSpec,
-    ) -> Result<ImageBuffer<Rgb<u16>, Vec<u16>>, CliError> {
+    ) -> Result<ImageBuffer<Rgb<u16>, Vec<u16>>, Error> {
         self.render_image(maps, view, |v| {
             (if v.is_finite() {
                 v.clamp(0.0, 1.0)
@@ -256,26 +255,26 @@ impl ViewRenderer {
         &self,
         results: &Path,
         view: &ViewSpec,
-    ) -> Result<image::RgbImage, CliError> {
+    ) -> Result<image::RgbImage, Error> {
         self.render_rgb8(read_maps(results)?.view(), view)
     }
 }
 
-fn dims_u32(width: usize, height: usize) -> Result<(u32, u32), CliError> {
+fn dims_u32(width: usize, height: usize) -> Result<(u32, u32), Error> {
     match (u32::try_from(width), u32::try_from(height)) {
         (Ok(w), Ok(h)) => Ok((w, h)),
-        _ => Err(CliError::new(format!(
+        _ => Err(Error::new(format!(
             "a view of {width}x{height} pixels is larger than an image can be"
         ))),
     }
 }
 
 /// `normals.exr` and `albedo.exr` of a result folder, which must match.
-pub fn read_maps(results: &Path) -> Result<Maps, CliError> {
+pub fn read_maps(results: &Path) -> Result<Maps, Error> {
     let (w, h, normals) = wedgelight_processing::maps::read_exr_rgb(&results.join("normals.exr"))?;
     let (aw, ah, albedo) = wedgelight_processing::maps::read_exr_rgb(&results.join("albedo.exr"))?;
     if (aw, ah) != (w, h) {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{} is {aw}x{ah} but normals.exr is {w}x{h}; they come from different runs",
             results.join("albedo.exr").display()
         )));
@@ -300,7 +299,7 @@ pub struct ExportRequest {
     pub linear: bool,
     /// Render on the GPU.
     pub gpu: bool,
-    pub plugins: PluginArgs,
+    pub plugins: PluginDirs,
     /// Also save the light setup as a preset file here.
     pub save_preset: Option<PathBuf>,
 }
@@ -316,7 +315,7 @@ impl ExportRequest {
             view,
             linear: false,
             gpu: false,
-            plugins: PluginArgs::default(),
+            plugins: PluginDirs::default(),
             save_preset: None,
         }
     }
@@ -338,7 +337,7 @@ struct Sidecar<'a> {
 
 /// Renders and writes the view, then its sidecar (and the preset when
 /// asked); returns the sidecar's path.
-pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
+pub fn export(req: &ExportRequest) -> Result<PathBuf, Error> {
     let view = &req.view;
     let ext = req
         .out
@@ -346,13 +345,13 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, CliError> {
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
     if !matches!(ext.as_str(), "png" | "tif" | "tiff" | "jpg" | "jpeg") {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} must end in .png, .tif, .tiff or .jpg",
             req.out.display()
         )));
     }
     if req.linear && matches!(ext.as_str(), "jpg" | "jpeg") {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "--linear writes 16 bits: use a .png or .tif output",
         ));
     }
@@ -418,11 +417,11 @@ pub fn result_inputs(results: &Path) -> Vec<wedgelight_core::outputs::InputFile>
 }
 
 /// Writes `sidecar` as `IMAGE.json` beside `image`, atomically; returns its path.
-pub fn write_sidecar(image: &Path, sidecar: &impl serde::Serialize) -> Result<PathBuf, CliError> {
+pub fn write_sidecar(image: &Path, sidecar: &impl serde::Serialize) -> Result<PathBuf, Error> {
     let side = sidecar_path(image);
     let json = serde_json::to_string_pretty(sidecar).unwrap_or_default();
     wedgelight_processing::capture::write_atomic(&side, json.as_bytes())
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", side.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be written: {e}", side.display())))?;
     Ok(side)
 }
 

@@ -891,8 +891,8 @@ pub fn process<S: EventSink + Clone + Sync + 'static>(
 }
 
 /// A view at full resolution, as `wedgelight relight` renders it.
-pub fn export(request: &crate::view::ExportRequest, tx: &Events) {
-    match crate::view::export(request) {
+pub fn export(request: &wedgelight_publish::view::ExportRequest, tx: &Events) {
+    match wedgelight_publish::view::export(request) {
         Ok(_) => {
             let _ = tx.send(JobEvent::Exported(request.out.clone()));
         }
@@ -901,7 +901,7 @@ pub fn export(request: &crate::view::ExportRequest, tx: &Events) {
 }
 
 /// Every side of the tablet in one picture, as `wedgelight fatcross` makes it.
-pub fn fatcross(request: &crate::fatcross::FatcrossRequest, tx: &Events) {
+pub fn fatcross(request: &wedgelight_publish::fatcross::FatcrossRequest, tx: &Events) {
     if let Some(parent) = request.out.parent() {
         if let Err(e) = std::fs::create_dir_all(parent) {
             return failed(
@@ -914,7 +914,7 @@ pub fn fatcross(request: &crate::fatcross::FatcrossRequest, tx: &Events) {
     let mut warn = |w: String| {
         let _ = tx.send(JobEvent::Warning(w));
     };
-    match crate::fatcross::make(request, &mut warn) {
+    match wedgelight_publish::fatcross::make(request, &mut warn) {
         Ok(outcome) => {
             let _ = tx.send(JobEvent::Exported(outcome.out));
         }

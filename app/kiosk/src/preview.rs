@@ -679,7 +679,7 @@ impl KioskApp {
         let Some(view) = self.shown_view() else {
             return;
         };
-        let request = crate::view::ExportRequest::new(results, out.clone(), view);
+        let request = wedgelight_publish::view::ExportRequest::new(results, out.clone(), view);
         self.side_job = self.spawn("export", move |tx, _| {
             if let Some(parent) = out.parent() {
                 let _ = std::fs::create_dir_all(parent);

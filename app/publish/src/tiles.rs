@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 use wedgelight_processing::maps;
-use wedgelight_processing::pyramid::{PyramidBuilder, PyramidError, PyramidGeometry, Reduce, Tile};
+use wedgelight_processing::pyramid::{PyramidBuilder, PyramidGeometry, Reduce, Tile};
 
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// Tile edge in pixels, and the overlap each tile has with its neighbours:
 /// one pixel, so that the viewer can filter and take the curvature's
@@ -78,9 +78,9 @@ struct RowReader {
 }
 
 impl RowReader {
-    fn open(path: &Path) -> Result<Self, CliError> {
+    fn open(path: &Path) -> Result<Self, Error> {
         let bad = |e: &dyn std::fmt::Display| {
-            CliError::new(format!("{} cannot be read: {e}", path.display()))
+            Error::new(format!("{} cannot be read: {e}", path.display()))
         };
         let file = File::open(path).map_err(|e| bad(&e))?;
         let mut decoder = png::Decoder::new(BufReader::new(file));
@@ -89,7 +89,7 @@ impl RowReader {
         let reader = decoder.read_info().map_err(|e| bad(&e))?;
         let info = reader.info();
         if info.interlaced {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is an interlaced PNG; save it without interlacing",
                 path.display()
             )));
@@ -108,15 +108,13 @@ impl RowReader {
     }
 
     /// The next row's first three samples per pixel (grey repeated), full scale 65535.
-    fn next_rgb16(&mut self) -> Result<Vec<[u16; 3]>, CliError> {
+    fn next_rgb16(&mut self) -> Result<Vec<[u16; 3]>, Error> {
         let path = self.path.clone();
         let row = self
             .reader
             .next_row()
-            .map_err(|e| CliError::new(format!("{} cannot be read: {e}", path.display())))?
-            .ok_or_else(|| {
-                CliError::new(format!("{} ends early: it is truncated", path.display()))
-            })?;
+            .map_err(|e| Error::new(format!("{} cannot be read: {e}", path.display())))?
+            .ok_or_else(|| Error::new(format!("{} ends early: it is truncated", path.display())))?;
         let data = row.data();
         let (c, sixteen) = (self.channels, self.sixteen);
         let sample = |i: usize| -> u16 {
@@ -187,7 +185,7 @@ fn write_tiles<P: Sync>(
     files_dir: &Path,
     tiles: &[Tile<P>],
     to_rgb: &(dyn Fn(&P) -> [u8; 3] + Sync),
-) -> Result<u64, CliError> {
+) -> Result<u64, Error> {
     tiles
         .par_iter()
         .map(|t| {
@@ -196,35 +194,29 @@ fn write_tiles<P: Sync>(
             let dir = files_dir.join(r.level.to_string());
             let path = dir.join(format!("{}_{}.png", r.col, r.row));
             let bytes = encode_png(r.width(), r.height(), &rgb)
-                .map_err(|e| CliError::new(format!("{} cannot be encoded: {e}", path.display())))?;
+                .map_err(|e| Error::new(format!("{} cannot be encoded: {e}", path.display())))?;
             std::fs::write(&path, &bytes)
-                .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))?;
+                .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))?;
             Ok(bytes.len() as u64)
         })
         .sum()
 }
 
-fn make_level_dirs(files_dir: &Path, g: &PyramidGeometry) -> Result<(), CliError> {
+fn make_level_dirs(files_dir: &Path, g: &PyramidGeometry) -> Result<(), Error> {
     for l in 0..=g.max_level() {
         let d = files_dir.join(l.to_string());
         std::fs::create_dir_all(&d)
-            .map_err(|e| CliError::new(format!("{} cannot be made: {e}", d.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be made: {e}", d.display())))?;
     }
     Ok(())
 }
 
-impl From<PyramidError> for CliError {
-    fn from(e: PyramidError) -> Self {
-        CliError::new(e.to_string())
-    }
-}
-
 /// Tiles `albedo.png` into `out_dir/NAME.dzi` and `NAME_files/`: the full
 /// level holds the PNG's own values, lower levels the mean in linear light.
-pub fn tile_albedo(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled, CliError> {
+pub fn tile_albedo(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled, Error> {
     let mut rows = RowReader::open(png_path)?;
     let g = PyramidGeometry::new(rows.width, rows.height, TILE_SIZE, OVERLAP)
-        .map_err(|e| CliError::new(format!("{}: {e}", png_path.display())))?;
+        .map_err(|e| Error::new(format!("{}: {e}", png_path.display())))?;
     let files = out_dir.join(format!("{name}_files"));
     make_level_dirs(&files, &g)?;
     let table = srgb_table();
@@ -237,7 +229,7 @@ pub fn tile_albedo(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled,
             .into_iter()
             .map(|p| Albedo(p.map(|v| table[(usize::from(v) + 128) / 257])))
             .collect();
-        builder.push_row(row, &mut |ts: Vec<Tile<Albedo>>| -> Result<(), CliError> {
+        builder.push_row(row, &mut |ts: Vec<Tile<Albedo>>| -> Result<(), Error> {
             tiles += ts.len();
             bytes += write_tiles(&files, &ts, &to_rgb)?;
             Ok(())
@@ -255,10 +247,10 @@ pub fn tile_albedo(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled,
     })
 }
 
-fn write_dzi(out_dir: &Path, name: &str, g: &PyramidGeometry) -> Result<(), CliError> {
+fn write_dzi(out_dir: &Path, name: &str, g: &PyramidGeometry) -> Result<(), Error> {
     let path = out_dir.join(format!("{name}.dzi"));
     std::fs::write(&path, g.dzi_xml("png"))
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+        .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))
 }
 
 /// A histogram of |H| over the top 16 bits of its f32 pattern: 0.4 %
@@ -329,17 +321,17 @@ fn curvature_row(
 
 /// Tiles `normals.png` (16-bit, (n + 1) / 2, 0 where undefined) into packed
 /// normal tiles, and finds the curvature style's colour scale on the way.
-pub fn tile_normals(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled, CliError> {
+pub fn tile_normals(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled, Error> {
     let mut rows = RowReader::open(png_path)?;
     if rows.channels < 3 {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{} is a grey image, not a normal map (RGB = (n + 1) / 2)",
             png_path.display()
         )));
     }
     let (w, h) = (rows.width, rows.height);
     let g = PyramidGeometry::new(w, h, TILE_SIZE, OVERLAP)
-        .map_err(|e| CliError::new(format!("{}: {e}", png_path.display())))?;
+        .map_err(|e| Error::new(format!("{}: {e}", png_path.display())))?;
     let files = out_dir.join(format!("{name}_files"));
     make_level_dirs(&files, &g)?;
     let to_rgb = |n: &Option<[f32; 3]>| pack_normal(*n);
@@ -371,7 +363,7 @@ pub fn tile_normals(png_path: &Path, out_dir: &Path, name: &str) -> Result<Tiled
         }
         builder.push_row(
             row,
-            &mut |ts: Vec<Tile<Option<[f32; 3]>>>| -> Result<(), CliError> {
+            &mut |ts: Vec<Tile<Option<[f32; 3]>>>| -> Result<(), Error> {
                 tiles += ts.len();
                 bytes += write_tiles(&files, &ts, &to_rgb)?;
                 Ok(())

@@ -12,8 +12,16 @@
 //!
 //! The site is built in a folder beside SITE and moved into place whole, so
 //! a failed publish leaves an earlier site as it was.
+//!
+//! Besides the site: relit views of a result ([`view`], for `relight`, the
+//! site's default views and the kiosk's export) and the CDLI fatcross
+//! ([`fatcross`]). [`edition`] is the whole request that `publish` and
+//! `batch` make: the sides named, the annotations taken from the database.
 
+pub mod edition;
+pub mod fatcross;
 pub mod tiles;
+pub mod view;
 
 use std::path::{Path, PathBuf};
 
@@ -21,7 +29,7 @@ use serde::Serialize;
 use serde_json::Value;
 use wedgelight_processing::relight::{LightSetup, StyleOptions};
 
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// The viewer's files, compiled in so that the binary alone can publish.
 const INDEX_HTML: &str = include_str!("web/index.html");
@@ -120,29 +128,29 @@ pub fn slug(name: &str) -> String {
     }
 }
 
-fn read_report(results: &Path) -> Result<Value, CliError> {
+fn read_report(results: &Path) -> Result<Value, Error> {
     let path = results.join("report.json");
     let text = std::fs::read_to_string(&path).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "{} cannot be read ({e}): {} is not a finished `wedgelight process` result folder",
             path.display(),
             results.display()
         ))
     })?;
     serde_json::from_str(&text)
-        .map_err(|e| CliError::new(format!("{} is not valid JSON: {e}", path.display())))
+        .map_err(|e| Error::new(format!("{} is not valid JSON: {e}", path.display())))
 }
 
 /// The scale between `albedo.png` and the albedo: recorded in the report,
 /// else worked out again from `albedo.exr` (results made before it was).
-fn albedo_scale(results: &Path, report: &Value) -> Result<f32, CliError> {
+fn albedo_scale(results: &Path, report: &Value) -> Result<f32, Error> {
     if let Some(s) = report.get("albedo_png_scale").and_then(Value::as_f64) {
         if s > 0.0 && s.is_finite() {
             return Ok(s as f32);
         }
     }
     let (_, _, albedo) = wedgelight_processing::maps::read_exr_rgb(&results.join("albedo.exr"))
-        .map_err(|e| CliError::new(e.to_string()))?;
+        .map_err(|e| Error::new(e.to_string()))?;
     Ok(wedgelight_processing::maps::albedo_display_scale(&albedo))
 }
 
@@ -187,16 +195,16 @@ pub fn capture_metadata(report: &Value) -> serde_json::Map<String, Value> {
 }
 
 /// Checks every input before anything is written: the maps are there.
-fn check_side(side: &SideInput) -> Result<(), CliError> {
+fn check_side(side: &SideInput) -> Result<(), Error> {
     if !side.results.is_dir() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "result folder {} does not exist",
             side.results.display()
         )));
     }
     for name in ["normals.png", "albedo.png"] {
         if !side.results.join(name).is_file() {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} has no {name}: publish needs a `wedgelight process` result folder with normals.png and albedo.png",
                 side.results.display()
             )));
@@ -207,12 +215,12 @@ fn check_side(side: &SideInput) -> Result<(), CliError> {
 
 /// `path` made absolute, with `.` and `..` worked out (through the real
 /// folders where they exist), so that `--out .` has a parent and a name.
-fn absolute(path: &Path) -> Result<PathBuf, CliError> {
+fn absolute(path: &Path) -> Result<PathBuf, Error> {
     if let Ok(p) = std::fs::canonicalize(path) {
         return Ok(p);
     }
     let abs = std::path::absolute(path)
-        .map_err(|e| CliError::new(format!("{} cannot be resolved: {e}", path.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be resolved: {e}", path.display())))?;
     // A path that does not exist yet: resolve its deepest existing folder.
     let mut existing = abs.as_path();
     let mut rest = Vec::new();
@@ -242,9 +250,9 @@ fn is_site(dir: &Path) -> bool {
 
 /// A site folder may be written: it is missing or empty, or it holds an
 /// earlier site and `force` is given. It never holds an input.
-fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliError> {
+fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), Error> {
     if out.exists() && !out.is_dir() {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} is a file, not a folder",
             out.display()
         )));
@@ -252,7 +260,7 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliErro
     for side in sides {
         let results = absolute(&side.results)?;
         if results.starts_with(out) || out.starts_with(&results) {
-            return Err(CliError::usage(format!(
+            return Err(Error::options(format!(
                 "--out {} and the result folder {} hold one another; publish into a folder of its own",
                 out.display(),
                 side.results.display()
@@ -261,13 +269,13 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliErro
     }
     let non_empty = std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some());
     if non_empty && !force {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} is not empty; give --force to replace the site there, or choose an empty folder",
             out.display()
         )));
     }
     if non_empty && !is_site(out) {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} is not empty and holds no site that publish wrote (no tablet.json); --force replaces only a site, so choose an empty folder",
             out.display()
         )));
@@ -275,7 +283,7 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliErro
     // Replacing the site replaces all of it: never a file put in it since.
     if let Some(foreign) = wedgelight_core::outputs::foreign_in_tree(out).filter(|f| !f.is_empty())
     {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} holds {}, which publish did not write (or which changed since); move them out of the site, or choose another folder",
             out.display(),
             foreign.join(", ")
@@ -285,18 +293,15 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), CliErro
 }
 
 /// Builds the site in `SITE.partial-PID` beside SITE, then swaps it in.
-pub fn publish(
-    opts: &PublishOptions,
-    progress: &mut dyn FnMut(&str),
-) -> Result<Published, CliError> {
+pub fn publish(opts: &PublishOptions, progress: &mut dyn FnMut(&str)) -> Result<Published, Error> {
     if opts.sides.is_empty() {
-        return Err(CliError::usage("publish needs at least one result folder"));
+        return Err(Error::options("publish needs at least one result folder"));
     }
     let mut slugs = std::collections::HashSet::new();
     for side in &opts.sides {
         check_side(side)?;
         if !slugs.insert(slug(&side.name)) {
-            return Err(CliError::usage(format!(
+            return Err(Error::options(format!(
                 "two sides are named {:?}; name them as NAME=FOLDER (obverse=..., reverse=...)",
                 side.name
             )));
@@ -305,13 +310,13 @@ pub fn publish(
     let out = absolute(&opts.out)?;
     check_out(&out, &opts.sides, opts.force)?;
     let (Some(parent), Some(leaf)) = (out.parent(), out.file_name()) else {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} is the root of the file system; choose a folder",
             opts.out.display()
         )));
     };
     std::fs::create_dir_all(parent)
-        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", parent.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be made: {e}", parent.display())))?;
     // A name of this run's own, made anew: a folder already there (the
     // user's, whatever its name) is never built into nor removed.
     let staging = parent.join(format!(
@@ -320,7 +325,7 @@ pub fn publish(
         run_stamp()
     ));
     std::fs::create_dir(&staging)
-        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", staging.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be made: {e}", staging.display())))?;
     let result = build(opts, &staging, progress)
         .and_then(|p| Ok(wedgelight_core::outputs::record_tree(&staging).map(|()| p)?));
     match result {
@@ -348,9 +353,9 @@ fn run_stamp() -> String {
 }
 
 /// Moves the finished site into place; an old one goes only after.
-fn swap_in(staging: &Path, out: &Path) -> Result<(), CliError> {
+fn swap_in(staging: &Path, out: &Path) -> Result<(), Error> {
     let moved = |e: std::io::Error| {
-        CliError::new(format!(
+        Error::new(format!(
             "the new site could not be moved into {} ({e}); what was there is unchanged",
             out.display()
         ))
@@ -382,7 +387,7 @@ fn relight_web(
     report: &Value,
     progress: &mut dyn FnMut(&str),
     name: &str,
-) -> Result<serde_json::Map<String, Value>, CliError> {
+) -> Result<serde_json::Map<String, Value>, Error> {
     use wedgelight_processing::relight_web::{self as web, RelightWeb, DEFAULT_JPEG_QUALITY};
     let mut out = serde_json::Map::new();
     let (mm, profile) = (mm_per_pixel(report), fit_color_profile(report));
@@ -403,25 +408,25 @@ fn relight_web(
     let ptm = results.join("tablet.ptm");
     if ptm.is_file() {
         progress(&format!("{name}: the PTM in Relight's web format"));
-        let (_, fit) = wedgelight_processing::ptm_file::read(&ptm)
-            .map_err(|e| CliError::new(e.to_string()))?;
+        let (_, fit) =
+            wedgelight_processing::ptm_file::read(&ptm).map_err(|e| Error::new(e.to_string()))?;
         let w = RelightWeb::from_ptm(&fit, &lights, DEFAULT_JPEG_QUALITY)
-            .map_err(|e| CliError::new(format!("{}: {e}", ptm.display())))?;
+            .map_err(|e| Error::new(format!("{}: {e}", ptm.display())))?;
         web::write(&side_dir.join("relight-ptm"), &described(w, mm, profile))
-            .map_err(|e| CliError::new(e.to_string()))?;
+            .map_err(|e| Error::new(e.to_string()))?;
         out.insert("ptm".into(), Value::from("relight-ptm/info.json"));
     }
     let rti = results.join("tablet.rti");
     if rti.is_file() {
         progress(&format!("{name}: the HSH fit in Relight's web format"));
         let bytes = std::fs::read(&rti)
-            .map_err(|e| CliError::new(format!("{} cannot be read: {e}", rti.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be read: {e}", rti.display())))?;
         let fit = wedgelight_processing::hsh::decode(&bytes)
-            .map_err(|e| CliError::new(format!("{}: {e}", rti.display())))?;
+            .map_err(|e| Error::new(format!("{}: {e}", rti.display())))?;
         let w = RelightWeb::from_hsh(&fit, &lights, DEFAULT_JPEG_QUALITY)
-            .map_err(|e| CliError::new(format!("{}: {e}", rti.display())))?;
+            .map_err(|e| Error::new(format!("{}: {e}", rti.display())))?;
         web::write(&side_dir.join("relight-hsh"), &described(w, mm, profile))
-            .map_err(|e| CliError::new(e.to_string()))?;
+            .map_err(|e| Error::new(e.to_string()))?;
         out.insert("hsh".into(), Value::from("relight-hsh/info.json"));
     }
     Ok(out)
@@ -467,18 +472,18 @@ fn fit_color_profile(report: &Value) -> Option<&'static str> {
     (!used.is_empty() && used.keys().all(|id| srgb(id))).then_some("sRGB")
 }
 
-fn write_text(path: &Path, text: &str) -> Result<(), CliError> {
+fn write_text(path: &Path, text: &str) -> Result<(), Error> {
     std::fs::write(path, text)
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+        .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))
 }
 
 fn build(
     opts: &PublishOptions,
     dir: &Path,
     progress: &mut dyn FnMut(&str),
-) -> Result<Published, CliError> {
+) -> Result<Published, Error> {
     std::fs::create_dir_all(dir)
-        .map_err(|e| CliError::new(format!("{} cannot be made: {e}", dir.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be made: {e}", dir.display())))?;
     let mut sides = Vec::new();
     let (mut tiles, mut bytes) = (0usize, 0u64);
     let mut museum_number = opts.museum_number.clone();
@@ -495,13 +500,13 @@ fn build(
         let path = slug(&side.name);
         let side_dir = dir.join(&path);
         std::fs::create_dir_all(&side_dir)
-            .map_err(|e| CliError::new(format!("{} cannot be made: {e}", side_dir.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be made: {e}", side_dir.display())))?;
         progress(&format!("{}: tiling the albedo", side.name));
         let a = tiles::tile_albedo(&side.results.join("albedo.png"), &side_dir, "albedo")?;
         progress(&format!("{}: tiling the normals", side.name));
         let n = tiles::tile_normals(&side.results.join("normals.png"), &side_dir, "normals")?;
         if (a.width, a.height) != (n.width, n.height) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is {}x{} but its normals.png is {}x{}; they come from different runs",
                 side.results.join("albedo.png").display(),
                 a.width,
@@ -552,11 +557,11 @@ fn build(
         options: StyleOptions::default(),
     };
     let json = serde_json::to_string_pretty(&manifest)
-        .map_err(|e| CliError::new(format!("tablet.json cannot be made: {e}")))?;
+        .map_err(|e| Error::new(format!("tablet.json cannot be made: {e}")))?;
     write_text(&dir.join("tablet.json"), &(json + "\n"))?;
     let page = wedgelight_core::w3c::page(opts.annotations.clone());
     let text = serde_json::to_string_pretty(&page)
-        .map_err(|e| CliError::new(format!("annotations.json cannot be made: {e}")))?;
+        .map_err(|e| Error::new(format!("annotations.json cannot be made: {e}")))?;
     write_text(&dir.join("annotations.json"), &(text + "\n"))?;
     let html = INDEX_HTML.replace("{{TITLE}}", &html_escape(&title));
     write_text(&dir.join("index.html"), &html)?;

@@ -29,10 +29,10 @@ use egui::RichText;
 use wedgelight_hal::ErrorKind;
 use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
 
-use crate::CliError;
 use jobs::{ExposureReport, Job, JobEvent};
 use live::Maps;
 pub use state::{Saved, Screen};
+use wedgelight_core::Error;
 
 /// How the kiosk is started.
 #[derive(Debug, Clone)]
@@ -612,8 +612,8 @@ impl KioskApp {
 
     /// The view on screen (lights and style) for an export or a fatcross;
     /// `None` with the error shown when the style cannot be rendered.
-    fn shown_view(&mut self) -> Option<crate::view::ViewSpec> {
-        match crate::view::ViewSpec::new(
+    fn shown_view(&mut self) -> Option<wedgelight_publish::view::ViewSpec> {
+        match wedgelight_publish::view::ViewSpec::new(
             self.saved.setup.clone(),
             &self.style_name(),
             wedgelight_processing::relight::StyleOptions::default(),
@@ -718,16 +718,16 @@ impl eframe::App for KioskApp {
 }
 
 /// `wedgelight` with no arguments, or `wedgelight kiosk`.
-pub fn run(options: KioskOptions) -> Result<(), CliError> {
+pub fn run(options: KioskOptions) -> Result<(), Error> {
     let has_display =
         std::env::var_os("DISPLAY").is_some() || std::env::var_os("WAYLAND_DISPLAY").is_some();
     if !has_display {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "the kiosk needs a display and there is none (DISPLAY is not set); run `wedgelight demo --out DIR` for the whole workflow headless",
         ));
     }
     std::fs::create_dir_all(&options.dir).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "the kiosk's folder {} cannot be made: {e}",
             options.dir.display()
         ))
@@ -748,5 +748,5 @@ pub fn run(options: KioskOptions) -> Result<(), CliError> {
         native,
         Box::new(move |_cc| Ok(Box::new(KioskApp::new(&options)))),
     )
-    .map_err(|e| CliError::new(format!("the kiosk cannot open its window: {e}")))
+    .map_err(|e| Error::new(format!("the kiosk cannot open its window: {e}")))
 }

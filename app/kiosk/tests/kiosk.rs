@@ -9,8 +9,8 @@ use std::time::{Duration, Instant, SystemTime};
 use egui::accesskit::{Action, Role};
 use egui_kittest::kittest::{NodeT, Queryable};
 use egui_kittest::Harness;
-use wedgelight::kiosk::live::MapsKind;
-use wedgelight::kiosk::{KioskApp, KioskOptions, Saved, Screen};
+use wedgelight_kiosk::live::MapsKind;
+use wedgelight_kiosk::{KioskApp, KioskOptions, Saved, Screen};
 use wedgelight_processing::capture::{CaptureState, FrameState, Manifest};
 
 /// Generous: CI machines are slow and shared.
@@ -430,7 +430,7 @@ fn whole_flow_from_hardware_to_export_and_all_sides() {
     assert_eq!(h.state().preview().exported.as_ref(), Some(&pngs[0]));
     let img = image::open(&pngs[0]).expect("exported PNG");
     assert_eq!((img.width(), img.height()), (160, 120));
-    let sidecar = wedgelight::commands::relight::sidecar_path(&pngs[0]);
+    let sidecar = wedgelight_publish::view::sidecar_path(&pngs[0]);
     let side: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&sidecar).expect("sidecar")).expect("json");
     assert_eq!(side["style"], "wet");
@@ -755,7 +755,7 @@ fn the_hardware_screen_lists_a_gige_vision_camera_and_takes_it() {
 
 #[test]
 fn the_sides_screen_saves_a_fatcross_of_the_tablet() {
-    use wedgelight::kiosk::state::SideRecord;
+    use wedgelight_kiosk::state::SideRecord;
     use wedgelight_processing::sim::{TabletSpec, VirtualTablet};
     let dir = tempfile::tempdir().expect("tmp");
     let number = "BM 12345";
@@ -817,8 +817,7 @@ fn the_sides_screen_saves_a_fatcross_of_the_tablet() {
         img.height()
     );
     let sidecar: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(wedgelight::commands::relight::sidecar_path(&path))
-            .expect("sidecar"),
+        &std::fs::read_to_string(wedgelight_publish::view::sidecar_path(&path)).expect("sidecar"),
     )
     .expect("json");
     assert_eq!(sidecar["style"], "wet");

@@ -10,9 +10,9 @@ use std::sync::Arc;
 use image::RgbImage;
 use wedgelight_processing::fatcross::{self, Layout, Side, SideSize};
 
-use crate::cli::PluginArgs;
 use crate::view::{ViewRenderer, ViewSpec};
-use crate::CliError;
+use wedgelight_core::plugins::PluginDirs;
+use wedgelight_core::Error;
 
 /// A fatcross to make.
 #[derive(Debug, Clone)]
@@ -30,7 +30,7 @@ pub struct FatcrossRequest {
     pub museum_number: Option<String>,
     /// Render on the GPU.
     pub gpu: bool,
-    pub plugins: PluginArgs,
+    pub plugins: PluginDirs,
 }
 
 impl FatcrossRequest {
@@ -51,7 +51,7 @@ impl FatcrossRequest {
             mm_per_pixel: None,
             museum_number,
             gpu: false,
-            plugins: PluginArgs::default(),
+            plugins: PluginDirs::default(),
         };
         request
             .sides
@@ -101,22 +101,22 @@ fn positive(v: Option<&serde_json::Value>) -> Option<f64> {
         .filter(|v| *v > 0.0 && v.is_finite())
 }
 
-fn read_side(side: Side, results: &Path) -> Result<SideInfo, CliError> {
+fn read_side(side: Side, results: &Path) -> Result<SideInfo, Error> {
     if !results.is_dir() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "the {side} folder {} does not exist",
             results.display()
         )));
     }
     let report_path = results.join("report.json");
     let text = std::fs::read_to_string(&report_path).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "the {side} folder {} has no readable report.json ({e}); give a finished `wedgelight process` result",
             results.display()
         ))
     })?;
     let report: serde_json::Value = serde_json::from_str(&text).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "the {side}'s report {} is not JSON ({e})",
             report_path.display()
         ))
@@ -127,7 +127,7 @@ fn read_side(side: Side, results: &Path) -> Result<SideInfo, CliError> {
             .and_then(serde_json::Value::as_u64)
             .and_then(|v| usize::try_from(v).ok())
             .ok_or_else(|| {
-                CliError::new(format!(
+                Error::new(format!(
                     "the {side}'s report {} has no {key}",
                     report_path.display()
                 ))
@@ -160,11 +160,11 @@ fn read_side(side: Side, results: &Path) -> Result<SideInfo, CliError> {
 /// Text drawn through egui's own font machinery (its default fonts, and
 /// the kiosk's DejaVu Sans for what they lack, such as transliterations).
 struct Text {
-    fonts: egui::epaint::text::Fonts,
+    fonts: epaint::text::Fonts,
 }
 
 /// The kiosk's fallback font (the same file as `kiosk::theme`'s).
-const FALLBACK_FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const FALLBACK_FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 
 /// A line of text as coverage (0..=255), `width` x `height`.
 struct TextBitmap {
@@ -175,17 +175,17 @@ struct TextBitmap {
 
 impl Text {
     fn new() -> Self {
-        let mut defs = egui::FontDefinitions::default();
+        let mut defs = epaint::text::FontDefinitions::default();
         defs.font_data.insert(
             "DejaVuSans".into(),
-            Arc::new(egui::FontData::from_static(FALLBACK_FONT)),
+            Arc::new(epaint::text::FontData::from_static(FALLBACK_FONT)),
         );
         defs.families
-            .entry(egui::FontFamily::Proportional)
+            .entry(epaint::FontFamily::Proportional)
             .or_default()
             .push("DejaVuSans".into());
         Self {
-            fonts: egui::epaint::text::Fonts::new(egui::epaint::text::TextOptions::default(), defs),
+            fonts: epaint::text::Fonts::new(epaint::text::TextOptions::default(), defs),
         }
     }
 
@@ -193,8 +193,8 @@ impl Text {
     fn render(&mut self, text: &str, size_px: f32) -> TextBitmap {
         let galley = self.fonts.with_pixels_per_point(1.0).layout_no_wrap(
             text.to_owned(),
-            egui::FontId::proportional(size_px),
-            egui::Color32::WHITE,
+            epaint::FontId::proportional(size_px),
+            epaint::Color32::WHITE,
         );
         let atlas = self.fonts.image();
         let width = galley.rect.width().ceil().max(1.0) as usize;
@@ -332,14 +332,14 @@ impl Footer {
 }
 
 /// Makes the fatcross; `warn` hears what a user should know (an unknown scale).
-pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outcome, CliError> {
+pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outcome, Error> {
     let ext = req
         .out
         .extension()
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
     if !matches!(ext.as_str(), "png" | "tif" | "tiff") {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "--out {} must end in .png, .tif or .tiff: a fatcross is written as PNG or TIFF",
             req.out.display()
         )));
@@ -364,7 +364,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         .map(|(side, dir)| read_side(side, &dir))
         .collect::<Result<Vec<_>, _>>()?;
     let Some(obverse) = infos.first().filter(|i| i.side == Side::Obverse) else {
-        return Err(CliError::usage(
+        return Err(Error::options(
             "a fatcross is laid out around the obverse: give its result folder",
         ));
     };
@@ -379,7 +379,7 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         .collect();
     let gap = fatcross::default_gap_px(obverse.width, obverse.height);
     let layout = fatcross::layout(&sizes, gap, req.mm_per_pixel)
-        .map_err(|e| CliError::new(format!("no fatcross can be made: {e}")))?;
+        .map_err(|e| Error::new(format!("no fatcross can be made: {e}")))?;
     if !layout.unknown_scale.is_empty() {
         let names: Vec<&str> = layout.unknown_scale.iter().map(|s| s.name()).collect();
         let (what, verb) = if names.len() == 1 {
@@ -432,9 +432,9 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         };
         let img = renderer
             .render_folder_rgb8(&info.results, &view.turned(p.rotation))
-            .map_err(|e| CliError::new(format!("the {}: {e}", info.side)))?;
+            .map_err(|e| Error::new(format!("the {}: {e}", info.side)))?;
         if (img.width() as usize, img.height() as usize) != (info.width, info.height) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "the {} maps in {} are {}x{} but its report.json says {}x{}; they come from different runs",
                 info.side,
                 info.results.display(),
