@@ -10,6 +10,7 @@
 pub mod discover;
 pub mod fingerprint;
 pub mod plan;
+mod plan_v1;
 pub mod publish;
 pub mod run;
 pub mod slurm;
@@ -109,7 +110,7 @@ fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, CliError> {
             results.display()
         )));
     }
-    let process = plan::normalised(&args.process)?;
+    let process = plan::normalised(&args.process.to_process()?)?;
     let host = process.plugins.host();
     let options_digest = plan::options_digest(&process, &host);
     let (found, ignored) = discover::find(&args.roots, &results)?;
@@ -141,14 +142,14 @@ fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, CliError> {
     // A batch machine runs nothing else: half its memory (the kiosk's
     // default of at most 3 GiB would starve --jobs on a large one). A
     // Slurm task asks for the kiosk's default unless told.
-    let budget = process.memory_limit.unwrap_or_else(|| {
+    let budget = process.memory_limit_bytes.unwrap_or_else(|| {
         match (args.slurm, wedgelight_processing::stack::total_memory()) {
             (false, Some(total)) => total / 2,
             _ => wedgelight_core::pipeline::default_memory_limit(),
         }
     });
     let (threads, memory_limit_bytes) = if args.slurm {
-        fit_to_slurm(args, threads, budget, process.memory_limit.is_some())?
+        fit_to_slurm(args, threads, budget, process.memory_limit_bytes.is_some())?
     } else {
         (threads, budget / jobs as u64)
     };

@@ -10,12 +10,14 @@ use serde_json::Value;
 
 use super::discover::{Found, Ignored, UnitKind};
 use super::fingerprint::{self, Fingerprint};
-use crate::commands::process::ProcessFlags;
 use crate::CliError;
+use wedgelight_core::pipeline::{CalibrationSource, ProcessOptions};
 
 pub const PLAN_NAME: &str = "batch.json";
 pub const FORMAT: &str = "wedgelight-batch-plan";
-pub const VERSION: u32 = 1;
+/// 2: `process` holds the core's `ProcessOptions`; a plan of version 1
+/// (the flags of `process`) is read too ([`super::plan_v1`]).
+pub const VERSION: u32 = 2;
 /// This build's version, which a result must have been made by to be up to date.
 pub const WEDGELIGHT_VERSION: &str = env!("CARGO_PKG_VERSION");
 
@@ -31,8 +33,8 @@ pub struct Plan {
     pub roots: Vec<PathBuf>,
     /// Absolute.
     pub results: PathBuf,
-    /// The flags each unit is processed with (paths absolute).
-    pub process: ProcessFlags,
+    /// What each unit is processed with (paths absolute).
+    pub process: ProcessOptions,
     /// SHA-256 over the flags that change results and the files they name.
     pub options_digest: String,
     /// Each unit's share of the memory budget (`process --memory-limit`).
@@ -51,6 +53,15 @@ pub struct Plan {
     pub redo: bool,
     pub units: Vec<PlanUnit>,
     pub ignored: Vec<Ignored>,
+}
+
+/// What every version of a plan starts with.
+#[derive(Deserialize)]
+struct PlanHead {
+    #[serde(default)]
+    format: String,
+    #[serde(default)]
+    version: u32,
 }
 
 /// One unit of the plan.
@@ -111,65 +122,71 @@ pub fn standing(result_dir: &Path, fingerprint: &str, options_digest: &str) -> S
     Standing::UpToDate
 }
 
-/// The flags as a plan records them: paths absolute (tasks may start in
-/// another folder), and no terminal bar.
-pub fn normalised(flags: &ProcessFlags) -> Result<ProcessFlags, CliError> {
-    let abs = |p: &Option<PathBuf>| -> Result<Option<PathBuf>, CliError> {
-        p.as_ref()
-            .map(|p| {
-                std::path::absolute(p)
-                    .map_err(|e| CliError::new(format!("{} cannot be found: {e}", p.display())))
-            })
-            .transpose()
+/// The options as a plan records them: paths absolute (tasks may start in
+/// another folder).
+pub fn normalised(options: &ProcessOptions) -> Result<ProcessOptions, CliError> {
+    let abs = |p: &Path| -> Result<PathBuf, CliError> {
+        std::path::absolute(p)
+            .map_err(|e| CliError::new(format!("{} cannot be found: {e}", p.display())))
     };
-    let mut f = flags.clone();
-    f.white = abs(&flags.white)?;
-    f.calibration = abs(&flags.calibration)?;
-    f.light_intensities = abs(&flags.light_intensities)?;
-    f.mask = abs(&flags.mask)?;
-    f.dome_geometry = abs(&flags.dome_geometry)?;
+    let opt = |p: &Option<PathBuf>| p.as_deref().map(abs).transpose();
+    let mut o = options.clone();
+    o.calibration = options
+        .calibration
+        .as_ref()
+        .map(|c| abs(c.path()).map(|p| c.with_path(p)))
+        .transpose()?;
+    o.mask = opt(&options.mask)?;
+    o.dome_geometry = opt(&options.dome_geometry)?;
     // `$TMPDIR` and the like are expanded by each task, on its node.
-    if !flags
+    if !options
         .scratch_dir
         .as_ref()
         .is_some_and(|d| d.to_string_lossy().starts_with('$'))
     {
-        f.scratch_dir = abs(&flags.scratch_dir)?;
+        o.scratch_dir = opt(&options.scratch_dir)?;
     }
-    f.plugins.plugin_dirs = flags
+    o.plugins.plugin_dirs = options
         .plugins
         .plugin_dirs
         .iter()
-        .map(|d| abs(&Some(d.clone())).map(Option::unwrap_or_default))
+        .map(|d| abs(d))
         .collect::<Result<_, _>>()?;
-    f.quiet = true;
-    Ok(f)
+    Ok(o)
 }
 
-/// SHA-256 over what changes results: the flags but for the memory limit,
-/// the scratch folder and the bar, the stats of the files they name (a
-/// white-sheet folder as a light file and its images), and the plugins
+/// SHA-256 over what changes results: the options but for the memory
+/// limit, the scratch folder and `force`, the stats of the files they name
+/// (a white-sheet folder as a light file and its images), and the plugins
 /// this process loads (id, version, file size and time).
 #[must_use]
-pub fn options_digest(flags: &ProcessFlags, host: &wedgelight_plugin_api::PluginHost) -> String {
-    // The files the flags name count by what they hold, not by how their
+pub fn options_digest(
+    options: &ProcessOptions,
+    host: &wedgelight_plugin_api::PluginHost,
+) -> String {
+    // The files the options name count by what they hold, not by how their
     // paths are spelled: the same white sheet given as `../white/` or from
     // another mount redoes nothing.
-    let mut f = flags.clone();
-    f.memory_limit = None;
-    f.scratch_dir = None;
-    f.quiet = true;
+    let mut o = options.clone();
+    o.memory_limit_bytes = None;
+    o.scratch_dir = None;
     // Says what may be replaced, not what a result holds.
-    f.force = false;
-    let named = [
-        ("calibration", f.calibration.take()),
-        ("light-intensities", f.light_intensities.take()),
-        ("mask", f.mask.take()),
-        ("dome-geometry", f.dome_geometry.take()),
+    o.force = false;
+    let mut named = vec![
+        ("mask", o.mask.take()),
+        ("dome-geometry", o.dome_geometry.take()),
     ];
-    let white = f.white.take();
-    f.plugins.plugin_dirs.clear();
-    let mut text = serde_json::to_string(&f).unwrap_or_default();
+    let mut white = None;
+    if let Some(c) = &o.calibration {
+        match c {
+            CalibrationSource::WhiteSheet { folder, .. } => white = Some(folder.clone()),
+            CalibrationSource::File(p) => named.push(("calibration", Some(p.clone()))),
+            CalibrationSource::Intensities(p) => named.push(("light-intensities", Some(p.clone()))),
+        }
+        o.calibration = Some(c.with_path(PathBuf::new()));
+    }
+    o.plugins.plugin_dirs.clear();
+    let mut text = serde_json::to_string(&o).unwrap_or_default();
     text.push('\n');
     text.push_str(WEDGELIGHT_VERSION);
     text.push('\n');
@@ -298,9 +315,15 @@ impl Plan {
     /// for its format and version; a pure function: the places it names
     /// are checked by [`Plan::read`].
     pub fn parse(bytes: &[u8], path: &Path) -> Result<Self, CliError> {
-        let plan: Self = serde_json::from_slice(bytes).map_err(|e| {
+        let invalid = |e: &dyn std::fmt::Display| {
             CliError::new(format!("batch plan {} is not valid: {e}", path.display()))
-        })?;
+        };
+        let head: PlanHead = serde_json::from_slice(bytes).map_err(|e| invalid(&e))?;
+        let plan: Self = if head.format == FORMAT && head.version == 1 {
+            super::plan_v1::parse(bytes, path)?
+        } else {
+            serde_json::from_slice(bytes).map_err(|e| invalid(&e))?
+        };
         if plan.format != FORMAT || plan.version != VERSION {
             return Err(CliError::new(format!(
                 "{} is not a batch plan of this version ({} {}, want {FORMAT} {VERSION})",
@@ -458,7 +481,7 @@ mod tests {
             wedgelight_version: WEDGELIGHT_VERSION.into(),
             roots: vec![PathBuf::from("/archive")],
             results: PathBuf::from("/results"),
-            process: ProcessFlags::default(),
+            process: ProcessOptions::default(),
             options_digest: "cd".repeat(32),
             memory_limit_bytes: 1 << 30,
             threads: 4,

@@ -23,8 +23,8 @@ use serde_json::Value;
 use super::plan::Plan;
 use super::slurm::{shell_quote, task_memory_mib, Job};
 use super::state::{read_records, run_dir, Outcome};
-use crate::commands::publish::PublishArgs;
 use crate::CliError;
+use wedgelight_publish::edition::{self, EditionRequest};
 
 /// The folder of the web editions, in the results folder.
 pub const WEB_DIR: &str = "web-editions";
@@ -334,21 +334,20 @@ fn publish_all(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<PublishOutcom
         if !tablet.changed && site.join("index.html").is_file() {
             continue;
         }
-        let args = PublishArgs {
+        let req = EditionRequest {
             results: tablet
                 .sides
                 .iter()
                 .map(|s| plan.results.join(s).display().to_string())
                 .collect(),
             out: site.clone(),
-            db: None,
-            tablet: None,
+            annotations_of: None,
             title: None,
             force: true,
-            no_relight_web: false,
+            relight_web: true,
             plugins: plan.process.plugins.clone(),
         };
-        match crate::commands::publish::run(&args) {
+        match edition::build(&req, &mut |line| say(line)) {
             Ok(_) => published += 1,
             Err(e) => {
                 say(format!("failed to publish {}: {e}", site.display()));
@@ -456,7 +455,7 @@ mod tests {
             wedgelight_version: crate::batch::plan::WEDGELIGHT_VERSION.into(),
             roots: vec![],
             results: results.to_path_buf(),
-            process: crate::commands::process::ProcessFlags::default(),
+            process: wedgelight_core::pipeline::ProcessOptions::default(),
             options_digest: String::new(),
             memory_limit_bytes: 1 << 30,
             threads: 3,

@@ -16,6 +16,7 @@ use super::plan::{self, Plan, Standing};
 use super::state::{Outcome, Writer};
 use crate::CliError;
 use wedgelight_core::pipeline::report::BatchStamp;
+use wedgelight_core::pipeline::Options;
 
 /// Counts of a run of units.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -38,8 +39,8 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
         return (Outcome::Skipped, Some("up to date".to_owned()), 0);
     }
     // No progress: many units run at once, and the batch draws its own bar.
-    let mut opts = plan.process.to_options(&unit.input, &out);
-    opts.memory_limit_bytes = Some(plan.memory_limit_bytes);
+    let mut opts = Options::new(&unit.input, &out, plan.process.clone());
+    opts.process.memory_limit_bytes = Some(plan.memory_limit_bytes);
     // Units running at once must not share a band store (a run removes
     // the stale stores it finds in its scratch folder): each has a folder
     // of its own, named flat (by its result's path) so no tree is left.
@@ -57,7 +58,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
         Err(e) => return (Outcome::Failed, Some(e), 0),
     };
     // The pipeline makes the folder, and says so when it cannot.
-    opts.scratch_dir.clone_from(&scratch);
+    opts.process.scratch_dir.clone_from(&scratch);
     opts.batch = Some(BatchStamp {
         input_fingerprint: fp.digest,
         options_digest: plan.options_digest.clone(),
@@ -73,7 +74,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
             let mut why = e.to_string();
             // The pipeline's advice names the unit's share, not the flag.
             if why.contains("--memory-limit")
-                && plan.process.memory_limit != Some(plan.memory_limit_bytes)
+                && plan.process.memory_limit_bytes != Some(plan.memory_limit_bytes)
             {
                 why.push_str(&format!(
                     " (in this batch each unit gets {} MiB, its share of the budget)",

@@ -336,7 +336,7 @@ mod tests {
             wedgelight_version: crate::batch::plan::WEDGELIGHT_VERSION.into(),
             roots: vec![],
             results: dir.to_path_buf(),
-            process: crate::commands::process::ProcessFlags::default(),
+            process: wedgelight_core::pipeline::ProcessOptions::default(),
             options_digest: String::new(),
             memory_limit_bytes: 1 << 30,
             threads: 1,

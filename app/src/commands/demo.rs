@@ -26,7 +26,7 @@ use crate::CliError;
 use wedgelight_core::capture::bench::TabletScene;
 use wedgelight_core::capture::session::{self, Control, Event, SessionOptions};
 use wedgelight_core::capture::{hal_subject, open_devices};
-use wedgelight_core::pipeline::{self, Options};
+use wedgelight_core::pipeline::{self, Options, ProcessOptions, Solver};
 
 #[derive(Debug, Clone)]
 pub struct DemoArgs {
@@ -496,13 +496,16 @@ fn ground_truth(folders: &Folders, args: &DemoArgs) -> Result<TabletScene, CliEr
 fn process(folders: &Folders, quiet: bool, say: &dyn Fn(String)) -> Result<Processed, CliError> {
     let run_one = |dir: &Path, solver: &str| {
         let bar = std::sync::Arc::new(Bar::new(quiet));
-        let outcome = pipeline::run(&Options {
-            input: folders.capture.clone(),
-            out: dir.to_path_buf(),
-            solver: Some(solver.to_owned()),
-            progress: Some(bar.clone()),
-            ..Options::default()
-        });
+        let mut options = Options::new(
+            &folders.capture,
+            dir,
+            ProcessOptions {
+                solver: Solver::from(solver.to_owned()),
+                ..ProcessOptions::default()
+            },
+        );
+        options.progress = Some(bar.clone());
+        let outcome = pipeline::run(&options);
         bar.finish();
         outcome
     };

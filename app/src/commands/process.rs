@@ -1,12 +1,15 @@
 //! `wedgelight process INPUT --out DIR`: images and lights to normal and
 //! albedo maps. Parses the flags; the work is [`wedgelight_core::pipeline`].
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use serde::{Deserialize, Serialize};
+use wedgelight_core::pipeline::{
+    self, CalibrationSource, DepthSolver, MeshRequest, Options, Outcome, ProcessOptions,
+    PtmRequest, Solver,
+};
+use wedgelight_processing::ptm::PtmFormat;
 
 use crate::CliError;
-use wedgelight_core::pipeline::{self, Options, Outcome};
 
 /// The arguments of `process` (clap reads them straight into this struct).
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -21,9 +24,10 @@ pub struct ProcessArgs {
 }
 
 /// The flags of `process` besides INPUT and `--out`, which `batch` takes
-/// too and records in its plan (hence serde).
-#[derive(Debug, Clone, Default, PartialEq, clap::Args, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// too. They say what the core's [`ProcessOptions`] holds, which is what a
+/// batch plan records: [`ProcessFlags::to_process`] converts, refusing
+/// what makes no sense together.
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct ProcessFlags {
     /// White-sheet folder (same lights, its own .lp) to calibrate from.
     #[arg(long)]
@@ -41,10 +45,10 @@ pub struct ProcessFlags {
     #[arg(long)]
     pub solver: Option<String>,
     /// Dome model to record in a white-sheet calibration.
-    #[arg(long = "dome-model")]
+    #[arg(long = "dome-model", requires = "white")]
     pub dome_model: Option<String>,
     /// Calibrate light intensities only, without the spatial fall-off field.
-    #[arg(long = "no-falloff")]
+    #[arg(long = "no-falloff", requires = "white")]
     pub no_falloff: bool,
     /// Iterate ps-robust to a tight convergence: about 30 % slower, a little more accurate.
     #[arg(long)]
@@ -69,8 +73,8 @@ pub struct ProcessFlags {
     #[arg(long)]
     pub depth: bool,
     /// auto (masked with --mask, else poisson), poisson (whole rectangle, DCT) or masked.
-    #[arg(long = "depth-solver", default_value = "auto", value_parser = ["auto", "poisson", "masked"])]
-    pub depth_solver: String,
+    #[arg(long = "depth-solver", default_value = "auto", value_parser = parse_depth_solver)]
+    pub depth_solver: DepthSolver,
     /// Pixel size on the tablet: heights and meshes in millimetres (default: pixels;
     /// a capture folder's `--set mm-per-pixel=X` is used when given).
     #[arg(long = "mm-per-pixel")]
@@ -79,10 +83,10 @@ pub struct ProcessFlags {
     #[arg(long)]
     pub mesh: bool,
     /// Also write mesh.obj.
-    #[arg(long)]
+    #[arg(long, requires = "mesh")]
     pub obj: bool,
     /// One mesh vertex every N pixels (default 1, or more to stay within 4 million vertices).
-    #[arg(long = "mesh-step", value_parser = clap::value_parser!(u32).range(1..=64))]
+    #[arg(long = "mesh-step", requires = "mesh", value_parser = clap::value_parser!(u32).range(1..=64))]
     pub mesh_step: Option<u32>,
     /// The most memory to use, such as 512M or 4G (default: half the RAM, at most 3 GiB).
     /// Stacks larger than a share of it are processed in bands of rows.
@@ -93,7 +97,6 @@ pub struct ProcessFlags {
     /// linear for 16-bit and float), linear, srgb or gamma:G. Applies to the
     /// white sheet too.
     #[arg(long = "input-transfer", default_value = "auto", value_parser = parse_transfer)]
-    #[serde(with = "transfer_text")]
     pub input_transfer: wedgelight_processing::transfer::TransferRequest,
     /// Camera RAW frames binned 2x2 to half resolution instead of demosaiced
     /// (four times fewer pixels, and often enough).
@@ -111,7 +114,6 @@ pub struct ProcessFlags {
     /// 10G (default 4G): above it, PNG frames are read a band of rows at a
     /// time from every file at once, with no scratch store.
     #[arg(long = "scratch-limit", value_parser = parse_scratch_size)]
-    #[serde(default)]
     pub scratch_limit: Option<u64>,
     /// No progress bar.
     #[arg(long, short)]
@@ -119,7 +121,6 @@ pub struct ProcessFlags {
     /// Replace files in the output folder that are named like outputs but
     /// were not written by Wedgelight (never an input of the run).
     #[arg(long)]
-    #[serde(default)]
     pub force: bool,
     #[command(flatten)]
     pub plugins: crate::cli::PluginArgs,
@@ -127,38 +128,76 @@ pub struct ProcessFlags {
 
 impl ProcessArgs {
     /// The pipeline's options for these arguments.
-    #[must_use]
-    pub fn to_options(&self) -> Options {
-        self.flags.to_options(&self.input, &self.out)
+    pub fn to_options(&self) -> Result<Options, CliError> {
+        Ok(Options::new(
+            &self.input,
+            &self.out,
+            self.flags.to_process()?,
+        ))
     }
 }
 
 impl ProcessFlags {
-    /// The pipeline's options for these flags, processing `input` into `out`.
-    #[must_use]
-    pub fn to_options(&self, input: &Path, out: &Path) -> Options {
-        Options {
-            input: input.to_path_buf(),
-            out: out.to_path_buf(),
-            white: self.white.clone(),
-            calibration: self.calibration.clone(),
-            light_intensities: self.light_intensities.clone(),
+    /// The core's options for these flags; flags that need each other, or
+    /// exclude each other, are a usage error naming them.
+    pub fn to_process(&self) -> Result<ProcessOptions, CliError> {
+        let sources = [
+            self.white
+                .clone()
+                .map(|folder| CalibrationSource::WhiteSheet {
+                    folder,
+                    falloff: !self.no_falloff,
+                    dome_model: self.dome_model.clone(),
+                }),
+            self.calibration.clone().map(CalibrationSource::File),
+            self.light_intensities
+                .clone()
+                .map(CalibrationSource::Intensities),
+        ];
+        let mut given = sources.into_iter().flatten();
+        let calibration = given.next();
+        if given.next().is_some() {
+            return Err(CliError::usage(
+                "--white, --calibration and --light-intensities each give the light calibration; use only one",
+            ));
+        }
+        let ptm =
+            match (
+                self.ptm,
+                self.ptm_format,
+                self.ptm_jpeg,
+                self.ptm_references,
+            ) {
+                (_, _, None, true) => return Err(CliError::usage(
+                    "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
+                )),
+                (false, _, Some(_), _) | (_, PtmFormat::Rgb, Some(_), _) => {
+                    return Err(CliError::usage(
+                        "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
+                    ))
+                }
+                (false, _, None, false) => None,
+                (true, _, Some(quality), references) => Some(PtmRequest::JpegLrgb {
+                    quality,
+                    references,
+                }),
+                (true, PtmFormat::Lrgb, None, false) => Some(PtmRequest::Lrgb),
+                (true, PtmFormat::Rgb, None, false) => Some(PtmRequest::Rgb),
+            };
+        Ok(ProcessOptions {
+            calibration,
             mask: self.mask.clone(),
-            solver: self.solver.clone(),
-            dome_model: self.dome_model.clone(),
-            no_falloff: self.no_falloff,
+            solver: self.solver.clone().map(Solver::from).unwrap_or_default(),
             precise: self.precise,
-            ptm: self.ptm,
-            ptm_format: self.ptm_format,
-            ptm_jpeg: self.ptm_jpeg,
-            ptm_references: self.ptm_references,
+            ptm,
             rti: self.rti,
             depth: self.depth,
-            depth_solver: self.depth_solver.clone(),
+            depth_solver: self.depth_solver,
+            mesh: self.mesh.then_some(MeshRequest {
+                obj: self.obj,
+                step: self.mesh_step,
+            }),
             mm_per_pixel: self.mm_per_pixel,
-            mesh: self.mesh,
-            obj: self.obj,
-            mesh_step: self.mesh_step,
             memory_limit_bytes: self.memory_limit,
             scratch_dir: self.scratch_dir.clone(),
             scratch_limit_bytes: self.scratch_limit,
@@ -166,17 +205,15 @@ impl ProcessFlags {
             dome_geometry: self.dome_geometry.clone(),
             raw_half: self.raw_half,
             plugins: self.plugins.dirs(),
-            progress: None,
-            batch: None,
             force: self.force,
-        }
+        })
     }
 }
 
 /// Runs `process` with these flags.
 pub fn run(args: &ProcessArgs) -> Result<Outcome, CliError> {
     let bar = std::sync::Arc::new(crate::term::Bar::new(args.flags.quiet));
-    let mut opts = args.to_options();
+    let mut opts = args.to_options()?;
     opts.progress = Some(bar.clone());
     let outcome = pipeline::run(&opts);
     bar.finish();
@@ -188,19 +225,12 @@ fn parse_transfer(s: &str) -> Result<wedgelight_processing::transfer::TransferRe
         .map_err(|e: wedgelight_processing::transfer::TransferError| e.to_string())
 }
 
-/// `--input-transfer` in a plan as the text the flag takes (`gamma:2.2`).
-mod transfer_text {
-    use serde::{Deserialize, Deserializer, Serializer};
-    use wedgelight_processing::transfer::TransferRequest;
-
-    #[allow(clippy::trivially_copy_pass_by_ref)] // serde's `with` passes a reference
-    pub fn serialize<S: Serializer>(t: &TransferRequest, s: S) -> Result<S::Ok, S::Error> {
-        s.collect_str(t)
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<TransferRequest, D::Error> {
-        let text = String::deserialize(d)?;
-        super::parse_transfer(&text).map_err(serde::de::Error::custom)
+fn parse_depth_solver(s: &str) -> Result<DepthSolver, String> {
+    match s {
+        "auto" => Ok(DepthSolver::Auto),
+        "poisson" => Ok(DepthSolver::Poisson),
+        "masked" => Ok(DepthSolver::Masked),
+        _ => Err(format!("{s:?} is not auto, poisson or masked")),
     }
 }
 

@@ -12,7 +12,7 @@ use wedgelight_processing::{Progress, Vec3};
 
 use super::input::{check_same_lights, resolve_lp, CaptureInput};
 use super::report::ExcludedLed;
-use super::Options;
+use super::{CalibrationSource, Options};
 use crate::Error;
 
 /// What calibration gave the rest of the pipeline.
@@ -40,22 +40,25 @@ pub(crate) fn run(
     let mut excluded = Vec::new();
     let mut kept = None;
     let dome = DomeIdentity {
-        model: opts
-            .dome_model
-            .clone()
-            .unwrap_or_else(|| "unknown".to_owned()),
+        model: match &opts.process.calibration {
+            Some(CalibrationSource::WhiteSheet {
+                dome_model: Some(m),
+                ..
+            }) => m.clone(),
+            _ => "unknown".to_owned(),
+        },
         firmware: String::new(),
         led_count: directions.len(),
     };
     let mut white_transfer = None;
-    let calibration: Option<LightCalibration> = if let Some(white) = &opts.white {
+    let calibration: Option<LightCalibration> = if let Some(white) = opts.process.white() {
         let (cal, summary) = white_sheet(opts, white, &directions, dome, near, warnings, progress)?;
         white_transfer = Some(summary);
         Some(cal)
     } else if let Some(path) = opts
-        .calibration
-        .as_ref()
-        .or(capture.and_then(|c| c.calibration.as_ref()))
+        .process
+        .calibration_file()
+        .or(capture.and_then(|c| c.calibration.as_deref()))
     {
         let cal = LightCalibration::load(path)?;
         match capture {
@@ -96,7 +99,7 @@ pub(crate) fn run(
                 cal.subset(&picked)
             }
         }
-    } else if let Some(path) = &opts.light_intensities {
+    } else if let Some(path) = opts.process.light_intensities() {
         let rgb = calibration::read_intensities(path, directions.len())?;
         Some(LightCalibration::from_intensities(
             &rgb,
@@ -132,27 +135,31 @@ fn white_sheet(
     let white_lights = LightFile::read(&white_lp)?;
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
     // The sheet is linearised as the frames are: by its own tags, or as forced.
-    let forced_by = format!("--input-transfer {}", opts.input_transfer);
+    let forced_by = format!("--input-transfer {}", opts.process.input_transfer);
     // The sheet's images are decoded one at a time, each within the budget,
     // their headers checked first as the frames' are.
     let limits = wedgelight_processing::stack::DecodeLimits::new(
-        opts.memory_limit_bytes
+        opts.process
+            .memory_limit_bytes
             .unwrap_or_else(super::default_memory_limit),
     );
     wedgelight_processing::stack::check_headers(&white_lights.images(), &limits)?;
     let mut survey = transfer::survey(
         &white_lights.images(),
-        opts.input_transfer,
+        opts.process.input_transfer,
         &forced_by,
         "the white sheet's images",
     )?;
     warnings.extend(survey.warnings.iter().cloned());
     survey.decoding = survey
         .decoding
-        .with_raw_half(opts.raw_half)
+        .with_raw_half(opts.process.raw_half)
         .with_limits(limits);
     let options = WhiteSheetOptions {
-        falloff: !opts.no_falloff,
+        falloff: !matches!(
+            opts.process.calibration,
+            Some(CalibrationSource::WhiteSheet { falloff: false, .. })
+        ),
         near,
         ..WhiteSheetOptions::default()
     };

@@ -52,25 +52,31 @@ impl DecodeRequest<'_> {
         let (opts, lp_path) = (self.opts, &self.input.lp_path);
         let paths = self.input.lights.images();
         let first = paths.first().ok_or(StackError::Empty)?;
-        let limit_bytes = opts.memory_limit_bytes.unwrap_or_else(default_memory_limit);
+        let limit_bytes = opts
+            .process
+            .memory_limit_bytes
+            .unwrap_or_else(default_memory_limit);
         // No single frame may need more than the whole budget to decode;
         // every header is checked (plausible, within it, the first one's
         // size) before a pixel is allocated.
         let limits = stack::DecodeLimits::new(limit_bytes);
         stack::check_headers(&paths, &limits)?;
-        let (request, forced_by) =
-            input::frames_transfer(opts.input_transfer, self.input.capture.as_ref(), lp_path)?;
+        let (request, forced_by) = input::frames_transfer(
+            opts.process.input_transfer,
+            self.input.capture.as_ref(),
+            lp_path,
+        )?;
         let mut survey = transfer::survey(&paths, request, &forced_by, "the frames")?;
         survey.decoding = survey
             .decoding
-            .with_raw_half(opts.raw_half)
+            .with_raw_half(opts.process.raw_half)
             .with_limits(limits);
         warnings.extend(survey.warnings.iter().cloned());
         // The frames as stored, and for demosaiced RAW frames the filter
         // pattern, each pixel's normal then coming from its own photosite (one
         // decode of the first RAW frame gives both).
         let (source_info, cfa) = if wedgelight_processing::raw::is_raw(first) {
-            wedgelight_processing::raw::probe_limited(first, opts.raw_half, &limits)?
+            wedgelight_processing::raw::probe_limited(first, opts.process.raw_half, &limits)?
         } else {
             (stack::probe_limited(first, &limits)?, None)
         };
@@ -97,7 +103,13 @@ impl DecodeRequest<'_> {
                 directions.len()
             )));
         }
-        if opts.ptm && opts.ptm_jpeg.is_some() && !info.width.is_multiple_of(8) {
+        if opts
+            .process
+            .ptm
+            .and_then(PtmRequest::jpeg_quality)
+            .is_some()
+            && !info.width.is_multiple_of(8)
+        {
             return Err(Error::options(format!(
                 "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
                 info.width
@@ -124,6 +136,7 @@ impl DecodeRequest<'_> {
                 // A band store over the scratch limit, or without room: PNG
                 // frames are read a band at a time instead (or refused).
                 let scratch_limit = opts
+                    .process
                     .scratch_limit_bytes
                     .unwrap_or(stream::DEFAULT_SCRATCH_LIMIT_BYTES);
                 let streamed = stream::choose(

@@ -35,15 +35,17 @@ pub(crate) fn run(
     mm: Option<f64>,
     lp_name: &str,
 ) -> Result<Option<Surface>, Error> {
-    if !(opts.depth || opts.mesh) {
+    if !opts.process.integrates() {
         return Ok(None);
     }
     let t_depth = std::time::Instant::now();
     let (w, h) = (result.width, result.height);
     let defined = result.defined_mask();
-    let solver = match (opts.depth_solver.as_str(), mask) {
-        ("poisson", _) | ("auto" | "", None) => "poisson",
-        _ => "masked",
+    // `auto` is masked when a mask was given (`DepthSolver::is_masked`).
+    let solver = if opts.process.depth_solver.is_masked(mask.is_some()) {
+        "masked"
+    } else {
+        "poisson"
     };
     let mut z = match solver {
         "poisson" => wedgelight_processing::depth::integrate_poisson(&result.normals, w, h),
@@ -78,8 +80,8 @@ pub(crate) fn run(
             [r[0].min(v), r[1].max(v)]
         });
     let unit = if mm.is_some() { "mm" } else { "pixels" };
-    let step = mesh_step(opts.mesh_step, w, h);
-    let mesh = opts.mesh.then(|| {
+    let step = mesh_step(opts.process.mesh.and_then(|m| m.step), w, h);
+    let mesh = opts.process.mesh.is_some().then(|| {
         wedgelight_processing::mesh::from_depth(
             &z,
             result.maps(),

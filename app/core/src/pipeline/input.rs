@@ -209,24 +209,28 @@ pub(crate) fn files_read(
     if let Some(c) = capture.and_then(|c| c.calibration.as_deref()) {
         files.push(file(c, "the capture's calibration"));
     }
-    let flags = [
-        (&opts.mask, "--mask"),
-        (&opts.calibration, "--calibration"),
-        (&opts.light_intensities, "--light-intensities"),
-        (&opts.dome_geometry, "--dome-geometry"),
+    let named = [
+        (opts.process.mask.as_deref(), "its mask"),
+        (opts.process.calibration_file(), "its calibration file"),
+        (opts.process.light_intensities(), "its light intensities"),
+        (opts.process.dome_geometry.as_deref(), "its dome geometry"),
     ];
     files.extend(
-        flags
+        named
             .iter()
-            .filter_map(|(p, what)| p.as_deref().map(|p| file(p, what))),
+            .filter_map(|(p, what)| p.map(|p| file(p, what))),
     );
-    if let Some(white) = &opts.white {
+    if let Some(white) = opts.process.white() {
         // Unreadable ones are named by the calibration stage.
         if let Ok(lp) = resolve_lp(white, "white-sheet folder") {
             if let Ok(w) = LightFile::read(&lp) {
-                files.extend(w.images().iter().map(|p| file(p, "a frame of --white")));
+                files.extend(
+                    w.images()
+                        .iter()
+                        .map(|p| file(p, "a frame of its white sheet")),
+                );
             }
-            files.push(file(&lp, "the light file of --white"));
+            files.push(file(&lp, "the light file of its white sheet"));
         }
     }
     files

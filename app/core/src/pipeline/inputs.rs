@@ -28,7 +28,7 @@ impl Inputs {
             Error::from(e)
         })?;
         let model = near::light_model(
-            opts.dome_geometry.as_deref(),
+            opts.process.dome_geometry.as_deref(),
             &lights.directions(),
             &lp_path,
             capture.as_ref(),
@@ -89,7 +89,7 @@ pub(super) fn calibrate_lights(
     let near = near::reconcile(
         near,
         calibrated.calibration.as_ref(),
-        opts.dome_geometry.is_some(),
+        opts.process.dome_geometry.is_some(),
         warnings,
     );
     Ok(Lit {

@@ -16,6 +16,7 @@ mod finished;
 mod input;
 mod inputs;
 pub mod near;
+pub mod options;
 mod plugins;
 pub mod report;
 mod settle;
@@ -37,10 +38,13 @@ use wedgelight_processing::ps::{self, PsOptions, PsResult, SolverId};
 use wedgelight_processing::ptm::PtmFormat;
 use wedgelight_processing::raw::CfaPattern;
 use wedgelight_processing::stack::{self, StackError};
-use wedgelight_processing::transfer::{self, DisplayEncoder, TransferRequest, TransferSummary};
+use wedgelight_processing::transfer::{self, DisplayEncoder, TransferSummary};
 use wedgelight_processing::{Progress, Vec3};
 
 pub use input::resolve_lp;
+pub use options::{
+    CalibrationSource, DepthSolver, MeshRequest, ProcessOptions, PtmRequest, Solver,
+};
 pub use report::{compare_normals, peak_memory_bytes, Report};
 use report::{CalibrationSummary, InputTransfer, LightModel, MemorySummary, Timings};
 
@@ -91,49 +95,26 @@ pub struct Options {
     /// A capture folder (its manifest.json), a .lp light file, or a folder holding exactly one.
     pub input: PathBuf,
     pub out: PathBuf,
-    pub white: Option<PathBuf>,
-    pub calibration: Option<PathBuf>,
-    pub light_intensities: Option<PathBuf>,
-    pub mask: Option<PathBuf>,
-    pub solver: Option<String>,
-    pub dome_model: Option<String>,
-    pub no_falloff: bool,
-    pub precise: bool,
-    pub ptm: bool,
-    pub ptm_format: PtmFormat,
-    pub ptm_jpeg: Option<u8>,
-    /// `--ptm-references`: the JPEG PTM in HP's full form, with reference planes.
-    pub ptm_references: bool,
-    pub rti: bool,
-    pub depth: bool,
-    /// `auto`, `poisson` or `masked`.
-    pub depth_solver: String,
-    pub mm_per_pixel: Option<f64>,
-    pub mesh: bool,
-    pub obj: bool,
-    /// One mesh vertex every N pixels; `None` picks 1, or more above [`MESH_VERTEX_BUDGET`].
-    pub mesh_step: Option<u32>,
-    /// The most memory to plan for; `None`: [`default_memory_limit`].
-    pub memory_limit_bytes: Option<u64>,
-    /// Where the band store goes; `None`: the output folder.
-    pub scratch_dir: Option<PathBuf>,
-    /// `--scratch-limit`: a band store larger than this is avoided by reading
-    /// PNG frames a band at a time; `None`: [`stream::DEFAULT_SCRATCH_LIMIT_BYTES`].
-    pub scratch_limit_bytes: Option<u64>,
-    /// `--input-transfer`: how samples relate to light (frames and white sheet).
-    pub input_transfer: TransferRequest,
-    /// `--dome-geometry`: a `.dome` file placing the LEDs (near lights).
-    pub dome_geometry: Option<PathBuf>,
-    /// `--raw-half`: camera RAW frames binned 2x2 instead of demosaiced.
-    pub raw_half: bool,
-    pub plugins: crate::plugins::PluginDirs,
+    /// What the run is asked to do.
+    pub process: ProcessOptions,
     /// Where progress goes; `None`: nowhere.
     pub progress: Option<Arc<dyn ProgressSink>>,
     /// From `wedgelight batch`: recorded in `report.json`.
     pub batch: Option<report::BatchStamp>,
-    /// `--force`: files in the output folder of an output's name that
-    /// Wedgelight did not write are replaced (never an input).
-    pub force: bool,
+}
+
+impl Options {
+    /// A run of `process` from `input` into `out`, reporting to no one.
+    #[must_use]
+    pub fn new(input: &Path, out: &Path, process: ProcessOptions) -> Self {
+        Self {
+            input: input.to_path_buf(),
+            out: out.to_path_buf(),
+            process,
+            progress: None,
+            batch: None,
+        }
+    }
 }
 
 impl std::fmt::Debug for Options {
@@ -141,8 +122,7 @@ impl std::fmt::Debug for Options {
         f.debug_struct("Options")
             .field("input", &self.input)
             .field("out", &self.out)
-            .field("solver", &self.solver)
-            .field("memory_limit_bytes", &self.memory_limit_bytes)
+            .field("process", &self.process)
             .finish_non_exhaustive()
     }
 }
@@ -169,21 +149,20 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
     // normals, albedo (f32 x 3 each), inliers, residual, defined mask, and
     // the 16-bit normals PNG and EXR buffers while writing.
     let mut b = 12 + 12 + 2 + 4 + 1 + 6 + 12;
-    if opts.ptm {
-        b += match opts.ptm_format {
+    if let Some(ptm) = opts.process.ptm {
+        b += match ptm.format() {
             PtmFormat::Lrgb => 9 * 4 + 9 + 12,
             PtmFormat::Rgb => 18 * 4 + 18 + 12,
         };
     }
-    if opts.rti {
+    if opts.process.rti {
         b += 27 * 4 + 27;
     }
-    if opts.depth || opts.mesh {
+    if opts.process.integrates() {
         // Measured at 24 MP (`bench --depth`): the Poisson solver's work
         // arrays take about 28 bytes a pixel, the masked solver's graph and
         // conjugate-gradient vectors about 97.
-        let masked = opts.depth_solver == "masked"
-            || (opts.depth_solver != "poisson" && opts.mask.is_some());
+        let masked = opts.process.masked_depth();
         b += if masked { 100 } else { 32 };
     }
     b
@@ -216,11 +195,9 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         heights_mm: given_heights,
     } = start;
     let t_start = Instant::now();
-    check_ptm_flags(opts)?;
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
-    let host = opts.plugins.host();
+    let host = opts.process.plugins.host();
     let plugins = Plugins::find(opts, &host)?;
-    check_calibration_flags(opts)?;
     let check = if preloaded.is_some() {
         input::FrameCheck::SizesOnly
     } else {
@@ -231,7 +208,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
     let guard = crate::outputs::Guard {
         names: write::planned_names(opts),
         inputs: input::files_read(opts, &input.lp_path, &input.lights, input.capture.as_ref()),
-        force: opts.force,
+        force: opts.process.force,
     };
     let mut staged = Staged::new(&opts.out, guard)?;
     let scratch_dir = scratch_folder(opts)?;
@@ -269,6 +246,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
     timings.decode_s = t_decode.elapsed().as_secs_f64();
     decoded.check_calibration_size(lit.calibration.as_ref(), &mut warnings);
     let mask = opts
+        .process
         .mask
         .as_ref()
         .map(|path| maps::read_mask(path, decoded.info.width, decoded.info.height))
@@ -330,6 +308,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
 
     // Depth and mesh, from the float normals.
     let mm = opts
+        .process
         .mm_per_pixel
         .or(input.capture.as_ref().and_then(|c| c.mm_per_pixel));
     let surface = depth::run(opts, &result, mask.as_deref(), mm, &lp_name)?;
@@ -384,8 +363,12 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
 /// The scratch folder for a band store (created when it is given); a killed
 /// earlier run's band store left there is removed.
 fn scratch_folder(opts: &Options) -> Result<std::path::PathBuf, Error> {
-    let scratch_dir = opts.scratch_dir.clone().unwrap_or_else(|| opts.out.clone());
-    if opts.scratch_dir.is_some() {
+    let scratch_dir = opts
+        .process
+        .scratch_dir
+        .clone()
+        .unwrap_or_else(|| opts.out.clone());
+    if opts.process.scratch_dir.is_some() {
         std::fs::create_dir_all(&scratch_dir).map_err(|e| {
             Error::new(format!(
                 "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
@@ -423,33 +406,4 @@ fn encode_fits(
         .map(|_| fits.ptm_fit_s + t_ptm.elapsed().as_secs_f64());
     let rti = fits.hsh.as_ref().map(wedgelight_processing::hsh::encode);
     Ok((ptm, rti))
-}
-
-/// The PTM flags that need each other.
-fn check_ptm_flags(opts: &Options) -> Result<(), Error> {
-    if opts.ptm_jpeg.is_some() && (!opts.ptm || opts.ptm_format == PtmFormat::Rgb) {
-        return Err(Error::options(
-            "--ptm-jpeg writes a JPEG_LRGB PTM: it needs --ptm and the lrgb format",
-        ));
-    }
-    if opts.ptm_references && opts.ptm_jpeg.is_none() {
-        return Err(Error::options(
-            "--ptm-references lays out a JPEG_LRGB PTM: it needs --ptm and --ptm-jpeg Q",
-        ));
-    }
-    Ok(())
-}
-
-/// At most one source of the light calibration.
-fn check_calibration_flags(opts: &Options) -> Result<(), Error> {
-    let given = [&opts.white, &opts.calibration, &opts.light_intensities]
-        .iter()
-        .filter(|o| o.is_some())
-        .count();
-    if given > 1 {
-        return Err(Error::options(
-            "--white, --calibration and --light-intensities each give the light calibration; use only one",
-        ));
-    }
-    Ok(())
 }

@@ -17,10 +17,7 @@ impl<'h> Plugins<'h> {
     /// Looks up the solver (refusing an id neither a plugin nor built in)
     /// and the PTM and HSH fitters.
     pub(super) fn find(opts: &Options, host: &'h PluginHost) -> Result<Self, Error> {
-        let solver_id = opts
-            .solver
-            .clone()
-            .unwrap_or_else(|| SolverId::Robust.id().to_owned());
+        let solver_id = opts.process.solver.id().to_owned();
         let solver = host.find(Kind::Solver, &solver_id);
         let builtin = SolverId::from_id(&solver_id);
         if solver.is_none() && builtin.is_none() {
@@ -40,7 +37,7 @@ impl<'h> Plugins<'h> {
             solver: self.builtin,
             ..PsOptions::default()
         };
-        if opts.precise {
+        if opts.process.precise {
             options.robust.convergence_rad = ps::RobustOptions::PRECISE_CONVERGENCE_RAD;
         }
         options
@@ -80,19 +77,19 @@ impl<'h> Plugins<'h> {
     where
         'h: 'a,
     {
-        if opts.ptm && self.ptm.is_none() {
+        if opts.process.ptm.is_some() && self.ptm.is_none() {
             warnings.push(
                 "the PTM fitter plugin was not found; the built-in fitter was used".to_owned(),
             );
         }
-        if opts.rti && self.hsh.is_none() {
+        if opts.process.rti && self.hsh.is_none() {
             warnings.push(
                 "the HSH fitter plugin was not found; the built-in fitter was used".to_owned(),
             );
         }
         solve::FitRequest {
-            ptm: opts.ptm.then_some((opts.ptm_format, self.ptm)),
-            hsh: opts.rti.then_some(self.hsh),
+            ptm: opts.process.ptm.map(|p| (p.format(), self.ptm)),
+            hsh: opts.process.rti.then_some(self.hsh),
             display,
         }
     }

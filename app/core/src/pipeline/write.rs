@@ -5,11 +5,11 @@ use wedgelight_plugin_api::LoadedPlugin;
 use wedgelight_processing::calibration::LightCalibration;
 use wedgelight_processing::maps;
 use wedgelight_processing::ps::PsResult;
-use wedgelight_processing::ptm::{PtmFit, PtmFormat};
+use wedgelight_processing::ptm::PtmFit;
 
 use super::depth::Surface;
 use super::report::{compare_normals, PtmSummary};
-use super::Options;
+use super::{Options, PtmRequest};
 use crate::outputs::Staged;
 use crate::Error;
 
@@ -27,8 +27,8 @@ pub(crate) fn encode_ptm(
     fit_s: f64,
 ) -> Result<EncodedPtm, Error> {
     let layout = wedgelight_processing::ptm_file::EncodeOptions {
-        jpeg_quality: opts.ptm_jpeg,
-        references: opts.ptm_references,
+        jpeg_quality: opts.process.ptm.and_then(PtmRequest::jpeg_quality),
+        references: opts.process.ptm.is_some_and(PtmRequest::references),
     };
     let bytes = wedgelight_processing::ptm_file::encode_with(fit, &layout)
         .map_err(|m| Error::new(format!("tablet.ptm cannot be written: {m}")))?;
@@ -36,10 +36,10 @@ pub(crate) fn encode_ptm(
     let (mean, median, n) = compare_normals(&normals, &result.normals);
     let summary = PtmSummary {
         file: "tablet.ptm".into(),
-        format: match (opts.ptm_format, opts.ptm_jpeg) {
-            (_, Some(_)) => "PTM_FORMAT_JPEG_LRGB",
-            (PtmFormat::Lrgb, None) => "PTM_FORMAT_LRGB",
-            (PtmFormat::Rgb, None) => "PTM_FORMAT_RGB",
+        format: match opts.process.ptm {
+            Some(PtmRequest::JpegLrgb { .. }) => "PTM_FORMAT_JPEG_LRGB",
+            Some(PtmRequest::Rgb) => "PTM_FORMAT_RGB",
+            Some(PtmRequest::Lrgb) | None => "PTM_FORMAT_LRGB",
         }
         .into(),
         fitter_plugin: plugin.map(|p| p.path.display().to_string()),
@@ -72,13 +72,13 @@ pub(crate) fn planned_names(opts: &Options) -> Vec<String> {
         "mask.png",
     ];
     let wanted = [
-        (opts.white.is_some(), "calibration.json"),
-        (opts.depth, "depth.exr"),
-        (opts.mesh, "mesh.ply"),
-        (opts.mesh && opts.obj, "mesh.obj"),
-        (opts.rti, "tablet.rti"),
-        (opts.ptm, "tablet.ptm"),
-        (opts.ptm, "normals_ptm.exr"),
+        (opts.process.white().is_some(), "calibration.json"),
+        (opts.process.depth, "depth.exr"),
+        (opts.process.mesh.is_some(), "mesh.ply"),
+        (opts.process.mesh.is_some_and(|m| m.obj), "mesh.obj"),
+        (opts.process.rti, "tablet.rti"),
+        (opts.process.ptm.is_some(), "tablet.ptm"),
+        (opts.process.ptm.is_some(), "normals_ptm.exr"),
     ];
     names.extend(wanted.iter().filter(|(w, _)| *w).map(|(_, n)| *n));
     names.push(crate::outputs::REPORT_NAME);
@@ -120,12 +120,12 @@ pub(crate) fn stage_all(
         "albedo.png",
         "mask.png",
     ]);
-    if let (Some(cal), true) = (calibration, opts.white.is_some()) {
+    if let (Some(cal), true) = (calibration, opts.process.white().is_some()) {
         staged.stage_text("calibration.json", &cal.to_json())?;
         names.push("calibration.json");
     }
     if let Some(s) = surface {
-        if opts.depth {
+        if opts.process.depth {
             staged.stage("depth.exr", |p| maps::write_exr_grey(p, w, h, &s.heights))?;
             names.push("depth.exr");
         }
@@ -136,7 +136,7 @@ pub(crate) fn stage_all(
                 std::io::Write::flush(&mut f)
             })?;
             names.push("mesh.ply");
-            if opts.obj {
+            if opts.process.mesh.is_some_and(|m| m.obj) {
                 staged.stage("mesh.obj", |p| {
                     let mut f = std::io::BufWriter::new(std::fs::File::create(p)?);
                     m.write_obj(&mut f)?;
