@@ -269,7 +269,7 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
         }
         Some(Command::Fatcross(args)) => fatcross::run(&args).map(|_| ()),
         Some(Command::Publish(args)) => publish::run(&args).map(|_| ()),
-        Some(Command::Batch(args)) => crate::batch::run(&args),
+        Some(Command::Batch(args)) => batch::run(&args),
         Some(Command::Serve(args)) => serve::run(&args),
         Some(Command::Process(args)) => {
             let outcome = process::run(&args)?;

@@ -4,7 +4,6 @@
 //! exactly what the CLI uses. Errors a user can cause end in one plain
 //! sentence on stderr and a non-zero status; never a panic or a backtrace.
 
-pub mod batch;
 pub mod cli;
 pub mod commands;
 pub mod error;

@@ -64,4 +64,8 @@ impl wedgelight_core::pipeline::ProgressSink for Bar {
     fn solved(&self) {
         self.finish();
     }
+
+    fn note(&self, line: &str) {
+        self.println(line);
+    }
 }

@@ -1,9 +1,10 @@
 //! `wedgelight batch ROOT... --out RESULTS`: reprocesses an archive, locally
-//! or as a Slurm job array. Parses the flags; the work is [`crate::batch`].
+//! or as a Slurm job array. Parses the flags; the work is [`wedgelight_batch`].
 
 use std::path::PathBuf;
 
 use super::process::ProcessFlags;
+use crate::CliError;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BatchArgs {
@@ -64,4 +65,37 @@ pub struct BatchArgs {
     /// Print where the batch in RESULTS stands.
     #[arg(long, value_name = "RESULTS", conflicts_with_all = ["roots", "out"])]
     pub status: Option<PathBuf>,
+}
+
+impl BatchArgs {
+    /// The batch these flags ask for, its progress on the terminal's bar.
+    pub fn request(&self) -> Result<wedgelight_batch::BatchArgs, CliError> {
+        Ok(wedgelight_batch::BatchArgs {
+            roots: self.roots.clone(),
+            out: self.out.clone(),
+            process: self.process.to_process()?,
+            jobs: self.jobs,
+            threads: self.threads,
+            slurm: self.slurm,
+            slurm_args: self.slurm_args.clone(),
+            slurm_parallel: self.slurm_parallel,
+            units_per_task: self.units_per_task,
+            wait: self.wait,
+            redo: self.redo,
+            dry_run: self.dry_run,
+            publish: self.publish,
+            plan: self.plan.clone(),
+            task: self.task,
+            run_id: self.run_id.clone(),
+            status: self.status.clone(),
+            progress: Some(std::sync::Arc::new(crate::term::Bar::new(
+                self.process.quiet,
+            ))),
+        })
+    }
+}
+
+/// Runs `wedgelight batch` as its flags ask.
+pub fn run(args: &BatchArgs) -> Result<(), CliError> {
+    Ok(wedgelight_batch::run(&args.request()?)?)
 }

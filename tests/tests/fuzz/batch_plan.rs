@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
-use wedgelight::batch::plan::Plan;
-use wedgelight::batch::slurm::{early_logs, not_run_note, Job};
+use wedgelight_batch::plan::Plan;
+use wedgelight_batch::slurm::{early_logs, not_run_note, Job};
 
 pub fn target(data: &[u8]) {
     let Ok(plan) = Plan::parse(data, Path::new("results/batch.json")) else {

@@ -1,7 +1,7 @@
 //! A batch's record file (`batch-state/RUN/task-N.jsonl`): JSON lines,
 //! of which a torn or foreign one costs that line alone.
 
-use wedgelight::batch::state::parse_records;
+use wedgelight_batch::state::parse_records;
 
 pub fn target(data: &[u8]) {
     let lines = data.split(|&b| b == b'\n').count();

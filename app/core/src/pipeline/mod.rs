@@ -64,9 +64,14 @@ pub trait ProgressSink: Send + Sync {
     /// `done` of `total` steps of the named stage (`decode`, `solve`, ...).
     fn update(&self, stage: &str, done: usize, total: usize);
 
-    /// The long part (decode and solve) is over; the outputs are written
-    /// next, and report nothing more.
+    /// The long part (decode and solve, or a batch's units) is over; what
+    /// follows (the outputs written, a summary) reports nothing more.
     fn solved(&self) {}
+
+    /// A line to show beside the progress (a failed unit of a batch).
+    fn note(&self, line: &str) {
+        let _ = line;
+    }
 }
 
 impl<F: Fn(&str, usize, usize) + Send + Sync> ProgressSink for F {

@@ -6,27 +6,27 @@ use std::path::Path;
 use super::plan::Plan;
 use super::slurm;
 use super::state::Summary;
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// Held by the batch that plans and runs in a results folder.
 pub const LOCK_NAME: &str = "batch.lock";
 
 /// Takes `RESULTS/batch.lock`, or says that another batch holds it.
-pub fn lock(results: &Path) -> Result<std::fs::File, CliError> {
+pub fn lock(results: &Path) -> Result<std::fs::File, Error> {
     let path = results.join(LOCK_NAME);
     let file = std::fs::File::options()
         .create(true)
         .truncate(false)
         .write(true)
         .open(&path)
-        .map_err(|e| CliError::new(format!("{} cannot be opened: {e}", path.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be opened: {e}", path.display())))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
-        Err(std::fs::TryLockError::WouldBlock) => Err(CliError::new(format!(
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::new(format!(
             "another `wedgelight batch` is planning or running in {}; wait for it to end",
             results.display()
         ))),
-        Err(std::fs::TryLockError::Error(e)) => Err(CliError::new(format!(
+        Err(std::fs::TryLockError::Error(e)) => Err(Error::new(format!(
             "{} cannot be locked: {e}",
             path.display()
         ))),
@@ -35,13 +35,13 @@ pub fn lock(results: &Path) -> Result<std::fs::File, CliError> {
 
 /// A new plan must not change the slices of an array still in the queue,
 /// nor clear its records: refused unless the last job is known to be gone.
-pub fn refuse_if_array_runs(results: &Path) -> Result<(), CliError> {
+pub fn refuse_if_array_runs(results: &Path) -> Result<(), Error> {
     let Some(job) = slurm::Job::read(results) else {
         return Ok(());
     };
     let record = results.join(slurm::JOB_NAME);
     let busy = |what: String| {
-        CliError::new(format!(
+        Error::new(format!(
             "{what}; wait for it (`wedgelight batch --status {}`) or cancel it (scancel {}), and delete {} if it is gone",
             slurm::shell_quote(&results.display().to_string()),
             job.job_ids().join(" "),
@@ -76,7 +76,7 @@ fn running_here(results: &Path) -> bool {
 
 /// `batch --status RESULTS`: the summary of the last batch, and where its
 /// Slurm jobs stand.
-pub fn print(results: &Path) -> Result<(), CliError> {
+pub fn print(results: &Path) -> Result<(), Error> {
     let plan = Plan::read(&Plan::path(results))?;
     let job = slurm::Job::read(&plan.results).filter(|j| j.run_id == plan.run_id);
     let running = running_here(&plan.results);
@@ -140,11 +140,7 @@ pub const LOCAL_NOT_RUN: &str = "the batch stopped before them; run it again to 
 /// unrecorded, its tasks' logs; and the web editions' outcome); an error
 /// when a unit failed, or did not run and nothing more will (`not_run`),
 /// or a web edition could not be published.
-pub fn report(
-    plan: &Plan,
-    not_run: Option<&str>,
-    job: Option<&slurm::Job>,
-) -> Result<(), CliError> {
+pub fn report(plan: &Plan, not_run: Option<&str>, job: Option<&slurm::Job>) -> Result<(), Error> {
     let summary = Summary::of(plan);
     print!("{}", summary.text(&plan.results, not_run));
     if let (Some(j), Some(_)) = (job, not_run) {
@@ -156,7 +152,7 @@ pub fn report(
             if outcome.failed.is_empty() {
                 Ok(())
             } else {
-                Err(CliError::new(format!(
+                Err(Error::new(format!(
                     "{} web editions of the batch in {} could not be published",
                     outcome.failed.len(),
                     plan.results.display()

@@ -21,17 +21,95 @@ mod task;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::commands::batch::BatchArgs;
-use crate::term::Bar;
-use crate::CliError;
+use std::sync::Arc;
+
 use plan::Plan;
 use state::{Outcome, Summary};
+use wedgelight_core::pipeline::{ProcessOptions, ProgressSink};
+use wedgelight_core::Error;
+
+/// A batch as the CLI's `batch` flags ask for it.
+#[derive(Clone, Default)]
+pub struct BatchArgs {
+    /// Folders searched for capture folders and `.lp` light files.
+    pub roots: Vec<PathBuf>,
+    /// The results folder (and the plan's).
+    pub out: Option<PathBuf>,
+    /// What every unit is processed with.
+    pub process: ProcessOptions,
+    /// Units processed at once here.
+    pub jobs: u32,
+    /// Cores per unit; `None`: the cores divided by `jobs` (4 per task on Slurm).
+    pub threads: Option<u32>,
+    /// Submit the units as a Slurm job array instead of running them here.
+    pub slurm: bool,
+    /// Options passed to sbatch.
+    pub slurm_args: Vec<String>,
+    /// Array tasks running at once at most.
+    pub slurm_parallel: u32,
+    /// Units per array task; `None`: as few as keep the array within 1000 tasks.
+    pub units_per_task: Option<u32>,
+    /// Wait for the array to end, then print the summary.
+    pub wait: bool,
+    /// Process every unit, even those up to date.
+    pub redo: bool,
+    /// Print the plan and what would be skipped; write and run nothing.
+    pub dry_run: bool,
+    /// Refresh the web edition of each tablet whose units are done.
+    pub publish: bool,
+    /// Run one array task of this plan (what the sbatch script runs).
+    pub plan: Option<PathBuf>,
+    /// With `plan`: the array task's number.
+    pub task: Option<usize>,
+    /// With `plan`: the run the task was submitted for.
+    pub run_id: Option<String>,
+    /// Print where the batch in this results folder stands.
+    pub status: Option<PathBuf>,
+    /// Where the units' progress goes (the CLI's bar), and the lines of
+    /// failures; `None`: the lines go to stderr, the progress nowhere.
+    pub progress: Option<Arc<dyn ProgressSink>>,
+}
+
+impl std::fmt::Debug for BatchArgs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BatchArgs")
+            .field("roots", &self.roots)
+            .field("out", &self.out)
+            .field("plan", &self.plan)
+            .field("status", &self.status)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Progress of units and lines of failures, to the request's sink.
+struct Bar(Option<Arc<dyn ProgressSink>>);
+
+impl Bar {
+    fn update(&self, stage: &str, done: usize, total: usize) {
+        if let Some(sink) = &self.0 {
+            sink.update(stage, done, total);
+        }
+    }
+
+    fn println(&self, line: &str) {
+        match &self.0 {
+            Some(sink) => sink.note(line),
+            None => eprintln!("{line}"),
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(sink) = &self.0 {
+            sink.solved();
+        }
+    }
+}
 
 /// Cores per Slurm task unless `--threads` says otherwise.
 pub const SLURM_DEFAULT_THREADS: usize = 4;
 
 /// Runs `wedgelight batch` as its flags ask.
-pub fn run(args: &BatchArgs) -> Result<(), CliError> {
+pub fn run(args: &BatchArgs) -> Result<(), Error> {
     if let Some(results) = &args.status {
         return status::print(results);
     }
@@ -40,7 +118,7 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         let plan = Plan::read(plan_path)?;
         let read_s = read_started.elapsed().as_secs_f64();
         if let Some(run) = args.run_id.as_deref().filter(|r| *r != plan.run_id) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "batch plan {} is of run {}, not {run}: a newer batch was planned after this job was submitted, so this job does nothing",
                 plan_path.display(),
                 plan.run_id
@@ -49,13 +127,13 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         return match args.task {
             Some(task) => task::run(&plan, task, read_s),
             None if args.publish => publish::refresh(&plan, &mut |line| println!("{line}")),
-            None => Err(CliError::usage(
+            None => Err(Error::options(
                 "--plan needs --task N (or --publish): it runs one array task of a plan",
             )),
         };
     }
     let Some(out) = &args.out else {
-        return Err(CliError::usage("batch needs --out RESULTS"));
+        return Err(Error::options("batch needs --out RESULTS"));
     };
     let started = std::time::Instant::now();
     let results = results_folder(out)?;
@@ -64,7 +142,7 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
         return print_dry_run(&plan, args, started.elapsed().as_secs_f64());
     }
     std::fs::create_dir_all(&results).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "results folder {} cannot be created: {e}",
             results.display()
         ))
@@ -86,16 +164,16 @@ pub fn run(args: &BatchArgs) -> Result<(), CliError> {
     for i in &plan.ignored {
         println!("Ignored {}: {}.", i.path.display(), i.reason);
     }
-    let quiet = args.process.quiet;
+    let bar = Bar(args.progress.clone());
     if args.slurm {
-        return on_slurm(&plan, args, quiet);
+        return on_slurm(&plan, args, &bar);
     }
-    locally(&plan, args.jobs as usize, quiet)
+    locally(&plan, args.jobs as usize, &bar)
 }
 
-fn results_folder(out: &Path) -> Result<PathBuf, CliError> {
+fn results_folder(out: &Path) -> Result<PathBuf, Error> {
     std::path::absolute(out).map_err(|e| {
-        CliError::new(format!(
+        Error::new(format!(
             "results folder {} cannot be found: {e}",
             out.display()
         ))
@@ -103,19 +181,19 @@ fn results_folder(out: &Path) -> Result<PathBuf, CliError> {
 }
 
 /// Finds the units, fingerprints them and writes nothing.
-fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, CliError> {
+fn make_plan(args: &BatchArgs, results: PathBuf) -> Result<Plan, Error> {
     if results.exists() && !results.is_dir() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "results folder {} is a file",
             results.display()
         )));
     }
-    let process = plan::normalised(&args.process.to_process()?)?;
+    let process = plan::normalised(&args.process)?;
     let host = process.plugins.host();
     let options_digest = plan::options_digest(&process, &host);
     let (found, ignored) = discover::find(&args.roots, &results)?;
     if found.is_empty() {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "no capture folder (manifest.json) or .lp light file was found under {}",
             args.roots
                 .iter()
@@ -213,7 +291,7 @@ fn fit_to_slurm(
     threads: usize,
     budget: u64,
     memory_given: bool,
-) -> Result<(usize, u64), CliError> {
+) -> Result<(usize, u64), Error> {
     let sbatch = slurm::sbatch_request(&args.slurm_args);
     let ask = slurm::Ask {
         threads,
@@ -221,17 +299,17 @@ fn fit_to_slurm(
         memory_limit_bytes: budget,
         memory_given,
     };
-    let fitted = slurm::fit(ask, &sbatch, &slurm::offer(&sbatch)).map_err(CliError::new)?;
+    let fitted = slurm::fit(ask, &sbatch, &slurm::offer(&sbatch)).map_err(Error::new)?;
     if let Some(note) = &fitted.note {
         println!("{note}");
     }
     Ok((fitted.threads, fitted.memory_limit_bytes))
 }
 
-fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), CliError> {
+fn print_dry_run(plan: &Plan, args: &BatchArgs, planned_s: f64) -> Result<(), Error> {
     let stdout = std::io::stdout();
     let mut w = std::io::BufWriter::new(stdout.lock());
-    let fail = |e: std::io::Error| CliError::new(format!("the plan cannot be printed: {e}"));
+    let fail = |e: std::io::Error| Error::new(format!("the plan cannot be printed: {e}"));
     for u in &plan.units {
         let verb = if u.todo { "process" } else { "skip   " };
         let problem = u
@@ -313,13 +391,12 @@ impl run::Watch for Progress<'_> {
     }
 }
 
-fn locally(plan: &Plan, jobs: usize, quiet: bool) -> Result<(), CliError> {
+fn locally(plan: &Plan, jobs: usize, bar: &Bar) -> Result<(), Error> {
     let todo = plan.todo();
     let mut writer = state::Writer::open(plan, "local")?;
-    let bar = Bar::new(quiet);
     bar.update("batch", 0, todo.len());
     let progress = Progress {
-        bar: &bar,
+        bar,
         plan,
         total: todo.len(),
         ended: 0.into(),
@@ -332,7 +409,7 @@ fn locally(plan: &Plan, jobs: usize, quiet: bool) -> Result<(), CliError> {
 /// Refreshes the web editions when asked, then prints the summary as
 /// `--status` does; an error when any unit failed (or did not run) or a
 /// tablet could not be published.
-fn finish(plan: &Plan, not_run: Option<&str>, job: Option<&slurm::Job>) -> Result<(), CliError> {
+fn finish(plan: &Plan, not_run: Option<&str>, job: Option<&slurm::Job>) -> Result<(), Error> {
     let published = if plan.publish {
         publish::refresh(plan, &mut |line| println!("{line}"))
     } else {
@@ -342,13 +419,13 @@ fn finish(plan: &Plan, not_run: Option<&str>, job: Option<&slurm::Job>) -> Resul
     published
 }
 
-fn on_slurm(plan: &Plan, args: &BatchArgs, quiet: bool) -> Result<(), CliError> {
+fn on_slurm(plan: &Plan, args: &BatchArgs, bar: &Bar) -> Result<(), Error> {
     if plan.todo().is_empty() {
         println!("Nothing to submit: every unit is up to date.");
         return finish(plan, Some(status::LOCAL_NOT_RUN), None);
     }
     let exe = std::env::current_exe()
-        .map_err(|e| CliError::new(format!("this program's own path cannot be found: {e}")))?;
+        .map_err(|e| Error::new(format!("this program's own path cannot be found: {e}")))?;
     let text = slurm::script(plan, &exe, args.slurm_parallel as usize, &args.slurm_args);
     let mut job = slurm::submit(plan, &text, &args.slurm_args)?;
     let results_arg = slurm::shell_quote(&plan.results.display().to_string());
@@ -368,7 +445,6 @@ fn on_slurm(plan: &Plan, args: &BatchArgs, quiet: bool) -> Result<(), CliError> 
     if !args.wait {
         return Ok(());
     }
-    let bar = Bar::new(quiet);
     let total = plan.todo().len();
     let request = slurm::request_text(plan, &args.slurm_args);
     let waited = slurm::wait(

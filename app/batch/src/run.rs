@@ -14,9 +14,9 @@ use wedgelight_processing::capture::sha256_hex;
 use super::fingerprint;
 use super::plan::{self, Plan, Standing};
 use super::state::{Outcome, Writer};
-use crate::CliError;
 use wedgelight_core::pipeline::report::BatchStamp;
 use wedgelight_core::pipeline::Options;
+use wedgelight_core::Error;
 
 /// Counts of a run of units.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -84,7 +84,7 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
             (Outcome::Failed, Some(why), 0)
         }
         Err(panic) => {
-            let what = crate::panic_text(panic.as_ref());
+            let what = wedgelight_core::panic_text(panic.as_ref());
             (
                 Outcome::Failed,
                 Some(format!(
@@ -128,9 +128,9 @@ pub fn run_units(
     slots: usize,
     writer: &mut Writer,
     watch: &dyn Watch,
-) -> Result<Counts, CliError> {
+) -> Result<Counts, Error> {
     let next = AtomicUsize::new(0);
-    let shared = Mutex::new((writer, Counts::default(), None::<CliError>));
+    let shared = Mutex::new((writer, Counts::default(), None::<Error>));
     let slots = slots.clamp(1, units.len().max(1));
     std::thread::scope(|scope| {
         for _ in 0..slots {
@@ -170,7 +170,7 @@ pub fn run_units(
     });
     let (_, counts, error) = shared
         .into_inner()
-        .map_err(|_| CliError::new("a batch worker stopped unexpectedly".to_owned()))?;
+        .map_err(|_| Error::new("a batch worker stopped unexpectedly".to_owned()))?;
     match error {
         Some(e) => Err(e),
         None => Ok(counts),

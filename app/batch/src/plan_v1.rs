@@ -15,7 +15,7 @@ use wedgelight_core::plugins::PluginDirs;
 use wedgelight_processing::ptm::PtmFormat;
 
 use super::plan::{Plan, VERSION};
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// The `process` of a version-1 plan.
 #[derive(Debug, Deserialize)]
@@ -121,9 +121,9 @@ impl FlagsV1 {
 }
 
 /// A version-1 plan in `bytes` (read from `path`) as a plan of this version.
-pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<Plan, CliError> {
+pub(super) fn parse(bytes: &[u8], path: &Path) -> Result<Plan, Error> {
     let refuse = |why: &dyn std::fmt::Display| {
-        CliError::new(format!(
+        Error::new(format!(
             "batch plan {} (version 1) cannot be read: {why}; plan the batch again with this build",
             path.display()
         ))

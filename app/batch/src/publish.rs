@@ -23,7 +23,7 @@ use serde_json::Value;
 use super::plan::Plan;
 use super::slurm::{shell_quote, task_memory_mib, Job};
 use super::state::{read_records, run_dir, Outcome};
-use crate::CliError;
+use wedgelight_core::Error;
 use wedgelight_publish::edition::{self, EditionRequest};
 
 /// The folder of the web editions, in the results folder.
@@ -59,7 +59,7 @@ impl Sites {
 
     /// The registry, empty when there is none yet. A damaged one is an
     /// error: guessing would give sites new names.
-    fn read(results: &Path) -> Result<Self, CliError> {
+    fn read(results: &Path) -> Result<Self, Error> {
         let path = Self::path(results);
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
@@ -71,14 +71,14 @@ impl Sites {
                 })
             }
             Err(e) => {
-                return Err(CliError::new(format!(
+                return Err(Error::new(format!(
                     "{} cannot be read: {e}",
                     path.display()
                 )))
             }
         };
         let damaged = |why: String| {
-            CliError::new(format!(
+            Error::new(format!(
                 "{} is damaged ({why}); restore it from a backup, since without it the web editions would get new names",
                 path.display()
             ))
@@ -100,10 +100,10 @@ impl Sites {
         Ok(sites)
     }
 
-    fn write(&self, results: &Path) -> Result<(), CliError> {
+    fn write(&self, results: &Path) -> Result<(), Error> {
         let path = Self::path(results);
         let fail = |e: &dyn std::fmt::Display| {
-            CliError::new(format!("{} cannot be written: {e}", path.display()))
+            Error::new(format!("{} cannot be written: {e}", path.display()))
         };
         let mut json = serde_json::to_vec_pretty(self).map_err(|e| fail(&e))?;
         json.push(b'\n');
@@ -203,7 +203,7 @@ fn found_tablets(plan: &Plan) -> BTreeMap<String, Found> {
 
 /// The tablets with their site names, and the registry with the names
 /// given now (`true` when it changed). Writes nothing.
-fn named_tablets(plan: &Plan) -> Result<(Vec<Tablet>, Sites, bool), CliError> {
+fn named_tablets(plan: &Plan) -> Result<(Vec<Tablet>, Sites, bool), Error> {
     let mut sites = Sites::read(&plan.results)?;
     let mut taken: BTreeSet<String> = sites.sites.values().cloned().collect();
     let mut changed = false;
@@ -224,7 +224,7 @@ fn named_tablets(plan: &Plan) -> Result<(Vec<Tablet>, Sites, bool), CliError> {
 /// The tablets of the plan's finished results, with their site names
 /// (those not given yet as they would be); writes nothing, so a dry run
 /// may call it. An error when `web-editions/sites.json` is damaged.
-pub fn tablets(plan: &Plan) -> Result<Vec<Tablet>, CliError> {
+pub fn tablets(plan: &Plan) -> Result<Vec<Tablet>, Error> {
     named_tablets(plan).map(|(tablets, _, _)| tablets)
 }
 
@@ -272,11 +272,11 @@ pub fn last_outcome(plan: &Plan) -> Option<PublishOutcome> {
     serde_json::from_slice(&std::fs::read(path).ok()?).ok()
 }
 
-fn record_outcome(plan: &Plan, outcome: &PublishOutcome) -> Result<(), CliError> {
+fn record_outcome(plan: &Plan, outcome: &PublishOutcome) -> Result<(), Error> {
     let dir = run_dir(&plan.results, &plan.run_id);
     let path = dir.join(OUTCOME_NAME);
     let fail = |e: &dyn std::fmt::Display| {
-        CliError::new(format!("{} cannot be written: {e}", path.display()))
+        Error::new(format!("{} cannot be written: {e}", path.display()))
     };
     let json = serde_json::to_vec_pretty(outcome).map_err(|e| fail(&e))?;
     std::fs::create_dir_all(&dir).map_err(|e| fail(&e))?;
@@ -286,7 +286,7 @@ fn record_outcome(plan: &Plan, outcome: &PublishOutcome) -> Result<(), CliError>
 /// Publishes every tablet with a side processed in this run or no site
 /// yet, and records the outcome for `--status`. A tablet that cannot be
 /// published is named, and the rest go on.
-pub fn refresh(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<(), CliError> {
+pub fn refresh(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<(), Error> {
     let (outcome, stopped) = match publish_all(plan, say) {
         Ok(outcome) => (outcome, None),
         // Nothing was published: the registry cannot be read or written.
@@ -314,14 +314,14 @@ pub fn refresh(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<(), CliError>
     if outcome.failed.is_empty() {
         Ok(())
     } else {
-        Err(CliError::new(format!(
+        Err(Error::new(format!(
             "{} web editions could not be published; the lines above say why",
             outcome.failed.len()
         )))
     }
 }
 
-fn publish_all(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<PublishOutcome, CliError> {
+fn publish_all(plan: &Plan, say: &mut dyn FnMut(String)) -> Result<PublishOutcome, Error> {
     let (tablets, sites, changed) = named_tablets(plan)?;
     // Before publishing: a name given is kept even if its site fails.
     if changed {
@@ -373,7 +373,7 @@ pub fn submit_after(
     exe: &Path,
     array: &Job,
     sbatch_args: &[String],
-) -> Result<String, CliError> {
+) -> Result<String, Error> {
     let args = publish_job_args(plan, exe, array, sbatch_args);
     super::slurm::sbatch(&args, &plan.results, "the publishing job").map(|(id, _)| id)
 }
@@ -448,11 +448,11 @@ mod tests {
 
     fn plan(results: &Path) -> Plan {
         Plan {
-            format: crate::batch::plan::FORMAT.into(),
-            version: crate::batch::plan::VERSION,
+            format: crate::plan::FORMAT.into(),
+            version: crate::plan::VERSION,
             run_id: "run 1".into(),
             created: String::new(),
-            wedgelight_version: crate::batch::plan::WEDGELIGHT_VERSION.into(),
+            wedgelight_version: crate::plan::WEDGELIGHT_VERSION.into(),
             roots: vec![],
             results: results.to_path_buf(),
             process: wedgelight_core::pipeline::ProcessOptions::default(),
@@ -517,9 +517,9 @@ mod tests {
         let unit = |name: &str| {
             std::fs::create_dir_all(dir.path().join(name)).unwrap();
             std::fs::write(dir.path().join(name).join("report.json"), "{}").unwrap();
-            crate::batch::plan::PlanUnit {
+            crate::plan::PlanUnit {
                 input: dir.path().join("in").join(name),
-                kind: crate::batch::discover::UnitKind::Lp,
+                kind: crate::discover::UnitKind::Lp,
                 result: PathBuf::from(name),
                 files: 1,
                 bytes: 1,

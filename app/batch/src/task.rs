@@ -3,7 +3,7 @@
 
 use super::plan::{Plan, PlanUnit};
 use super::state::{self, Outcome};
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// What the process of a task keeps for itself besides the units' budget:
 /// the same headroom `--mem` was asked with.
@@ -23,9 +23,9 @@ fn granted_mib() -> Option<u64> {
 }
 
 /// Runs task `task` of `plan`; an error when a unit of its slice failed.
-pub fn run(plan: &Plan, task: usize, read_s: f64) -> Result<(), CliError> {
+pub fn run(plan: &Plan, task: usize, read_s: f64) -> Result<(), Error> {
     if task >= plan.tasks {
-        return Err(CliError::usage(format!(
+        return Err(Error::options(format!(
             "task {task} is not in the plan, which has tasks 0 to {}",
             plan.tasks.saturating_sub(1)
         )));
@@ -75,7 +75,7 @@ pub fn run(plan: &Plan, task: usize, read_s: f64) -> Result<(), CliError> {
         counts.failed
     );
     if counts.failed > 0 {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{} of the {} units of task {task} failed",
             counts.failed,
             units.len()

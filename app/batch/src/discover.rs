@@ -7,7 +7,7 @@ use std::path::{Component, Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use wedgelight_processing::capture::MANIFEST_NAME;
 
-use crate::CliError;
+use wedgelight_core::Error;
 
 /// What a unit's input is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -49,7 +49,7 @@ pub struct Ignored {
 /// incomplete captures, links to folders, names that are not UTF-8 (the
 /// plan is JSON), hidden files (macOS's `._NAME` among them) and folders
 /// that cannot be read. A root that cannot be read is an error.
-pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignored>), CliError> {
+pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignored>), Error> {
     let results_real = std::fs::canonicalize(results).ok();
     let results_abs = results_real
         .clone()
@@ -63,13 +63,13 @@ pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignore
         // Real paths: `..` and links in a root would otherwise put results
         // outside RESULTS.
         let root = std::fs::canonicalize(root).map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "batch root {} cannot be found: {e}",
                 root.display()
             ))
         })?;
         if !root.is_dir() {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "batch root {} is not a folder",
                 root.display()
             )));
@@ -90,7 +90,7 @@ pub fn find(roots: &[PathBuf], results: &Path) -> Result<(Vec<Found>, Vec<Ignore
             UnitKind::Lp => f.input.parent().unwrap_or(&f.input),
         };
         if results_abs.join(&f.result).starts_with(own) {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "the result of {} would be written into its own input folder {}; choose an --out outside the units",
                 f.input.display(),
                 own.display()
@@ -128,10 +128,9 @@ impl Walk {
     }
 
     /// The folder's names, sorted; what cannot be used is ignored here.
-    fn list(&mut self, dir: &Path) -> Result<Listing, CliError> {
-        let cannot = |e: std::io::Error| {
-            CliError::new(format!("folder {} cannot be read: {e}", dir.display()))
-        };
+    fn list(&mut self, dir: &Path) -> Result<Listing, Error> {
+        let cannot =
+            |e: std::io::Error| Error::new(format!("folder {} cannot be read: {e}", dir.display()));
         let mut listing = Listing::default();
         for entry in std::fs::read_dir(dir).map_err(cannot)? {
             let entry = entry.map_err(cannot)?;
@@ -264,9 +263,9 @@ fn capture_standing(dir: &Path) -> Option<String> {
 
 /// Two roots may hold the same path, or overlap; their results would
 /// collide, or one input would be processed twice.
-fn check_distinct(found: &[Found]) -> Result<(), CliError> {
+fn check_distinct(found: &[Found]) -> Result<(), Error> {
     if let Some((input, a, b)) = repeated(found, |f| (&f.input, &f.result)) {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{} is under two of the roots (as {} and {}): give roots that do not overlap",
             input.display(),
             a.display(),
@@ -274,7 +273,7 @@ fn check_distinct(found: &[Found]) -> Result<(), CliError> {
         )));
     }
     if let Some((result, a, b)) = repeated(found, |f| (&f.result, &f.input)) {
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "{} and {} would both write their result to {}: give roots whose paths below them differ",
             a.display(),
             b.display(),

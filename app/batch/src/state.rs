@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::plan::Plan;
-use crate::CliError;
+use wedgelight_core::Error;
 
 pub const STATE_DIR: &str = "batch-state";
 
@@ -76,7 +76,7 @@ fn is_run_record(dir: &Path) -> bool {
 
 /// Makes this run's record folder, removing those of earlier runs (their
 /// results stand in the result folders' reports, not here).
-pub fn start_run(results: &Path, run_id: &str) -> Result<PathBuf, CliError> {
+pub fn start_run(results: &Path, run_id: &str) -> Result<PathBuf, Error> {
     let root = results.join(STATE_DIR);
     if let Ok(entries) = std::fs::read_dir(&root) {
         for e in entries.flatten() {
@@ -87,7 +87,7 @@ pub fn start_run(results: &Path, run_id: &str) -> Result<PathBuf, CliError> {
     }
     let dir = run_dir(results, run_id);
     std::fs::create_dir_all(&dir)
-        .map_err(|e| CliError::new(format!("{} cannot be created: {e}", dir.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be created: {e}", dir.display())))?;
     Ok(dir)
 }
 
@@ -101,16 +101,16 @@ pub struct Writer {
 }
 
 impl Writer {
-    pub fn open(plan: &Plan, task: &str) -> Result<Self, CliError> {
+    pub fn open(plan: &Plan, task: &str) -> Result<Self, Error> {
         let dir = run_dir(&plan.results, &plan.run_id);
         std::fs::create_dir_all(&dir)
-            .map_err(|e| CliError::new(format!("{} cannot be created: {e}", dir.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be created: {e}", dir.display())))?;
         let path = dir.join(format!("task-{task}.jsonl"));
         let file = std::fs::File::options()
             .create(true)
             .append(true)
             .open(&path)
-            .map_err(|e| CliError::new(format!("{} cannot be opened: {e}", path.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be opened: {e}", path.display())))?;
         Ok(Self {
             file,
             path,
@@ -127,7 +127,7 @@ impl Writer {
         reason: Option<String>,
         seconds: f64,
         warnings: usize,
-    ) -> Result<(), CliError> {
+    ) -> Result<(), Error> {
         let record = Record {
             run: self.run.clone(),
             unit,
@@ -138,12 +138,12 @@ impl Writer {
             task: self.task.clone(),
         };
         let mut line = serde_json::to_vec(&record)
-            .map_err(|e| CliError::new(format!("a batch record cannot be encoded: {e}")))?;
+            .map_err(|e| Error::new(format!("a batch record cannot be encoded: {e}")))?;
         line.push(b'\n');
         self.file
             .write_all(&line)
             .and_then(|()| self.file.sync_data())
-            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", self.path.display())))
+            .map_err(|e| Error::new(format!("{} cannot be written: {e}", self.path.display())))
     }
 }
 
@@ -297,12 +297,12 @@ impl Summary {
     }
 
     /// An error when a unit failed, or did not run and nothing more will.
-    pub fn verdict(&self, results: &Path, stopped: bool) -> Result<(), CliError> {
+    pub fn verdict(&self, results: &Path, stopped: bool) -> Result<(), Error> {
         let not_run = if stopped { self.pending.len() } else { 0 };
         if self.failed.is_empty() && not_run == 0 {
             return Ok(());
         }
-        Err(CliError::new(format!(
+        Err(Error::new(format!(
             "{} of {} units of the batch in {} failed or did not run; the summary above names them",
             self.failed.len() + not_run,
             self.units,
@@ -314,10 +314,10 @@ impl Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::batch::discover::UnitKind;
+    use crate::discover::UnitKind;
 
     fn plan(dir: &Path) -> Plan {
-        let unit = |name: &str, todo| crate::batch::plan::PlanUnit {
+        let unit = |name: &str, todo| crate::plan::PlanUnit {
             input: dir.join(name),
             kind: UnitKind::Lp,
             result: PathBuf::from(name),
@@ -329,11 +329,11 @@ mod tests {
             problem: None,
         };
         Plan {
-            format: crate::batch::plan::FORMAT.into(),
-            version: crate::batch::plan::VERSION,
+            format: crate::plan::FORMAT.into(),
+            version: crate::plan::VERSION,
             run_id: "run-1".into(),
             created: String::new(),
-            wedgelight_version: crate::batch::plan::WEDGELIGHT_VERSION.into(),
+            wedgelight_version: crate::plan::WEDGELIGHT_VERSION.into(),
             roots: vec![],
             results: dir.to_path_buf(),
             process: wedgelight_core::pipeline::ProcessOptions::default(),

@@ -10,8 +10,8 @@ use serde_json::Value;
 
 use super::discover::{Found, Ignored, UnitKind};
 use super::fingerprint::{self, Fingerprint};
-use crate::CliError;
 use wedgelight_core::pipeline::{CalibrationSource, ProcessOptions};
+use wedgelight_core::Error;
 
 pub const PLAN_NAME: &str = "batch.json";
 pub const FORMAT: &str = "wedgelight-batch-plan";
@@ -124,10 +124,10 @@ pub fn standing(result_dir: &Path, fingerprint: &str, options_digest: &str) -> S
 
 /// The options as a plan records them: paths absolute (tasks may start in
 /// another folder).
-pub fn normalised(options: &ProcessOptions) -> Result<ProcessOptions, CliError> {
-    let abs = |p: &Path| -> Result<PathBuf, CliError> {
+pub fn normalised(options: &ProcessOptions) -> Result<ProcessOptions, Error> {
+    let abs = |p: &Path| -> Result<PathBuf, Error> {
         std::path::absolute(p)
-            .map_err(|e| CliError::new(format!("{} cannot be found: {e}", p.display())))
+            .map_err(|e| Error::new(format!("{} cannot be found: {e}", p.display())))
     };
     let opt = |p: &Option<PathBuf>| p.as_deref().map(abs).transpose();
     let mut o = options.clone();
@@ -274,7 +274,7 @@ impl Plan {
     }
 
     /// Writes the plan atomically.
-    pub fn write(&self) -> Result<PathBuf, CliError> {
+    pub fn write(&self) -> Result<PathBuf, Error> {
         let path = Self::path(&self.results);
         // Replaces only a plan (of any version): a `batch.json` of the
         // user's in a results folder they already had is kept.
@@ -288,23 +288,23 @@ impl Plan {
                         v.get("format").and_then(serde_json::Value::as_str) == Some(FORMAT)
                     });
             if !ours {
-                return Err(CliError::usage(format!(
+                return Err(Error::options(format!(
                     "{} is not a batch plan Wedgelight wrote; move it away or choose another --out",
                     path.display()
                 )));
             }
         }
         let json = serde_json::to_vec_pretty(self)
-            .map_err(|e| CliError::new(format!("the batch plan cannot be encoded: {e}")))?;
+            .map_err(|e| Error::new(format!("the batch plan cannot be encoded: {e}")))?;
         wedgelight_processing::capture::write_atomic(&path, &json)
-            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))?;
+            .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))?;
         Ok(path)
     }
 
     /// Reads a plan, refusing one of another format, version or build.
-    pub fn read(path: &Path) -> Result<Self, CliError> {
+    pub fn read(path: &Path) -> Result<Self, Error> {
         let bytes = std::fs::read(path).map_err(|e| {
-            CliError::new(format!("batch plan {} cannot be read: {e}", path.display()))
+            Error::new(format!("batch plan {} cannot be read: {e}", path.display()))
         })?;
         let plan = Self::parse(&bytes, path)?;
         plan.check_places(path)?;
@@ -314,9 +314,9 @@ impl Plan {
     /// The plan in `bytes` (read from `path`, for the sentences), checked
     /// for its format and version; a pure function: the places it names
     /// are checked by [`Plan::read`].
-    pub fn parse(bytes: &[u8], path: &Path) -> Result<Self, CliError> {
+    pub fn parse(bytes: &[u8], path: &Path) -> Result<Self, Error> {
         let invalid = |e: &dyn std::fmt::Display| {
-            CliError::new(format!("batch plan {} is not valid: {e}", path.display()))
+            Error::new(format!("batch plan {} is not valid: {e}", path.display()))
         };
         let head: PlanHead = serde_json::from_slice(bytes).map_err(|e| invalid(&e))?;
         let plan: Self = if head.format == FORMAT && head.version == 1 {
@@ -325,7 +325,7 @@ impl Plan {
             serde_json::from_slice(bytes).map_err(|e| invalid(&e))?
         };
         if plan.format != FORMAT || plan.version != VERSION {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "{} is not a batch plan of this version ({} {}, want {FORMAT} {VERSION})",
                 path.display(),
                 plan.format,
@@ -333,7 +333,7 @@ impl Plan {
             )));
         }
         if plan.wedgelight_version != WEDGELIGHT_VERSION {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "batch plan {} was made by Wedgelight {}, and this is {WEDGELIGHT_VERSION}: plan the batch again with this build",
                 path.display(),
                 plan.wedgelight_version
@@ -345,7 +345,7 @@ impl Plan {
     /// Refuses a plan that would put results outside its own folder: its
     /// `results` is not the folder the plan is in, or a unit's result is
     /// not a relative path below it (absolute, `..`).
-    fn check_places(&self, path: &Path) -> Result<(), CliError> {
+    fn check_places(&self, path: &Path) -> Result<(), Error> {
         let folder = match path.parent() {
             Some(p) if !p.as_os_str().is_empty() => p,
             _ => Path::new("."),
@@ -354,7 +354,7 @@ impl Plan {
             .ok()
             .is_some_and(|f| std::fs::canonicalize(&self.results).is_ok_and(|r| r == f));
         if !same {
-            return Err(CliError::new(format!(
+            return Err(Error::new(format!(
                 "batch plan {} gives its results folder as {}, which is not the folder it is in; plan the batch again",
                 path.display(),
                 self.results.display()
@@ -362,7 +362,7 @@ impl Plan {
         }
         for u in &self.units {
             if !is_below(&u.result) {
-                return Err(CliError::new(format!(
+                return Err(Error::new(format!(
                     "batch plan {} puts a unit's result at {}, which is not a folder inside {}; plan the batch again",
                     path.display(),
                     u.result.display(),

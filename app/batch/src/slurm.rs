@@ -10,7 +10,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 use super::plan::Plan;
-use crate::CliError;
+use wedgelight_core::Error;
 
 pub const SCRIPT_NAME: &str = "batch.sbatch";
 pub const JOB_NAME: &str = "batch-slurm.json";
@@ -457,12 +457,12 @@ impl Job {
     }
 
     /// Writes the record atomically.
-    pub fn write(&self, results: &Path) -> Result<(), CliError> {
+    pub fn write(&self, results: &Path) -> Result<(), Error> {
         let path = results.join(JOB_NAME);
         let json = serde_json::to_vec_pretty(self)
-            .map_err(|e| CliError::new(format!("the job record cannot be encoded: {e}")))?;
+            .map_err(|e| Error::new(format!("the job record cannot be encoded: {e}")))?;
         wedgelight_processing::capture::write_atomic(&path, &json)
-            .map_err(|e| CliError::new(format!("{} cannot be written: {e}", path.display())))
+            .map_err(|e| Error::new(format!("{} cannot be written: {e}", path.display())))
     }
 
     /// The array's id, and the publishing job's when there is one.
@@ -508,14 +508,14 @@ pub fn not_run_note(job: &Job) -> String {
 }
 
 /// Writes the script and submits it: `sbatch --parsable ARGS SCRIPT`.
-pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<Job, CliError> {
+pub fn submit(plan: &Plan, script_text: &str, sbatch_args: &[String]) -> Result<Job, Error> {
     let results = &plan.results;
     let script_path = results.join(SCRIPT_NAME);
     wedgelight_processing::capture::write_atomic(&script_path, script_text.as_bytes())
-        .map_err(|e| CliError::new(format!("{} cannot be written: {e}", script_path.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be written: {e}", script_path.display())))?;
     let logs = results.join(LOG_DIR);
     std::fs::create_dir_all(&logs)
-        .map_err(|e| CliError::new(format!("{} cannot be created: {e}", logs.display())))?;
+        .map_err(|e| Error::new(format!("{} cannot be created: {e}", logs.display())))?;
     let mut args = vec!["--parsable".to_owned()];
     args.extend(sbatch_args.iter().cloned());
     args.push(script_path.display().to_string());
@@ -541,19 +541,19 @@ pub(crate) fn sbatch(
     args: &[String],
     dir: &Path,
     what: &str,
-) -> Result<(String, Option<String>), CliError> {
+) -> Result<(String, Option<String>), Error> {
     let out = Command::new("sbatch")
         .args(args)
         .current_dir(dir)
         .output()
         .map_err(|e| {
-            CliError::new(format!(
+            Error::new(format!(
                 "sbatch cannot be run ({e}); is this a Slurm login node? {what} was not submitted"
             ))
         })?;
     if !out.status.success() {
         let said = String::from_utf8_lossy(&out.stderr);
-        return Err(CliError::new(format!(
+        return Err(Error::new(format!(
             "sbatch refused {what}: {}",
             one_line(&said)
         )));
@@ -564,7 +564,7 @@ pub(crate) fn sbatch(
         .next()
         .filter(|id| !id.is_empty() && id.chars().all(|c| c.is_ascii_digit()))
         .ok_or_else(|| {
-            CliError::new(format!(
+            Error::new(format!(
                 "sbatch answered {:?} for {what}, not a job id",
                 one_line(&text)
             ))
@@ -750,7 +750,7 @@ pub fn wait(
     request: &str,
     tick: &mut dyn FnMut(),
     say: &mut dyn FnMut(&str),
-) -> Result<(), CliError> {
+) -> Result<(), Error> {
     const TICK: Duration = Duration::from_secs(2);
     let mut every = TICK;
     let mut next_look = std::time::Instant::now() + TICK;
@@ -795,7 +795,7 @@ pub fn wait(
                                 job.job_id
                             ),
                         };
-                        return Err(CliError::new(format!(
+                        return Err(Error::new(format!(
                             "Slurm can never start job {} as submitted (Reason={reason}, for tasks of {request}), {cancelled}; {advice}",
                             job.job_id
                         )));
@@ -812,7 +812,7 @@ pub fn wait(
             None => {
                 let since = *failing_since.get_or_insert_with(std::time::Instant::now);
                 if since.elapsed() > Duration::from_secs(15 * 60) {
-                    return Err(CliError::new(format!(
+                    return Err(Error::new(format!(
                         "squeue has not answered about job {} for 15 minutes; follow it with `wedgelight batch --status {}`",
                         job.job_id,
                         shell_quote(&results.display().to_string())
