@@ -4,6 +4,8 @@
 //! light calibration ([`calibration`]), photometric stereo ([`ps`]), the
 //! output maps ([`maps`]) and a simulated clay tablet with exact ground truth
 //! ([`sim`]). Every input-dependent failure is a `Result`, never a panic.
+//! The files written for outside tools (PTM, Relight's web format, Deep
+//! Zoom, meshes, the fatcross) are `wedgelight-formats` (`processing/formats`).
 //!
 //! Frames follow DESIGN.md section 3: +x right, +y up (toward the image's top
 //! row), +z toward the camera; row 0 of an image is its top row.
@@ -14,22 +16,17 @@ pub mod capture;
 pub mod depth;
 pub mod dome;
 pub mod falloff;
-pub mod fatcross;
 pub mod geometry;
 pub mod headers;
 pub mod hsh;
 pub mod lp;
 pub mod maps;
-pub mod mesh;
 pub mod online;
 pub mod progress;
 pub mod ps;
 pub mod ptm;
-pub mod ptm_file;
-pub mod pyramid;
 pub mod raw;
 pub mod relight;
-pub mod relight_web;
 pub mod rows;
 pub mod sim;
 pub mod small_file;

@@ -227,3 +227,90 @@ fn the_core_links_no_gui_gpu_or_command_line_crate() {
     let found: Vec<&&str> = forbidden.iter().filter(|f| names.contains(**f)).collect();
     assert!(found.is_empty(), "wedgelight-core links {found:?}");
 }
+
+/// Lines of a source file before its test module (by convention its last
+/// item, `#[cfg(test)] mod tests`).
+fn non_test_lines(path: &Path) -> usize {
+    std::fs::read_to_string(path)
+        .expect("source")
+        .lines()
+        .take_while(|l| l.trim() != "#[cfg(test)]")
+        .count()
+}
+
+/// The non-test Rust of each crate: `src/` and its binaries, not its
+/// `tests/`, `benches/` or `examples/`, and not the crates nested in its
+/// folder (`app/` holds `app/core`, ...).
+fn lines_per_crate() -> Vec<(String, usize)> {
+    let out = Command::new(env!("CARGO"))
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
+        .current_dir(workspace())
+        .output()
+        .expect("cargo metadata runs");
+    let meta: Value = serde_json::from_slice(&out.stdout).expect("cargo metadata's JSON");
+    let dirs: Vec<(String, PathBuf)> = meta["packages"]
+        .as_array()
+        .expect("packages")
+        .iter()
+        .map(|p| {
+            let manifest = PathBuf::from(p["manifest_path"].as_str().expect("manifest_path"));
+            let name = p["name"].as_str().expect("name").to_owned();
+            (name, manifest.parent().expect("crate folder").to_path_buf())
+        })
+        .collect();
+    dirs.iter()
+        .filter(|(name, _)| name != "wedgelight-tests")
+        .map(|(name, dir)| {
+            let mut files = Vec::new();
+            sources(&dir.join("src"), &mut files);
+            let nested: Vec<&PathBuf> = dirs
+                .iter()
+                .map(|(_, d)| d)
+                .filter(|d| *d != dir && d.starts_with(dir))
+                .collect();
+            let lines = files
+                .iter()
+                .filter(|f| !nested.iter().any(|d| f.starts_with(d)))
+                .filter(|f| !f.components().any(|c| c.as_os_str() == "examples"))
+                .map(|f| non_test_lines(f))
+                .sum();
+            (name.clone(), lines)
+        })
+        .collect()
+}
+
+/// No crate holds the whole program: each at most 30 % of the workspace's
+/// non-test Rust, so that the crates show the architecture.
+#[test]
+fn no_crate_holds_more_than_30_percent_of_the_non_test_code() {
+    let crates = lines_per_crate();
+    let total: usize = crates.iter().map(|(_, n)| n).sum();
+    assert!(total > 20_000, "too little code was counted: {crates:?}");
+    let mut table: Vec<String> = crates
+        .iter()
+        .map(|(name, n)| format!("{name}: {n} ({:.1} %)", 100.0 * *n as f64 / total as f64))
+        .collect();
+    table.sort();
+    // Seen with `--nocapture`: the crate table of ARCHITECTURE.md's sizes.
+    eprintln!("{}", table.join("\n"));
+    let over: Vec<&(String, usize)> = crates
+        .iter()
+        .filter(|(_, n)| *n as f64 > 0.30 * total as f64)
+        .collect();
+    assert!(
+        over.is_empty(),
+        "crates over 30 %: {over:?}\n{}",
+        table.join("\n")
+    );
+    assert!(
+        crates.iter().filter(|(_, n)| *n > 1000).count() >= 6,
+        "{}",
+        table.join("\n")
+    );
+}

@@ -94,7 +94,7 @@ fn ptm_round_trip_matches_an_exact_float_fit_up_to_quantisation() {
         ]);
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
         let file = out.join("tablet.ptm");
-        let (_, from_file) = wedgelight_processing::ptm_file::read(&file).expect("our reader");
+        let (_, from_file) = wedgelight_formats::ptm_file::read(&file).expect("our reader");
         let exact = ptm::fit(stack.view(), &dirs, format, &Progress::none()).expect("float fit");
         let (iw, ih, name, independent) = independent_read(&file);
         assert_eq!((iw, ih), (64, 48));

@@ -74,7 +74,7 @@ from_display!(
     wedgelight_processing::capture::CaptureFolderError,
     wedgelight_processing::bands::BandError,
     wedgelight_processing::dome::DomeError,
-    wedgelight_processing::pyramid::PyramidError
+    wedgelight_formats::pyramid::PyramidError
 );
 
 #[cfg(test)]

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use egui::{Color32, RichText};
-use wedgelight_processing::fatcross::Side;
+use wedgelight_formats::fatcross::Side;
 use wedgelight_processing::relight::StyleOptions;
 
 use wedgelight_publish::fatcross::FatcrossRequest;

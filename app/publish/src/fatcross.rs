@@ -1,14 +1,14 @@
 //! Every side of a tablet in one picture, the CDLI's "fatcross": each side
 //! relit exactly as `wedgelight relight` renders it, at one scale, with a
 //! scale bar and the museum number. The layout and the edges' capture
-//! convention are `wedgelight_processing::fatcross`'s; `wedgelight
+//! convention are `wedgelight_formats::fatcross`'s; `wedgelight
 //! fatcross` and the kiosk's sides screen both make it here.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use image::RgbImage;
-use wedgelight_processing::fatcross::{self, Layout, Side, SideSize};
+use wedgelight_formats::fatcross::{self, Layout, Side, SideSize};
 
 use crate::view::{ViewRenderer, ViewSpec};
 use wedgelight_core::plugins::PluginDirs;

@@ -388,7 +388,7 @@ fn relight_web(
     progress: &mut dyn FnMut(&str),
     name: &str,
 ) -> Result<serde_json::Map<String, Value>, Error> {
-    use wedgelight_processing::relight_web::{self as web, RelightWeb, DEFAULT_JPEG_QUALITY};
+    use wedgelight_formats::relight_web::{self as web, RelightWeb, DEFAULT_JPEG_QUALITY};
     let mut out = serde_json::Map::new();
     let (mm, profile) = (mm_per_pixel(report), fit_color_profile(report));
     let lights = report_light_directions(report);
@@ -409,7 +409,7 @@ fn relight_web(
     if ptm.is_file() {
         progress(&format!("{name}: the PTM in Relight's web format"));
         let (_, fit) =
-            wedgelight_processing::ptm_file::read(&ptm).map_err(|e| Error::new(e.to_string()))?;
+            wedgelight_formats::ptm_file::read(&ptm).map_err(|e| Error::new(e.to_string()))?;
         let w = RelightWeb::from_ptm(&fit, &lights, DEFAULT_JPEG_QUALITY)
             .map_err(|e| Error::new(format!("{}: {e}", ptm.display())))?;
         web::write(&side_dir.join("relight-ptm"), &described(w, mm, profile))

@@ -7,8 +7,8 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
+use wedgelight_formats::pyramid::{PyramidBuilder, PyramidGeometry, Reduce, Tile};
 use wedgelight_processing::maps;
-use wedgelight_processing::pyramid::{PyramidBuilder, PyramidGeometry, Reduce, Tile};
 
 use wedgelight_core::Error;
 

@@ -47,8 +47,8 @@ impl ViewSpec {
     /// that every side of the picture is lit from the same direction on the
     /// page (shadows of the left and right edges fall as the obverse's do).
     #[must_use]
-    pub fn turned(&self, rotation: wedgelight_processing::fatcross::Rotation) -> Self {
-        use wedgelight_processing::fatcross::Rotation;
+    pub fn turned(&self, rotation: wedgelight_formats::fatcross::Rotation) -> Self {
+        use wedgelight_formats::fatcross::Rotation;
         let mut v = self.clone();
         for l in &mut v.setup.lights {
             let [x, y, z] = l.direction;
@@ -439,7 +439,7 @@ pub fn sidecar_path(image: &Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use wedgelight_processing::fatcross::Rotation;
+    use wedgelight_formats::fatcross::Rotation;
 
     #[test]
     fn a_turned_view_turns_its_lights_back_into_the_sides_frame() {

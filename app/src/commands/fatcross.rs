@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use wedgelight_processing::fatcross::Side;
+use wedgelight_formats::fatcross::Side;
 
 use super::relight::ViewArgs;
 use crate::cli::PluginArgs;

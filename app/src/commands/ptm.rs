@@ -3,8 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use image::{ImageBuffer, Rgb};
+use wedgelight_formats::ptm_file;
 use wedgelight_processing::ptm::PtmFit;
-use wedgelight_processing::ptm_file;
 
 use crate::CliError;
 

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use wedgelight_processing::ptm::PtmFormat;
-use wedgelight_processing::ptm_file::{decode, encode, parse_header, PtmHeader};
+use wedgelight_formats::ptm_file::{decode, encode, parse_header, PtmHeader};
 
 pub fn target(data: &[u8]) {
     let path = Path::new("fuzz.ptm");

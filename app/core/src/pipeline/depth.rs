@@ -1,7 +1,7 @@
 //! The depth and mesh stage: normal integration, then a mesh decimated to a vertex budget.
 
+use wedgelight_formats::mesh::Mesh;
 use wedgelight_processing::maps;
-use wedgelight_processing::mesh::Mesh;
 use wedgelight_processing::ps::PsResult;
 
 use super::report::DepthSummary;
@@ -82,10 +82,10 @@ pub(crate) fn run(
     let unit = if mm.is_some() { "mm" } else { "pixels" };
     let step = mesh_step(opts.process.mesh.and_then(|m| m.step), w, h);
     let mesh = opts.process.mesh.is_some().then(|| {
-        wedgelight_processing::mesh::from_depth(
+        wedgelight_formats::mesh::from_depth(
             &z,
             result.maps(),
-            &wedgelight_processing::mesh::MeshOptions {
+            &wedgelight_formats::mesh::MeshOptions {
                 step,
                 units_per_pixel: scale,
                 albedo_scale: maps::albedo_display_scale(&result.albedo),

@@ -26,11 +26,11 @@ pub(crate) fn encode_ptm(
     result: &PsResult,
     fit_s: f64,
 ) -> Result<EncodedPtm, Error> {
-    let layout = wedgelight_processing::ptm_file::EncodeOptions {
+    let layout = wedgelight_formats::ptm_file::EncodeOptions {
         jpeg_quality: opts.process.ptm.and_then(PtmRequest::jpeg_quality),
         references: opts.process.ptm.is_some_and(PtmRequest::references),
     };
-    let bytes = wedgelight_processing::ptm_file::encode_with(fit, &layout)
+    let bytes = wedgelight_formats::ptm_file::encode_with(fit, &layout)
         .map_err(|m| Error::new(format!("tablet.ptm cannot be written: {m}")))?;
     let normals = fit.normals();
     let (mean, median, n) = compare_normals(&normals, &result.normals);

@@ -35,7 +35,7 @@
 //!   one; so do we, over at most [`RANGE_SAMPLES`] evenly spaced pixels.
 //! - `rgb`: plane `3k + c` is basis term `k` of channel `c`; for PTM the six
 //!   terms above, for HSH the nine of Gautron et al. in the order of
-//!   [`crate::hsh::basis`] (identical in both, apart from OpenLIME's π =
+//!   [`wedgelight_processing::hsh::basis`] (identical in both, apart from OpenLIME's π =
 //!   3.1415 and its lowest light at 8.6° elevation, Relight's and ours at
 //!   about 0.6° and 0.06°).
 //! - The light is `[x, y, z]` with +x right and +y toward the image's top
@@ -60,8 +60,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 use rayon::prelude::*;
 
-use crate::hsh::{self, HshFit};
-use crate::ptm::{PtmFit, PtmFormat};
+use wedgelight_processing::hsh::{self, HshFit};
+use wedgelight_processing::ptm::{PtmFit, PtmFormat};
 
 /// Relight's default JPEG quality for planes.
 pub const DEFAULT_JPEG_QUALITY: u8 = 95;
@@ -493,7 +493,7 @@ fn mean_ptm_basis(lights: &[[f32; 3]]) -> [f32; 6] {
         for l in lights {
             let w = mean_colour_weight(l);
             if w > 0.0 {
-                let b = crate::ptm::basis(l[0], l[1]);
+                let b = wedgelight_processing::ptm::basis(l[0], l[1]);
                 for (s, b) in sum.iter_mut().zip(b) {
                     *s += w * f64::from(b);
                 }
@@ -503,7 +503,7 @@ fn mean_ptm_basis(lights: &[[f32; 3]]) -> [f32; 6] {
         (total > 0.0).then(|| sum.map(|s| (s / total) as f32))
     };
     weigh(&mut lights.iter().copied()).unwrap_or_else(|| {
-        let dome = crate::geometry::fibonacci_hemisphere(64, 10.0);
+        let dome = wedgelight_processing::geometry::fibonacci_hemisphere(64, 10.0);
         weigh(&mut dome.iter().map(|d| [d.x, d.y, d.z])).unwrap_or([0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
     })
 }
@@ -566,19 +566,21 @@ pub fn write(dir: &Path, web: &RelightWeb<'_>) -> Result<Vec<PathBuf>, RelightWe
                 source,
             })?;
         drop(image);
-        crate::capture::write_atomic(&path, &bytes).map_err(|source| RelightWebError::Write {
-            path: path.clone(),
-            source,
+        wedgelight_processing::capture::write_atomic(&path, &bytes).map_err(|source| {
+            RelightWebError::Write {
+                path: path.clone(),
+                source,
+            }
         })?;
         written.push(path);
     }
     let path = dir.join("info.json");
-    crate::capture::write_atomic(&path, web.info_json().as_bytes()).map_err(|source| {
-        RelightWebError::Write {
+    wedgelight_processing::capture::write_atomic(&path, web.info_json().as_bytes()).map_err(
+        |source| RelightWebError::Write {
             path: path.clone(),
             source,
-        }
-    })?;
+        },
+    )?;
     written.push(path);
     Ok(written)
 }
@@ -606,9 +608,9 @@ pub fn write_hsh(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{fibonacci_hemisphere, Vec3};
-    use crate::stack::ImageStack;
     use image::{DynamicImage, ImageBuffer, Rgb};
+    use wedgelight_processing::geometry::{fibonacci_hemisphere, Vec3};
+    use wedgelight_processing::stack::ImageStack;
 
     const W: usize = 72;
     const H: usize = 56;
@@ -818,7 +820,13 @@ mod tests {
 
     fn ptm_fit(format: PtmFormat) -> PtmFit {
         let (stack, lights, _) = scene();
-        crate::ptm::fit(stack.view(), &lights, format, &crate::Progress::none()).expect("ptm")
+        wedgelight_processing::ptm::fit(
+            stack.view(),
+            &lights,
+            format,
+            &wedgelight_processing::Progress::none(),
+        )
+        .expect("ptm")
     }
 
     fn hsh_fit() -> HshFit {

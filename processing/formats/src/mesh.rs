@@ -11,7 +11,7 @@ use std::io::Write;
 
 use rayon::prelude::*;
 
-use crate::maps::MapsRef;
+use wedgelight_processing::maps::MapsRef;
 
 /// Vertices and faces.
 #[derive(Debug, Clone, PartialEq)]
@@ -66,7 +66,7 @@ pub fn from_depth(depth: &[f32], maps: MapsRef<'_>, options: &MeshOptions<'_>) -
         triangles: Vec::new(),
         unit: unit.to_owned(),
     };
-    let srgb = |v: f32| crate::maps::srgb8(v * albedo_scale);
+    let srgb = |v: f32| wedgelight_processing::maps::srgb8(v * albedo_scale);
     for gy in 0..gh {
         for gx in 0..gw {
             let p = at(gx, gy);

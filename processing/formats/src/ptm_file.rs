@@ -12,7 +12,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::ptm::{PtmFit, PtmFormat};
+use wedgelight_processing::ptm::{PtmFit, PtmFormat};
 
 /// The layouts a file can have.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -453,9 +453,11 @@ pub const MAX_PTM_FILE_BYTES: u64 = 4 << 30;
 /// The bytes of a PTM file: a regular file within [`MAX_PTM_FILE_BYTES`]
 /// (a device such as `/dev/zero` would be read until memory runs out).
 pub fn read_bytes(path: &Path) -> Result<Vec<u8>, PtmFileError> {
-    crate::small_file::read(path, MAX_PTM_FILE_BYTES).map_err(|e| PtmFileError::Invalid {
-        path: path.to_path_buf(),
-        message: e.to_string(),
+    wedgelight_processing::small_file::read(path, MAX_PTM_FILE_BYTES).map_err(|e| {
+        PtmFileError::Invalid {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
     })
 }
 
