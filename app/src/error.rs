@@ -2,6 +2,8 @@
 
 use std::fmt;
 
+use wedgelight_core::Setting;
+
 /// A user-facing failure: one sentence naming the file or device.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct CliError {
@@ -79,11 +81,38 @@ from_display!(
 /// (status 2), anything else a failure of the input (status 1).
 impl From<wedgelight_core::Error> for CliError {
     fn from(e: wedgelight_core::Error) -> Self {
+        let message = e.render(&|s| flag(s).to_owned());
         if e.is_options() {
-            Self::usage(e.to_string())
+            Self::usage(message)
         } else {
-            Self::new(e.to_string())
+            Self::new(message)
         }
+    }
+}
+
+/// The flag that sets a setting the core's advice names.
+#[must_use]
+pub fn flag(setting: Setting) -> &'static str {
+    match setting {
+        Setting::Out => "--out",
+        Setting::Resume => "--resume",
+        Setting::Force => "--force",
+        Setting::ScratchDir => "--scratch-dir",
+        Setting::ScratchLimit => "--scratch-limit",
+        Setting::MemoryLimit => "--memory-limit",
+        Setting::InputTransfer => "--input-transfer",
+        Setting::DomeGeometry => "--dome-geometry",
+        Setting::White => "--white",
+        Setting::Calibration => "--calibration",
+        Setting::LightIntensities => "--light-intensities",
+        Setting::PtmJpeg => "--ptm-jpeg",
+        Setting::Level => "--level",
+        Setting::PixelFormat => "--pixel-format",
+        Setting::ExposureMs => "--exposure-ms",
+        Setting::Gain => "--gain",
+        Setting::FNumber => "--f-number",
+        Setting::Gpu => "--gpu",
+        Setting::Linear => "--linear",
     }
 }
 

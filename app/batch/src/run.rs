@@ -73,7 +73,9 @@ fn run_unit(plan: &Plan, index: usize) -> (Outcome, Option<String>, usize) {
         Ok(Err(e)) => {
             let mut why = e.to_string();
             // The pipeline's advice names the unit's share, not the flag.
-            if why.contains("--memory-limit")
+            if (why.contains("--memory-limit")
+                || e.settings()
+                    .contains(&wedgelight_core::Setting::MemoryLimit))
                 && plan.process.memory_limit_bytes != Some(plan.memory_limit_bytes)
             {
                 why.push_str(&format!(

@@ -25,7 +25,7 @@ pub mod plugins;
 pub mod store;
 pub mod w3c;
 
-pub use error::Error;
+pub use error::{Error, Sentence, Setting};
 
 /// What a panic said: its `&str` or `String` payload.
 #[must_use]

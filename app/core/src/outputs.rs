@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use wedgelight_processing::capture::{replace_atomic, sha256_file};
 
-use crate::Error;
+use crate::{Error, Setting};
 
 /// The report, which goes in last: its presence means a complete set.
 pub const REPORT_NAME: &str = "report.json";
@@ -374,20 +374,30 @@ impl Staged {
         } else {
             ("them", "were")
         };
-        Err(Error::new(format!(
-            "output folder {} already holds {}, which Wedgelight did not write (or which {were} changed since); move {them} away, choose another --out folder, or give --force to replace {them}",
-            self.dir.display(),
-            join_and(&foreign)
+        Err(Error::new(crate::sentence!(
+            format!(
+                "output folder {} already holds {}, which Wedgelight did not write (or which {were} changed since); move {them} away, choose another ",
+                self.dir.display(),
+                join_and(&foreign)
+            ),
+            Setting::Out,
+            " folder, or give ",
+            Setting::Force,
+            format!(" to replace {them}"),
         )))
     }
 
     fn standing(&self, owned: &Owned, name: &str) -> Result<Standing, Error> {
         let path = self.dir.join(name);
         if let Some(input) = self.input_at(&path) {
-            return Err(Error::new(format!(
-                "{} is read by this run ({}) and the output {name} would replace it; choose another --out folder",
-                input.path.display(),
-                input.what
+            return Err(Error::new(crate::sentence!(
+                format!(
+                    "{} is read by this run ({}) and the output {name} would replace it; choose another ",
+                    input.path.display(),
+                    input.what
+                ),
+                Setting::Out,
+                " folder",
             )));
         }
         let Ok(meta) = fs::symlink_metadata(&path) else {
@@ -602,9 +612,9 @@ fn join_and(items: &[String]) -> String {
 /// other file there the user asked for by name, and may be replaced.
 pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), Error> {
     if fs::symlink_metadata(path).is_ok_and(|m| m.is_dir()) {
-        return Err(Error::options(format!(
-            "--out {} is a folder; give the file to write",
-            path.display()
+        return Err(Error::options(crate::sentence!(
+            Setting::Out,
+            format!(" {} is a folder; give the file to write", path.display()),
         )));
     }
     let here = place(path);
@@ -620,10 +630,13 @@ pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), Error> {
             .flatten()
             .any(|m| ids.contains(&identity(&m)));
         if same_place || same_file {
-            return Err(Error::options(format!(
-                "{} is read by this run ({}) and would be replaced by its output; choose another --out",
-                path.display(),
-                input.what
+            return Err(Error::options(crate::sentence!(
+                format!(
+                    "{} is read by this run ({}) and would be replaced by its output; choose another ",
+                    path.display(),
+                    input.what
+                ),
+                Setting::Out,
             )));
         }
     }
@@ -652,9 +665,12 @@ pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), Error> {
         owned.record_of(dir, output).is_some()
     };
     if ours {
-        return Err(Error::options(format!(
-            "{} is a result of `wedgelight process` listed in the report.json beside it, and replacing it would leave that result unlike its report; choose another --out",
-            path.display()
+        return Err(Error::options(crate::sentence!(
+            format!(
+                "{} is a result of `wedgelight process` listed in the report.json beside it, and replacing it would leave that result unlike its report; choose another ",
+                path.display()
+            ),
+            Setting::Out,
         )));
     }
     Ok(())
@@ -710,9 +726,11 @@ pub fn check_sidecar(path: &Path, format: &str, inputs: &[InputFile]) -> Result<
     if ours {
         return Ok(());
     }
-    Err(Error::options(format!(
-        "{} is where the sidecar of this --out goes, and Wedgelight did not write it; move it away or choose another --out",
-        path.display()
+    Err(Error::options(crate::sentence!(
+        format!("{} is where the sidecar of this ", path.display()),
+        Setting::Out,
+        " goes, and Wedgelight did not write it; move it away or choose another ",
+        Setting::Out,
     )))
 }
 
@@ -928,14 +946,13 @@ mod tests {
         });
         let old_style = serde_json::json!({ "outputs": ["thesis.docx", "tablet.ptm"] }).to_string();
         fs::write(out.join("report.json"), &old_style).unwrap();
-        let e = run(out, &["albedo.png"], guard(&["albedo.png", "report.json"]))
-            .unwrap_err()
-            .to_string();
+        let err = run(out, &["albedo.png"], guard(&["albedo.png", "report.json"])).unwrap_err();
+        let e = err.to_string();
         assert!(
             e.contains("report.json, which Wedgelight did not write"),
             "{e}"
         );
-        assert!(e.contains("--force"), "{e}");
+        assert!(err.settings().contains(&crate::Setting::Force), "{e}");
         assert_eq!(read(&out.join("report.json")), old_style);
         // Forced: the report is replaced, and still nothing else goes.
         run(

@@ -439,7 +439,7 @@ fn forward<'a>(tx: &'a Events, stage: &str) -> impl FnMut(Event) + 'a {
 
 fn session_failed(tx: &Events, e: session::SessionError) {
     let _ = tx.send(JobEvent::Failed {
-        message: e.message,
+        message: e.message.to_string(),
         kind: e.kind,
         aborted: e.aborted,
     });

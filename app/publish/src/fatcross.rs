@@ -12,7 +12,7 @@ use wedgelight_formats::fatcross::{self, Layout, Side, SideSize};
 
 use crate::view::{ViewRenderer, ViewSpec};
 use wedgelight_core::plugins::PluginDirs;
-use wedgelight_core::Error;
+use wedgelight_core::{Error, Setting};
 
 /// A fatcross to make.
 #[derive(Debug, Clone)]
@@ -339,9 +339,12 @@ pub fn make(req: &FatcrossRequest, warn: &mut dyn FnMut(String)) -> Result<Outco
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
     if !matches!(ext.as_str(), "png" | "tif" | "tiff") {
-        return Err(Error::options(format!(
-            "--out {} must end in .png, .tif or .tiff: a fatcross is written as PNG or TIFF",
-            req.out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(
+                " {} must end in .png, .tif or .tiff: a fatcross is written as PNG or TIFF",
+                req.out.display()
+            ),
         )));
     }
     // Checked before the long part: never a side's own file, nor a file

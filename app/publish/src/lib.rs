@@ -29,7 +29,7 @@ use serde::Serialize;
 use serde_json::Value;
 use wedgelight_processing::relight::{LightSetup, StyleOptions};
 
-use wedgelight_core::Error;
+use wedgelight_core::{Error, Setting};
 
 /// The viewer's files, compiled in so that the binary alone can publish.
 const INDEX_HTML: &str = include_str!("web/index.html");
@@ -252,41 +252,54 @@ fn is_site(dir: &Path) -> bool {
 /// earlier site and `force` is given. It never holds an input.
 fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), Error> {
     if out.exists() && !out.is_dir() {
-        return Err(Error::options(format!(
-            "--out {} is a file, not a folder",
-            out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(" {} is a file, not a folder", out.display()),
         )));
     }
     for side in sides {
         let results = absolute(&side.results)?;
         if results.starts_with(out) || out.starts_with(&results) {
-            return Err(Error::options(format!(
-                "--out {} and the result folder {} hold one another; publish into a folder of its own",
-                out.display(),
-                side.results.display()
+            return Err(Error::options(wedgelight_core::sentence!(
+                Setting::Out,
+                format!(
+                    " {} and the result folder {} hold one another; publish into a folder of its own",
+                    out.display(),
+                    side.results.display()
+                ),
             )));
         }
     }
     let non_empty = std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some());
     if non_empty && !force {
-        return Err(Error::options(format!(
-            "--out {} is not empty; give --force to replace the site there, or choose an empty folder",
-            out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(" {} is not empty; give ", out.display()),
+            Setting::Force,
+            " to replace the site there, or choose an empty folder",
         )));
     }
     if non_empty && !is_site(out) {
-        return Err(Error::options(format!(
-            "--out {} is not empty and holds no site that publish wrote (no tablet.json); --force replaces only a site, so choose an empty folder",
-            out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(
+                " {} is not empty and holds no site that publish wrote (no tablet.json); ",
+                out.display()
+            ),
+            Setting::Force,
+            " replaces only a site, so choose an empty folder",
         )));
     }
     // Replacing the site replaces all of it: never a file put in it since.
     if let Some(foreign) = wedgelight_core::outputs::foreign_in_tree(out).filter(|f| !f.is_empty())
     {
-        return Err(Error::options(format!(
-            "--out {} holds {}, which publish did not write (or which changed since); move them out of the site, or choose another folder",
-            out.display(),
-            foreign.join(", ")
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(
+                " {} holds {}, which publish did not write (or which changed since); move them out of the site, or choose another folder",
+                out.display(),
+                foreign.join(", ")
+            ),
         )));
     }
     Ok(())
@@ -310,9 +323,12 @@ pub fn publish(opts: &PublishOptions, progress: &mut dyn FnMut(&str)) -> Result<
     let out = absolute(&opts.out)?;
     check_out(&out, &opts.sides, opts.force)?;
     let (Some(parent), Some(leaf)) = (out.parent(), out.file_name()) else {
-        return Err(Error::options(format!(
-            "--out {} is the root of the file system; choose a folder",
-            opts.out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(
+                " {} is the root of the file system; choose a folder",
+                opts.out.display()
+            ),
         )));
     };
     std::fs::create_dir_all(parent)

@@ -12,7 +12,7 @@ use wedgelight_processing::maps::{Maps, MapsRef};
 use wedgelight_processing::relight::{self, LightSetup, Preset, RelightError, Style, StyleOptions};
 
 use wedgelight_core::plugins::PluginDirs;
-use wedgelight_core::Error;
+use wedgelight_core::{Error, Setting};
 
 /// Pixels a band of the full-resolution render holds (about 12 MB of linear RGB).
 const BAND_PIXELS: usize = 1 << 20;
@@ -117,7 +117,12 @@ impl ViewRenderer {
     pub fn new(plugins: &PluginDirs, gpu: bool) -> Result<Self, Error> {
         let gpu = if gpu {
             Some(wedgelight_gpu::GpuRelighter::new().map_err(|e| {
-                Error::new(format!("--gpu: {e}; leave out --gpu to render on the CPU"))
+                Error::new(wedgelight_core::sentence!(
+                    Setting::Gpu,
+                    format!(": {e}; leave out "),
+                    Setting::Gpu,
+                    " to render on the CPU",
+                ))
             })?)
         } else {
             None
@@ -184,7 +189,12 @@ impl ViewRenderer {
             })?;
             let band = if let Some(gpu) = &self.gpu {
                 gpu.render(band_maps, &view.setup, &view.style, &band_opts)
-                    .map_err(|e| Error::new(format!("--gpu ({}): {e}", gpu.adapter)))?
+                    .map_err(|e| {
+                        Error::new(wedgelight_core::sentence!(
+                            Setting::Gpu,
+                            format!(" ({}): {e}", gpu.adapter)
+                        ))
+                    })?
             } else if let Some(p) = plugin {
                 let b = band_maps;
                 wedgelight_core::plugins::filter(p, b.normals, b.albedo, w, b.height, &params)?
@@ -345,15 +355,19 @@ pub fn export(req: &ExportRequest) -> Result<PathBuf, Error> {
         .map(|e| e.to_string_lossy().to_ascii_lowercase())
         .unwrap_or_default();
     if !matches!(ext.as_str(), "png" | "tif" | "tiff" | "jpg" | "jpeg") {
-        return Err(Error::options(format!(
-            "--out {} must end in .png, .tif, .tiff or .jpg",
-            req.out.display()
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Out,
+            format!(
+                " {} must end in .png, .tif, .tiff or .jpg",
+                req.out.display()
+            ),
         )));
     }
     if req.linear && matches!(ext.as_str(), "jpg" | "jpeg") {
-        return Err(Error::options(
-            "--linear writes 16 bits: use a .png or .tif output",
-        ));
+        return Err(Error::options(wedgelight_core::sentence!(
+            Setting::Linear,
+            " writes 16 bits: use a .png or .tif output",
+        )));
     }
     // Checked before the long part: never an input, nor a file beside it
     // that Wedgelight did not write.

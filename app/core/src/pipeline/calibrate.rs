@@ -108,7 +108,7 @@ pub(crate) fn run(
             &path.display().to_string(),
         ))
     } else {
-        warnings.push("no light calibration was given (--white, --calibration or --light-intensities): all lights are assumed equally bright".to_owned());
+        warnings.push("no light calibration was given (a white sheet, a calibration file or light intensities): all lights are assumed equally bright".to_owned());
         None
     };
     if let Some(cal) = &calibration {
@@ -135,7 +135,10 @@ fn white_sheet(
     let white_lights = LightFile::read(&white_lp)?;
     check_same_lights(&white_lights.directions(), directions, &white_lp)?;
     // The sheet is linearised as the frames are: by its own tags, or as forced.
-    let forced_by = format!("--input-transfer {}", opts.process.input_transfer);
+    let forced_by = format!(
+        "the input transfer asked for ({})",
+        opts.process.input_transfer
+    );
     // The sheet's images are decoded one at a time, each within the budget,
     // their headers checked first as the frames' are.
     let limits = wedgelight_processing::stack::DecodeLimits::new(

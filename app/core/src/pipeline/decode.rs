@@ -110,9 +110,14 @@ impl DecodeRequest<'_> {
             .is_some()
             && !info.width.is_multiple_of(8)
         {
-            return Err(Error::options(format!(
-                "--ptm-jpeg needs an image width that is a multiple of 8, and these images are {} wide; leave out --ptm-jpeg to write LRGB",
-                info.width
+            return Err(Error::options(crate::sentence!(
+                Setting::PtmJpeg,
+                format!(
+                    " needs an image width that is a multiple of 8, and these images are {} wide; leave out ",
+                    info.width
+                ),
+                Setting::PtmJpeg,
+                " to write LRGB",
             )));
         }
         let preloaded = preloaded

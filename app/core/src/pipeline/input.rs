@@ -14,6 +14,7 @@ use super::report::ExcludedLed;
 use super::Options;
 use crate::outputs::InputFile;
 use crate::Error;
+use crate::Setting;
 
 /// What INPUT resolved to.
 pub(crate) struct Input {
@@ -55,12 +56,14 @@ fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, Error> {
     let manifest = Manifest::read(dir)?;
     let (ok, dark, faulty, pending) = manifest.counts();
     if manifest.state != CaptureState::Complete || pending > 0 {
-        return Err(Error::new(format!(
-            "capture folder {} is incomplete ({} of {} frames); finish it with `wedgelight capture ... --out {} --resume`",
-            dir.display(),
-            ok + dark + faulty,
-            manifest.frames.len(),
-            dir.display()
+        return Err(Error::new(crate::sentence!(
+            format!(
+                "capture folder {} is incomplete ({} of {} frames); finish the capture into it with ",
+                dir.display(),
+                ok + dark + faulty,
+                manifest.frames.len(),
+            ),
+            Setting::Resume,
         )));
     }
     for f in manifest.frames.iter().filter(|f| f.state == FrameState::Ok) {
@@ -245,7 +248,7 @@ pub(crate) fn frames_transfer(
     manifest: &Path,
 ) -> Result<(TransferRequest, String), Error> {
     if given != TransferRequest::Auto {
-        return Ok((given, format!("--input-transfer {given}")));
+        return Ok((given, format!("the input transfer asked for ({given})")));
     }
     let Some(c) = capture else {
         return Ok((TransferRequest::Auto, String::new()));

@@ -49,7 +49,7 @@ pub use report::{compare_normals, peak_memory_bytes, Report};
 use report::{CalibrationSummary, InputTransfer, LightModel, MemorySummary, Timings};
 
 use crate::outputs::Staged;
-use crate::Error;
+use crate::{Error, Setting};
 use decode::{DecodeRequest, DecodedInfo};
 use finished::Finished;
 use inputs::{calibrate_lights, Inputs, Lit};
@@ -375,9 +375,13 @@ fn scratch_folder(opts: &Options) -> Result<std::path::PathBuf, Error> {
         .unwrap_or_else(|| opts.out.clone());
     if opts.process.scratch_dir.is_some() {
         std::fs::create_dir_all(&scratch_dir).map_err(|e| {
-            Error::new(format!(
-                "the scratch folder {} cannot be created ({e}); point --scratch-dir at a folder that can be written",
-                scratch_dir.display()
+            Error::new(crate::sentence!(
+                format!(
+                    "the scratch folder {} cannot be created ({e}); point ",
+                    scratch_dir.display()
+                ),
+                Setting::ScratchDir,
+                " at a folder that can be written",
             ))
         })?;
     }

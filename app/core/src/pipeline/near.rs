@@ -69,7 +69,7 @@ pub(crate) fn light_model(
     ] {
         if given {
             notes.push(format!(
-                "dome file {} gives a per-LED calibration ({key}) that is not applied; calibrate the LEDs with --white or --light-intensities",
+                "dome file {} gives a per-LED calibration ({key}) that is not applied; calibrate the LEDs with a white sheet or a light-intensities file",
                 path.display()
             ));
         }
@@ -77,7 +77,7 @@ pub(crate) fn light_model(
     Ok(LightModel {
         near: match dome.geometry {
             DomeGeometry::Directional => None,
-            DomeGeometry::Near(g) => Some((g, format!("--dome-geometry {}", path.display()))),
+            DomeGeometry::Near(g) => Some((g, format!("the dome file {}", path.display()))),
         },
         notes,
     })

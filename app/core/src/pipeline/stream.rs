@@ -8,7 +8,7 @@ use wedgelight_processing::bands::{format_bytes, Layout};
 use wedgelight_processing::rows::{self, Streams};
 use wedgelight_processing::transfer::Decoding;
 
-use crate::Error;
+use crate::{Error, Setting};
 
 /// The most scratch a band store may take by default: above it, PNG frames
 /// are read straight from their files (24 MP x 256 at 16 bits would need
@@ -44,17 +44,29 @@ pub fn check_room(dir: &Path, need_bytes: u64, png: bool) -> Result<(), Error> {
     if need_bytes <= free {
         return Ok(());
     }
-    Err(Error::new(format!(
-        "the scratch folder {} has {} free but the band store of this stack needs {}: point --scratch-dir at a folder with room{}",
+    let head = format!(
+        "the scratch folder {} has {} free but the band store of this stack needs {}: point ",
         dir.display(),
         format_bytes(free),
         format_bytes(need_bytes),
-        if png {
-            ", or give --scratch-limit 0 to read the frames without one"
-        } else {
-            ", or raise --memory-limit to hold the stack in memory"
-        }
-    )))
+    );
+    Err(Error::new(if png {
+        crate::sentence!(
+            head,
+            Setting::ScratchDir,
+            " at a folder with room, or set ",
+            Setting::ScratchLimit,
+            " to 0 to read the frames without one",
+        )
+    } else {
+        crate::sentence!(
+            head,
+            Setting::ScratchDir,
+            " at a folder with room, or raise ",
+            Setting::MemoryLimit,
+            " to hold the stack in memory",
+        )
+    }))
 }
 
 /// The stack's home once [`wedgelight_processing::bands::plan`] chose
@@ -96,7 +108,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("free") && e.contains("needs") && e.contains("--scratch-dir"),
+            e.contains("free") && e.contains("needs") && e.contains("the scratch folder"),
             "{e}"
         );
         assert_eq!(e.matches(". ").count(), 0, "one sentence: {e}");

@@ -11,6 +11,7 @@ use super::options::{
     device_error, folder_err, Control, Event, SessionError, SessionOptions, Summary,
 };
 use super::writer::{FrameWriter, Job, Tally};
+use crate::Setting;
 
 /// A frame is "dark" (the LED gave no light) when its signal above the
 /// dark frame is below this share of the typical lit frame's.
@@ -241,9 +242,12 @@ impl LedLoop<'_> {
         }
         let out = &self.opts.out;
         let Ok(manifest) = joined else {
-            return Err(folder_err(format!(
-                "the frame writer failed; the frames saved so far in {} are intact; run the same command with --resume",
-                out.display()
+            return Err(folder_err(crate::sentence!(
+                format!(
+                    "the frame writer failed; the frames saved so far in {} are intact; run the same command with ",
+                    out.display()
+                ),
+                Setting::Resume,
             )));
         };
         // Counted now that the writer has saved everything it was handed.
@@ -255,9 +259,13 @@ impl LedLoop<'_> {
             Err(Stop::Aborted) => Err(SessionError {
                 kind: None,
                 aborted: true,
-                message: format!(
-                    "the capture was aborted; {done} of {total} frames are saved in {}; run the same command with --resume to finish it",
-                    out.display()
+                message: crate::sentence!(
+                    format!(
+                        "the capture was aborted; {done} of {total} frames are saved in {}; run the same command with ",
+                        out.display()
+                    ),
+                    Setting::Resume,
+                    " to finish it",
                 ),
             }),
         }
@@ -275,9 +283,12 @@ pub(super) fn complete(
     let mut warnings = leds.warnings;
     let (ok, _, _, left) = manifest.counts();
     if left > 0 {
-        return Err(folder_err(format!(
-            "{left} frames are still missing in {}; run the same command with --resume",
-            out.display()
+        return Err(folder_err(crate::sentence!(
+            format!(
+                "{left} frames are still missing in {}; run the same command with ",
+                out.display()
+            ),
+            Setting::Resume,
         )));
     }
     manifest.state = CaptureState::Complete;

@@ -57,7 +57,7 @@ impl Devices {
             .map_err(|e| SessionError {
                 kind: Some(e.kind),
                 aborted: false,
-                message: format!("{e}"),
+                message: format!("{e}").into(),
             })?;
         // Near-light geometry, when the dome knows where its LEDs are and the
         // camera the width of its field.
@@ -269,7 +269,11 @@ mod tests {
         control.abort();
         let err = worker.join().expect("thread").expect_err("aborted");
         assert!(err.aborted);
-        assert!(err.message.contains("--resume"), "{}", err.message);
+        assert!(
+            err.message.settings().any(|s| s == crate::Setting::Resume),
+            "{}",
+            err.message
+        );
         let m = Manifest::read(&out).expect("manifest");
         let (ok, _, _, pending) = m.counts();
         assert!(ok >= 10 && pending > 0);

@@ -8,6 +8,8 @@ use std::sync::Arc;
 use wedgelight_hal::{DeviceError, ErrorKind, PixelFormat};
 use wedgelight_processing::capture::{FrameState, Subject};
 
+use crate::{Sentence, Setting};
+
 /// What to capture and how.
 #[derive(Debug, Clone)]
 pub struct SessionOptions {
@@ -136,12 +138,13 @@ pub struct SessionError {
     /// The device error kind when a device failed, to choose "retry" or "reconnect".
     pub kind: Option<ErrorKind>,
     pub aborted: bool,
-    pub message: String,
+    /// Its advice names settings (`--resume` on the command line).
+    pub message: Sentence,
 }
 
 impl std::fmt::Display for SessionError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.message)
+        write!(f, "{}", self.message)
     }
 }
 
@@ -153,7 +156,7 @@ impl From<SessionError> for crate::Error {
     }
 }
 
-pub(super) fn folder_err(message: impl Into<String>) -> SessionError {
+pub(super) fn folder_err(message: impl Into<Sentence>) -> SessionError {
     SessionError {
         kind: None,
         aborted: false,
@@ -162,20 +165,20 @@ pub(super) fn folder_err(message: impl Into<String>) -> SessionError {
 }
 
 pub(super) fn device_error(e: &DeviceError, out: &Path, done: usize, total: usize) -> SessionError {
-    let resume = if e.kind == ErrorKind::InvalidConfiguration {
-        "fix the settings and run the same command with --resume".to_owned()
+    let fix = if e.kind == ErrorKind::InvalidConfiguration {
+        "fix the settings".to_owned()
     } else {
-        format!(
-            "{}, then run the same command with --resume",
-            e.kind.advice()
-        )
+        e.kind.advice().to_owned()
     };
     SessionError {
         kind: Some(e.kind),
         aborted: false,
-        message: format!(
-            "{e}; {done} of {total} frames are saved in {}; {resume}",
-            out.display()
+        message: crate::sentence!(
+            format!(
+                "{e}; {done} of {total} frames are saved in {}; {fix}, then run the same command with ",
+                out.display()
+            ),
+            Setting::Resume,
         ),
     }
 }

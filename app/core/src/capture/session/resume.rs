@@ -12,6 +12,8 @@ use wedgelight_processing::Vec3;
 
 use super::options::{folder_err, Event, SessionError, SessionOptions};
 use super::Devices;
+use crate::error::{Part, Sentence};
+use crate::Setting;
 
 /// Removes temporary files a crash may have left: only those of the files
 /// a capture writes (`.NAME.tmp`), never another's (a `process` writing
@@ -51,9 +53,14 @@ pub(super) fn prepare(
     let out = &opts.out;
     let has_manifest = Manifest::exists_in(out);
     if has_manifest && !opts.resume {
-        return Err(folder_err(format!(
-            "{} already holds a capture; add --resume to continue it, or choose another --out",
-            out.display()
+        return Err(folder_err(crate::sentence!(
+            format!(
+                "{} already holds a capture; continue it with ",
+                out.display()
+            ),
+            Setting::Resume,
+            ", or choose another ",
+            Setting::Out,
         )));
     }
     if !has_manifest {
@@ -74,7 +81,7 @@ pub(super) fn prepare(
                 "its LEDs were driven at level {}, not {}",
                 m.level, opts.level
             ),
-            &format!("give --level {}, or {SAME_SETTINGS}", m.level),
+            same_settings(Setting::Level, &m.level.to_string()),
         ));
     }
     // The same devices: they may have been found at another port this time.
@@ -88,9 +95,12 @@ pub(super) fn prepare(
 fn new_capture(opts: &SessionOptions, devices: &Devices) -> Result<Manifest, SessionError> {
     let out = &opts.out;
     if out.exists() && std::fs::read_dir(out).map_or(true, |mut d| d.next().is_some()) {
-        return Err(folder_err(format!(
-            "{} exists and is not a capture folder; choose an empty or new --out",
-            out.display()
+        return Err(folder_err(crate::sentence!(
+            format!(
+                "{} exists and is not a capture folder; choose an empty or new ",
+                out.display()
+            ),
+            Setting::Out,
         )));
     }
     std::fs::create_dir_all(out)
@@ -106,7 +116,14 @@ fn new_capture(opts: &SessionOptions, devices: &Devices) -> Result<Manifest, Ses
 }
 
 /// How to resume with the capture's own settings, named in refusals.
-const SAME_SETTINGS: &str = "resume without setting flags, to take the capture's own";
+/// "give SETTING VALUE, or resume without it, to take the capture's own".
+fn same_settings(setting: Setting, value: &str) -> Sentence {
+    crate::sentence!(
+        "give ",
+        setting,
+        format!(" {value}, or resume without setting it, to take the capture's own"),
+    )
+}
 
 /// A capture to resume, checked against the devices and settings of now.
 /// Each difference is named with how to match it: the devices, or the
@@ -118,11 +135,13 @@ struct Resume<'a> {
 }
 
 impl Resume<'_> {
-    fn refuse(&self, what: String, fix: &str) -> SessionError {
-        folder_err(format!(
-            "cannot resume the capture in {}: {what}; {fix}",
+    fn refuse(&self, what: String, fix: impl Into<Sentence>) -> SessionError {
+        let mut parts = vec![Part::from(format!(
+            "cannot resume the capture in {}: {what}; ",
             self.out.display()
-        ))
+        ))];
+        parts.extend(fix.into().into_parts());
+        folder_err(Sentence::from_parts(parts))
     }
 
     /// The subject, the dome and its LEDs' directions.
@@ -143,7 +162,7 @@ impl Resume<'_> {
                     "it was taken with the dome {} ({} LEDs), and the dome now is {} ({} LEDs)",
                     m.dome.model, m.dome.led_count, dome.model, dome.led_count
                 ),
-                &format!("connect the dome it was taken with ({})", m.dome.spec),
+                format!("connect the dome it was taken with ({})", m.dome.spec),
             ));
         }
         for (f, d) in m.frames.iter().zip(directions) {
@@ -156,7 +175,7 @@ impl Resume<'_> {
             if wedgelight_processing::geometry::angle_deg(a, b) > 0.5 {
                 return Err(self.refuse(
                     format!("the dome reports another direction for LED {}", f.led),
-                    &format!(
+                    format!(
                         "connect the dome it was taken with ({}), or recalibrate its geometry",
                         m.dome.spec
                     ),
@@ -175,7 +194,7 @@ impl Resume<'_> {
                     "it was taken with the camera {} ({}), and the camera now is {}",
                     c.name, c.spec, camera.name
                 ),
-                &format!("connect the camera it was taken with ({})", c.spec),
+                format!("connect the camera it was taken with ({})", c.spec),
             ));
         }
         if (c.width, c.height) != (camera.width, camera.height) {
@@ -193,7 +212,7 @@ impl Resume<'_> {
                     "its frames are {} ({} bits), and the camera now gives {} ({} bits)",
                     c.pixel_format, c.bits, camera.pixel_format, camera.bits
                 ),
-                &format!("give --pixel-format {}, or {SAME_SETTINGS}", c.pixel_format),
+                same_settings(Setting::PixelFormat, &c.pixel_format.to_string()),
             ));
         }
         self.check_exposure(camera)
@@ -207,15 +226,15 @@ impl Resume<'_> {
         let ms = |v: Option<f64>| v.map_or_else(|| "automatic".to_owned(), |v| format!("{v} ms"));
         if c.exposure_ms_applied != camera.exposure_ms_applied {
             let fix = if c.exposure_ms_requested == camera.exposure_ms_requested {
-                format!(
+                Sentence::from(format!(
                     "set the camera back so that it applies {} (its exposure mode or shutter)",
                     ms(c.exposure_ms_applied)
-                )
+                ))
             } else {
                 let flag = c
                     .exposure_ms_requested
                     .map_or_else(|| "0".to_owned(), |v| v.to_string());
-                format!("give --exposure-ms {flag}, or {SAME_SETTINGS}")
+                same_settings(Setting::ExposureMs, &flag)
             };
             return Err(self.refuse(
                 format!(
@@ -223,34 +242,34 @@ impl Resume<'_> {
                     ms(c.exposure_ms_applied),
                     ms(camera.exposure_ms_applied)
                 ),
-                &fix,
+                fix,
             ));
         }
         if (c.gain - camera.gain).abs() > 1e-9 {
             let asked = c.gain_requested.unwrap_or(c.gain);
             let fix = if camera.gain_requested == Some(asked) {
-                format!(
+                Sentence::from(format!(
                     "set the camera's own gain back so that it applies {}",
                     c.gain
-                )
+                ))
             } else {
-                format!("give --gain {asked}, or {SAME_SETTINGS}")
+                same_settings(Setting::Gain, &asked.to_string())
             };
             return Err(self.refuse(
                 format!(
                     "it was taken at gain {}, and the camera now applies gain {}",
                     c.gain, camera.gain
                 ),
-                &fix,
+                fix,
             ));
         }
         if c.f_number != camera.f_number {
             let f = |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("f/{v}"));
             let fix = match c.f_number_requested {
                 Some(v) if camera.f_number_requested != Some(v) => {
-                    format!("give --f-number {v}, or {SAME_SETTINGS}")
+                    same_settings(Setting::FNumber, &v.to_string())
                 }
-                _ => format!("set the lens back to {}", f(c.f_number)),
+                _ => Sentence::from(format!("set the lens back to {}", f(c.f_number))),
             };
             return Err(self.refuse(
                 format!(
@@ -258,7 +277,7 @@ impl Resume<'_> {
                     f(c.f_number),
                     f(camera.f_number)
                 ),
-                &fix,
+                fix,
             ));
         }
         Ok(())
