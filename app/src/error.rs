@@ -68,12 +68,10 @@ macro_rules! from_display {
 
 from_display!(
     wedgelight_processing::lp::LpError,
-    wedgelight_processing::stack::StackError,
     wedgelight_processing::calibration::CalibrationError,
     wedgelight_processing::ps::PsError,
     wedgelight_processing::maps::MapError,
     wedgelight_processing::capture::CaptureFolderError,
-    wedgelight_processing::bands::BandError,
     wedgelight_processing::dome::DomeError
 );
 
@@ -113,6 +111,19 @@ pub fn flag(setting: Setting) -> &'static str {
         Setting::FNumber => "--f-number",
         Setting::Gpu => "--gpu",
         Setting::Linear => "--linear",
+    }
+}
+
+/// Through the core, which adds the advice that names a flag.
+impl From<wedgelight_processing::stack::StackError> for CliError {
+    fn from(e: wedgelight_processing::stack::StackError) -> Self {
+        wedgelight_core::Error::from(e).into()
+    }
+}
+
+impl From<wedgelight_processing::bands::BandError> for CliError {
+    fn from(e: wedgelight_processing::bands::BandError) -> Self {
+        wedgelight_core::Error::from(e).into()
     }
 }
 

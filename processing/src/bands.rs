@@ -42,7 +42,7 @@ pub const SCRATCH_PREFIX: &str = ".wedgelight-scratch-";
 /// Why a banded stack cannot be built or read.
 #[derive(Debug, thiserror::Error)]
 pub enum BandError {
-    #[error("a memory limit of {} is too small for these {count} images of {width}x{height}: one row of all of them with the outputs needs {}; raise --memory-limit to at least {}", format_bytes(*.limit), format_bytes(*.need), format_bytes(*.need * 2))]
+    #[error("a memory limit of {} is too small for these {count} images of {width}x{height}: one row of all of them with the outputs needs {}", format_bytes(*.limit), format_bytes(*.need))]
     BudgetTooSmall {
         limit: u64,
         need: u64,
@@ -50,7 +50,7 @@ pub enum BandError {
         width: usize,
         height: usize,
     },
-    #[error("the scratch store {0} cannot be written ({1}); it needs {2} free there: free space or point --scratch-dir at a folder that has it")]
+    #[error("the scratch store {0} cannot be written ({1}); it needs {2} free there")]
     ScratchWrite(PathBuf, String, String),
     #[error("the scratch store {0} cannot be read back ({1})")]
     ScratchRead(PathBuf, String),
@@ -1021,6 +1021,6 @@ mod tests {
             ..big
         };
         let e = plan(&info, 256, &tiny, 2).unwrap_err().to_string();
-        assert!(e.contains("--memory-limit"), "{e}");
+        assert!(e.contains("is too small for these 256 images"), "{e}");
     }
 }

@@ -326,7 +326,7 @@ pub enum StackError {
     Decode(PathBuf, String),
     #[error("image {0} is cut short or damaged: {1}")]
     Damaged(PathBuf, String),
-    #[error("image {path} would take {} to decode ({claim}), more than the memory limit of {}; the file is damaged or lies about its size, or, if it really is that large, raise --memory-limit", crate::bands::format_bytes(*.need_bytes), crate::bands::format_bytes(*.limit_bytes))]
+    #[error("image {path} would take {} to decode ({claim}), more than the memory limit of {}; the file is damaged or lies about its size, or it really is that large", crate::bands::format_bytes(*.need_bytes), crate::bands::format_bytes(*.limit_bytes))]
     OverBudget {
         path: PathBuf,
         claim: String,
@@ -1781,7 +1781,7 @@ mod hostile_tests {
         let e = ImageStack::load_with(std::slice::from_ref(&a), &decoding, &Progress::none())
             .unwrap_err()
             .to_string();
-        assert!(e.contains("--memory-limit"), "{e}");
+        assert!(e.contains("more than the memory limit of"), "{e}");
         assert!(read_header(&a, &DecodeLimits::new(3600)).is_ok());
     }
 

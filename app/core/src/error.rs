@@ -8,6 +8,9 @@
 
 use std::fmt;
 
+use wedgelight_processing::bands::{format_bytes, BandError};
+use wedgelight_processing::stack::StackError;
+
 /// A failure of a core operation. What was saved before it is intact.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum Error {
@@ -256,14 +259,48 @@ macro_rules! from_display {
     )*};
 }
 
+/// Processing states what is wrong; the advice that names a setting is the
+/// core's to add.
+impl From<StackError> for Error {
+    fn from(e: StackError) -> Self {
+        match &e {
+            StackError::OverBudget { .. } => Self::new(crate::sentence!(
+                e.to_string(),
+                "; if it really is that large, raise ",
+                Setting::MemoryLimit,
+            )),
+            _ => Self::new(e.to_string()),
+        }
+    }
+}
+
+impl From<BandError> for Error {
+    fn from(e: BandError) -> Self {
+        match e {
+            BandError::Stack(inner) => inner.into(),
+            BandError::BudgetTooSmall { need, .. } => Self::new(crate::sentence!(
+                e.to_string(),
+                "; raise ",
+                Setting::MemoryLimit,
+                format!(" to at least {}", format_bytes(need * 2)),
+            )),
+            BandError::ScratchWrite(..) => Self::new(crate::sentence!(
+                e.to_string(),
+                ": free space or point ",
+                Setting::ScratchDir,
+                " at a folder that has it",
+            )),
+            other => Self::new(other.to_string()),
+        }
+    }
+}
+
 from_display!(
     wedgelight_processing::lp::LpError,
-    wedgelight_processing::stack::StackError,
     wedgelight_processing::calibration::CalibrationError,
     wedgelight_processing::ps::PsError,
     wedgelight_processing::maps::MapError,
     wedgelight_processing::capture::CaptureFolderError,
-    wedgelight_processing::bands::BandError,
     wedgelight_processing::dome::DomeError,
     wedgelight_formats::pyramid::PyramidError
 );
