@@ -343,7 +343,10 @@ pub fn publish(opts: &PublishOptions, progress: &mut dyn FnMut(&str)) -> Result<
     std::fs::create_dir(&staging)
         .map_err(|e| Error::new(format!("{} cannot be made: {e}", staging.display())))?;
     let result = build(opts, &staging, progress)
-        .and_then(|p| Ok(wedgelight_core::outputs::record_tree(&staging).map(|()| p)?));
+        .and_then(|p| {
+            wedgelight_core::outputs::record_tree(&staging)?;
+            Ok(p)
+        });
     match result {
         Ok(mut published) => {
             if let Err(e) = swap_in(&staging, &out) {
