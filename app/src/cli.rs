@@ -228,6 +228,11 @@ pub fn run(args: Vec<OsString>) -> Result<(), CliError> {
             return Err(CliError::usage(format!("{first} (see wedgelight --help)")));
         }
     };
+    // Every command but the kiosk speaks in flags: a message passed along as
+    // text (a batch unit's failure, a warning) names them as typed here.
+    if !matches!(cli.command, None | Some(Command::Kiosk(_))) {
+        wedgelight_core::error::spell_settings_as(crate::error::flag);
+    }
     match cli.command {
         None => Ok(wedgelight_kiosk::run(KioskArgs::default().options())?),
         Some(Command::Kiosk(k)) => Ok(wedgelight_kiosk::run(k.options())?),

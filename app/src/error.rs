@@ -101,6 +101,7 @@ pub fn flag(setting: Setting) -> &'static str {
         Setting::InputTransfer => "--input-transfer",
         Setting::DomeGeometry => "--dome-geometry",
         Setting::White => "--white",
+        Setting::Mask => "--mask",
         Setting::Calibration => "--calibration",
         Setting::LightIntensities => "--light-intensities",
         Setting::PtmJpeg => "--ptm-jpeg",

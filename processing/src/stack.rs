@@ -326,7 +326,7 @@ pub enum StackError {
     Decode(PathBuf, String),
     #[error("image {0} is cut short or damaged: {1}")]
     Damaged(PathBuf, String),
-    #[error("image {path} would take {} to decode ({claim}), more than the memory limit of {}; the file is damaged or lies about its size, or it really is that large", crate::bands::format_bytes(*.need_bytes), crate::bands::format_bytes(*.limit_bytes))]
+    #[error("image {path} would take {} to decode ({claim}), more than the memory limit of {}; the file is damaged or lies about its size", crate::bands::format_bytes(*.need_bytes), crate::bands::format_bytes(*.limit_bytes))]
     OverBudget {
         path: PathBuf,
         claim: String,

@@ -160,36 +160,13 @@ fn sources(dir: &Path, found: &mut Vec<PathBuf>) {
     }
 }
 
-#[test]
-fn the_kiosk_never_calls_into_the_command_line_front_end() {
-    let mut files = Vec::new();
-    sources(&workspace().join("app/kiosk/src"), &mut files);
-    assert!(files.len() > 5, "the kiosk's files: {files:?}");
-    let offenders: Vec<String> = files
-        .iter()
-        .filter(|f| {
-            std::fs::read_to_string(f)
-                .expect("kiosk source")
-                .contains("commands::")
-        })
-        .map(|f| f.display().to_string())
-        .collect();
-    assert!(
-        offenders.is_empty(),
-        "these kiosk files use `commands::`: {offenders:?}"
-    );
-}
-
-/// The core is what Slurm nodes, batch and every headless run link: none of
-/// the GUI stack, the GPU or the command line may reach it, even through
-/// another crate.
-#[test]
-fn the_core_links_no_gui_gpu_or_command_line_crate() {
+/// The crates of `wedgelight-*`'s normal dependency tree.
+fn tree_of(package: &str) -> std::collections::BTreeSet<String> {
     let out = Command::new(env!("CARGO"))
         .args([
             "tree",
             "-p",
-            "wedgelight-core",
+            package,
             "-e",
             "normal",
             "--prefix",
@@ -204,11 +181,35 @@ fn the_core_links_no_gui_gpu_or_command_line_crate() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let tree = String::from_utf8_lossy(&out.stdout);
-    let names: std::collections::BTreeSet<&str> = tree
+    String::from_utf8_lossy(&out.stdout)
         .lines()
         .filter_map(|l| l.split_whitespace().next())
+        .map(str::to_owned)
+        .collect()
+}
+
+/// The kiosk cannot reach the command line: neither the CLI crate nor
+/// clap is in its tree, so it calls the core as any front end does.
+#[test]
+fn the_kiosk_never_calls_into_the_command_line_front_end() {
+    let names = tree_of("wedgelight-kiosk");
+    assert!(
+        names.contains("wedgelight-core") && names.contains("eframe"),
+        "the tree of wedgelight-kiosk was not read: {names:?}"
+    );
+    let found: Vec<&str> = ["wedgelight", "clap", "indicatif"]
+        .into_iter()
+        .filter(|f| names.contains(*f))
         .collect();
+    assert!(found.is_empty(), "wedgelight-kiosk links {found:?}");
+}
+
+/// The core is what Slurm nodes, batch and every headless run link: none of
+/// the GUI stack, the GPU or the command line may reach it, even through
+/// another crate.
+#[test]
+fn the_core_links_no_gui_gpu_or_command_line_crate() {
+    let names = tree_of("wedgelight-core");
     assert!(
         names.contains("wedgelight-processing") && names.contains("wedgelight-hal"),
         "the tree of wedgelight-core was not read: {names:?}"

@@ -417,6 +417,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_seed_plans_of_both_versions_are_read() {
+        let v1 = include_str!("../../../tests/fuzz-corpus/batch_plan/local.json");
+        let v2 = include_str!("../../../tests/fuzz-corpus/batch_plan/local_v2.json");
+        let old = Plan::parse(v1.as_bytes(), Path::new("v1.json")).expect("version 1");
+        assert_eq!(old.version, VERSION);
+        assert_eq!(old.process, ProcessOptions::default());
+        let new = Plan::parse(v2.as_bytes(), Path::new("v2.json")).expect("version 2");
+        assert_eq!(new.process.white(), Some(Path::new("/archive/white")));
+        assert_eq!(
+            new.process.ptm,
+            Some(wedgelight_core::pipeline::PtmRequest::JpegLrgb {
+                quality: 90,
+                references: true
+            })
+        );
+        assert_eq!(new.units, old.units);
+        let v3 = v2.replace("\"version\": 2", "\"version\": 3");
+        let e = Plan::parse(v3.as_bytes(), Path::new("v3.json")).expect_err("version 3");
+        assert!(
+            e.to_string().contains("not a batch plan of this version"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn a_result_is_up_to_date_only_with_the_same_version_inputs_and_options() {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();

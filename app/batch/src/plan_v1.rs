@@ -2,7 +2,9 @@
 //! were spelled then: read into this version's plan, so that a batch
 //! planned by an earlier build goes on. A combination that the flags let
 //! through then and that means nothing (`--obj` without `--mesh`, say) is
-//! kept as the earlier build ran it: the extra flag did nothing.
+//! run as the earlier build ran it, the extra flag doing nothing; one that
+//! the earlier build refused at every unit (a JPEG PTM without `--ptm`) is
+//! refused here, in one sentence.
 
 use std::path::{Path, PathBuf};
 
@@ -71,6 +73,12 @@ impl FlagsV1 {
         let calibration = sources.next();
         if sources.next().is_some() {
             return Err("it gives more than one source of the light calibration".into());
+        }
+        if self.ptm_jpeg.is_some() && !self.ptm {
+            return Err("it asks for a JPEG PTM without a PTM".into());
+        }
+        if self.ptm_references && self.ptm_jpeg.is_none() {
+            return Err("it asks for reference planes without a JPEG PTM".into());
         }
         let ptm = match (self.ptm, self.ptm_format, self.ptm_jpeg) {
             (false, _, _) => None,

@@ -48,6 +48,8 @@ pub enum Setting {
     DomeGeometry,
     /// A white-sheet folder to calibrate from.
     White,
+    /// A mask image.
+    Mask,
     /// A calibration file of an earlier run.
     Calibration,
     /// A light-intensities file.
@@ -85,9 +87,10 @@ impl Setting {
             Self::InputTransfer => "the input transfer",
             Self::DomeGeometry => "the dome geometry",
             Self::White => "a white sheet",
+            Self::Mask => "the mask",
             Self::Calibration => "a calibration file",
             Self::LightIntensities => "a light-intensities file",
-            Self::PtmJpeg => "a JPEG PTM",
+            Self::PtmJpeg => "the JPEG PTM",
             Self::Level => "the LED level",
             Self::PixelFormat => "the pixel format",
             Self::ExposureMs => "the exposure",
@@ -124,6 +127,24 @@ impl From<Setting> for Part {
     }
 }
 
+impl From<Setting> for Sentence {
+    fn from(s: Setting) -> Self {
+        Self(vec![Part::Setting(s)])
+    }
+}
+
+/// How this process spells settings in `Display`: the CLI sets its flags
+/// ([`spell_settings_as`]); unset, they are in words.
+static SPELLING: std::sync::OnceLock<fn(Setting) -> &'static str> = std::sync::OnceLock::new();
+
+/// Makes every sentence shown by this process spell settings with `spell`
+/// (the command line's flags), so that a message passed along as text (a
+/// batch unit's failure, a warning) reads as the front end's. Set once, by
+/// a front end that has flags; the kiosk leaves it unset.
+pub fn spell_settings_as(spell: fn(Setting) -> &'static str) {
+    let _ = SPELLING.set(spell);
+}
+
 /// A message whose settings a front end spells: text and [`Setting`]s.
 /// Shown as it is (`Display`), the settings are in words.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -133,6 +154,12 @@ impl Sentence {
     #[must_use]
     pub fn from_parts(parts: Vec<Part>) -> Self {
         Self(parts)
+    }
+
+    /// The sentences one after the other.
+    #[must_use]
+    pub fn concat(pieces: Vec<Sentence>) -> Self {
+        Self(pieces.into_iter().flat_map(|s| s.0).collect())
     }
 
     /// The sentence with each setting spelled by `spell`.
@@ -182,15 +209,19 @@ impl From<&str> for Sentence {
 
 impl fmt::Display for Sentence {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.render(&|s| s.words().to_owned()))
+        match SPELLING.get() {
+            Some(spell) => f.write_str(&self.render(&|s| spell(s).to_owned())),
+            None => f.write_str(&self.render(&|s| s.words().to_owned())),
+        }
     }
 }
 
-/// A [`Sentence`] from its pieces: text (`&str`, `String`) and [`Setting`]s.
+/// A [`Sentence`] from its pieces: text (`&str`, `String`), [`Setting`]s
+/// and other sentences.
 #[macro_export]
 macro_rules! sentence {
     ($($part:expr),+ $(,)?) => {
-        $crate::error::Sentence::from_parts(vec![$($crate::error::Part::from($part)),+])
+        $crate::error::Sentence::concat(vec![$($crate::error::Sentence::from($part)),+])
     };
 }
 
@@ -266,7 +297,7 @@ impl From<StackError> for Error {
         match &e {
             StackError::OverBudget { .. } => Self::new(crate::sentence!(
                 e.to_string(),
-                "; if it really is that large, raise ",
+                ", or, if it really is that large, raise ",
                 Setting::MemoryLimit,
             )),
             _ => Self::new(e.to_string()),

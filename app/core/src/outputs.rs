@@ -32,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use wedgelight_processing::capture::{replace_atomic, sha256_file};
 
-use crate::{Error, Setting};
+use crate::{Error, Sentence, Setting};
 
 /// The report, which goes in last: its presence means a complete set.
 pub const REPORT_NAME: &str = "report.json";
@@ -90,8 +90,8 @@ pub struct FileRecord {
 #[derive(Debug, Clone)]
 pub struct InputFile {
     pub path: PathBuf,
-    /// What it is, for the sentence that refuses (`--mask`, `a frame`).
-    pub what: String,
+    /// What it is, for the sentence that refuses (the mask setting, `a frame`).
+    pub what: Sentence,
 }
 
 /// What a run of outputs must respect.
@@ -391,11 +391,9 @@ impl Staged {
         let path = self.dir.join(name);
         if let Some(input) = self.input_at(&path) {
             return Err(Error::new(crate::sentence!(
-                format!(
-                    "{} is read by this run ({}) and the output {name} would replace it; choose another ",
-                    input.path.display(),
-                    input.what
-                ),
+                format!("{} is read by this run (", input.path.display()),
+                input.what.clone(),
+                format!(") and the output {name} would replace it; choose another "),
                 Setting::Out,
                 " folder",
             )));
@@ -631,11 +629,9 @@ pub fn check_named(path: &Path, inputs: &[InputFile]) -> Result<(), Error> {
             .any(|m| ids.contains(&identity(&m)));
         if same_place || same_file {
             return Err(Error::options(crate::sentence!(
-                format!(
-                    "{} is read by this run ({}) and would be replaced by its output; choose another ",
-                    path.display(),
-                    input.what
-                ),
+                format!("{} is read by this run (", path.display()),
+                input.what.clone(),
+                ") and would be replaced by its output; choose another ",
                 Setting::Out,
             )));
         }
@@ -1059,7 +1055,7 @@ mod tests {
         commit(&out, &["mask.png", "calibration.json"]);
         let input = |p: PathBuf, what: &str| InputFile {
             path: p,
-            what: what.to_owned(),
+            what: what.into(),
         };
         // The earlier output is now this run's input, spelt another way.
         let mask = dir.path().join("out/../out/./mask.png");

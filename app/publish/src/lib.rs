@@ -283,11 +283,11 @@ fn check_out(out: &Path, sides: &[SideInput], force: bool) -> Result<(), Error> 
         return Err(Error::options(wedgelight_core::sentence!(
             Setting::Out,
             format!(
-                " {} is not empty and holds no site that publish wrote (no tablet.json); ",
+                " {} is not empty and holds no site that publish wrote (no tablet.json); only a site is replaced (",
                 out.display()
             ),
             Setting::Force,
-            " replaces only a site, so choose an empty folder",
+            "), so choose an empty folder",
         )));
     }
     // Replacing the site replaces all of it: never a file put in it since.
@@ -342,11 +342,10 @@ pub fn publish(opts: &PublishOptions, progress: &mut dyn FnMut(&str)) -> Result<
     ));
     std::fs::create_dir(&staging)
         .map_err(|e| Error::new(format!("{} cannot be made: {e}", staging.display())))?;
-    let result = build(opts, &staging, progress)
-        .and_then(|p| {
-            wedgelight_core::outputs::record_tree(&staging)?;
-            Ok(p)
-        });
+    let result = build(opts, &staging, progress).and_then(|p| {
+        wedgelight_core::outputs::record_tree(&staging)?;
+        Ok(p)
+    });
     match result {
         Ok(mut published) => {
             if let Err(e) = swap_in(&staging, &out) {

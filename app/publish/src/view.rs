@@ -425,7 +425,7 @@ pub fn result_inputs(results: &Path) -> Vec<wedgelight_core::outputs::InputFile>
         .into_iter()
         .map(|name| wedgelight_core::outputs::InputFile {
             path: results.join(name),
-            what: format!("the result {name}"),
+            what: format!("the result {name}").into(),
         })
         .collect()
 }

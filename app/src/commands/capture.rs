@@ -277,7 +277,7 @@ fn white_sheet_files(frames: &Path) -> Vec<wedgelight_core::outputs::InputFile> 
             d.filter_map(Result::ok)
                 .map(|e| wedgelight_core::outputs::InputFile {
                     path: e.path(),
-                    what: format!("the white-sheet capture in {}", frames.display()),
+                    what: format!("the white-sheet capture in {}", frames.display()).into(),
                 })
                 .collect()
         })

@@ -205,7 +205,7 @@ fn write_atomic(store: &Store<'_>, path: &Path, text: &str) -> Result<(), CliErr
         .iter()
         .map(|end| wedgelight_core::outputs::InputFile {
             path: PathBuf::from(format!("{db}{end}")),
-            what: "the annotation database".to_owned(),
+            what: "the annotation database".into(),
         })
         .collect();
     Ok(wedgelight_core::outputs::write_named(path, &inputs, |t| {

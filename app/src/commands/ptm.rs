@@ -81,7 +81,7 @@ pub fn run(cmd: &PtmCommand) -> Result<(), CliError> {
             let img = render(&fit, light.0, light.1);
             let input = wedgelight_core::outputs::InputFile {
                 path: file.clone(),
-                what: "the PTM rendered".to_owned(),
+                what: "the PTM rendered".into(),
             };
             wedgelight_core::outputs::write_named(out, &[input], |p| save(p, &img))?;
             println!(

@@ -145,7 +145,7 @@ pub fn run(args: &RelightArgs) -> Result<PathBuf, CliError> {
         if p.is_file() {
             let input = [wedgelight_core::outputs::InputFile {
                 path: p.to_path_buf(),
-                what: "--preset".to_owned(),
+                what: "--preset".into(),
             }];
             wedgelight_core::outputs::check_named(&args.out, &input)?;
             if let Some(save) = &args.save_preset {

@@ -51,7 +51,7 @@ pub enum TransferRequest {
 
 /// Why a `--input-transfer` value is not understood.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("unknown --input-transfer {0:?}; use auto, linear, srgb or gamma:G with G between 0.1 and 10 (for example gamma:2.2)")]
+#[error("unknown input transfer {0:?}; use auto, linear, srgb or gamma:G with G between 0.1 and 10 (for example gamma:2.2)")]
 pub struct TransferError(pub String);
 
 impl std::str::FromStr for TransferRequest {
@@ -112,7 +112,7 @@ mod tests {
             "gamma:20",
         ] {
             let e = bad.parse::<TransferRequest>().unwrap_err();
-            assert!(e.to_string().contains("--input-transfer"), "{e}");
+            assert!(e.to_string().contains("unknown input transfer"), "{e}");
         }
         assert_eq!(TransferRequest::Gamma(1.8).to_string(), "gamma:1.8");
     }

@@ -14,7 +14,7 @@ use super::report::ExcludedLed;
 use super::Options;
 use crate::outputs::InputFile;
 use crate::Error;
-use crate::Setting;
+use crate::{Sentence, Setting};
 
 /// What INPUT resolved to.
 pub(crate) struct Input {
@@ -58,10 +58,11 @@ fn read_capture_folder(dir: &Path, check: FrameCheck) -> Result<Input, Error> {
     if manifest.state != CaptureState::Complete || pending > 0 {
         return Err(Error::new(crate::sentence!(
             format!(
-                "capture folder {} is incomplete ({} of {} frames); finish the capture into it with ",
+                "capture folder {} is incomplete ({} of {} frames); finish the capture into {} with ",
                 dir.display(),
                 ok + dark + faulty,
                 manifest.frames.len(),
+                dir.display(),
             ),
             Setting::Resume,
         )));
@@ -191,37 +192,37 @@ pub(crate) fn files_read(
     lights: &LightFile,
     capture: Option<&CaptureInput>,
 ) -> Vec<InputFile> {
-    let file = |path: &Path, what: &str| InputFile {
+    let file = |path: &Path, what: Sentence| InputFile {
         path: path.to_path_buf(),
-        what: what.to_owned(),
+        what,
     };
     let mut files = vec![file(
         lp_path,
-        if capture.is_some() {
+        Sentence::from(if capture.is_some() {
             "its capture manifest"
         } else {
             "its light file"
-        },
+        }),
     )];
     files.extend(
         lights
             .images()
             .iter()
-            .map(|p| file(p, "a frame of its input")),
+            .map(|p| file(p, "a frame of its input".into())),
     );
     if let Some(c) = capture.and_then(|c| c.calibration.as_deref()) {
-        files.push(file(c, "the capture's calibration"));
+        files.push(file(c, "the capture's calibration".into()));
     }
     let named = [
-        (opts.process.mask.as_deref(), "its mask"),
-        (opts.process.calibration_file(), "its calibration file"),
-        (opts.process.light_intensities(), "its light intensities"),
-        (opts.process.dome_geometry.as_deref(), "its dome geometry"),
+        (opts.process.mask.as_deref(), Setting::Mask),
+        (opts.process.calibration_file(), Setting::Calibration),
+        (opts.process.light_intensities(), Setting::LightIntensities),
+        (opts.process.dome_geometry.as_deref(), Setting::DomeGeometry),
     ];
     files.extend(
         named
             .iter()
-            .filter_map(|(p, what)| p.map(|p| file(p, what))),
+            .filter_map(|(p, what)| p.map(|p| file(p, Sentence::from(*what)))),
     );
     if let Some(white) = opts.process.white() {
         // Unreadable ones are named by the calibration stage.
@@ -230,10 +231,13 @@ pub(crate) fn files_read(
                 files.extend(
                     w.images()
                         .iter()
-                        .map(|p| file(p, "a frame of its white sheet")),
+                        .map(|p| file(p, crate::sentence!("a frame of ", Setting::White))),
                 );
             }
-            files.push(file(&lp, "the light file of its white sheet"));
+            files.push(file(
+                &lp,
+                crate::sentence!("the light file of ", Setting::White),
+            ));
         }
     }
     files

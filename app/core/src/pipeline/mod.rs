@@ -200,6 +200,16 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         heights_mm: given_heights,
     } = start;
     let t_start = Instant::now();
+    // A plan or a caller may hold any number; JPEG's quality is 1 to 100.
+    if let Some(PtmRequest::JpegLrgb { quality, .. }) = opts.process.ptm {
+        if !(1..=100).contains(&quality) {
+            return Err(Error::options(crate::sentence!(
+                "the quality of ",
+                Setting::PtmJpeg,
+                format!(" is {quality}, and JPEG's runs from 1 to 100"),
+            )));
+        }
+    }
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
     let host = opts.process.plugins.host();
     let plugins = Plugins::find(opts, &host)?;

@@ -152,7 +152,7 @@ pub struct BatchStamp {
 pub struct LightModel {
     /// `directional` or `near`.
     pub model: String,
-    /// Where the geometry came from (`--dome-geometry FILE` or the capture manifest).
+    /// Where the geometry came from (`the dome file FILE` when one was given, or the capture manifest).
     pub source: Option<String>,
     pub image_width_mm: Option<f64>,
     /// Solve passes (near lights: each at the heights the previous one

@@ -104,11 +104,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let free = free_bytes(dir.path()).expect("statvfs of a temporary folder");
         assert!(check_room(dir.path(), 1, true).is_ok());
-        let e = check_room(dir.path(), free.saturating_mul(2).max(1 << 40), true)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("free") && e.contains("needs") && e.contains("the scratch folder"),
+        let err = check_room(dir.path(), free.saturating_mul(2).max(1 << 40), true).unwrap_err();
+        let e = err.to_string();
+        assert!(e.contains("free") && e.contains("needs"), "{e}");
+        // The advice names both ways out, as settings the front end spells.
+        assert_eq!(
+            err.settings(),
+            vec![Setting::ScratchDir, Setting::ScratchLimit],
             "{e}"
         );
         assert_eq!(e.matches(". ").count(), 0, "one sentence: {e}");
