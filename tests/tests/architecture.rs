@@ -18,6 +18,27 @@ fn workspace() -> PathBuf {
         .to_path_buf()
 }
 
+/// `cargo metadata` of the workspace's own packages.
+fn metadata() -> Value {
+    let out = Command::new(env!("CARGO"))
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
+        .current_dir(workspace())
+        .output()
+        .expect("cargo metadata runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("cargo metadata's JSON")
+}
+
 /// One row of ARCHITECTURE.md's crate table.
 #[derive(Debug)]
 struct Row {
@@ -86,23 +107,7 @@ fn each_crate_depends_only_on_the_edges_architecture_md_allows() {
         rows.len() >= 5,
         "too few crate rows in ARCHITECTURE.md: {rows:?}"
     );
-    let out = Command::new(env!("CARGO"))
-        .args([
-            "metadata",
-            "--format-version",
-            "1",
-            "--no-deps",
-            "--offline",
-        ])
-        .current_dir(&root)
-        .output()
-        .expect("cargo metadata runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let meta: Value = serde_json::from_slice(&out.stdout).expect("cargo metadata's JSON");
+    let meta = metadata();
     let root = PathBuf::from(meta["workspace_root"].as_str().expect("workspace_root"));
     let mut problems = Vec::new();
     let packages = meta["packages"].as_array().expect("packages");
@@ -243,18 +248,7 @@ fn non_test_lines(path: &Path) -> usize {
 /// `tests/`, `benches/` or `examples/`, and not the crates nested in its
 /// folder (`app/` holds `app/core`, ...).
 fn lines_per_crate() -> Vec<(String, usize)> {
-    let out = Command::new(env!("CARGO"))
-        .args([
-            "metadata",
-            "--format-version",
-            "1",
-            "--no-deps",
-            "--offline",
-        ])
-        .current_dir(workspace())
-        .output()
-        .expect("cargo metadata runs");
-    let meta: Value = serde_json::from_slice(&out.stdout).expect("cargo metadata's JSON");
+    let meta = metadata();
     let dirs: Vec<(String, PathBuf)> = meta["packages"]
         .as_array()
         .expect("packages")
