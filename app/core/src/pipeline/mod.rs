@@ -173,6 +173,20 @@ pub fn per_pixel_bytes(opts: &Options) -> u64 {
     b
 }
 
+/// A plan or a caller may hold any number; JPEG's quality is 1 to 100.
+fn check_jpeg_quality(process: &ProcessOptions) -> Result<(), Error> {
+    match process.ptm {
+        Some(PtmRequest::JpegLrgb { quality, .. }) if !(1..=100).contains(&quality) => {
+            Err(Error::options(crate::sentence!(
+                "the quality of ",
+                Setting::PtmJpeg,
+                format!(" is {quality}, and JPEG's runs from 1 to 100"),
+            )))
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Runs the whole pipeline; outputs appear only when all are complete.
 pub fn run(opts: &Options) -> Result<Outcome, Error> {
     run_with_head_start(opts, HeadStart::default())
@@ -200,16 +214,7 @@ pub fn run_with_head_start(opts: &Options, start: HeadStart) -> Result<Outcome, 
         heights_mm: given_heights,
     } = start;
     let t_start = Instant::now();
-    // A plan or a caller may hold any number; JPEG's quality is 1 to 100.
-    if let Some(PtmRequest::JpegLrgb { quality, .. }) = opts.process.ptm {
-        if !(1..=100).contains(&quality) {
-            return Err(Error::options(crate::sentence!(
-                "the quality of ",
-                Setting::PtmJpeg,
-                format!(" is {quality}, and JPEG's runs from 1 to 100"),
-            )));
-        }
-    }
+    check_jpeg_quality(&opts.process)?;
     // The solver is a plugin; the built-in ones stand in when their plugin is missing.
     let host = opts.process.plugins.host();
     let plugins = Plugins::find(opts, &host)?;
