@@ -56,27 +56,30 @@ impl fmt::Display for CliError {
 
 impl std::error::Error for CliError {}
 
-macro_rules! from_display {
+/// Processing's errors through the core, which words them (and adds the
+/// advice that names a flag) for every front end alike.
+macro_rules! through_core {
     ($($t:ty),*) => {$(
         impl From<$t> for CliError {
             fn from(e: $t) -> Self {
-                Self::new(e.to_string())
+                wedgelight_core::Error::from(e).into()
             }
         }
     )*};
 }
 
-from_display!(
+through_core!(
     wedgelight_processing::lp::LpError,
     wedgelight_processing::calibration::CalibrationError,
     wedgelight_processing::ps::PsError,
     wedgelight_processing::maps::MapError,
     wedgelight_processing::capture::CaptureFolderError,
-    wedgelight_processing::dome::DomeError
+    wedgelight_processing::dome::DomeError,
+    wedgelight_processing::stack::StackError,
+    wedgelight_processing::bands::BandError,
+    wedgelight_core::capture::session::SessionError
 );
 
-/// The core's errors: a request that makes no sense is a usage error
-/// (status 2), anything else a failure of the input (status 1).
 impl From<wedgelight_core::Error> for CliError {
     fn from(e: wedgelight_core::Error) -> Self {
         let message = e.render(&|s| flag(s).to_owned());
@@ -112,24 +115,5 @@ pub fn flag(setting: Setting) -> &'static str {
         Setting::FNumber => "--f-number",
         Setting::Gpu => "--gpu",
         Setting::Linear => "--linear",
-    }
-}
-
-/// Through the core, which adds the advice that names a flag.
-impl From<wedgelight_processing::stack::StackError> for CliError {
-    fn from(e: wedgelight_processing::stack::StackError) -> Self {
-        wedgelight_core::Error::from(e).into()
-    }
-}
-
-impl From<wedgelight_processing::bands::BandError> for CliError {
-    fn from(e: wedgelight_processing::bands::BandError) -> Self {
-        wedgelight_core::Error::from(e).into()
-    }
-}
-
-impl From<wedgelight_core::capture::session::SessionError> for CliError {
-    fn from(e: wedgelight_core::capture::session::SessionError) -> Self {
-        wedgelight_core::Error::from(e).into()
     }
 }

@@ -187,12 +187,6 @@ impl Sentence {
             Part::Text(_) => None,
         })
     }
-
-    /// Whether its text (settings in words) contains `needle`.
-    #[must_use]
-    pub fn contains(&self, needle: &str) -> bool {
-        self.to_string().contains(needle)
-    }
 }
 
 impl From<String> for Sentence {
@@ -236,12 +230,6 @@ impl Error {
     #[must_use]
     pub fn options(message: impl Into<Sentence>) -> Self {
         Self::Options(message.into())
-    }
-
-    /// The sentence, as the front ends without flags show it.
-    #[must_use]
-    pub fn message(&self) -> String {
-        self.to_string()
     }
 
     /// The sentence with each setting spelled by `spell` (the CLI's flags).

@@ -340,6 +340,10 @@ mod tests {
             &mut |_| {},
         )
         .expect_err("other dome");
-        assert!(e.message.contains("cannot resume"), "{}", e.message);
+        assert!(
+            e.message.to_string().contains("cannot resume"),
+            "{}",
+            e.message
+        );
     }
 }
